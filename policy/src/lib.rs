@@ -1,0 +1,1 @@
+//! Policy side of seam: denoising samplers, the reference world action model, chunk sources.
