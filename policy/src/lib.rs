@@ -1,1 +1,29 @@
-//! Policy side of seam: denoising samplers, the reference world action model, chunk sources.
+#![doc = include_str!("../README.md")]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+pub mod chunk;
+pub mod delay;
+pub mod denoiser;
+pub mod mixture;
+pub mod model;
+pub mod noise;
+pub mod sampler;
+pub mod scripted;
+pub mod weights;
+
+pub use chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError, DEFAULT_BETA};
+pub use delay::{Delay, DelayConfig, DelayConfigError, DelayModel};
+pub use denoiser::{DenoiseError, Denoiser};
+pub use mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
+pub use model::{ConfigError, DofGroup, ModeConfig, ModelConfig, ReferencePolicy, RespondError};
+pub use sampler::{guidance_weight, integrate, sample, Guidance, Prior, SampleError};
+pub use scripted::{ScriptConfig, ScriptConfigError, ScriptedSource};
+pub use weights::{weights, WeightSchedule};

@@ -1,0 +1,264 @@
+//! A seeded model of the end-to-end delay of a chunk: capture and uplink, inference, downlink.
+//!
+//! Inference time is log-normal around a median (heavy right tail), with occasional late
+//! chunks (a stall adding a uniform extra) and a slow cold start for the first requests;
+//! each network leg is a fixed latency plus exponential jitter. Every draw comes from a
+//! generator seeded by `(seed, request_id)`, so a request's delay does not depend on the
+//! order in which requests are made; only the cold start counts calls.
+
+use core::fmt;
+
+use rand::Rng;
+
+use crate::noise::{rng_for, standard_normal};
+
+/// Parameters of [`DelayModel`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct DelayConfig {
+    /// Median inference time, µs.
+    pub inference_median_us: u64,
+    /// Standard deviation of the logarithm of the inference time.
+    pub inference_log_sigma: f64,
+    /// Probability that a chunk is late (a stall on the policy host).
+    pub late_probability: f64,
+    /// Smallest extra delay of a late chunk, µs.
+    pub late_extra_min_us: u64,
+    /// Largest extra delay of a late chunk, µs.
+    pub late_extra_max_us: u64,
+    /// Requests answered slowly at start-up (model warm-up).
+    pub cold_start_requests: u32,
+    /// Extra delay of a cold-start request, µs.
+    pub cold_start_extra_us: u64,
+    /// Fixed latency of each network leg (capture to server, server to controller), µs.
+    pub network_latency_us: u64,
+    /// Mean of the exponential jitter added to each leg, µs.
+    pub network_jitter_mean_us: u64,
+}
+
+impl Default for DelayConfig {
+    /// Median end-to-end delay near 8 frames of 100 ms (the paper's d_est).
+    fn default() -> Self {
+        DelayConfig {
+            inference_median_us: 760_000,
+            inference_log_sigma: 0.12,
+            late_probability: 0.03,
+            late_extra_min_us: 300_000,
+            late_extra_max_us: 1_200_000,
+            cold_start_requests: 2,
+            cold_start_extra_us: 1_500_000,
+            network_latency_us: 15_000,
+            network_jitter_mean_us: 4_000,
+        }
+    }
+}
+
+/// Why a [`DelayConfig`] is unusable.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DelayConfigError {
+    /// `inference_log_sigma` is negative or not finite.
+    Sigma,
+    /// `late_probability` is outside `[0, 1]`.
+    Probability,
+    /// `late_extra_min_us > late_extra_max_us`.
+    LateRange,
+}
+
+impl fmt::Display for DelayConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            DelayConfigError::Sigma => "inference log sigma negative or not finite",
+            DelayConfigError::Probability => "late probability outside [0, 1]",
+            DelayConfigError::LateRange => "late extra minimum above maximum",
+        })
+    }
+}
+
+impl core::error::Error for DelayConfigError {}
+
+/// One drawn delay, by part.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Delay {
+    /// Capture to policy host, µs.
+    pub uplink_us: u64,
+    /// Inference, including any stall or cold start, µs.
+    pub inference_us: u64,
+    /// Policy host to controller, µs.
+    pub downlink_us: u64,
+    /// `true` if this chunk hit a stall.
+    pub late: bool,
+}
+
+impl Delay {
+    /// End-to-end delay from observation to arrival, µs.
+    #[must_use]
+    pub fn total_us(&self) -> u64 {
+        self.uplink_us
+            .saturating_add(self.inference_us)
+            .saturating_add(self.downlink_us)
+    }
+}
+
+/// The seeded delay model.
+#[derive(Clone, Debug)]
+pub struct DelayModel {
+    config: DelayConfig,
+    seed: u64,
+    answered: u32,
+}
+
+impl DelayModel {
+    /// A model drawing from `config` with `seed`.
+    ///
+    /// # Errors
+    /// See [`DelayConfigError`].
+    pub fn new(config: DelayConfig, seed: u64) -> Result<Self, DelayConfigError> {
+        if !(config.inference_log_sigma.is_finite() && config.inference_log_sigma >= 0.0) {
+            return Err(DelayConfigError::Sigma);
+        }
+        if !(0.0..=1.0).contains(&config.late_probability) {
+            return Err(DelayConfigError::Probability);
+        }
+        if config.late_extra_min_us > config.late_extra_max_us {
+            return Err(DelayConfigError::LateRange);
+        }
+        Ok(DelayModel {
+            config,
+            seed,
+            answered: 0,
+        })
+    }
+
+    /// The configuration.
+    #[must_use]
+    pub fn config(&self) -> &DelayConfig {
+        &self.config
+    }
+
+    /// The delay of `request_id` without counting it toward the cold start.
+    #[must_use]
+    pub fn peek(&self, request_id: u32) -> Delay {
+        let c = &self.config;
+        // Stream 2³² + id keeps these draws apart from the chunk streams.
+        let mut rng = rng_for(self.seed, (1u64 << 32) | u64::from(request_id));
+        let z = standard_normal(&mut rng);
+        let inference = (c.inference_median_us as f64) * (c.inference_log_sigma * z).exp();
+        let late = rng.gen::<f64>() < c.late_probability;
+        let extra = if late {
+            rng.gen_range(c.late_extra_min_us..=c.late_extra_max_us)
+        } else {
+            0
+        };
+        let leg = |rng: &mut rand_chacha::ChaCha8Rng| {
+            let u: f64 = rng.gen();
+            let jitter = -(c.network_jitter_mean_us as f64) * (1.0 - u).ln();
+            c.network_latency_us.saturating_add(to_us(jitter))
+        };
+        let uplink_us = leg(&mut rng);
+        let downlink_us = leg(&mut rng);
+        Delay {
+            uplink_us,
+            inference_us: to_us(inference).saturating_add(extra),
+            downlink_us,
+            late,
+        }
+    }
+
+    /// The delay of the next answered request, `request_id`; the first
+    /// `cold_start_requests` calls add the cold-start extra.
+    pub fn draw(&mut self, request_id: u32) -> Delay {
+        let mut d = self.peek(request_id);
+        if self.answered < self.config.cold_start_requests {
+            d.inference_us = d
+                .inference_us
+                .saturating_add(self.config.cold_start_extra_us);
+        }
+        self.answered = self.answered.saturating_add(1);
+        d
+    }
+
+    /// [`DelayModel::draw`]'s end-to-end delay, µs.
+    pub fn delay_us(&mut self, request_id: u32) -> u64 {
+        self.draw(request_id).total_us()
+    }
+}
+
+/// A non-negative finite time in µs, rounded; anything else saturates.
+fn to_us(x: f64) -> u64 {
+    if x.is_finite() && x > 0.0 {
+        // `as` saturates at u64::MAX for huge values.
+        x.round() as u64
+    } else {
+        0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_near_eight_frames_with_heavy_tail() {
+        let m = DelayModel::new(DelayConfig::default(), 17).unwrap();
+        let mut d: Vec<u64> = (0..3000).map(|id| m.peek(id).total_us()).collect();
+        d.sort_unstable();
+        let median = d[d.len() / 2] as f64 / 100_000.0;
+        let p95 = d[d.len() * 95 / 100] as f64 / 100_000.0;
+        let p99 = d[d.len() * 99 / 100] as f64 / 100_000.0;
+        assert!((7.5..8.5).contains(&median), "median {median} frames");
+        assert!(p95 > median + 1.5, "p95 {p95}");
+        assert!(p99 > 11.0, "p99 {p99}");
+        let late = (0..3000).filter(|&id| m.peek(id).late).count();
+        assert!((50..130).contains(&late), "late {late}");
+    }
+
+    #[test]
+    fn deterministic_and_order_independent() {
+        let a = DelayModel::new(DelayConfig::default(), 5).unwrap();
+        let b = DelayModel::new(DelayConfig::default(), 5).unwrap();
+        let c = DelayModel::new(DelayConfig::default(), 6).unwrap();
+        assert_eq!(a.peek(10), b.peek(10));
+        let _ = b.peek(3);
+        assert_eq!(a.peek(11), b.peek(11));
+        assert_ne!(a.peek(10), c.peek(10));
+    }
+
+    #[test]
+    fn cold_start_then_warm() {
+        let mut m = DelayModel::new(DelayConfig::default(), 1).unwrap();
+        let warm = m.peek(0).total_us();
+        assert_eq!(m.delay_us(0), warm + 1_500_000);
+        let _ = m.delay_us(1);
+        assert_eq!(m.delay_us(2), m.peek(2).total_us());
+    }
+
+    #[test]
+    fn config_errors_and_parts() {
+        let bad = DelayConfig {
+            late_probability: 1.5,
+            ..DelayConfig::default()
+        };
+        assert_eq!(
+            DelayModel::new(bad, 0).unwrap_err(),
+            DelayConfigError::Probability
+        );
+        let bad = DelayConfig {
+            late_extra_min_us: 2,
+            late_extra_max_us: 1,
+            ..DelayConfig::default()
+        };
+        assert_eq!(
+            DelayModel::new(bad, 0).unwrap_err(),
+            DelayConfigError::LateRange
+        );
+        let d = Delay {
+            uplink_us: 1,
+            inference_us: 2,
+            downlink_us: 3,
+            late: false,
+        };
+        assert_eq!(d.total_us(), 6);
+        // Network legs are never shorter than the fixed latency.
+        let m = DelayModel::new(DelayConfig::default(), 2).unwrap();
+        assert!((0..200).all(|i| m.peek(i).uplink_us >= 15_000));
+    }
+}

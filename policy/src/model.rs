@@ -1,0 +1,597 @@
+//! The reference world action model: an observation-dependent Gaussian mixture over chunks,
+//! and the policy that answers [`ChunkRequest`]s with it (DESIGN.md section 6).
+//!
+//! Given the observation (robot state `q` at `t_obs`), component `k` has the mean
+//!
+//! `μₖ,d(j) = q_d + (gₖ,d(t_obs) − q_d)·(1 − exp(−j·Δ/T))`,
+//!
+//! a smooth motion from the observed state toward goal `gₖ,d`, and the covariance
+//! `Σ_d(i, j) = σ_d(i)·σ_d(j)·(exp(−(i − j)²/(2ℓ²)) + ε·[i = j])` with
+//! `σ_d(j) = a_d·(f₀ + (1 − f₀)·j/(H − 1))`: a squared-exponential kernel over the frame
+//! index whose spread grows along the chunk. The goals share a slowly moving target
+//! `g_d(t) = lo_d + (hi_d − lo_d)·(½ + A·sin(2πt/P + φ_d))` and differ by per-mode offsets;
+//! the modes are what makes consecutive chunks disagree.
+
+use core::fmt;
+
+use nalgebra::DMatrix;
+
+use crate::chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError};
+use crate::mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
+use crate::sampler::{sample, Guidance, Prior, SampleError};
+
+/// A named group of DoFs sharing range and spread (an arm, the torso, a gripper).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DofGroup {
+    /// Group name, e.g. `arm_left`.
+    pub name: String,
+    /// DoFs in the group.
+    pub dof: usize,
+    /// Lower end of the position range (units of the joint: rad, or 0..1 for grippers).
+    pub lower: f64,
+    /// Upper end of the position range.
+    pub upper: f64,
+    /// Kernel amplitude `a_d` at the end of the chunk, units.
+    pub amplitude: f64,
+}
+
+/// One mode of the mixture.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModeConfig {
+    /// Mixture weight (positive, normalised over modes).
+    pub weight: f64,
+    /// Goal offset per DoF as a fraction of that DoF's range (empty: 0 for all).
+    pub goal_offset: Vec<f64>,
+}
+
+/// Configuration of the reference model.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelConfig {
+    /// Frames per chunk `H`.
+    pub frames: usize,
+    /// Frame period `Δ`, µs.
+    pub frame_period_us: u64,
+    /// DoF groups in order; the DoF index runs through them.
+    pub groups: Vec<DofGroup>,
+    /// Mixture modes.
+    pub modes: Vec<ModeConfig>,
+    /// Kernel length scale `ℓ`, frames.
+    pub length_scale_frames: f64,
+    /// Spread at frame 0 as a fraction `f₀` of the amplitude.
+    pub initial_spread: f64,
+    /// Relative diagonal jitter `ε` keeping the kernel well conditioned.
+    pub jitter: f64,
+    /// Time constant `T` of the motion toward the goal, s.
+    pub approach_time_s: f64,
+    /// Amplitude `A` of the moving target, fraction of the range.
+    pub target_sway: f64,
+    /// Period `P` of the moving target, s.
+    pub target_period_s: f64,
+}
+
+/// Why a [`ModelConfig`] is unusable.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConfigError {
+    /// No frames, no DoFs or no modes.
+    Empty,
+    /// A range is empty or not finite, or an amplitude is not positive.
+    Group,
+    /// A mode's weight is not positive or its offsets do not match the DoF count.
+    Mode,
+    /// A kernel, timing or target parameter is out of range.
+    Parameter,
+    /// The mixture could not be built.
+    Mixture(MixtureError),
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ConfigError::Empty => f.write_str("model has no frames, DoFs or modes"),
+            ConfigError::Group => f.write_str("DoF group with a bad range or amplitude"),
+            ConfigError::Mode => f.write_str("mode with a bad weight or offset count"),
+            ConfigError::Parameter => {
+                f.write_str("kernel, timing or target parameter out of range")
+            }
+            ConfigError::Mixture(e) => write!(f, "mixture: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for ConfigError {}
+
+impl ModelConfig {
+    /// The default robot: 20 DoF (arm_left 7, arm_right 7, torso 2, head 2, gripper_left 1,
+    /// gripper_right 1), `H = 24` at 10 Hz, three modes.
+    #[must_use]
+    pub fn default_robot() -> Self {
+        let group = |name: &str, dof, lower, upper, amplitude| DofGroup {
+            name: name.to_owned(),
+            dof,
+            lower,
+            upper,
+            amplitude,
+        };
+        let groups = vec![
+            group("arm_left", 7, -2.5, 2.5, 0.05),
+            group("arm_right", 7, -2.5, 2.5, 0.05),
+            group("torso", 2, -0.5, 0.5, 0.02),
+            group("head", 2, -1.0, 1.0, 0.03),
+            group("gripper_left", 1, 0.0, 1.0, 0.05),
+            group("gripper_right", 1, 0.0, 1.0, 0.05),
+        ];
+        let dof: usize = groups.iter().map(|g| g.dof).sum();
+        let modes = [0.5, 0.3, 0.2]
+            .iter()
+            .enumerate()
+            .map(|(k, &weight)| ModeConfig {
+                weight,
+                goal_offset: (0..dof)
+                    .map(|d| 0.04 * (1.7 * d as f64 + 2.1 * k as f64 + 0.4).sin())
+                    .collect(),
+            })
+            .collect();
+        ModelConfig {
+            frames: 24,
+            frame_period_us: 100_000,
+            groups,
+            modes,
+            length_scale_frames: 4.0,
+            initial_spread: 0.25,
+            jitter: 1e-4,
+            approach_time_s: 1.5,
+            target_sway: 0.3,
+            target_period_s: 12.0,
+        }
+    }
+
+    /// Total DoF count.
+    #[must_use]
+    pub fn dof(&self) -> usize {
+        self.groups.iter().map(|g| g.dof).sum()
+    }
+
+    /// `(lower, upper)` of every DoF in order.
+    #[must_use]
+    pub fn ranges(&self) -> Vec<(f64, f64)> {
+        self.groups
+            .iter()
+            .flat_map(|g| core::iter::repeat_n((g.lower, g.upper), g.dof))
+            .collect()
+    }
+
+    /// Group index of every DoF in order.
+    #[must_use]
+    pub fn group_of_dof(&self) -> Vec<usize> {
+        self.groups
+            .iter()
+            .enumerate()
+            .flat_map(|(i, g)| core::iter::repeat_n(i, g.dof))
+            .collect()
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let dof = self.dof();
+        if self.frames == 0 || dof == 0 || self.modes.is_empty() {
+            return Err(ConfigError::Empty);
+        }
+        for g in &self.groups {
+            let range_ok = g.lower.is_finite() && g.upper.is_finite() && g.lower < g.upper;
+            let amplitude_ok = g.amplitude.is_finite() && g.amplitude > 0.0;
+            if !(range_ok && amplitude_ok) {
+                return Err(ConfigError::Group);
+            }
+        }
+        for m in &self.modes {
+            if !(m.weight.is_finite() && m.weight > 0.0)
+                || !(m.goal_offset.is_empty() || m.goal_offset.len() == dof)
+                || m.goal_offset.iter().any(|o| !o.is_finite())
+            {
+                return Err(ConfigError::Mode);
+            }
+        }
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !(positive(self.length_scale_frames)
+            && positive(self.initial_spread)
+            && self.initial_spread <= 1.0
+            && positive(self.jitter)
+            && positive(self.approach_time_s)
+            && self.target_sway.is_finite()
+            && positive(self.target_period_s)
+            && self.frame_period_us > 0)
+        {
+            return Err(ConfigError::Parameter);
+        }
+        Ok(())
+    }
+
+    /// The temporal covariance of one DoF with kernel amplitude `amplitude`.
+    fn covariance(&self, amplitude: f64) -> DMatrix<f64> {
+        let h = self.frames;
+        let span = (h.max(2) - 1) as f64;
+        let sigma = |j: usize| {
+            amplitude * (self.initial_spread + (1.0 - self.initial_spread) * j as f64 / span)
+        };
+        let ell = self.length_scale_frames;
+        DMatrix::from_fn(h, h, |i, j| {
+            let d = i as f64 - j as f64;
+            let k = (-0.5 * d * d / (ell * ell)).exp() + if i == j { self.jitter } else { 0.0 };
+            sigma(i) * sigma(j) * k
+        })
+    }
+
+    /// Mean trajectory of every mode for the observation `(state, t_obs_us)`.
+    fn means(&self, state: &[f64], t_obs_us: u64) -> Vec<Vec<f64>> {
+        let dof = self.dof();
+        let ranges = self.ranges();
+        let t = t_obs_us as f64 * 1e-6;
+        let dt = self.frame_period_us as f64 * 1e-6;
+        let omega = core::f64::consts::TAU / self.target_period_s;
+        self.modes
+            .iter()
+            .map(|m| {
+                let goals: Vec<f64> = ranges
+                    .iter()
+                    .enumerate()
+                    .map(|(d, &(lo, hi))| {
+                        let phase = 1.3 * d as f64;
+                        let off = m.goal_offset.get(d).copied().unwrap_or(0.0);
+                        let frac = 0.5 + self.target_sway * (omega * t + phase).sin() + off;
+                        lo + (hi - lo) * frac.clamp(0.0, 1.0)
+                    })
+                    .collect();
+                let mut mean = vec![0.0; self.frames * dof];
+                for (j, frame) in mean.chunks_mut(dof).enumerate() {
+                    let ramp = 1.0 - (-(j as f64) * dt / self.approach_time_s).exp();
+                    for ((o, q), g) in frame.iter_mut().zip(state).zip(&goals) {
+                        *o = q + (g - q) * ramp;
+                    }
+                }
+                mean
+            })
+            .collect()
+    }
+}
+
+/// Why a request could not be answered.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RespondError {
+    /// The request is malformed for this policy.
+    Request(RequestError),
+    /// Conditioning the model on the prefix failed.
+    Mixture(MixtureError),
+    /// The sampler failed.
+    Sample(SampleError),
+}
+
+impl fmt::Display for RespondError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RespondError::Request(e) => write!(f, "request: {e}"),
+            RespondError::Mixture(e) => write!(f, "model: {e}"),
+            RespondError::Sample(e) => write!(f, "sampler: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for RespondError {}
+
+impl From<RequestError> for RespondError {
+    fn from(e: RequestError) -> Self {
+        RespondError::Request(e)
+    }
+}
+
+impl From<MixtureError> for RespondError {
+    fn from(e: MixtureError) -> Self {
+        RespondError::Mixture(e)
+    }
+}
+
+impl From<SampleError> for RespondError {
+    fn from(e: SampleError) -> Self {
+        RespondError::Sample(e)
+    }
+}
+
+/// The reference policy: the mixture of [`ModelConfig`] sampled with a flow-matching Euler
+/// sampler, applying the request's [`DenoiseMethod`].
+#[derive(Clone, Debug)]
+pub struct ReferencePolicy {
+    config: ModelConfig,
+    steps: usize,
+    /// The mixture with all means zero: covariances decomposed once.
+    template: TrajectoryMixture,
+}
+
+impl ReferencePolicy {
+    /// A policy sampling with `steps` Euler steps.
+    ///
+    /// # Errors
+    /// [`ConfigError`] for an unusable configuration or `steps == 0`.
+    pub fn new(config: ModelConfig, steps: usize) -> Result<Self, ConfigError> {
+        config.validate()?;
+        if steps == 0 {
+            return Err(ConfigError::Parameter);
+        }
+        let dof = config.dof();
+        let cov: Vec<DMatrix<f64>> = config
+            .groups
+            .iter()
+            .flat_map(|g| core::iter::repeat_n(g.amplitude, g.dof))
+            .map(|a| config.covariance(a))
+            .collect();
+        let components: Vec<GaussianComponent> = config
+            .modes
+            .iter()
+            .map(|m| GaussianComponent {
+                weight: m.weight,
+                mean: vec![0.0; config.frames * dof],
+                cov: cov.clone(),
+            })
+            .collect();
+        let template = TrajectoryMixture::new(config.frames, dof, &components)
+            .map_err(ConfigError::Mixture)?;
+        Ok(ReferencePolicy {
+            config,
+            steps,
+            template,
+        })
+    }
+
+    /// The configuration.
+    #[must_use]
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Euler steps per chunk.
+    #[must_use]
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The data distribution over chunks for the observation `(state, t_obs_us)`.
+    ///
+    /// # Errors
+    /// [`RespondError::Request`] if `state` has the wrong length or is not finite.
+    pub fn mixture(&self, state: &[f64], t_obs_us: u64) -> Result<TrajectoryMixture, RespondError> {
+        if state.len() != self.config.dof() {
+            return Err(RequestError::StateLength.into());
+        }
+        if state.iter().any(|s| !s.is_finite()) {
+            return Err(RequestError::NonFinite.into());
+        }
+        Ok(self
+            .template
+            .with_means(&self.config.means(state, t_obs_us))?)
+    }
+
+    /// Answers `req` with one chunk drawn with noise seed `seed`.
+    ///
+    /// - `None`: plain sampling.
+    /// - `Simple`, `Infer`: guidance toward `req.prefix` weighted by `req.weights`.
+    /// - `Train`: frames `[0, p)` with `p = min(d_est, prefix frames)` are the prefix itself;
+    ///   the rest is sampled from the mixture conditioned on them.
+    ///
+    /// # Errors
+    /// See [`RespondError`].
+    pub fn respond(&self, req: &ChunkRequest, seed: u64) -> Result<Chunk, RespondError> {
+        let h = self.config.frames;
+        let dof = self.config.dof();
+        req.validate(h, dof)?;
+        let model = self.mixture(&req.state, req.t_obs_us)?;
+        let prior = Prior {
+            plan: &req.prefix,
+            weights: &req.weights,
+            dof,
+        };
+        let frames = match req.method {
+            DenoiseMethod::None => sample(&model, self.steps, &Guidance::None, seed)?,
+            DenoiseMethod::Simple => sample(&model, self.steps, &Guidance::Simple(prior), seed)?,
+            DenoiseMethod::Infer { beta } => {
+                sample(&model, self.steps, &Guidance::Infer { prior, beta }, seed)?
+            }
+            DenoiseMethod::Train => {
+                let p = req.d_est.min(req.prefix_frames()).min(h);
+                let fixed = req.prefix.get(..p * dof).unwrap_or(&[]);
+                let mut out = fixed.to_vec();
+                if p < h {
+                    let cond = model.condition_on_prefix(fixed, p)?;
+                    out.extend(sample(&cond, self.steps, &Guidance::None, seed)?);
+                }
+                out
+            }
+        };
+        Ok(Chunk {
+            t_obs_us: req.t_obs_us,
+            h,
+            dof,
+            frames,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::denoiser::Denoiser;
+    use crate::weights::WeightSchedule;
+
+    fn policy() -> ReferencePolicy {
+        ReferencePolicy::new(ModelConfig::default_robot(), 10).unwrap()
+    }
+
+    fn state(dof: usize) -> Vec<f64> {
+        (0..dof)
+            .map(|d| 0.1 * (d as f64 * 0.9).sin() + 0.3)
+            .collect()
+    }
+
+    /// A request whose prefix is the previous chunk's frames `[s, H)`: the overlap.
+    fn request(p: &ReferencePolicy, method: DenoiseMethod) -> ChunkRequest {
+        let dof = p.config().dof();
+        let prev = ChunkRequest {
+            request_id: 1,
+            t_obs_us: 0,
+            state: state(dof),
+            d_est: 8,
+            s: 4,
+            h: 24,
+            prefix: Vec::new(),
+            weights: Vec::new(),
+            method: DenoiseMethod::None,
+        };
+        let chunk = p.respond(&prev, 99).unwrap();
+        let prefix = chunk.frames[4 * dof..24 * dof].to_vec();
+        ChunkRequest {
+            request_id: 2,
+            t_obs_us: 400_000,
+            state: chunk.frame(4).unwrap().to_vec(),
+            prefix,
+            weights: method.default_schedule().weights(24, 4, 8),
+            method,
+            ..prev
+        }
+    }
+
+    #[test]
+    fn default_robot_shape() {
+        let c = ModelConfig::default_robot();
+        assert_eq!(c.dof(), 20);
+        assert_eq!(c.frames, 24);
+        assert_eq!(c.group_of_dof()[14], 2);
+        assert_eq!(c.ranges()[19], (0.0, 1.0));
+        let p = policy();
+        let m = p.mixture(&state(20), 0).unwrap();
+        assert_eq!(m.dim(), 480);
+        // Frame 0 of every mode is the observed state.
+        let mean = m.component_mean(1).unwrap();
+        assert_eq!(&mean[..20], &state(20)[..]);
+    }
+
+    #[test]
+    fn train_matches_prefix_in_delay_region() {
+        let p = policy();
+        let req = request(&p, DenoiseMethod::Train);
+        let chunk = p.respond(&req, 5).unwrap();
+        assert!(chunk.is_well_formed());
+        assert_eq!(&chunk.frames[..8 * 20], &req.prefix[..8 * 20]);
+        // The remainder continues smoothly from the prefix: the second difference across
+        // the seam is as small as inside a smooth trajectory, not a step.
+        let second = |c: &Chunk, j: usize, d: usize| {
+            c.get(j + 1, d).unwrap() - 2.0 * c.get(j, d).unwrap() + c.get(j - 1, d).unwrap()
+        };
+        for d in 0..20 {
+            let seam = second(&chunk, 7, d).abs();
+            assert!(seam < 0.02, "dof {d}: second difference {seam}");
+        }
+    }
+
+    #[test]
+    fn simple_matches_prefix_in_delay_region() {
+        let p = policy();
+        let req = request(&p, DenoiseMethod::Simple);
+        assert_eq!(req.weights[7], 1.0);
+        let chunk = p.respond(&req, 5).unwrap();
+        for (i, (a, b)) in chunk.frames[..8 * 20].iter().zip(&req.prefix).enumerate() {
+            assert!((a - b).abs() < 1e-6, "index {i}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn infer_with_zero_beta_equals_none() {
+        let p = policy();
+        let none = p.respond(&request(&p, DenoiseMethod::None), 3).unwrap();
+        let zero = p
+            .respond(&request(&p, DenoiseMethod::Infer { beta: 0.0 }), 3)
+            .unwrap();
+        assert_eq!(none, zero);
+        let tiny = p
+            .respond(&request(&p, DenoiseMethod::Infer { beta: 1e-9 }), 3)
+            .unwrap();
+        for (a, b) in none.frames.iter().zip(&tiny.frames) {
+            assert!((a - b).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn methods_pull_toward_the_committed_plan() {
+        let p = policy();
+        let dist = |c: &Chunk, req: &ChunkRequest| -> f64 {
+            c.frames[..8 * 20]
+                .iter()
+                .zip(&req.prefix)
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f64>()
+                / 160.0
+        };
+        let mut none = 0.0;
+        let mut infer = 0.0;
+        for seed in 0..4 {
+            let rn = request(&p, DenoiseMethod::None);
+            none += dist(&p.respond(&rn, seed).unwrap(), &rn);
+            let ri = request(&p, DenoiseMethod::INFER);
+            infer += dist(&p.respond(&ri, seed).unwrap(), &ri);
+        }
+        assert!(infer < 0.9 * none, "infer {infer} none {none}");
+    }
+
+    #[test]
+    fn deterministic_per_seed() {
+        let p = policy();
+        for method in [
+            DenoiseMethod::None,
+            DenoiseMethod::Simple,
+            DenoiseMethod::INFER,
+            DenoiseMethod::Train,
+        ] {
+            let req = request(&p, method);
+            let a = p.respond(&req, 42).unwrap();
+            let b = p.respond(&req, 42).unwrap();
+            let c = p.respond(&req, 43).unwrap();
+            let bits = |c: &Chunk| c.frames.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b), "{method:?}");
+            assert_ne!(bits(&a), bits(&c), "{method:?}");
+        }
+    }
+
+    #[test]
+    fn empty_prefix_train_is_unconditional() {
+        let p = policy();
+        let mut req = request(&p, DenoiseMethod::Train);
+        req.prefix.clear();
+        req.weights = WeightSchedule::Step.weights(24, 4, 8);
+        let t = p.respond(&req, 8).unwrap();
+        req.method = DenoiseMethod::None;
+        let n = p.respond(&req, 8).unwrap();
+        assert_eq!(t, n);
+    }
+
+    #[test]
+    fn rejects_bad_requests_and_configs() {
+        let p = policy();
+        let mut req = request(&p, DenoiseMethod::Simple);
+        req.state.pop();
+        assert_eq!(
+            p.respond(&req, 0),
+            Err(RespondError::Request(RequestError::StateLength))
+        );
+        let mut cfg = ModelConfig::default_robot();
+        cfg.groups[0].upper = -3.0;
+        assert_eq!(
+            ReferencePolicy::new(cfg, 10).unwrap_err(),
+            ConfigError::Group
+        );
+        let mut cfg = ModelConfig::default_robot();
+        cfg.modes[0].goal_offset.pop();
+        assert_eq!(
+            ReferencePolicy::new(cfg, 10).unwrap_err(),
+            ConfigError::Mode
+        );
+        assert_eq!(
+            ReferencePolicy::new(ModelConfig::default_robot(), 0).unwrap_err(),
+            ConfigError::Parameter
+        );
+    }
+}
