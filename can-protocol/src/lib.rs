@@ -1,2 +1,40 @@
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
-//! CANopen CiA 402 (CSP) master-side codecs and bus-load accounting.
+#![doc = include_str!("../README.md")]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+pub mod busload;
+pub mod cia402;
+pub mod emcy;
+pub mod id;
+pub mod message;
+pub mod mit;
+pub mod nmt;
+pub mod object;
+pub mod pdo;
+pub mod sdo;
+pub mod sync;
+pub mod units;
+pub mod wire;
+
+pub use busload::{BusConfig, BusLoad, BusLoadError, BusName, CycleFrames, DEFAULT_MAX_LOAD};
+pub use cia402::{
+    next_command, quick_stop, Controlword, PowerState, Statusword, UnknownStatusword,
+};
+pub use emcy::Emcy;
+pub use id::{ClassifyError, CobId, Function, NodeId};
+pub use message::{Direction, Message};
+pub use mit::{MitCommand, MitDecodeError, MitField, MitPackError, MitRanges, MitReply};
+pub use nmt::{Heartbeat, Nmt, NmtCommand, NmtState};
+pub use pdo::{Rpdo1, Tpdo1, Tpdo2};
+pub use sdo::{SdoData, SdoRequest, SdoRequestOp, SdoResponse, SdoResponseOp};
+pub use sync::{SyncCounter, SyncFrame};
+pub use units::{JointScale, RangeError, ScaleError};
+pub use wire::ParseError;

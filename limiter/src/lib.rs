@@ -1,2 +1,21 @@
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
-//! Jerk limiting for seam: pass-through of feasible references, time-optimal rejoin (Ruckig) otherwise.
+#![doc = include_str!("../README.md")]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+extern crate alloc;
+
+pub mod limiter;
+pub mod limits;
+mod reference;
+mod sample;
+
+pub use limiter::{Limiter, LimiterError, LimiterStats, Mode};
+pub use limits::{JointLimits, LimitsError};

@@ -1,0 +1,141 @@
+//! The decoding error shared by every CANopen frame decoder, and frame helpers.
+
+use core::fmt;
+use embedded_can::Frame;
+use seam_hal::CanFrame;
+
+use crate::id::{CobId, Function, NodeId};
+
+/// A frame could not be decoded as the expected message.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParseError {
+    /// The frame has a 29-bit identifier; CANopen uses 11-bit ids.
+    ExtendedFrame,
+    /// The frame is a remote frame (RTR); seam neither sends nor answers them.
+    RemoteFrame,
+    /// The COB-ID is not the one this decoder handles (the raw COB-ID).
+    UnexpectedCobId(u16),
+    /// The data length is wrong for the message.
+    BadLength {
+        /// The length the message has.
+        expected: u8,
+        /// The length the frame has.
+        actual: u8,
+    },
+    /// A node id field is outside 1..=127 (0 is allowed only where it means "all").
+    InvalidNodeId(u8),
+    /// The NMT command specifier is not start, stop, pre-operational, reset node or reset
+    /// communication.
+    InvalidNmtCommand(u8),
+    /// The heartbeat state is not boot-up, stopped, operational or pre-operational.
+    InvalidNmtState(u8),
+    /// The SYNC counter is outside 1..=240.
+    InvalidSyncCounter(u8),
+    /// The SDO command specifier is not an expedited transfer or abort seam understands.
+    InvalidSdoCommand(u8),
+}
+
+impl fmt::Display for ParseError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ParseError::ExtendedFrame => f.write_str("extended (29-bit) identifier"),
+            ParseError::RemoteFrame => f.write_str("remote frame"),
+            ParseError::UnexpectedCobId(id) => write!(f, "unexpected COB-ID 0x{id:03X}"),
+            ParseError::BadLength { expected, actual } => {
+                write!(f, "data length {actual}, expected {expected}")
+            }
+            ParseError::InvalidNodeId(n) => write!(f, "invalid node id {n}"),
+            ParseError::InvalidNmtCommand(c) => write!(f, "invalid NMT command 0x{c:02X}"),
+            ParseError::InvalidNmtState(s) => write!(f, "invalid heartbeat state 0x{s:02X}"),
+            ParseError::InvalidSyncCounter(c) => write!(f, "SYNC counter {c} outside 1..=240"),
+            ParseError::InvalidSdoCommand(c) => {
+                write!(f, "unsupported SDO command specifier 0x{c:02X}")
+            }
+        }
+    }
+}
+
+impl core::error::Error for ParseError {}
+
+/// The COB-ID and data of a classic data frame with an 11-bit id.
+pub(crate) fn standard(frame: &CanFrame) -> Result<(CobId, &[u8]), ParseError> {
+    if frame.is_extended() {
+        return Err(ParseError::ExtendedFrame);
+    }
+    if frame.is_remote_frame() {
+        return Err(ParseError::RemoteFrame);
+    }
+    let raw = frame.standard_id().ok_or(ParseError::ExtendedFrame)?;
+    let id = CobId::new(raw).ok_or(ParseError::UnexpectedCobId(raw))?;
+    Ok((id, frame.data()))
+}
+
+/// The node of a frame that must carry the per-node `function`, and its data.
+pub(crate) fn node_frame(
+    frame: &CanFrame,
+    function: Function,
+) -> Result<(NodeId, &[u8]), ParseError> {
+    let (id, data) = standard(frame)?;
+    match id.classify() {
+        Ok((f, Some(node))) if f == function => Ok((node, data)),
+        _ => Err(ParseError::UnexpectedCobId(id.raw())),
+    }
+}
+
+/// `data` as exactly `N` bytes.
+pub(crate) fn fixed<const N: usize>(data: &[u8]) -> Result<[u8; N], ParseError> {
+    <[u8; N]>::try_from(data).map_err(|_| ParseError::BadLength {
+        expected: N as u8,
+        actual: data.len() as u8,
+    })
+}
+
+/// A data frame on `id` carrying `data` (at most 8 bytes; longer data is cut to 8).
+pub(crate) fn frame(id: CobId, data: &[u8]) -> CanFrame {
+    let mut n = data.len().min(8);
+    // `CanFrame::new` fails only for more than 8 bytes, so the first pass succeeds; the
+    // loop keeps this total without a panic path.
+    loop {
+        if let Some(f) = data
+            .get(..n)
+            .and_then(|d| CanFrame::new(id.standard_id(), d))
+        {
+            return f;
+        }
+        n = n.saturating_sub(1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn standard_rejects_extended_and_remote() {
+        let ext = CanFrame::new(embedded_can::ExtendedId::new(0x181).unwrap(), &[0]).unwrap();
+        assert_eq!(standard(&ext), Err(ParseError::ExtendedFrame));
+        let ext_rtr = CanFrame::new_remote(embedded_can::ExtendedId::new(0x181).unwrap(), 1);
+        assert_eq!(standard(&ext_rtr.unwrap()), Err(ParseError::ExtendedFrame));
+        let rtr = CanFrame::new_remote(embedded_can::StandardId::new(0x181).unwrap(), 6);
+        assert_eq!(standard(&rtr.unwrap()), Err(ParseError::RemoteFrame));
+    }
+
+    #[test]
+    fn fixed_reports_lengths() {
+        assert_eq!(fixed::<2>(&[1, 2]), Ok([1, 2]));
+        assert_eq!(
+            fixed::<2>(&[1, 2, 3]),
+            Err(ParseError::BadLength {
+                expected: 2,
+                actual: 3
+            })
+        );
+    }
+
+    #[test]
+    fn frame_truncates_to_eight_bytes() {
+        let f = frame(CobId::SYNC, &[1, 2, 3, 4, 5, 6, 7, 8, 9]);
+        assert_eq!(f.data(), &[1, 2, 3, 4, 5, 6, 7, 8]);
+        assert_eq!(f.standard_id(), Some(0x080));
+    }
+}

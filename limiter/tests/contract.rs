@@ -1,0 +1,337 @@
+//! The limiter's contract (DESIGN.md §3) at 250 Hz with limits v 2, a 10, j 100.
+
+mod common;
+
+use common::*;
+use seam_limiter::{JointLimits, Limiter, Mode};
+
+fn sine(t: f64) -> (f64, f64, f64) {
+    (
+        0.5 * (2.0 * t).sin(),
+        (2.0 * t).cos(),
+        -2.0 * (2.0 * t).sin(),
+    )
+}
+
+/// Runs one DoF on `reference(k)` (the reference for tick k, k ≥ 1) for `ticks` ticks,
+/// started at the reference's continuous state at tick 0. Returns (output, reference)
+/// sequences including the three history samples.
+fn run_1dof(
+    l: JointLimits,
+    ticks: usize,
+    reference: impl Fn(usize) -> f64,
+) -> (Vec<f64>, Vec<f64>, Vec<Mode>, Limiter<8>) {
+    let mut lim = Limiter::<8>::new(&[l], DT).unwrap();
+    let (p0, v0, a0) = sine(0.0);
+    lim.reset_state(&[p0], &[v0], &[a0]);
+    let h = state_history(p0, v0, a0, DT);
+    let mut out = h.to_vec();
+    let mut refs = h.to_vec();
+    let mut modes = vec![Mode::PassThrough; 3];
+    for k in 1..=ticks {
+        let r = reference(k);
+        out.push(lim.step(&[r])[0]);
+        refs.push(r);
+        modes.push(lim.mode());
+    }
+    (out, refs, modes, lim)
+}
+
+#[test]
+fn pass_through_equals_a_feasible_reference() {
+    let ticks = 2500; // 10 s
+    let (out, refs, _, lim) = run_1dof(JOINT, ticks, |k| sine(k as f64 * DT).0);
+    check(&JOINT, &out, DT).unwrap();
+    let err = out
+        .iter()
+        .zip(&refs)
+        .map(|(o, r)| (o - r).abs())
+        .fold(0.0, f64::max);
+    assert!(err <= 1e-6, "max |out - ref| = {err}");
+    let rj_out = rms_jerk(&out, DT, 3, out.len());
+    let rj_ref = rms_jerk(&refs, DT, 3, refs.len());
+    println!("pass-through: max error {err:.3e}, RMS jerk out {rj_out:.4} ref {rj_ref:.4}");
+    assert!((rj_out / rj_ref - 1.0).abs() <= 0.05);
+    let s = lim.stats();
+    assert_eq!(s.pass_through_ticks, ticks as u64);
+    assert_eq!(s.fallbacks, 0);
+    assert_eq!(lim.mode(), Mode::PassThrough);
+}
+
+struct StepReport {
+    within_s: f64,
+    rejoin_s: f64,
+    rest_to_rest_s: f64,
+    rms_out: f64,
+    rms_ref: f64,
+    flips: usize,
+}
+
+fn seam_step(d: f64, at_s: f64) -> StepReport {
+    let ticks = 1500;
+    let k_step = (at_s / DT) as usize;
+    let reference = |k: usize| sine(k as f64 * DT).0 + if k >= k_step { d } else { 0.0 };
+    let (out, refs, modes, lim) = run_1dof(JOINT, ticks, reference);
+    check(&JOINT, &out, DT).unwrap_or_else(|e| panic!("step {d}: {e}"));
+    // Sample index of tick k is k + 2.
+    let idx_step = k_step + 2;
+    let last_bad = (0..out.len())
+        .rev()
+        .find(|&i| (out[i] - refs[i]).abs() > 1e-6)
+        .expect("the step must cause an error");
+    assert!(last_bad >= idx_step);
+    let within_s = (last_bad + 1 - idx_step) as f64 * DT;
+    // Hand-back: the first sample of the final pass-through run, where out == ref exactly.
+    let last_rejoin = (0..modes.len())
+        .rev()
+        .find(|&i| modes[i] != Mode::PassThrough)
+        .expect("the step must cause a rejoin");
+    let handback = last_rejoin + 1;
+    assert!(out[handback..]
+        .iter()
+        .zip(&refs[handback..])
+        .all(|(o, r)| o == r));
+    let rejoin_s = (handback - idx_step) as f64 * DT;
+    let rest_to_rest_s = rest_to_rest(&JOINT, d.abs());
+    // One second after the rejoin (from the first fully rejoined jerk sample).
+    let from = handback + 3;
+    let to = from + 250;
+    let rms_out = rms_jerk(&out, DT, from, to);
+    let rms_ref = rms_jerk(&refs, DT, from, to);
+    let d_out = differences(&out, DT);
+    let mut flips = 0;
+    let mut last_sign = 0.0;
+    for &(_, _, j) in d_out.iter().skip(last_bad.saturating_sub(2)) {
+        if j.abs() >= 0.9 * JOINT.jmax {
+            if last_sign != 0.0 && j.signum() != last_sign {
+                flips += 1;
+            }
+            last_sign = j.signum();
+        }
+    }
+    let s = lim.stats();
+    println!(
+        "step {d:>5} rad at {at_s} s: within 1e-6 after {within_s:.3} s, handed back after {rejoin_s:.3} s, time-optimal rest-to-rest {rest_to_rest_s:.3} s \
+         (ratio {:.2}); RMS jerk next 1 s out {rms_out:.4} ref {rms_ref:.4}; chatter flips {flips}; \
+         rejoins {} replans {} fallbacks {}",
+        rejoin_s / rest_to_rest_s,
+        s.rejoins_started,
+        s.replans,
+        s.fallbacks
+    );
+    StepReport {
+        within_s,
+        rejoin_s,
+        rest_to_rest_s,
+        rms_out,
+        rms_ref,
+        flips,
+    }
+}
+
+#[test]
+fn seam_steps_rejoin_in_bounded_time_without_chatter() {
+    for d in [0.01, 0.1, 0.5, -0.01, -0.1, -0.5] {
+        for at in [0.3, 1.0, 2.1] {
+            let r = seam_step(d, at);
+            assert!(r.within_s <= r.rejoin_s);
+            assert!(
+                r.rejoin_s <= 3.0 * r.rest_to_rest_s + 2.0 * DT,
+                "step {d} at {at}: rejoin {} s vs rest-to-rest {} s",
+                r.rejoin_s,
+                r.rest_to_rest_s
+            );
+            assert!(
+                (r.rms_out / r.rms_ref - 1.0).abs() <= 0.05,
+                "step {d} at {at}: RMS jerk {} vs {}",
+                r.rms_out,
+                r.rms_ref
+            );
+            assert_eq!(r.flips, 0, "step {d} at {at}: chatter");
+        }
+    }
+}
+
+/// Seven joints with different limits, each on its own feasible reference; steps of
+/// different sizes hit joints 1, 3 and 5 at different times. The other joints never leave
+/// pass-through values, every joint keeps its own limits, and every stepped joint rejoins.
+#[test]
+fn seven_dof_group_with_per_dof_limits() {
+    let limits: Vec<JointLimits> = (0..7)
+        .map(|i| {
+            let f = 1.0 + 0.25 * i as f64;
+            JointLimits {
+                min: -2.0 - 0.1 * i as f64,
+                max: 2.0 + 0.1 * i as f64,
+                vmax: 1.5 * f,
+                amax: 8.0 * f,
+                jmax: 60.0 * f,
+            }
+        })
+        .collect();
+    let amp: Vec<f64> = (0..7).map(|i| 0.2 + 0.05 * i as f64).collect();
+    let w: Vec<f64> = (0..7).map(|i| 1.0 + 0.2 * i as f64).collect();
+    let steps = [(1usize, 0.3, 250usize), (3, -0.2, 400), (5, 0.05, 600)];
+    let reference = |i: usize, k: usize| {
+        let t = k as f64 * DT;
+        let mut r = amp[i] * (w[i] * t).sin();
+        for &(j, d, ks) in &steps {
+            if j == i && k >= ks {
+                r += d;
+            }
+        }
+        r
+    };
+    let mut lim = Limiter::<8>::new(&limits, DT).unwrap();
+    assert_eq!(lim.dof(), 7);
+    let p0: Vec<f64> = (0..7).map(|_| 0.0).collect();
+    let v0: Vec<f64> = (0..7).map(|i| amp[i] * w[i]).collect();
+    lim.reset_state(&p0, &v0, &[0.0; 7]);
+    let mut out: Vec<Vec<f64>> = (0..7)
+        .map(|i| state_history(0.0, v0[i], 0.0, DT).to_vec())
+        .collect();
+    let mut refs = out.clone();
+    let ticks = 1500;
+    let mut r = vec![0.0; 7];
+    for k in 1..=ticks {
+        for (i, x) in r.iter_mut().enumerate() {
+            *x = reference(i, k);
+        }
+        let o = lim.step(&r);
+        assert_eq!(o.len(), 7);
+        for i in 0..7 {
+            out[i].push(o[i]);
+            refs[i].push(r[i]);
+        }
+    }
+    for i in 0..7 {
+        check(&limits[i], &out[i], DT).unwrap_or_else(|e| panic!("dof {i}: {e}"));
+        let stepped = steps.iter().find(|s| s.0 == i);
+        let max_err = |from: usize| {
+            out[i][from..]
+                .iter()
+                .zip(&refs[i][from..])
+                .map(|(o, r)| (o - r).abs())
+                .fold(0.0, f64::max)
+        };
+        match stepped {
+            None => assert_eq!(max_err(0), 0.0, "dof {i} must pass through"),
+            Some(&(_, d, ks)) => {
+                let idx = ks + 2;
+                let bad = (0..out[i].len())
+                    .rev()
+                    .find(|&n| (out[i][n] - refs[i][n]).abs() > 1e-6)
+                    .unwrap();
+                let t = (bad + 1 - idx) as f64 * DT;
+                let opt = rest_to_rest(&limits[i], d.abs());
+                println!(
+                    "7-DoF group, dof {i}: step {d} rejoined in {t:.3} s (rest-to-rest {opt:.3} s)"
+                );
+                assert!(t <= 3.0 * opt, "dof {i}: {t} vs {opt}");
+                assert_eq!(out[i][..idx], refs[i][..idx], "dof {i} before its step");
+                assert!(max_err(bad + 1) <= 1e-6);
+            }
+        }
+    }
+    assert_eq!(lim.mode(), Mode::PassThrough);
+    assert_eq!(lim.stats().rejoins_started, 3);
+    assert_eq!(lim.stats().fallbacks, 0);
+}
+
+/// From full speed, `step_stop` comes to rest within the limits, close to the time-optimal
+/// stop.
+#[test]
+fn stop_from_full_speed_is_close_to_time_optimal() {
+    for (v0, a0) in [(1.95, 0.0), (-1.95, 0.0), (1.5, 8.0), (1.0, -9.0)] {
+        let mut lim = Limiter::<8>::new(&[JOINT], DT).unwrap();
+        lim.reset_state(&[0.0], &[v0], &[a0]);
+        let mut out = state_history(0.0, v0, a0, DT).to_vec();
+        let mut ticks = 0;
+        while lim.mode() != Mode::Holding {
+            out.push(lim.step_stop()[0]);
+            ticks += 1;
+            assert!(ticks < 1000, "no rest after {ticks} ticks");
+        }
+        for _ in 0..10 {
+            out.push(lim.step_stop()[0]);
+        }
+        check(&JOINT, &out, DT).unwrap();
+        // Moving until the last change of position.
+        let n = out.len();
+        let last_move = (1..n).rev().find(|&i| out[i] != out[i - 1]).unwrap();
+        let t_stop = (last_move - 2) as f64 * DT;
+        let t_opt = optimal_stop(&JOINT, v0 + 0.5 * a0 * DT, a0);
+        println!(
+            "stop from v {v0} a {a0}: {t_stop:.3} s (time-optimal {t_opt:.3} s), rest at {:.4}",
+            out[n - 1]
+        );
+        assert!(t_stop <= 1.03 * t_opt + 3.0 * DT, "{t_stop} vs {t_opt}");
+        assert_eq!(lim.velocity()[0], 0.0);
+        assert_eq!(lim.acceleration()[0], 0.0);
+        assert_eq!(lim.stats().fallbacks, 0);
+    }
+}
+
+/// A non-finite reference stops the group and holds; a valid reference afterwards is
+/// rejoined and passed through again.
+#[test]
+fn non_finite_reference_stops_then_rejoins() {
+    let mut lim = Limiter::<8>::new(&[JOINT, JOINT], DT).unwrap();
+    lim.reset_state(&[0.0, 0.0], &[1.0, -1.0], &[0.0, 0.0]);
+    let mut out: Vec<Vec<f64>> = vec![
+        state_history(0.0, 1.0, 0.0, DT).to_vec(),
+        state_history(0.0, -1.0, 0.0, DT).to_vec(),
+    ];
+    let mut push = |o: &[f64]| {
+        out[0].push(o[0]);
+        out[1].push(o[1]);
+    };
+    let o = lim.step(&[f64::NAN, 0.0]).to_vec();
+    push(&o);
+    assert_eq!(lim.mode(), Mode::Stopping);
+    for _ in 0..200 {
+        let o = lim.step(&[f64::INFINITY, 0.0]).to_vec();
+        push(&o);
+    }
+    assert_eq!(lim.mode(), Mode::Holding);
+    assert_eq!(lim.stats().invalid_references, 201);
+    let held = lim.position().to_vec();
+    // A short reference is refused too.
+    let o = lim.step(&[0.0]).to_vec();
+    push(&o);
+    assert_eq!(lim.position(), &held[..]);
+    for _ in 0..500 {
+        let o = lim.step(&[0.3, -0.3]).to_vec();
+        push(&o);
+    }
+    assert_eq!(lim.mode(), Mode::PassThrough);
+    assert_eq!(lim.position(), &[0.3, -0.3]);
+    for o in &out {
+        check(&JOINT, o, DT).unwrap();
+    }
+}
+
+/// A reference that runs through the position limit at speed is followed up to the
+/// limit: the output brakes in time, never leaves the range and settles at the limit.
+#[test]
+fn reference_beyond_the_position_limit() {
+    let l = JointLimits {
+        min: -0.5,
+        max: 0.5,
+        ..JOINT
+    };
+    let mut lim = Limiter::<8>::new(&[l], DT).unwrap();
+    lim.reset_state(&[0.0], &[1.9], &[0.0]);
+    let mut out = state_history(0.0, 1.9, 0.0, DT).to_vec();
+    for k in 1..=750 {
+        out.push(lim.step(&[1.9 * k as f64 * DT])[0]);
+    }
+    check(&l, &out, DT).unwrap();
+    let last = *out.last().unwrap();
+    println!(
+        "ramp into the limit: settled at {last}, stats {:?}",
+        lim.stats()
+    );
+    assert!((last - 0.5).abs() <= 1e-6, "settled at {last}");
+    assert_eq!(lim.stats().position_clamps, 0);
+}
