@@ -1,1 +1,156 @@
-fn main() {}
+//! `seam`: configuration, closed-loop simulation.
+
+use clap::{Parser, Subcommand};
+use seam_cli::config_file;
+use seam_cli::report::sim_table;
+use seam_cli::sim::{run, SimOptions};
+use seam_cli::source::ScriptedChunks;
+use seam_controller::Method;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "seam",
+    version,
+    about = "Smooth execution of action chunks on CAN actuators"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Robot configuration.
+    Config {
+        #[command(subcommand)]
+        action: ConfigAction,
+    },
+    /// Run the controller in virtual time against simulated drives and a scripted source.
+    Sim {
+        /// sync, async, async-blend, simple, infer, train, or all.
+        #[arg(long, default_value = "all")]
+        method: String,
+        /// Virtual seconds per method.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Seed for the source and the buses.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Robot configuration (TOML); the default robot when omitted.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Write every CAN frame of every bus in candump format (one file; with `all`, the
+        /// method name is inserted before the extension).
+        #[arg(long)]
+        can_log: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigAction {
+    /// Print the resolved configuration.
+    Show {
+        /// Robot configuration (TOML); the default robot when omitted.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn methods(name: &str) -> Result<Vec<Method>, String> {
+    if name == "all" {
+        return Ok(Method::ALL.to_vec());
+    }
+    Method::from_name(name).map(|m| vec![m]).ok_or_else(|| {
+        format!("unknown method {name:?}: sync, async, async-blend, simple, infer, train or all")
+    })
+}
+
+fn log_path(base: &std::path::Path, method: Method, many: bool) -> PathBuf {
+    if !many {
+        return base.to_path_buf();
+    }
+    let stem = base.file_stem().and_then(|s| s.to_str()).unwrap_or("can");
+    let ext = base.extension().and_then(|s| s.to_str()).unwrap_or("log");
+    base.with_file_name(format!("{stem}.{}.{ext}", method.as_str()))
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Config {
+            action: ConfigAction::Show { config, json },
+        } => config_file::load(config.as_deref())
+            .map_err(|e| e.to_string())
+            .map(|c| {
+                if json {
+                    println!(
+                        "{}",
+                        serde_json::to_string_pretty(&config_file::to_json(&c)).unwrap_or_default()
+                    );
+                } else {
+                    let f = config_file::RobotFile::from_config(&c);
+                    print!("{}", toml::to_string(&f).unwrap_or_default());
+                }
+            }),
+        Command::Sim {
+            method,
+            seconds,
+            seed,
+            config,
+            json,
+            can_log,
+        } => (|| {
+            let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
+            let ms = methods(&method)?;
+            if !(seconds > 0.0 && seconds.is_finite()) {
+                return Err("--seconds must be positive".to_string());
+            }
+            let mut reports = Vec::new();
+            for m in &ms {
+                let mut opts = SimOptions::new(*m, seconds, seed);
+                opts.can_log = can_log.is_some();
+                let mut source = ScriptedChunks::new(&c, seed);
+                let out = run(&c, &opts, &mut source);
+                if let (Some(base), Some(text)) = (&can_log, &out.can_log) {
+                    let p = log_path(base, *m, ms.len() > 1);
+                    std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+                }
+                reports.push(out.report);
+            }
+            if json {
+                let v = if reports.len() == 1 {
+                    serde_json::to_value(&reports[0])
+                } else {
+                    serde_json::to_value(&reports)
+                }
+                .map_err(|e| e.to_string())?;
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?
+                );
+            } else {
+                println!(
+                    "seam sim: {} DoF, {} s per method, seed {seed}, servo {} Hz, frames {} Hz, H {}, s {}, d_est {}",
+                    c.dof(), seconds, c.servo_hz, c.frame_hz, c.h, c.s, c.d_est
+                );
+                print!("{}", sim_table(&reports));
+            }
+            Ok(())
+        })(),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("seam: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

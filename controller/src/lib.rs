@@ -1,2 +1,26 @@
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
-//! The seam controller core: chunk ring, schedules, alignment, limiter, safety.
+#![doc = include_str!("../README.md")]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+pub mod align;
+pub mod config;
+pub mod controller;
+pub mod delay;
+pub mod drives;
+pub mod ring;
+pub mod safety;
+pub mod schedule;
+pub mod weights;
+
+pub use config::RobotConfig;
+pub use controller::{Controller, InitError, TickInput};
+pub use safety::SafetyState;
+pub use schedule::{ChunkIn, Method};

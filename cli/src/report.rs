@@ -1,0 +1,43 @@
+//! Terminal tables.
+
+use crate::sim::SimReport;
+use std::fmt::Write;
+
+/// One row per method.
+#[must_use]
+pub fn sim_table(reports: &[SimReport]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<12} {:>5} {:>5} {:>5} {:>5} {:>6} {:>6} {:>5} {:>5} {:>6} {:>6} {:>6} {:>9} {:>9} {:>9}",
+        "method", "recv", "exec", "stale", "rej", "d_med", "d_p95", "undr", "viol", "v/vmx", "a/amx", "j/jmx", "jump_mean", "jump_max", "jerk_arm"
+    );
+    for r in reports {
+        let arm = r
+            .groups
+            .iter()
+            .filter(|g| g.name.starts_with("arm"))
+            .map(|g| g.rms_jerk)
+            .fold(0.0, f64::max);
+        let _ = writeln!(
+            s,
+            "{:<12} {:>5} {:>5} {:>5} {:>5} {:>6} {:>6} {:>5} {:>5} {:>6.3} {:>6.3} {:>6.3} {:>9.4} {:>9.4} {:>9.2}",
+            r.method,
+            r.chunks_received,
+            r.chunks_executed,
+            r.chunks_stale,
+            r.chunks_rejected,
+            r.delay_median.map_or("-".into(), |d| format!("{d:.2}")),
+            r.delay_p95.map_or("-".into(), |d| format!("{d:.2}")),
+            r.underruns,
+            r.limits.violations + r.can_violations,
+            r.limits.max_v_ratio,
+            r.limits.max_a_ratio,
+            r.limits.max_j_ratio,
+            r.seam_jump_mean,
+            r.seam_jump_max,
+            arm,
+        );
+    }
+    s
+}

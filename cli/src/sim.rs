@@ -1,0 +1,520 @@
+//! The closed loop in virtual time: a chunk source → the controller → sim-bus CAN buses →
+//! simulated CiA 402 drives, and back.
+//!
+//! Everything runs on one virtual clock that advances one servo period per step, so a run
+//! is a pure function of (configuration, method, source, seed): two runs with the same
+//! inputs produce the same CAN log byte for byte.
+//!
+//! # Measurement
+//! Limits are checked on the positions the controller commands, as backward finite
+//! differences at the servo period (v = Δp/δ, a = Δv/δ, j = Δa/δ). Every RPDO1 put on a bus
+//! is decoded as well and compared with the command: they differ by the encoder
+//! quantisation only (at most half a count), which is checked. Checking jerk on the counts
+//! themselves would measure quantisation noise (one count at 250 Hz is a jerk step of
+//! 1/(cpu·δ³)), so the CAN-side check allows exactly that quantisation bound.
+
+use seam_can_protocol::{Direction, Message};
+use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
+use seam_controller::schedule::{Method, RequestView};
+use seam_controller::{ChunkIn, Controller, SafetyState, TickInput};
+use seam_hal::{CanFrame, Duration, Instant};
+use seam_sim_bus::drive::{Cia402Drive, DriveConfig};
+use seam_sim_bus::plant::PlantConfig;
+use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
+use seam_sim_bus::SimPort;
+use serde::Serialize;
+
+/// A request as a chunk source sees it (owned copy of the controller's view).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Request {
+    /// Request id.
+    pub id: u32,
+    /// Observation time, µs, controller clock.
+    pub t_obs_us: u64,
+    /// Robot state (actual positions), DoF values.
+    pub state: Vec<f64>,
+    /// The method.
+    pub method: Method,
+    /// d_est in force.
+    pub d_est: usize,
+    /// s.
+    pub s: usize,
+    /// H.
+    pub h: usize,
+    /// Committed plan over the new chunk's overlap, frames × DoF.
+    pub plan: Vec<f64>,
+    /// Weights, H values (empty for controller-side methods).
+    pub weights: Vec<f64>,
+}
+
+impl Request {
+    /// Copies a controller request.
+    #[must_use]
+    pub fn from_view(v: &RequestView<'_>, state: &[f32]) -> Self {
+        Request {
+            id: v.id,
+            t_obs_us: v.t_obs.as_micros(),
+            state: state.iter().map(|x| f64::from(*x)).collect(),
+            method: v.method,
+            d_est: v.d_est,
+            s: v.s,
+            h: v.h,
+            plan: v.plan.iter().map(|x| f64::from(*x)).collect(),
+            weights: v.weights.iter().map(|x| f64::from(*x)).collect(),
+        }
+    }
+}
+
+/// A response: the chunk and when it reaches the controller.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Response {
+    /// The request answered.
+    pub request_id: u32,
+    /// Observation time the chunk claims.
+    pub t_obs_us: u64,
+    /// H × DoF frames.
+    pub frames: Vec<f32>,
+    /// Delay from the request's t_obs to arrival, µs.
+    pub delay_us: u64,
+}
+
+/// Anything that answers requests with chunks: the scripted source, the reference policy.
+pub trait ChunkSource {
+    /// Answers `req`, or `None` to drop it (a lost request).
+    fn respond(&mut self, req: &Request) -> Option<Response>;
+}
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct SimOptions {
+    /// The method.
+    pub method: Method,
+    /// Virtual seconds to run.
+    pub seconds: f64,
+    /// Seed of the bus's fault injector (the source has its own).
+    pub seed: u64,
+    /// Record every CAN frame of every bus.
+    pub can_log: bool,
+    /// Assert the e-stop during this window (virtual seconds from start).
+    pub estop: Option<(f64, f64)>,
+}
+
+impl SimOptions {
+    /// A plain run.
+    #[must_use]
+    pub fn new(method: Method, seconds: f64, seed: u64) -> Self {
+        SimOptions {
+            method,
+            seconds,
+            seed,
+            can_log: false,
+            estop: None,
+        }
+    }
+}
+
+/// Limit checks on a sequence of commanded positions.
+#[derive(Clone, Copy, Debug, Default, Serialize, PartialEq)]
+pub struct LimitStats {
+    /// Samples where a limit was exceeded (position, v, a or j).
+    pub violations: u64,
+    /// Largest |v|/vmax.
+    pub max_v_ratio: f64,
+    /// Largest |a|/amax.
+    pub max_a_ratio: f64,
+    /// Largest |j|/jmax.
+    pub max_j_ratio: f64,
+}
+
+/// Per-group summary.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct GroupStats {
+    /// Group name.
+    pub name: String,
+    /// Unit of its joints (the first joint's).
+    pub unit: String,
+    /// RMS jerk of the command over the run and the group's DoF, unit/s³.
+    pub rms_jerk: f64,
+}
+
+/// The summary of one run.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SimReport {
+    /// Method.
+    pub method: String,
+    /// Virtual seconds.
+    pub seconds: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Requests sent.
+    pub requests: u32,
+    /// Chunks received.
+    pub chunks_received: u32,
+    /// Chunks executed.
+    pub chunks_executed: u32,
+    /// Stale chunks.
+    pub chunks_stale: u32,
+    /// Rejected chunks.
+    pub chunks_rejected: u32,
+    /// Median measured delay, frames.
+    pub delay_median: Option<f32>,
+    /// p95 measured delay, frames.
+    pub delay_p95: Option<f32>,
+    /// Largest measured delay, frames.
+    pub delay_max: f32,
+    /// Underruns.
+    pub underruns: u32,
+    /// Limit checks on the commanded positions (strict).
+    pub limits: LimitStats,
+    /// Limit violations on the decoded CAN targets, allowing the quantisation bound.
+    pub can_violations: u64,
+    /// Largest |decoded CAN target − command|, in counts.
+    pub can_quantisation_counts: f64,
+    /// Seam jump (reference discontinuity at a switch, before the limiter) over revolute
+    /// joints, rad: mean.
+    pub seam_jump_mean: f64,
+    /// Seam jump, rad: max.
+    pub seam_jump_max: f64,
+    /// Switches measured.
+    pub switches: u32,
+    /// RMS over revolute joints of (command − reference) while running, rad.
+    pub tracking_rms: f64,
+    /// RMS over revolute joints of (drive position − command), rad.
+    pub following_rms: f64,
+    /// Per-group RMS jerk.
+    pub groups: Vec<GroupStats>,
+    /// Frames put on all buses.
+    pub can_frames: u64,
+    /// Highest bus utilisation measured, fraction.
+    pub bus_utilisation_max: f64,
+    /// Final supervisor state.
+    pub final_state: String,
+    /// Ticks in the running state.
+    pub running_ticks: u64,
+    /// Ticks.
+    pub ticks: u64,
+}
+
+/// The result of a run.
+#[derive(Debug)]
+pub struct SimOutcome {
+    /// The summary.
+    pub report: SimReport,
+    /// The candump log, if asked for.
+    pub can_log: Option<String>,
+}
+
+struct Diff {
+    p: [f64; 4],
+    n: u32,
+}
+
+impl Diff {
+    const fn new() -> Self {
+        Diff { p: [0.0; 4], n: 0 }
+    }
+    /// Pushes a position; returns (v, a, j) once enough samples exist.
+    fn push(&mut self, x: f64, dt: f64) -> Option<(f64, f64, f64)> {
+        self.p = [self.p[1], self.p[2], self.p[3], x];
+        self.n = self.n.saturating_add(1);
+        if self.n < 4 {
+            return None;
+        }
+        let [p0, p1, p2, p3] = self.p;
+        let v = (p3 - p2) / dt;
+        let a = (p3 - 2.0 * p2 + p1) / (dt * dt);
+        let j = (p3 - 3.0 * p2 + 3.0 * p1 - p0) / (dt * dt * dt);
+        Some((v, a, j))
+    }
+}
+
+/// Relative tolerance for float rounding in the strict limit check.
+const REL_TOL: f64 = 1e-6;
+
+/// Runs one closed loop.
+pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource) -> SimOutcome {
+    let dt_us = config.servo_period_us();
+    let dt = dt_us as f64 * 1e-6;
+    let start = Instant::from_millis(1_000);
+    let mut world = SimWorld::new(opts.seed);
+    if opts.can_log {
+        world.enable_log();
+    }
+    let buses: Vec<BusId> = config
+        .buses()
+        .iter()
+        .map(|b| world.add_bus(b.name.as_str(), b.bitrate))
+        .collect();
+    let ports: Vec<SimPort> = buses.iter().map(|b| world.port(*b)).collect();
+    let joints: Vec<_> = config.joints().map(|j| (j.group.bus, *j.joint)).collect();
+    let handles: Vec<NodeHandle> = joints
+        .iter()
+        .map(|(bus, j)| {
+            let range = j.limits.max - j.limits.min;
+            let mut cfg = DriveConfig::new(j.node);
+            cfg.counts_per_unit = j.counts_per_unit;
+            cfg.initial_position = (j.limits.min + j.limits.max) / 2.0;
+            let inertia = 0.01;
+            cfg.plant = PlantConfig {
+                inertia,
+                damping: 0.1,
+                torque_limit: inertia * j.limits.amax * 4.0 + 0.1 * j.limits.vmax * 2.0,
+                velocity_limit: j.limits.vmax * 2.0,
+            };
+            cfg.following_error_window = (0.05 * range).max(0.1);
+            cfg.quick_stop_deceleration = j.limits.amax;
+            world.attach(buses[usize::from(*bus)], Cia402Drive::new(cfg))
+        })
+        .collect();
+    let mut ctl = match Controller::new(*config, opts.method, start) {
+        Ok(c) => c,
+        Err(e) => {
+            // validate() already ran in the caller; report an empty run rather than panic.
+            let mut report = empty_report(config, opts);
+            report.final_state = format!("init error: {e}");
+            return SimOutcome {
+                report,
+                can_log: None,
+            };
+        }
+    };
+    let dof = config.dof();
+    let revolute: Vec<bool> = joints.iter().map(|(_, j)| j.unit == Unit::Rad).collect();
+    let node_to_dof =
+        |bus: u8, node: u8| joints.iter().position(|(b, j)| *b == bus && j.node == node);
+    let group_of: Vec<usize> = config
+        .groups()
+        .iter()
+        .enumerate()
+        .flat_map(|(g, grp)| std::iter::repeat_n(g, grp.dof()))
+        .collect();
+
+    let mut pending: Vec<(Instant, Response)> = Vec::new();
+    let mut diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
+    let mut can_diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
+    let mut can_pos = vec![f64::NAN; dof];
+    let mut limits = LimitStats::default();
+    let mut can_violations = 0u64;
+    let mut quant_max = 0.0f64;
+    let mut jerk_sq = vec![0.0f64; config.groups().len()];
+    let mut jerk_n = vec![0u64; config.groups().len()];
+    let (mut jump_sum, mut jump_max, mut switches) = (0.0f64, 0.0f64, 0u32);
+    let (mut track_sq, mut track_n, mut follow_sq, mut follow_n) = (0.0, 0u64, 0.0, 0u64);
+    let (mut running_ticks, mut ticks, mut can_frames) = (0u64, 0u64, 0u64);
+    let mut util_max = 0.0f64;
+    let end = start + Duration::from_micros((opts.seconds * 1e6) as i64);
+    let mut now = start;
+    let mut before = [0.0f64; MAX_DOF];
+    let mut after = [0.0f64; MAX_DOF];
+    while now < end {
+        world.run_until(now);
+        for (bus, port) in ports.iter().enumerate() {
+            while let Some((t, f)) = port.receive() {
+                ctl.on_can_frame(t, bus as u8, &f);
+            }
+        }
+        // Deliver the chunks that have arrived, in arrival order.
+        pending.sort_by_key(|(t, r)| (*t, r.request_id));
+        while pending.first().is_some_and(|(t, _)| *t <= now) {
+            let (t_arr, r) = pending.remove(0);
+            let chunk = ChunkIn {
+                request_id: r.request_id,
+                t_obs: Instant::from_micros(r.t_obs_us),
+                h: config.h,
+                dof,
+                frames: &r.frames,
+            };
+            let running = ctl.state() == SafetyState::Running;
+            let hold: Vec<f64> = ctl.command().to_vec();
+            let had_plan = ctl.scheduler().plan().is_some();
+            let _ = ctl.scheduler().reference(now, &hold, &mut before);
+            if ctl.on_chunk(t_arr, &chunk).is_ok() && had_plan && running {
+                let _ = ctl.scheduler().reference(now, &hold, &mut after);
+                let jump = (0..dof)
+                    .filter(|d| revolute[*d])
+                    .map(|d| (after[d] - before[d]).abs())
+                    .fold(0.0, f64::max);
+                jump_sum += jump;
+                jump_max = jump_max.max(jump);
+                switches += 1;
+            }
+        }
+        let estop = opts.estop.is_some_and(|(a, b)| {
+            let t = (now - start).as_secs_f64();
+            t >= a && t < b
+        });
+        ctl.tick(now, TickInput { estop }, &mut |bus, f: CanFrame| {
+            can_frames += 1;
+            if let Ok(Message::Rpdo1(p)) = Message::parse(&f, Direction::ToNodes) {
+                if let Some(d) = node_to_dof(bus, p.node.get()) {
+                    can_pos[d] = f64::from(p.target_position) / joints[d].1.counts_per_unit;
+                }
+            }
+            if let Some(port) = ports.get(usize::from(bus)) {
+                let _ = port.send(f);
+            }
+        });
+        ticks += 1;
+        let state = ctl.state();
+        if state == SafetyState::Running {
+            running_ticks += 1;
+        }
+        let cmd = ctl.command();
+        let reference = ctl.reference();
+        if state == SafetyState::Enabling {
+            // Targets follow the drives' feedback until they are enabled; the limiter takes
+            // over from their positions, so measurement starts there.
+            for d in diffs.iter_mut().chain(can_diffs.iter_mut()) {
+                *d = Diff::new();
+            }
+        }
+        for d in 0..dof {
+            let j = &joints[d].1;
+            let lim = &j.limits;
+            if state == SafetyState::Enabling {
+                continue;
+            }
+            if let Some((v, a, jerk)) = diffs[d].push(cmd[d], dt) {
+                let rv = v.abs() / lim.vmax;
+                let ra = a.abs() / lim.amax;
+                let rj = jerk.abs() / lim.jmax;
+                limits.max_v_ratio = limits.max_v_ratio.max(rv);
+                limits.max_a_ratio = limits.max_a_ratio.max(ra);
+                limits.max_j_ratio = limits.max_j_ratio.max(rj);
+                let pos_ok = cmd[d] >= lim.min - REL_TOL && cmd[d] <= lim.max + REL_TOL;
+                if rv > 1.0 + REL_TOL || ra > 1.0 + REL_TOL || rj > 1.0 + REL_TOL || !pos_ok {
+                    limits.violations += 1;
+                }
+                jerk_sq[group_of[d]] += jerk * jerk;
+                jerk_n[group_of[d]] += 1;
+            }
+            if can_pos[d].is_finite() {
+                let q = 1.0 / j.counts_per_unit;
+                quant_max = quant_max.max((can_pos[d] - cmd[d]).abs() / q);
+                if let Some((v, a, jerk)) = can_diffs[d].push(can_pos[d], dt) {
+                    let bad = v.abs() > lim.vmax * (1.0 + REL_TOL) + q / dt
+                        || a.abs() > lim.amax * (1.0 + REL_TOL) + 2.0 * q / (dt * dt)
+                        || jerk.abs() > lim.jmax * (1.0 + REL_TOL) + 4.0 * q / (dt * dt * dt);
+                    if bad {
+                        can_violations += 1;
+                    }
+                }
+            }
+            if revolute[d] {
+                if state == SafetyState::Running {
+                    track_sq += (cmd[d] - reference[d]).powi(2);
+                    track_n += 1;
+                }
+                if let Some(drive) = world.node::<Cia402Drive>(handles[d]) {
+                    follow_sq += (drive.position() - cmd[d]).powi(2);
+                    follow_n += 1;
+                }
+            }
+        }
+        if let Some((view, state)) = ctl.take_request() {
+            let req = Request::from_view(&view, state);
+            if let Some(resp) = source.respond(&req) {
+                let t_arr = Instant::from_micros(resp.t_obs_us)
+                    + Duration::from_micros(resp.delay_us as i64);
+                pending.push((t_arr, resp));
+            }
+        }
+        now += Duration::from_micros(dt_us as i64);
+    }
+    world.run_until(now);
+    for b in &buses {
+        util_max = util_max.max(world.stats(*b).utilisation());
+    }
+    let sc = ctl.scheduler().counters();
+    let delay = ctl.scheduler().delay();
+    let rms = |sq: f64, n: u64| if n == 0 { 0.0 } else { (sq / n as f64).sqrt() };
+    let report = SimReport {
+        method: opts.method.as_str().into(),
+        seconds: opts.seconds,
+        seed: opts.seed,
+        requests: sc.requests,
+        chunks_received: sc.received,
+        chunks_executed: sc.executed,
+        chunks_stale: sc.stale,
+        chunks_rejected: sc.rejected,
+        delay_median: delay.median(),
+        delay_p95: delay.p95(),
+        delay_max: delay.max(),
+        underruns: ctl.supervisor().counters().underruns,
+        limits,
+        can_violations,
+        can_quantisation_counts: quant_max,
+        seam_jump_mean: if switches == 0 {
+            0.0
+        } else {
+            jump_sum / f64::from(switches)
+        },
+        seam_jump_max: jump_max,
+        switches,
+        tracking_rms: rms(track_sq, track_n),
+        following_rms: rms(follow_sq, follow_n),
+        groups: config
+            .groups()
+            .iter()
+            .enumerate()
+            .map(|(g, grp)| GroupStats {
+                name: grp.name.to_string(),
+                unit: grp
+                    .joints()
+                    .first()
+                    .map(|j| j.unit.symbol())
+                    .unwrap_or("")
+                    .into(),
+                rms_jerk: rms(jerk_sq[g], jerk_n[g]),
+            })
+            .collect(),
+        can_frames,
+        bus_utilisation_max: util_max,
+        final_state: ctl.state().to_string(),
+        running_ticks,
+        ticks,
+    };
+    SimOutcome {
+        report,
+        can_log: opts.can_log.then(|| world.log_text()),
+    }
+}
+
+fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
+    SimReport {
+        method: opts.method.as_str().into(),
+        seconds: opts.seconds,
+        seed: opts.seed,
+        requests: 0,
+        chunks_received: 0,
+        chunks_executed: 0,
+        chunks_stale: 0,
+        chunks_rejected: 0,
+        delay_median: None,
+        delay_p95: None,
+        delay_max: 0.0,
+        underruns: 0,
+        limits: LimitStats::default(),
+        can_violations: 0,
+        can_quantisation_counts: 0.0,
+        seam_jump_mean: 0.0,
+        seam_jump_max: 0.0,
+        switches: 0,
+        tracking_rms: 0.0,
+        following_rms: 0.0,
+        groups: config
+            .groups()
+            .iter()
+            .map(|g| GroupStats {
+                name: g.name.to_string(),
+                unit: String::new(),
+                rms_jerk: 0.0,
+            })
+            .collect(),
+        can_frames: 0,
+        bus_utilisation_max: 0.0,
+        final_state: String::new(),
+        running_ticks: 0,
+        ticks: 0,
+    }
+}

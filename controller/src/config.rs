@@ -1,0 +1,757 @@
+//! The robot's configuration: buses, actuator groups, joints and their limits, and the timing
+//! of the chunk schedule.
+//!
+//! [`RobotConfig`] is plain fixed-size data, so a board can hold it in a `const` or `static`
+//! ([`RobotConfig::bimanual`] is the default robot). On std, `seam-cli` loads it from TOML and
+//! calls [`RobotConfig::validate`], which refuses any configuration the controller cannot run
+//! safely.
+
+use core::fmt;
+use core::num::NonZeroU32;
+use seam_can_protocol::busload::{BusConfig as LoadConfig, BusLoad, BusName};
+use seam_limiter::JointLimits;
+
+/// Most degrees of freedom of one robot.
+pub const MAX_DOF: usize = 32;
+/// Most DoF in one actuator group (one jerk limiter each).
+pub const MAX_GROUP_DOF: usize = 8;
+/// Most actuator groups.
+pub const MAX_GROUPS: usize = 8;
+/// Most CAN buses.
+pub const MAX_BUSES: usize = 4;
+/// Most frames in a chunk.
+pub const MAX_H: usize = 32;
+
+/// A short name: at most 23 bytes of UTF-8, stored inline.
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Name {
+    len: u8,
+    bytes: [u8; 23],
+}
+
+impl Name {
+    /// The empty name.
+    pub const EMPTY: Name = Name {
+        len: 0,
+        bytes: [0; 23],
+    };
+
+    /// `s` as a name, or `None` if it is longer than 23 bytes.
+    #[must_use]
+    pub const fn new(s: &str) -> Option<Name> {
+        let src = s.as_bytes();
+        if src.len() > 23 {
+            return None;
+        }
+        let mut bytes = [0u8; 23];
+        let mut i = 0;
+        while i < src.len() {
+            bytes[i] = src[i];
+            i += 1;
+        }
+        Some(Name {
+            len: src.len() as u8,
+            bytes,
+        })
+    }
+
+    /// `s` with a decimal suffix (`arm_left_3`), for generated joint names; `None` if too long.
+    #[must_use]
+    pub const fn with_index(s: &str, index: u8) -> Option<Name> {
+        let Some(mut n) = Name::new(s) else {
+            return None;
+        };
+        let digits: [u8; 3] = [
+            b'0' + index / 100,
+            b'0' + (index / 10) % 10,
+            b'0' + index % 10,
+        ];
+        let first = if index >= 100 {
+            0
+        } else if index >= 10 {
+            1
+        } else {
+            2
+        };
+        let need = 1 + (3 - first);
+        if n.len as usize + need > 23 {
+            return None;
+        }
+        n.bytes[n.len as usize] = b'_';
+        n.len += 1;
+        let mut i = first;
+        while i < 3 {
+            n.bytes[n.len as usize] = digits[i];
+            n.len += 1;
+            i += 1;
+        }
+        Some(n)
+    }
+
+    /// The name as text.
+    #[must_use]
+    pub fn as_str(&self) -> &str {
+        let b = self.bytes.get(..usize::from(self.len)).unwrap_or(&[]);
+        core::str::from_utf8(b).unwrap_or("")
+    }
+}
+
+impl fmt::Debug for Name {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Debug::fmt(self.as_str(), f)
+    }
+}
+
+impl fmt::Display for Name {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The physical unit of a joint's position.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Unit {
+    /// Radians (revolute joints).
+    Rad,
+    /// Metres (prismatic joints).
+    M,
+    /// Percent of travel (grippers, 0–100).
+    Percent,
+}
+
+impl Unit {
+    /// The unit's symbol.
+    #[must_use]
+    pub const fn symbol(self) -> &'static str {
+        match self {
+            Unit::Rad => "rad",
+            Unit::M => "m",
+            Unit::Percent => "%",
+        }
+    }
+}
+
+/// What an actuator group is: the offline analysis reports errors per component.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Component {
+    /// An arm.
+    Arm,
+    /// The torso.
+    Torso,
+    /// The head.
+    Head,
+    /// A gripper.
+    Gripper,
+}
+
+impl Component {
+    /// Lower-case name.
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Component::Arm => "arm",
+            Component::Torso => "torso",
+            Component::Head => "head",
+            Component::Gripper => "gripper",
+        }
+    }
+}
+
+/// One joint: one CiA 402 drive.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct JointConfig {
+    /// The joint's name.
+    pub name: Name,
+    /// The drive's CANopen node id on its group's bus (1..=127).
+    pub node: u8,
+    /// The unit of position.
+    pub unit: Unit,
+    /// Encoder counts per unit of position.
+    pub counts_per_unit: f64,
+    /// Position, velocity, acceleration and jerk limits, in the joint's unit.
+    pub limits: JointLimits,
+}
+
+impl JointConfig {
+    const UNUSED: JointConfig = JointConfig {
+        name: Name::EMPTY,
+        node: 0,
+        unit: Unit::Rad,
+        counts_per_unit: 1.0,
+        limits: JointLimits {
+            min: -1.0,
+            max: 1.0,
+            vmax: 1.0,
+            amax: 1.0,
+            jmax: 1.0,
+        },
+    };
+}
+
+/// An actuator group: joints on one bus sharing one jerk limiter.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroupConfig {
+    /// The group's name (`arm_left`).
+    pub name: Name,
+    /// What the group is.
+    pub component: Component,
+    /// Index of the group's bus in [`RobotConfig::buses`].
+    pub bus: u8,
+    len: u8,
+    joints: [JointConfig; MAX_GROUP_DOF],
+}
+
+impl GroupConfig {
+    /// A group with no joints yet.
+    #[must_use]
+    pub const fn new(name: Name, component: Component, bus: u8) -> GroupConfig {
+        GroupConfig {
+            name,
+            component,
+            bus,
+            len: 0,
+            joints: [JointConfig::UNUSED; MAX_GROUP_DOF],
+        }
+    }
+
+    /// Adds a joint; gives it back if the group is full.
+    pub const fn push(&mut self, joint: JointConfig) -> Result<(), JointConfig> {
+        if self.len as usize >= MAX_GROUP_DOF {
+            return Err(joint);
+        }
+        self.joints[self.len as usize] = joint;
+        self.len += 1;
+        Ok(())
+    }
+
+    /// The joints.
+    #[must_use]
+    pub fn joints(&self) -> &[JointConfig] {
+        self.joints.get(..usize::from(self.len)).unwrap_or(&[])
+    }
+
+    /// Number of joints.
+    #[must_use]
+    pub const fn dof(&self) -> usize {
+        self.len as usize
+    }
+}
+
+/// One CAN bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BusConfig {
+    /// The bus's name: the SocketCAN interface on Linux (`can0`).
+    pub name: Name,
+    /// Bit rate in bit/s.
+    pub bitrate: u32,
+}
+
+/// How the controller chooses the delay `d_est` it plans with.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum DelayMode {
+    /// Always the configured `d_est`.
+    Fixed,
+    /// The windowed median of the measured delay (rounded up), never below 1 nor above
+    /// `H − s`; starts at the configured `d_est`.
+    Adaptive,
+}
+
+/// The whole robot.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RobotConfig {
+    buses: [BusConfig; MAX_BUSES],
+    bus_count: u8,
+    groups: [GroupConfig; MAX_GROUPS],
+    group_count: u8,
+    /// Servo (CAN command) rate in Hz.
+    pub servo_hz: u32,
+    /// Frame (action) rate in Hz; `servo_hz` must be a multiple of it.
+    pub frame_hz: u32,
+    /// Frames per chunk, H.
+    pub h: usize,
+    /// Execution horizon s: frames executed before the next request.
+    pub s: usize,
+    /// The delay in frames the controller plans with, d_est (initial value if adaptive).
+    pub d_est: usize,
+    /// How `d_est` is chosen.
+    pub delay_mode: DelayMode,
+    /// Highest bus load accepted, as a fraction of the bit rate.
+    pub max_bus_load: f64,
+    /// Upstream silence after which the robot is stopped, in milliseconds.
+    pub upstream_timeout_ms: u32,
+    /// Heartbeat silence after which a drive counts as lost, in milliseconds.
+    pub heartbeat_timeout_ms: u32,
+    /// A chunk older than this (arrival − t_obs) is stale whatever its frame, in milliseconds.
+    pub max_chunk_age_ms: u32,
+    /// How far in the future a chunk's t_obs may lie (clock-sync tolerance), in milliseconds.
+    pub future_tolerance_ms: u32,
+}
+
+impl BusConfig {
+    const UNUSED: BusConfig = BusConfig {
+        name: Name::EMPTY,
+        bitrate: 0,
+    };
+}
+
+/// Why a configuration is refused.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ConfigError {
+    /// There are no groups or no buses.
+    Empty,
+    /// A joint's limits are not finite, not positive, or min ≥ max.
+    BadLimits {
+        /// The joint.
+        joint: Name,
+    },
+    /// Counts per unit is zero or not finite, or the position range does not fit i32 counts.
+    BadScale {
+        /// The joint.
+        joint: Name,
+    },
+    /// A node id outside 1..=127.
+    BadNode {
+        /// The joint.
+        joint: Name,
+        /// The id given.
+        node: u8,
+    },
+    /// Two joints on one bus share a node id.
+    DuplicateNode {
+        /// The bus.
+        bus: Name,
+        /// The node id.
+        node: u8,
+    },
+    /// A group names a bus that does not exist.
+    UnknownBus {
+        /// The group.
+        group: Name,
+    },
+    /// A group has no joints.
+    EmptyGroup {
+        /// The group.
+        group: Name,
+    },
+    /// Servo or frame rate is zero, or the servo rate is not a multiple of the frame rate.
+    BadRates,
+    /// H ≤ s + d_est: no frame of a chunk would be left to execute after the delay.
+    HorizonTooShort {
+        /// H.
+        h: usize,
+        /// s.
+        s: usize,
+        /// d_est.
+        d_est: usize,
+    },
+    /// H is larger than the ring holds, or s is zero.
+    BadHorizon {
+        /// H.
+        h: usize,
+    },
+    /// A bus's worst-case load exceeds the allowed fraction.
+    BusOverloaded {
+        /// The bus.
+        bus: Name,
+        /// The computed load (fraction of the bit rate).
+        load: f64,
+        /// The allowed fraction.
+        max: f64,
+    },
+    /// More DoF than the controller holds.
+    TooManyDof,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ConfigError::Empty => f.write_str("configuration has no bus or no group"),
+            ConfigError::BadLimits { joint } => write!(
+                f,
+                "joint {joint}: limits must be finite, vmax/amax/jmax > 0 and min < max"
+            ),
+            ConfigError::BadScale { joint } => write!(
+                f,
+                "joint {joint}: counts_per_unit must be finite and non-zero and the position range must fit i32 counts"
+            ),
+            ConfigError::BadNode { joint, node } => {
+                write!(f, "joint {joint}: node id {node} is outside 1..=127")
+            }
+            ConfigError::DuplicateNode { bus, node } => {
+                write!(f, "bus {bus}: node id {node} is used twice")
+            }
+            ConfigError::UnknownBus { group } => write!(f, "group {group}: unknown bus"),
+            ConfigError::EmptyGroup { group } => write!(f, "group {group}: no joints"),
+            ConfigError::BadRates => f.write_str(
+                "servo_hz and frame_hz must be positive and servo_hz a multiple of frame_hz",
+            ),
+            ConfigError::HorizonTooShort { h, s, d_est } => write!(
+                f,
+                "H = {h} must exceed s + d_est = {s} + {d_est}: nothing would be left to execute"
+            ),
+            ConfigError::BadHorizon { h } => {
+                write!(f, "H = {h} must be in 1..={MAX_H} and s at least 1")
+            }
+            ConfigError::BusOverloaded { bus, load, max } => write!(
+                f,
+                "bus {bus}: worst-case load {:.1} % exceeds the allowed {:.1} %",
+                load * 100.0,
+                max * 100.0
+            ),
+            ConfigError::TooManyDof => write!(f, "more than {MAX_DOF} joints"),
+        }
+    }
+}
+
+impl core::error::Error for ConfigError {}
+
+/// A joint with its group and global index, as [`RobotConfig::joints`] yields them.
+#[derive(Clone, Copy, Debug)]
+pub struct JointRef<'a> {
+    /// Index over all joints of the robot (the DoF index in chunks).
+    pub index: usize,
+    /// The joint's group.
+    pub group: &'a GroupConfig,
+    /// The joint.
+    pub joint: &'a JointConfig,
+}
+
+impl RobotConfig {
+    /// An empty configuration with the paper's timing: 250 Hz servo, 10 Hz frames, H = 24,
+    /// s = 4, d_est = 8, 70 % bus load.
+    #[must_use]
+    pub const fn new() -> RobotConfig {
+        RobotConfig {
+            buses: [BusConfig::UNUSED; MAX_BUSES],
+            bus_count: 0,
+            groups: [GroupConfig::new(Name::EMPTY, Component::Arm, 0); MAX_GROUPS],
+            group_count: 0,
+            servo_hz: 250,
+            frame_hz: 10,
+            h: 24,
+            s: 4,
+            d_est: 8,
+            delay_mode: DelayMode::Fixed,
+            max_bus_load: 0.70,
+            upstream_timeout_ms: 2_000,
+            heartbeat_timeout_ms: 350,
+            max_chunk_age_ms: 3_000,
+            future_tolerance_ms: 5,
+        }
+    }
+
+    /// Adds a bus and returns its index; gives it back if the table is full.
+    pub const fn push_bus(&mut self, bus: BusConfig) -> Result<u8, BusConfig> {
+        if self.bus_count as usize >= MAX_BUSES {
+            return Err(bus);
+        }
+        self.buses[self.bus_count as usize] = bus;
+        self.bus_count += 1;
+        Ok(self.bus_count - 1)
+    }
+
+    /// Adds a group; gives it back if the table is full.
+    pub const fn push_group(&mut self, group: GroupConfig) -> Result<(), GroupConfig> {
+        if self.group_count as usize >= MAX_GROUPS {
+            return Err(group);
+        }
+        self.groups[self.group_count as usize] = group;
+        self.group_count += 1;
+        Ok(())
+    }
+
+    /// The buses.
+    #[must_use]
+    pub fn buses(&self) -> &[BusConfig] {
+        self.buses.get(..usize::from(self.bus_count)).unwrap_or(&[])
+    }
+
+    /// The groups.
+    #[must_use]
+    pub fn groups(&self) -> &[GroupConfig] {
+        self.groups
+            .get(..usize::from(self.group_count))
+            .unwrap_or(&[])
+    }
+
+    /// Every joint, in DoF order (groups in order, joints in order).
+    pub fn joints(&self) -> impl Iterator<Item = JointRef<'_>> {
+        self.groups()
+            .iter()
+            .flat_map(|g| g.joints().iter().map(move |j| (g, j)))
+            .enumerate()
+            .map(|(index, (group, joint))| JointRef {
+                index,
+                group,
+                joint,
+            })
+    }
+
+    /// Total DoF.
+    #[must_use]
+    pub fn dof(&self) -> usize {
+        self.groups().iter().map(GroupConfig::dof).sum()
+    }
+
+    /// Servo ticks per frame, Δ/δ.
+    #[must_use]
+    pub const fn ticks_per_frame(&self) -> u32 {
+        if self.frame_hz == 0 {
+            0
+        } else {
+            self.servo_hz / self.frame_hz
+        }
+    }
+
+    /// The servo period δ in microseconds.
+    #[must_use]
+    pub const fn servo_period_us(&self) -> u64 {
+        if self.servo_hz == 0 {
+            0
+        } else {
+            1_000_000 / self.servo_hz as u64
+        }
+    }
+
+    /// The frame period Δ in microseconds.
+    #[must_use]
+    pub const fn frame_period_us(&self) -> u64 {
+        if self.frame_hz == 0 {
+            0
+        } else {
+            1_000_000 / self.frame_hz as u64
+        }
+    }
+
+    /// The worst-case load of bus `index` per servo cycle: one SYNC, and per node one RPDO1,
+    /// one TPDO1 and one TPDO2 (`None` for an unknown bus or zero rates).
+    #[must_use]
+    pub fn bus_load(&self, index: usize) -> Option<BusLoad> {
+        let bus = self.buses().get(index)?;
+        let nodes = self
+            .joints()
+            .filter(|j| usize::from(j.group.bus) == index)
+            .count();
+        let cfg = LoadConfig::csp(
+            BusName::new(bus.name.as_str())?,
+            NonZeroU32::new(bus.bitrate)?,
+            NonZeroU32::new(u32::try_from(self.servo_period_us()).ok()?)?,
+            u8::try_from(nodes).ok()?,
+        );
+        Some(cfg.load())
+    }
+
+    /// Checks everything the controller relies on; the first problem found is returned.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.bus_count == 0 || self.group_count == 0 {
+            return Err(ConfigError::Empty);
+        }
+        if self.servo_hz == 0
+            || self.frame_hz == 0
+            || self.servo_hz % self.frame_hz != 0
+            || 1_000_000 % self.servo_hz != 0
+        {
+            return Err(ConfigError::BadRates);
+        }
+        if self.h == 0 || self.h > MAX_H || self.s == 0 {
+            return Err(ConfigError::BadHorizon { h: self.h });
+        }
+        if self.h <= self.s + self.d_est {
+            return Err(ConfigError::HorizonTooShort {
+                h: self.h,
+                s: self.s,
+                d_est: self.d_est,
+            });
+        }
+        if self.dof() > MAX_DOF {
+            return Err(ConfigError::TooManyDof);
+        }
+        for g in self.groups() {
+            if g.dof() == 0 {
+                return Err(ConfigError::EmptyGroup { group: g.name });
+            }
+            if usize::from(g.bus) >= self.buses().len() {
+                return Err(ConfigError::UnknownBus { group: g.name });
+            }
+        }
+        for j in self.joints() {
+            let joint = j.joint;
+            if joint.limits.validate().is_err() {
+                return Err(ConfigError::BadLimits { joint: joint.name });
+            }
+            let c = joint.counts_per_unit;
+            let fits = |x: f64| (x * c).abs() < f64::from(i32::MAX);
+            if !c.is_finite() || c == 0.0 || !fits(joint.limits.min) || !fits(joint.limits.max) {
+                return Err(ConfigError::BadScale { joint: joint.name });
+            }
+            if joint.node == 0 || joint.node > 127 {
+                return Err(ConfigError::BadNode {
+                    joint: joint.name,
+                    node: joint.node,
+                });
+            }
+            let dup = self
+                .joints()
+                .take(j.index)
+                .any(|o| o.group.bus == j.group.bus && o.joint.node == joint.node);
+            if dup {
+                let bus = self
+                    .buses()
+                    .get(usize::from(j.group.bus))
+                    .map_or(Name::EMPTY, |b| b.name);
+                return Err(ConfigError::DuplicateNode {
+                    bus,
+                    node: joint.node,
+                });
+            }
+        }
+        for (i, bus) in self.buses().iter().enumerate() {
+            let load = self.bus_load(i).map_or(f64::INFINITY, |l| l.fraction);
+            if !(load <= self.max_bus_load) {
+                return Err(ConfigError::BusOverloaded {
+                    bus: bus.name,
+                    load,
+                    max: self.max_bus_load,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The default robot, like the study's bimanual platform: `arm_left` 7 and `arm_right` 7
+    /// (rad), `torso` 2 (lift in m, pitch in rad), `head` 2 (rad), `gripper_left` 1 and
+    /// `gripper_right` 1 (0–100 %): 20 DoF on three 1 Mbit/s buses (`can0` left arm, `can1`
+    /// right arm, `can2` torso, head and grippers); 250 Hz servo, 10 Hz frames, H = 24, s = 4,
+    /// d_est = 8.
+    #[must_use]
+    pub const fn bimanual() -> RobotConfig {
+        const RAD_COUNTS: f64 = 524_288.0 / (2.0 * core::f64::consts::PI); // 19-bit encoder
+        const fn lim(min: f64, max: f64, vmax: f64, amax: f64, jmax: f64) -> JointLimits {
+            JointLimits {
+                min,
+                max,
+                vmax,
+                amax,
+                jmax,
+            }
+        }
+        const fn joint(
+            group: &str,
+            i: u8,
+            node: u8,
+            unit: Unit,
+            cpu: f64,
+            l: JointLimits,
+        ) -> JointConfig {
+            JointConfig {
+                name: match Name::with_index(group, i) {
+                    Some(n) => n,
+                    None => Name::EMPTY,
+                },
+                node,
+                unit,
+                counts_per_unit: cpu,
+                limits: l,
+            }
+        }
+        const fn name(s: &str) -> Name {
+            match Name::new(s) {
+                Some(n) => n,
+                None => Name::EMPTY,
+            }
+        }
+        const fn arm(side: &str, bus: u8) -> GroupConfig {
+            // Shoulder joints carry more inertia than the wrist: lower limits.
+            const ARM: [JointLimits; 7] = [
+                lim(-3.0, 3.0, 2.0, 10.0, 100.0),
+                lim(-2.0, 2.0, 2.0, 10.0, 100.0),
+                lim(-3.0, 3.0, 2.0, 10.0, 100.0),
+                lim(-2.5, 2.5, 2.5, 12.0, 120.0),
+                lim(-3.0, 3.0, 3.0, 15.0, 150.0),
+                lim(-2.0, 2.0, 3.0, 15.0, 150.0),
+                lim(-3.0, 3.0, 3.0, 15.0, 150.0),
+            ];
+            let mut g = GroupConfig::new(name(side), Component::Arm, bus);
+            let mut i = 0;
+            while i < 7 {
+                let _ = g.push(joint(
+                    side,
+                    i as u8 + 1,
+                    i as u8 + 1,
+                    Unit::Rad,
+                    RAD_COUNTS,
+                    ARM[i],
+                ));
+                i += 1;
+            }
+            g
+        }
+        const fn gripper(n: &str, node: u8) -> GroupConfig {
+            let mut g = GroupConfig::new(name(n), Component::Gripper, 2);
+            let _ = g.push(JointConfig {
+                name: name(n),
+                node,
+                unit: Unit::Percent,
+                counts_per_unit: 100.0,
+                limits: lim(0.0, 100.0, 200.0, 2_000.0, 20_000.0),
+            });
+            g
+        }
+        let mut r = RobotConfig::new();
+        let _ = r.push_bus(BusConfig {
+            name: name("can0"),
+            bitrate: 1_000_000,
+        });
+        let _ = r.push_bus(BusConfig {
+            name: name("can1"),
+            bitrate: 1_000_000,
+        });
+        let _ = r.push_bus(BusConfig {
+            name: name("can2"),
+            bitrate: 1_000_000,
+        });
+        let _ = r.push_group(arm("arm_left", 0));
+        let _ = r.push_group(arm("arm_right", 1));
+        let mut torso = GroupConfig::new(name("torso"), Component::Torso, 2);
+        let _ = torso.push(JointConfig {
+            name: name("torso_lift"),
+            node: 1,
+            unit: Unit::M,
+            counts_per_unit: 1.0e6,
+            limits: lim(0.0, 0.5, 0.2, 1.0, 10.0),
+        });
+        let _ = torso.push(JointConfig {
+            name: name("torso_pitch"),
+            node: 2,
+            unit: Unit::Rad,
+            counts_per_unit: RAD_COUNTS,
+            limits: lim(-0.5, 0.5, 0.5, 2.0, 20.0),
+        });
+        let _ = r.push_group(torso);
+        let mut head = GroupConfig::new(name("head"), Component::Head, 2);
+        let _ = head.push(JointConfig {
+            name: name("head_pan"),
+            node: 3,
+            unit: Unit::Rad,
+            counts_per_unit: RAD_COUNTS,
+            limits: lim(-1.5, 1.5, 2.0, 10.0, 100.0),
+        });
+        let _ = head.push(JointConfig {
+            name: name("head_tilt"),
+            node: 4,
+            unit: Unit::Rad,
+            counts_per_unit: RAD_COUNTS,
+            limits: lim(-1.0, 1.0, 2.0, 10.0, 100.0),
+        });
+        let _ = r.push_group(head);
+        let _ = r.push_group(gripper("gripper_left", 5));
+        let _ = r.push_group(gripper("gripper_right", 6));
+        r
+    }
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        RobotConfig::bimanual()
+    }
+}

@@ -1,0 +1,424 @@
+//! The servo tick: everything the controller does every δ.
+//!
+//! ```text
+//! chunks ──► Scheduler (ring, weights, alignment) ──► reference(t)
+//!                                                        │
+//! CAN rx ──► DriveMaster × DoF ──► Supervisor ──► Limiter per group ──► RPDO1 + SYNC ──► CAN tx
+//! ```
+//!
+//! [`Controller::tick`] takes the time and the inputs and emits CAN frames through a
+//! callback; it allocates nothing and never panics. All memory is taken in
+//! [`Controller::new`] (the jerk limiters' buffers).
+
+use crate::config::{ConfigError, RobotConfig, MAX_DOF, MAX_GROUPS, MAX_GROUP_DOF};
+use crate::drives::{DriveMaster, Stage};
+use crate::safety::{FaultReason, Observations, SafetyState, Supervisor};
+use crate::schedule::{Accepted, ChunkError, ChunkIn, Method, PlanStatus, RequestView, Scheduler};
+use core::fmt;
+use heapless::Vec;
+use seam_can_protocol::{JointScale, Nmt, NmtCommand, NodeId, SyncFrame};
+use seam_hal::{CanFrame, Duration, Instant};
+use seam_limiter::{Limiter, LimiterError, Mode};
+
+/// Why a controller could not be made.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum InitError {
+    /// The configuration is invalid.
+    Config(ConfigError),
+    /// A jerk limiter refused its limits.
+    Limiter(LimiterError),
+}
+
+impl fmt::Display for InitError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            InitError::Config(e) => write!(f, "invalid configuration: {e}"),
+            InitError::Limiter(e) => write!(f, "jerk limiter: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for InitError {}
+
+impl From<ConfigError> for InitError {
+    fn from(e: ConfigError) -> Self {
+        InitError::Config(e)
+    }
+}
+
+/// Inputs sampled once per tick.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct TickInput {
+    /// The e-stop input is asserted.
+    pub estop: bool,
+}
+
+/// Counters of the CAN side.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CanCounters {
+    /// Frames received and routed to a drive.
+    pub rx: u32,
+    /// Frames received that no configured drive sent (unknown bus, id, or extended frame).
+    pub unrouted: u32,
+    /// Frames emitted.
+    pub tx: u32,
+    /// Ticks.
+    pub ticks: u64,
+}
+
+struct Group {
+    limiter: Limiter<MAX_GROUP_DOF>,
+    first: usize,
+    dof: usize,
+}
+
+struct Drive {
+    master: DriveMaster,
+    bus: u8,
+}
+
+/// The controller.
+pub struct Controller {
+    config: RobotConfig,
+    scheduler: Scheduler,
+    groups: Vec<Group, MAX_GROUPS>,
+    drives: Vec<Drive, MAX_DOF>,
+    supervisor: Supervisor,
+    reference: [f64; MAX_DOF],
+    command: [f64; MAX_DOF],
+    state_buf: [f32; MAX_DOF],
+    last_upstream: Instant,
+    executed_seen: u32,
+    nmt_broadcast_due: bool,
+    can: CanCounters,
+}
+
+impl fmt::Debug for Controller {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Controller")
+            .field("method", &self.scheduler.method())
+            .field("state", &self.supervisor.state())
+            .field("can", &self.can)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Controller {
+    /// Validates `config` and builds a controller executing `method`, starting at `now`.
+    /// This is the only place that allocates.
+    pub fn new(config: RobotConfig, method: Method, now: Instant) -> Result<Self, InitError> {
+        config.validate()?;
+        let dt = 1.0 / f64::from(config.servo_hz);
+        let mut groups = Vec::new();
+        let mut drives = Vec::new();
+        let mut first = 0;
+        let heartbeat = Duration::from_millis(i64::from(config.heartbeat_timeout_ms));
+        for g in config.groups() {
+            let mut limits: Vec<seam_limiter::JointLimits, MAX_GROUP_DOF> = Vec::new();
+            for j in g.joints() {
+                let _ = limits.push(j.limits);
+                let node = NodeId::new(j.node).ok_or(ConfigError::BadNode {
+                    joint: j.name,
+                    node: j.node,
+                })?;
+                let scale = JointScale::new(j.counts_per_unit)
+                    .map_err(|_| ConfigError::BadScale { joint: j.name })?;
+                let master =
+                    DriveMaster::new(node, scale, config.servo_period_us() as u32, heartbeat, now);
+                drives
+                    .push(Drive { master, bus: g.bus })
+                    .map_err(|_| ConfigError::TooManyDof)?;
+            }
+            let limiter = Limiter::new(&limits, dt).map_err(InitError::Limiter)?;
+            groups
+                .push(Group {
+                    limiter,
+                    first,
+                    dof: g.dof(),
+                })
+                .map_err(|_| ConfigError::TooManyDof)?;
+            first += g.dof();
+        }
+        Ok(Controller {
+            scheduler: Scheduler::new(&config, method),
+            config,
+            groups,
+            drives,
+            supervisor: Supervisor::new(),
+            reference: [0.0; MAX_DOF],
+            command: [0.0; MAX_DOF],
+            state_buf: [0.0; MAX_DOF],
+            last_upstream: now,
+            executed_seen: 0,
+            nmt_broadcast_due: true,
+            can: CanCounters::default(),
+        })
+    }
+
+    /// The configuration.
+    #[must_use]
+    pub const fn config(&self) -> &RobotConfig {
+        &self.config
+    }
+
+    /// The scheduler (plan, counters, delay estimate).
+    #[must_use]
+    pub const fn scheduler(&self) -> &Scheduler {
+        &self.scheduler
+    }
+
+    /// The supervisor's state.
+    #[must_use]
+    pub const fn state(&self) -> SafetyState {
+        self.supervisor.state()
+    }
+
+    /// The supervisor (transition counters).
+    #[must_use]
+    pub const fn supervisor(&self) -> &Supervisor {
+        &self.supervisor
+    }
+
+    /// CAN counters.
+    #[must_use]
+    pub const fn can_counters(&self) -> &CanCounters {
+        &self.can
+    }
+
+    /// The masters of every drive, in DoF order.
+    pub fn drives(&self) -> impl Iterator<Item = &DriveMaster> {
+        self.drives.iter().map(|d| &d.master)
+    }
+
+    /// The positions commanded in the last tick (DoF values).
+    #[must_use]
+    pub fn command(&self) -> &[f64] {
+        self.command.get(..self.drives.len()).unwrap_or(&[])
+    }
+
+    /// The reference (before the limiter) of the last tick.
+    #[must_use]
+    pub fn reference(&self) -> &[f64] {
+        self.reference.get(..self.drives.len()).unwrap_or(&[])
+    }
+
+    /// Limiter mode of each group.
+    pub fn limiter_modes(&self) -> impl Iterator<Item = Mode> + '_ {
+        self.groups.iter().map(|g| g.limiter.mode())
+    }
+
+    /// Takes a frame received on bus `bus`.
+    pub fn on_can_frame(&mut self, now: Instant, bus: u8, frame: &CanFrame) {
+        let node = frame
+            .standard_id()
+            .map(|id| (id & 0x7F) as u8)
+            .filter(|n| *n != 0);
+        let drive = node.and_then(|n| {
+            self.drives
+                .iter_mut()
+                .find(|d| d.bus == bus && d.master.node().get() == n)
+        });
+        match drive {
+            Some(d) => {
+                self.can.rx = self.can.rx.saturating_add(1);
+                d.master.on_frame(now, frame);
+            }
+            None => self.can.unrouted = self.can.unrouted.saturating_add(1),
+        }
+    }
+
+    /// Offers a chunk (authenticated and decoded by the link) that arrived at `now`.
+    pub fn on_chunk(&mut self, now: Instant, chunk: &ChunkIn<'_>) -> Result<Accepted, ChunkError> {
+        let r = self.scheduler.on_chunk(now, chunk);
+        if r.is_ok() {
+            self.last_upstream = now;
+        }
+        r
+    }
+
+    /// Notes any other authenticated message from upstream (keeps the link alive).
+    pub fn on_upstream_alive(&mut self, now: Instant) {
+        if now > self.last_upstream {
+            self.last_upstream = now;
+        }
+    }
+
+    /// Clears latched faults (refused while the e-stop is asserted); the drives are walked
+    /// to operation enabled again.
+    pub fn reset_faults(&mut self, now: Instant, estop: bool) -> bool {
+        if !self.supervisor.reset(estop) {
+            return false;
+        }
+        for d in self.drives.iter_mut() {
+            d.master.reset(now);
+        }
+        self.scheduler.reset(now);
+        self.last_upstream = now;
+        true
+    }
+
+    /// The request prepared by the last tick, if one is due, with the robot state it goes
+    /// with (actual positions where known, else commanded).
+    pub fn take_request(&mut self) -> Option<(RequestView<'_>, &[f32])> {
+        let n = self.drives.len();
+        for (i, (slot, d)) in self
+            .state_buf
+            .iter_mut()
+            .zip(self.drives.iter())
+            .enumerate()
+        {
+            let cmd = self.command.get(i).copied().unwrap_or(0.0);
+            *slot = d.master.position().unwrap_or(cmd) as f32;
+        }
+        let view = self.scheduler.take_request()?;
+        Some((view, self.state_buf.get(..n).unwrap_or(&[])))
+    }
+
+    /// One servo tick at `now`: supervise, compute the targets, emit every bus's RPDO1s and
+    /// SYNC through `tx(bus, frame)`.
+    pub fn tick(&mut self, now: Instant, input: TickInput, tx: &mut dyn FnMut(u8, CanFrame)) {
+        self.can.ticks = self.can.ticks.saturating_add(1);
+        for d in self.drives.iter_mut() {
+            d.master.check(now);
+        }
+        let obs = self.observe(now, input);
+        let before = self.supervisor.state();
+        let state = self.supervisor.update(&obs);
+        if matches!(before, SafetyState::Enabling) && !matches!(state, SafetyState::Enabling) {
+            self.start_holding();
+        }
+        if matches!(state, SafetyState::Fault(_)) && !matches!(before, SafetyState::Fault(_)) {
+            self.scheduler.reset(now);
+        }
+        self.compute_targets(now, state);
+        self.emit(now, state, tx);
+        self.scheduler.poll(now, state.may_request());
+    }
+
+    fn observe(&mut self, now: Instant, input: TickInput) -> Observations {
+        let executed = self.scheduler.counters().executed;
+        let new_plan = executed != self.executed_seen;
+        self.executed_seen = executed;
+        let timeout = Duration::from_millis(i64::from(self.config.upstream_timeout_ms));
+        let mut hold = [0.0f64; MAX_DOF];
+        let status = self
+            .scheduler
+            .reference(now, self.command.get(..).unwrap_or(&[]), &mut hold);
+        let drive_fault = self
+            .drives
+            .iter()
+            .enumerate()
+            .find_map(|(i, d)| d.master.fault().map(|f| (i as u8, f)));
+        Observations {
+            drives_enabled: self.drives.iter().all(|d| d.master.is_enabled()),
+            drive_fault,
+            estop: input.estop,
+            upstream_silent: now - self.last_upstream > timeout,
+            new_plan,
+            plan_exhausted: status == PlanStatus::Exhausted,
+            at_rest: self
+                .groups
+                .iter()
+                .all(|g| matches!(g.limiter.mode(), Mode::Holding)),
+        }
+    }
+
+    fn start_holding(&mut self) {
+        for (i, d) in self.drives.iter().enumerate() {
+            if let (Some(c), Some(p)) = (self.command.get_mut(i), d.master.position()) {
+                *c = p;
+            }
+        }
+        for g in self.groups.iter_mut() {
+            if let Some(p) = self.command.get(g.first..g.first + g.dof) {
+                g.limiter.reset(p);
+            }
+        }
+    }
+
+    fn compute_targets(&mut self, now: Instant, state: SafetyState) {
+        match state {
+            SafetyState::Enabling => {
+                // Targets follow the drives so nothing moves when they enable.
+                for (i, d) in self.drives.iter().enumerate() {
+                    if let (Some(c), Some(p)) = (self.command.get_mut(i), d.master.position()) {
+                        *c = p;
+                    }
+                }
+                self.reference = self.command;
+            }
+            SafetyState::Running => {
+                let hold = self.command;
+                let _ = self.scheduler.reference(now, &hold, &mut self.reference);
+                for g in self.groups.iter_mut() {
+                    let range = g.first..g.first + g.dof;
+                    if let (Some(r), Some(c)) = (
+                        self.reference.get(range.clone()),
+                        self.command.get_mut(range),
+                    ) {
+                        c.copy_from_slice(g.limiter.step(r));
+                    }
+                }
+            }
+            SafetyState::Holding(_) | SafetyState::Stopping(_) | SafetyState::Fault(_) => {
+                for g in self.groups.iter_mut() {
+                    let range = g.first..g.first + g.dof;
+                    if let Some(c) = self.command.get_mut(range.clone()) {
+                        c.copy_from_slice(g.limiter.step_stop());
+                    }
+                    if let (Some(r), Some(c)) = (
+                        self.reference.get_mut(range.clone()),
+                        self.command.get(range),
+                    ) {
+                        r.copy_from_slice(c);
+                    }
+                }
+            }
+        }
+    }
+
+    fn emit(&mut self, now: Instant, state: SafetyState, tx: &mut dyn FnMut(u8, CanFrame)) {
+        let mut sent = 0u32;
+        let mut send = |bus: u8, f: CanFrame| {
+            sent += 1;
+            tx(bus, f);
+        };
+        let buses = self.config.buses().len() as u8;
+        if core::mem::take(&mut self.nmt_broadcast_due) {
+            for bus in 0..buses {
+                send(
+                    bus,
+                    Nmt {
+                        command: NmtCommand::Start,
+                        target: None,
+                    }
+                    .emit(),
+                );
+            }
+        }
+        let quick_stop = matches!(state, SafetyState::Fault(FaultReason::EStop));
+        for (i, d) in self.drives.iter_mut().enumerate() {
+            if d.master.take_nmt_start() && d.master.stage() != Stage::Boot {
+                send(
+                    d.bus,
+                    Nmt {
+                        command: NmtCommand::Start,
+                        target: Some(d.master.node()),
+                    }
+                    .emit(),
+                );
+            }
+            if let Some(f) = d.master.poll_sdo(now) {
+                send(d.bus, f);
+            }
+            let target = self.command.get(i).copied().unwrap_or(0.0);
+            if let Some(f) = d.master.rpdo(target, quick_stop) {
+                send(d.bus, f);
+            }
+        }
+        for bus in 0..buses {
+            send(bus, SyncFrame { counter: None }.emit());
+        }
+        self.can.tx = self.can.tx.saturating_add(sent);
+    }
+}

@@ -1,0 +1,308 @@
+//! The safety supervisor: the controller's explicit states and what moves it between them.
+//!
+//! | state | the robot | left when |
+//! |---|---|---|
+//! | `Enabling` | drives being started and enabled; targets = actual positions | all drives enabled → `Holding` |
+//! | `Holding` | at rest, holding position | a new chunk becomes the plan → `Running` |
+//! | `Running` | following the plan through the jerk limiter | plan exhausted (underrun) or upstream silent → `Stopping` |
+//! | `Stopping` | jerk-limited stop | at rest → `Holding`; a new chunk (after an underrun) → `Running` |
+//! | `Fault` | jerk-limited stop, then hold; latched | [`Supervisor::reset`] → `Enabling` |
+//!
+//! A drive fault, EMCY or lost heartbeat is a `Fault` from any state. The e-stop input is a
+//! `Fault` too, and additionally puts every drive into its own quick stop at once.
+
+use core::fmt;
+
+use crate::drives::DriveFault;
+
+/// Why the robot is stopping or holding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StopReason {
+    /// The plan ran out before a new chunk arrived.
+    Underrun,
+    /// Nothing valid came from upstream for longer than the timeout.
+    UpstreamTimeout,
+    /// Start-up: no chunk yet.
+    Startup,
+}
+
+/// Why the controller is in `Fault`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FaultReason {
+    /// A drive (by DoF index) reported or showed a fault.
+    Drive {
+        /// DoF index of the drive.
+        dof: u8,
+        /// What happened.
+        fault: DriveFault,
+    },
+    /// The e-stop input was asserted.
+    EStop,
+}
+
+/// The supervisor's state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SafetyState {
+    /// Starting and enabling the drives.
+    Enabling,
+    /// At rest, holding.
+    Holding(StopReason),
+    /// Following the plan.
+    Running,
+    /// Stopping under jerk limits.
+    Stopping(StopReason),
+    /// Latched fault.
+    Fault(FaultReason),
+}
+
+impl SafetyState {
+    /// Short lower-case name.
+    #[must_use]
+    pub const fn as_str(&self) -> &'static str {
+        match self {
+            SafetyState::Enabling => "enabling",
+            SafetyState::Holding(_) => "holding",
+            SafetyState::Running => "running",
+            SafetyState::Stopping(_) => "stopping",
+            SafetyState::Fault(_) => "fault",
+        }
+    }
+
+    /// `true` if targets may follow the plan.
+    #[must_use]
+    pub const fn follows_plan(&self) -> bool {
+        matches!(self, SafetyState::Running)
+    }
+
+    /// `true` if requests may be sent upstream.
+    #[must_use]
+    pub const fn may_request(&self) -> bool {
+        matches!(
+            self,
+            SafetyState::Running | SafetyState::Holding(_) | SafetyState::Stopping(_)
+        )
+    }
+}
+
+impl fmt::Display for SafetyState {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SafetyState::Holding(r) | SafetyState::Stopping(r) => {
+                write!(f, "{} ({:?})", self.as_str(), r)
+            }
+            SafetyState::Fault(FaultReason::Drive { dof, fault }) => {
+                write!(f, "fault (dof {dof}: {fault})")
+            }
+            SafetyState::Fault(FaultReason::EStop) => f.write_str("fault (e-stop)"),
+            _ => f.write_str(self.as_str()),
+        }
+    }
+}
+
+/// What the supervisor sees this tick.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Observations {
+    /// Every drive is enabled and fault-free.
+    pub drives_enabled: bool,
+    /// The first faulted drive, if any.
+    pub drive_fault: Option<(u8, DriveFault)>,
+    /// The e-stop input is asserted.
+    pub estop: bool,
+    /// Upstream has been silent past the timeout.
+    pub upstream_silent: bool,
+    /// A chunk became the plan since the last tick.
+    pub new_plan: bool,
+    /// The plan ran out.
+    pub plan_exhausted: bool,
+    /// Every limiter is at rest.
+    pub at_rest: bool,
+}
+
+/// Counters of transitions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SafetyCounters {
+    /// Underruns (plan exhausted while running).
+    pub underruns: u32,
+    /// Upstream timeouts.
+    pub timeouts: u32,
+    /// Faults latched.
+    pub faults: u32,
+    /// E-stops.
+    pub estops: u32,
+}
+
+/// The supervisor.
+#[derive(Clone, Copy, Debug)]
+pub struct Supervisor {
+    state: SafetyState,
+    counters: SafetyCounters,
+}
+
+impl Default for Supervisor {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Supervisor {
+    /// Starts in `Enabling`.
+    #[must_use]
+    pub const fn new() -> Self {
+        Supervisor {
+            state: SafetyState::Enabling,
+            counters: SafetyCounters {
+                underruns: 0,
+                timeouts: 0,
+                faults: 0,
+                estops: 0,
+            },
+        }
+    }
+
+    /// The state.
+    #[must_use]
+    pub const fn state(&self) -> SafetyState {
+        self.state
+    }
+
+    /// Counters.
+    #[must_use]
+    pub const fn counters(&self) -> &SafetyCounters {
+        &self.counters
+    }
+
+    /// Leaves a latched fault (the caller resets the drives); refused while the e-stop is
+    /// still asserted. Returns `true` if the state changed.
+    pub fn reset(&mut self, estop: bool) -> bool {
+        if estop || !matches!(self.state, SafetyState::Fault(_)) {
+            return false;
+        }
+        self.state = SafetyState::Enabling;
+        true
+    }
+
+    /// One tick; returns the new state.
+    pub fn update(&mut self, o: &Observations) -> SafetyState {
+        use SafetyState as S;
+        if let S::Fault(_) = self.state {
+            return self.state;
+        }
+        if o.estop {
+            self.counters.estops = self.counters.estops.saturating_add(1);
+            self.state = S::Fault(FaultReason::EStop);
+            return self.state;
+        }
+        if let Some((dof, fault)) = o.drive_fault {
+            self.counters.faults = self.counters.faults.saturating_add(1);
+            self.state = S::Fault(FaultReason::Drive { dof, fault });
+            return self.state;
+        }
+        self.state = match self.state {
+            S::Enabling if o.drives_enabled => S::Holding(StopReason::Startup),
+            S::Enabling => S::Enabling,
+            S::Holding(_) | S::Stopping(_) if o.new_plan => S::Running,
+            S::Running if o.upstream_silent => {
+                self.counters.timeouts = self.counters.timeouts.saturating_add(1);
+                S::Stopping(StopReason::UpstreamTimeout)
+            }
+            S::Running if o.plan_exhausted => {
+                self.counters.underruns = self.counters.underruns.saturating_add(1);
+                S::Stopping(StopReason::Underrun)
+            }
+            S::Stopping(r) if o.at_rest => S::Holding(r),
+            s => s,
+        };
+        self.state
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obs() -> Observations {
+        Observations {
+            drives_enabled: true,
+            at_rest: true,
+            ..Observations::default()
+        }
+    }
+
+    #[test]
+    fn start_run_underrun_resume() {
+        let mut s = Supervisor::new();
+        assert_eq!(s.update(&Observations::default()), SafetyState::Enabling);
+        assert_eq!(s.update(&obs()), SafetyState::Holding(StopReason::Startup));
+        let run = Observations {
+            new_plan: true,
+            ..obs()
+        };
+        assert_eq!(s.update(&run), SafetyState::Running);
+        let out = Observations {
+            plan_exhausted: true,
+            at_rest: false,
+            ..obs()
+        };
+        assert_eq!(s.update(&out), SafetyState::Stopping(StopReason::Underrun));
+        assert_eq!(s.update(&obs()), SafetyState::Holding(StopReason::Underrun));
+        assert_eq!(s.update(&run), SafetyState::Running);
+        assert_eq!(s.counters().underruns, 1);
+    }
+
+    #[test]
+    fn timeout_stops() {
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        s.update(&Observations {
+            new_plan: true,
+            ..obs()
+        });
+        let silent = Observations {
+            upstream_silent: true,
+            at_rest: false,
+            ..obs()
+        };
+        assert_eq!(
+            s.update(&silent),
+            SafetyState::Stopping(StopReason::UpstreamTimeout)
+        );
+    }
+
+    #[test]
+    fn faults_latch_until_reset() {
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        let f = Observations {
+            drive_fault: Some((3, DriveFault::HeartbeatLost)),
+            ..obs()
+        };
+        let want = SafetyState::Fault(FaultReason::Drive {
+            dof: 3,
+            fault: DriveFault::HeartbeatLost,
+        });
+        assert_eq!(s.update(&f), want);
+        assert_eq!(
+            s.update(&Observations {
+                new_plan: true,
+                ..obs()
+            }),
+            want
+        );
+        assert!(s.reset(false));
+        assert_eq!(s.state(), SafetyState::Enabling);
+    }
+
+    #[test]
+    fn estop_wins_and_blocks_reset() {
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        let e = Observations {
+            estop: true,
+            drive_fault: Some((0, DriveFault::PowerFault)),
+            ..obs()
+        };
+        assert_eq!(s.update(&e), SafetyState::Fault(FaultReason::EStop));
+        assert!(!s.reset(true));
+        assert!(s.reset(false));
+    }
+}

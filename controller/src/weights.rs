@@ -1,0 +1,213 @@
+//! Blend-weight schedules over a chunk (DESIGN.md section 2).
+//!
+//! Over a chunk of H frames with start = d_est and end = H − s (start = min(start, end)):
+//! - `ones`: 1 for i < end, else 0;
+//! - `step` (the hard prefix mask of `train`): 1 for i < start, else 0;
+//! - `linear`: clip((start − 1 − i)/(end − start + 1) + 1, 0, 1) for i < end, else 0;
+//! - `exp` (RTC): c = linear(i), w = c·(e^c − 1)/(e − 1).
+//!
+//! A weight is the share of the *prior* plan: 1 keeps the committed plan, 0 takes the new
+//! chunk. [`Weights`] is computed once per (H, s, d_est, schedule) and kept with the chunk
+//! ring; it is recomputed only when d_est changes.
+
+use crate::config::MAX_H;
+
+/// A weight schedule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Schedule {
+    /// 1 over the whole overlap.
+    Ones,
+    /// 1 over the delay region, 0 beyond (the hard mask).
+    Step,
+    /// 1 over the delay region, falling linearly to 0 at the end of the overlap.
+    Linear,
+    /// RTC's exponential decay of the linear ramp.
+    Exp,
+}
+
+impl Schedule {
+    /// Lower-case name.
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Schedule::Ones => "ones",
+            Schedule::Step => "step",
+            Schedule::Linear => "linear",
+            Schedule::Exp => "exp",
+        }
+    }
+}
+
+/// A weight vector over one chunk, with the parameters it was computed for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Weights {
+    schedule: Schedule,
+    h: usize,
+    s: usize,
+    d_est: usize,
+    w: [f32; MAX_H],
+}
+
+impl Weights {
+    /// Computes the weights. `h` is clamped to [`MAX_H`].
+    #[must_use]
+    pub fn new(schedule: Schedule, h: usize, s: usize, d_est: usize) -> Weights {
+        let h = h.min(MAX_H);
+        let end = h.saturating_sub(s);
+        let start = d_est.min(end);
+        let mut w = [0.0f32; MAX_H];
+        for (i, slot) in w.iter_mut().enumerate().take(end) {
+            *slot = match schedule {
+                Schedule::Ones => 1.0,
+                Schedule::Step => {
+                    if i < start {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                }
+                Schedule::Linear => linear(i, start, end),
+                Schedule::Exp => {
+                    let c = linear(i, start, end);
+                    c * (libm::expf(c) - 1.0) / (core::f32::consts::E - 1.0)
+                }
+            };
+        }
+        Weights {
+            schedule,
+            h,
+            s,
+            d_est,
+            w,
+        }
+    }
+
+    /// Recomputes in place if `d_est` differs from the one these weights were made for;
+    /// returns `true` if it did.
+    pub fn update_d_est(&mut self, d_est: usize) -> bool {
+        if d_est == self.d_est {
+            return false;
+        }
+        *self = Weights::new(self.schedule, self.h, self.s, d_est);
+        true
+    }
+
+    /// The weights, H of them.
+    #[must_use]
+    pub fn as_slice(&self) -> &[f32] {
+        self.w.get(..self.h).unwrap_or(&[])
+    }
+
+    /// The weight of frame `i` (0 beyond H).
+    #[must_use]
+    pub fn get(&self, i: usize) -> f32 {
+        self.as_slice().get(i).copied().unwrap_or(0.0)
+    }
+
+    /// The weight at a fractional frame index, linearly interpolated.
+    #[must_use]
+    pub fn at(&self, x: f64) -> f32 {
+        if !(x >= 0.0) {
+            return self.get(0);
+        }
+        let i = x as usize;
+        let f = (x - i as f64) as f32;
+        self.get(i) * (1.0 - f) + self.get(i + 1) * f
+    }
+
+    /// The schedule.
+    #[must_use]
+    pub const fn schedule(&self) -> Schedule {
+        self.schedule
+    }
+
+    /// The d_est these weights were made for.
+    #[must_use]
+    pub const fn d_est(&self) -> usize {
+        self.d_est
+    }
+}
+
+fn linear(i: usize, start: usize, end: usize) -> f32 {
+    let num = start as f32 - 1.0 - i as f32;
+    let den = (end - start) as f32 + 1.0;
+    (num / den + 1.0).clamp(0.0, 1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6)
+    }
+
+    #[test]
+    fn linear_matches_the_worked_example() {
+        // start = 2, end = 6, H = 10 (s = 4).
+        let w = Weights::new(Schedule::Linear, 10, 4, 2);
+        assert!(close(
+            w.as_slice(),
+            &[1.0, 1.0, 0.8, 0.6, 0.4, 0.2, 0.0, 0.0, 0.0, 0.0]
+        ));
+    }
+
+    #[test]
+    fn ones_and_step() {
+        let w = Weights::new(Schedule::Ones, 10, 4, 2);
+        assert!(close(
+            w.as_slice(),
+            &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
+        ));
+        let w = Weights::new(Schedule::Step, 10, 4, 2);
+        assert!(close(
+            w.as_slice(),
+            &[1., 1., 0., 0., 0., 0., 0., 0., 0., 0.]
+        ));
+    }
+
+    #[test]
+    fn exp_is_rtc_decay_of_linear() {
+        let lin = Weights::new(Schedule::Linear, 24, 4, 8);
+        let exp = Weights::new(Schedule::Exp, 24, 4, 8);
+        for i in 0..24 {
+            let c = f64::from(lin.get(i));
+            let want = c * (c.exp() - 1.0) / (core::f64::consts::E - 1.0);
+            assert!((f64::from(exp.get(i)) - want).abs() < 1e-6, "i = {i}");
+        }
+        assert_eq!(exp.get(0), 1.0);
+        assert_eq!(exp.get(20), 0.0);
+    }
+
+    #[test]
+    fn start_is_clamped_to_end() {
+        // d_est beyond the overlap: the ramp degenerates to ones over the overlap.
+        let w = Weights::new(Schedule::Linear, 10, 4, 9);
+        assert!(close(
+            w.as_slice(),
+            &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
+        ));
+        let w = Weights::new(Schedule::Step, 10, 4, 9);
+        assert!(close(
+            w.as_slice(),
+            &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
+        ));
+    }
+
+    #[test]
+    fn recomputed_only_when_d_est_changes() {
+        let mut w = Weights::new(Schedule::Linear, 24, 4, 8);
+        assert!(!w.update_d_est(8));
+        assert!(w.update_d_est(6));
+        assert_eq!(w, Weights::new(Schedule::Linear, 24, 4, 6));
+    }
+
+    #[test]
+    fn fractional_lookup() {
+        let w = Weights::new(Schedule::Linear, 10, 4, 2);
+        assert!((w.at(2.5) - 0.7).abs() < 1e-6);
+        assert_eq!(w.at(-1.0), 1.0);
+        assert_eq!(w.at(f64::NAN), 1.0);
+        assert_eq!(w.at(100.0), 0.0);
+    }
+}
