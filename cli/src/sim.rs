@@ -18,7 +18,7 @@ use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
 use seam_controller::schedule::{Method, RequestView};
 use seam_controller::{ChunkIn, Controller, SafetyState, TickInput};
 use seam_hal::{CanFrame, Duration, Instant};
-use seam_sim_bus::drive::{Cia402Drive, DriveConfig};
+use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
 use seam_sim_bus::plant::PlantConfig;
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
@@ -97,6 +97,11 @@ pub struct SimOptions {
     pub can_log: bool,
     /// Assert the e-stop during this window (virtual seconds from start).
     pub estop: Option<(f64, f64)>,
+    /// Inject a fault into the drive of one DoF at a time (virtual seconds from start).
+    pub drive_fault: Option<(f64, usize, InjectedFault)>,
+    /// Called with `true` right before and `false` right after every call into the
+    /// controller (for the allocation-counting test).
+    pub control_scope: Option<fn(bool)>,
 }
 
 impl SimOptions {
@@ -109,6 +114,8 @@ impl SimOptions {
             seed,
             can_log: false,
             estop: None,
+            drive_fault: None,
+            control_scope: None,
         }
     }
 }
@@ -164,6 +171,14 @@ pub struct SimReport {
     pub delay_max: f32,
     /// Underruns.
     pub underruns: u32,
+    /// Upstream timeouts.
+    pub timeouts: u32,
+    /// Drive faults latched.
+    pub faults: u32,
+    /// E-stops.
+    pub estops: u32,
+    /// Largest |v|/vmax over all DoF at the last tick (0 when the robot ends at rest).
+    pub final_speed_ratio: f64,
     /// Limit checks on the commanded positions (strict).
     pub limits: LimitStats,
     /// Limit violations on the decoded CAN targets, allowing the quantisation bound.
@@ -304,13 +319,23 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
     let mut util_max = 0.0f64;
     let end = start + Duration::from_micros((opts.seconds * 1e6) as i64);
     let mut now = start;
+    let scope = |inside: bool| {
+        if let Some(f) = opts.control_scope {
+            f(inside);
+        }
+    };
+    let mut fault_done = false;
+    let mut tx_buf: Vec<(u8, CanFrame)> = Vec::with_capacity(4 * MAX_DOF + 16);
+    let mut last_speed = 0.0f64;
     let mut before = [0.0f64; MAX_DOF];
     let mut after = [0.0f64; MAX_DOF];
     while now < end {
         world.run_until(now);
         for (bus, port) in ports.iter().enumerate() {
             while let Some((t, f)) = port.receive() {
+                scope(true);
                 ctl.on_can_frame(t, bus as u8, &f);
+                scope(false);
             }
         }
         // Deliver the chunks that have arrived, in arrival order.
@@ -328,7 +353,10 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
             let hold: Vec<f64> = ctl.command().to_vec();
             let had_plan = ctl.scheduler().plan().is_some();
             let _ = ctl.scheduler().reference(now, &hold, &mut before);
-            if ctl.on_chunk(t_arr, &chunk).is_ok() && had_plan && running {
+            scope(true);
+            let accepted = ctl.on_chunk(t_arr, &chunk).is_ok();
+            scope(false);
+            if accepted && had_plan && running {
                 let _ = ctl.scheduler().reference(now, &hold, &mut after);
                 let jump = (0..dof)
                     .filter(|d| revolute[*d])
@@ -343,7 +371,27 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
             let t = (now - start).as_secs_f64();
             t >= a && t < b
         });
+        if let Some((t, d, fault)) = opts.drive_fault {
+            if !fault_done && (now - start).as_secs_f64() >= t {
+                fault_done = true;
+                if let Some(drive) = handles
+                    .get(d)
+                    .and_then(|h| world.node_mut::<Cia402Drive>(*h))
+                {
+                    drive.inject(now, fault);
+                }
+            }
+        }
+        tx_buf.clear();
+        scope(true);
         ctl.tick(now, TickInput { estop }, &mut |bus, f: CanFrame| {
+            // Capacity is reserved up front: pushing here does not allocate.
+            if tx_buf.len() < tx_buf.capacity() {
+                tx_buf.push((bus, f));
+            }
+        });
+        scope(false);
+        for (bus, f) in tx_buf.iter().copied() {
             can_frames += 1;
             if let Ok(Message::Rpdo1(p)) = Message::parse(&f, Direction::ToNodes) {
                 if let Some(d) = node_to_dof(bus, p.node.get()) {
@@ -353,7 +401,7 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
             if let Some(port) = ports.get(usize::from(bus)) {
                 let _ = port.send(f);
             }
-        });
+        }
         ticks += 1;
         let state = ctl.state();
         if state == SafetyState::Running {
@@ -385,6 +433,10 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
                 if rv > 1.0 + REL_TOL || ra > 1.0 + REL_TOL || rj > 1.0 + REL_TOL || !pos_ok {
                     limits.violations += 1;
                 }
+                if d == 0 {
+                    last_speed = 0.0;
+                }
+                last_speed = last_speed.max(rv);
                 jerk_sq[group_of[d]] += jerk * jerk;
                 jerk_n[group_of[d]] += 1;
             }
@@ -411,7 +463,10 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
                 }
             }
         }
-        if let Some((view, state)) = ctl.take_request() {
+        scope(true);
+        let taken = ctl.take_request();
+        scope(false);
+        if let Some((view, state)) = taken {
             let req = Request::from_view(&view, state);
             if let Some(resp) = source.respond(&req) {
                 let t_arr = Instant::from_micros(resp.t_obs_us)
@@ -441,6 +496,10 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
         delay_p95: delay.p95(),
         delay_max: delay.max(),
         underruns: ctl.supervisor().counters().underruns,
+        timeouts: ctl.supervisor().counters().timeouts,
+        faults: ctl.supervisor().counters().faults,
+        estops: ctl.supervisor().counters().estops,
+        final_speed_ratio: last_speed,
         limits,
         can_violations,
         can_quantisation_counts: quant_max,
@@ -494,6 +553,10 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         delay_p95: None,
         delay_max: 0.0,
         underruns: 0,
+        timeouts: 0,
+        faults: 0,
+        estops: 0,
+        final_speed_ratio: 0.0,
         limits: LimitStats::default(),
         can_violations: 0,
         can_quantisation_counts: 0.0,

@@ -1,0 +1,238 @@
+//! Closed-loop contracts of the controller on simulated drives: limits hold on the CAN
+//! output for every method and for adversarial chunks, every stop path ends at rest within
+//! limits, and runs are deterministic.
+
+use proptest::prelude::*;
+use seam_cli::sim::{run, ChunkSource, Request, Response, SimOptions, SimReport};
+use seam_cli::source::ScriptedChunks;
+use seam_controller::config::RobotConfig;
+use seam_controller::Method;
+use seam_sim_bus::InjectedFault;
+
+fn cfg() -> RobotConfig {
+    RobotConfig::bimanual()
+}
+
+fn scripted(method: Method, seconds: f64, seed: u64) -> SimReport {
+    let c = cfg();
+    let mut src = ScriptedChunks::new(&c, seed);
+    run(&c, &SimOptions::new(method, seconds, seed), &mut src).report
+}
+
+fn assert_within_limits(r: &SimReport) {
+    assert_eq!(
+        r.limits.violations, 0,
+        "{}: command violations: {r:#?}",
+        r.method
+    );
+    assert_eq!(r.can_violations, 0, "{}: CAN violations: {r:#?}", r.method);
+    assert!(
+        r.can_quantisation_counts <= 0.5 + 1e-6,
+        "{}: {}",
+        r.method,
+        r.can_quantisation_counts
+    );
+    assert!(r.limits.max_v_ratio <= 1.0 + 1e-6);
+    assert!(r.limits.max_a_ratio <= 1.0 + 1e-6);
+    assert!(r.limits.max_j_ratio <= 1.0 + 1e-6);
+}
+
+#[test]
+fn every_method_runs_within_limits() {
+    for m in Method::ALL {
+        let r = scripted(m, 8.0, 3);
+        assert_within_limits(&r);
+        assert!(r.chunks_executed >= 5, "{m}: {r:#?}");
+        assert!(r.running_ticks > 1_000, "{m}: {r:#?}");
+        assert_eq!(r.chunks_rejected, 0, "{m}");
+        assert!(
+            r.final_state.starts_with("running")
+                || r.final_state.starts_with("stopping")
+                || r.final_state.starts_with("holding"),
+            "{m}: {}",
+            r.final_state
+        );
+    }
+}
+
+#[test]
+fn blending_shrinks_the_seam() {
+    let a = scripted(Method::Async, 8.0, 4);
+    let b = scripted(Method::AsyncBlend, 8.0, 4);
+    assert!(a.switches > 5 && b.switches > 5);
+    assert!(
+        b.seam_jump_mean < 0.5 * a.seam_jump_mean,
+        "async {} vs async-blend {}",
+        a.seam_jump_mean,
+        b.seam_jump_mean
+    );
+}
+
+#[test]
+fn same_seed_same_can_log_byte_for_byte() {
+    let c = cfg();
+    let log = |seed: u64, m: Method| {
+        let mut src = ScriptedChunks::new(&c, seed);
+        let mut o = SimOptions::new(m, 3.0, seed);
+        o.can_log = true;
+        run(&c, &o, &mut src).can_log.expect("log")
+    };
+    for m in [Method::Sync, Method::AsyncBlend, Method::Train] {
+        let a = log(7, m);
+        let b = log(7, m);
+        assert!(a.lines().count() > 10_000, "{m}");
+        assert_eq!(a, b, "{m}: runs differ");
+        assert_ne!(a, log(8, m), "{m}: seed has no effect");
+    }
+}
+
+/// Answers like the scripted source until `until_us`, then never again.
+struct Silent {
+    inner: ScriptedChunks,
+    until_us: u64,
+}
+
+impl ChunkSource for Silent {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        (req.t_obs_us < self.until_us)
+            .then(|| self.inner.respond(req))
+            .flatten()
+    }
+}
+
+fn ends_at_rest(r: &SimReport) {
+    assert_within_limits(r);
+    assert!(
+        r.final_speed_ratio < 1e-6,
+        "{}: still moving: {r:#?}",
+        r.method
+    );
+}
+
+#[test]
+fn underrun_stops_and_holds_within_limits() {
+    let c = cfg();
+    let mut src = Silent {
+        inner: ScriptedChunks::new(&c, 5),
+        until_us: 4_000_000,
+    };
+    let r = run(&c, &SimOptions::new(Method::Async, 9.0, 5), &mut src).report;
+    assert_eq!(r.underruns, 1, "{r:#?}");
+    assert!(
+        r.final_state.starts_with("holding (Underrun)"),
+        "{}",
+        r.final_state
+    );
+    ends_at_rest(&r);
+}
+
+#[test]
+fn upstream_timeout_stops_within_limits() {
+    let mut c = cfg();
+    c.upstream_timeout_ms = 600;
+    let mut src = Silent {
+        inner: ScriptedChunks::new(&c, 6),
+        until_us: 4_000_000,
+    };
+    let r = run(&c, &SimOptions::new(Method::AsyncBlend, 9.0, 6), &mut src).report;
+    assert_eq!(r.timeouts, 1, "{r:#?}");
+    assert!(
+        r.final_state.starts_with("holding (UpstreamTimeout)"),
+        "{}",
+        r.final_state
+    );
+    ends_at_rest(&r);
+}
+
+#[test]
+fn drive_fault_stops_all_groups_and_latches() {
+    for fault in [
+        InjectedFault::OverTemperature,
+        InjectedFault::EncoderLoss,
+        InjectedFault::Silent,
+    ] {
+        let c = cfg();
+        let mut src = ScriptedChunks::new(&c, 9);
+        let mut o = SimOptions::new(Method::Infer, 7.0, 9);
+        o.drive_fault = Some((4.0, 3, fault));
+        let r = run(&c, &o, &mut src).report;
+        assert_eq!(r.faults, 1, "{fault:?}: {r:#?}");
+        assert!(
+            r.final_state.starts_with("fault (dof 3"),
+            "{fault:?}: {}",
+            r.final_state
+        );
+        ends_at_rest(&r);
+    }
+}
+
+#[test]
+fn estop_stops_immediately_within_limits() {
+    let c = cfg();
+    let mut src = ScriptedChunks::new(&c, 11);
+    let mut o = SimOptions::new(Method::Async, 7.0, 11);
+    o.estop = Some((4.0, 4.5));
+    let r = run(&c, &o, &mut src).report;
+    assert_eq!(r.estops, 1, "{r:#?}");
+    assert!(
+        r.final_state.starts_with("fault (e-stop)"),
+        "{}",
+        r.final_state
+    );
+    ends_at_rest(&r);
+}
+
+/// Chunks chosen by the property test: each frame a random point anywhere within limits
+/// (the wildest a valid chunk can be), occasionally garbage that must be refused.
+struct Adversary {
+    frames: Vec<Vec<f32>>,
+    delays: Vec<u64>,
+    n: usize,
+    dof: usize,
+    h: usize,
+}
+
+impl ChunkSource for Adversary {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        let i = self.n;
+        self.n += 1;
+        let base = &self.frames[i % self.frames.len()];
+        let frames: Vec<f32> = (0..self.h * self.dof)
+            .map(|k| base[k % base.len()])
+            .collect();
+        Some(Response {
+            request_id: if i % 11 == 10 { req.id + 1000 } else { req.id },
+            t_obs_us: req.t_obs_us,
+            frames,
+            delay_us: self.delays[i % self.delays.len()],
+        })
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, .. ProptestConfig::default() })]
+
+    #[test]
+    fn limits_hold_for_adversarial_chunks(
+        method in prop::sample::select(Method::ALL.to_vec()),
+        unit in prop::collection::vec(prop::collection::vec(0.0f32..=1.0, 20..60), 1..6),
+        delays in prop::collection::vec(0u64..2_500_000, 1..8),
+    ) {
+        let c = cfg();
+        let dof = c.dof();
+        // Scale unit values into each joint's range.
+        let lims: Vec<_> = c.joints().map(|j| j.joint.limits).collect();
+        let frames: Vec<Vec<f32>> = unit
+            .iter()
+            .map(|u| u.iter().enumerate().map(|(k, x)| {
+                let l = lims[k % dof];
+                (l.min + f64::from(*x) * (l.max - l.min)) as f32
+            }).collect())
+            .collect();
+        let mut src = Adversary { frames, delays, n: 0, dof, h: c.h };
+        let r = run(&c, &SimOptions::new(method, 3.0, 1), &mut src).report;
+        prop_assert_eq!(r.limits.violations, 0, "{:#?}", r);
+        prop_assert_eq!(r.can_violations, 0, "{:#?}", r);
+        prop_assert!(r.limits.max_j_ratio <= 1.0 + 1e-6);
+    }
+}

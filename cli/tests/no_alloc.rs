@@ -1,0 +1,127 @@
+//! The control path allocates nothing: a counting global allocator sees zero allocations
+//! inside every call into the controller (frame intake, chunk intake, tick, request) over
+//! more than 10^5 ticks covering all six methods, underruns, timeouts, drive faults and the
+//! e-stop. Construction (which sizes the jerk limiters' buffers) is outside the count.
+
+use seam_cli::sim::{run, ChunkSource, Request, Response, SimOptions};
+use seam_cli::source::ScriptedChunks;
+use seam_controller::config::RobotConfig;
+use seam_controller::Method;
+use seam_sim_bus::InjectedFault;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    static INSIDE: Cell<bool> = const { Cell::new(false) };
+    static INSIDE_ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn note() {
+    // `try_with`: the thread-locals may be gone while a thread shuts down.
+    if INSIDE.try_with(Cell::get).unwrap_or(false) {
+        let _ = INSIDE_ALLOCS.try_with(|n| n.set(n.get() + 1));
+    }
+}
+
+fn allocs() -> u64 {
+    INSIDE_ALLOCS.with(Cell::get)
+}
+
+// SAFETY: forwards to the system allocator unchanged; only counts.
+#[allow(unsafe_code)]
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn scope(inside: bool) {
+    INSIDE.with(|c| c.set(inside));
+}
+
+struct Silent {
+    inner: ScriptedChunks,
+    until_us: u64,
+}
+
+impl ChunkSource for Silent {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        (req.t_obs_us < self.until_us)
+            .then(|| self.inner.respond(req))
+            .flatten()
+    }
+}
+
+#[test]
+fn control_path_allocates_nothing() {
+    let mut ticks = 0u64;
+    let mut paths = 0;
+    for m in Method::ALL {
+        let mut c = RobotConfig::bimanual();
+        c.upstream_timeout_ms = 600;
+        // Normal running, then silence: underrun or timeout, stop, hold.
+        let mut o = SimOptions::new(m, 40.0, 21);
+        o.control_scope = Some(scope);
+        let mut src = Silent {
+            inner: ScriptedChunks::new(&c, 21),
+            until_us: 20_000_000,
+        };
+        let r = run(&c, &o, &mut src).report;
+        assert!(
+            r.chunks_executed > 10 && r.timeouts + r.underruns >= 1,
+            "{m}: {r:#?}"
+        );
+        ticks += r.ticks;
+        // A drive fault and an e-stop.
+        let c = RobotConfig::bimanual();
+        let mut o = SimOptions::new(m, 16.0, 22);
+        o.control_scope = Some(scope);
+        o.drive_fault = Some((5.0, 15, InjectedFault::EncoderLoss));
+        o.estop = Some((8.0, 9.0));
+        let r = run(&c, &o, &mut ScriptedChunks::new(&c, 22)).report;
+        assert_eq!(r.faults, 1, "{m}: {r:#?}");
+        ticks += r.ticks;
+        let mut o = SimOptions::new(m, 12.0, 23);
+        o.control_scope = Some(scope);
+        o.estop = Some((5.0, 9.0));
+        let r = run(&c, &o, &mut ScriptedChunks::new(&c, 23)).report;
+        assert_eq!(r.estops, 1, "{m}: {r:#?}");
+        ticks += r.ticks;
+        paths += 3;
+    }
+    assert!(ticks >= 100_000, "only {ticks} ticks");
+    assert_eq!(paths, 18);
+    assert_eq!(
+        allocs(),
+        0,
+        "allocations on the control path over {ticks} ticks"
+    );
+}
+
+#[test]
+fn the_counter_sees_allocations() {
+    // The instrument works: an allocation inside the scope is counted.
+    let before = allocs();
+    scope(true);
+    let v: Vec<u8> = Vec::with_capacity(64);
+    scope(false);
+    drop(v);
+    assert_eq!(allocs(), before + 1);
+}
