@@ -16,7 +16,9 @@
 //!   `reference + e(t)` every tick. Because the plan is relative to the actual reference,
 //!   the output meets the reference exactly when the plan ends, and `e ≡ 0` afterwards: the
 //!   hand-back to pass-through needs no re-targeting and cannot chatter. The plan is
-//!   recomputed only when the reference jumps again or a sample had to be clamped.
+//!   recomputed only when the reference jumps again or a sample had to be clamped. For a
+//!   reference at rest (e.g. one clamped at a position limit) the plan also carries the
+//!   joint's position range, shifted into error space, so it approaches a limit at rest.
 //! - **Stopping / Holding**: a jerk-limited Ruckig stop (velocity interface, target v = 0,
 //!   a = 0) from the current state, then holding the reached position.
 //!
@@ -33,6 +35,7 @@ use crate::reference::{RefEvent, Tracker};
 use crate::sample::{Bounds, History};
 use alloc::boxed::Box;
 use core::fmt;
+use rsruckig::brake::stop_distance_third_order;
 use rsruckig::prelude::{
     ControlInterface, DataArrayOrVec, InputParameter, Ruckig, RuckigResult, Synchronization,
     ThrowErrorHandler, Trajectory,
@@ -135,6 +138,8 @@ fn put_opt<const N: usize>(d: &mut Option<DataArrayOrVec<f64, N>>, i: usize, x: 
 #[derive(Clone, Copy, Debug, Default)]
 struct ErrorStart {
     on: bool,
+    /// Reference position.
+    rp: f64,
     p: f64,
     v: f64,
     a: f64,
@@ -145,10 +150,11 @@ struct ErrorStart {
 
 /// Limits of the error `output − reference` during a rejoin of `horizon` seconds: the
 /// joint limits minus the range the reference is predicted to sweep (its velocity and
-/// acceleration extrapolated with its current acceleration and jerk), minus 2 % of the limit
-/// and an allowance for the reference's jerk changing by its own size over the horizon. The
-/// jerk window keeps the reference's jerk twice (its value and a change of the same size).
-/// Each window keeps at least 5 % of the limit on both sides of zero.
+/// acceleration extrapolated with its current acceleration and jerk), minus 2 % of the limit.
+/// The jerk window keeps the reference's jerk twice (its value and a change of the same
+/// size). Each window keeps at least 5 % of the limit on both sides of zero. A reference
+/// that drifts beyond these predictions (e.g. its jerk changes sign during the rejoin) can
+/// make a sample inadmissible: the clamp then replaces it and the rejoin is replanned.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct ErrorWindow {
     vmin: f64,
@@ -156,6 +162,25 @@ struct ErrorWindow {
     amin: f64,
     amax: f64,
     jmax: f64,
+}
+
+impl ErrorStart {
+    /// Position limits of the error, for a reference at rest (then the joint's range shifted
+    /// by the reference position is static; infinite otherwise). Widened, where the error
+    /// cannot stop inside them with the window's limits, to just contain that stop, so that
+    /// Ruckig always finds a profile (the clamp handles the excess, which is a rounding-size
+    /// difference between the two stop estimates).
+    fn position_window(&self, l: &JointLimits, w: &ErrorWindow) -> (f64, f64) {
+        if self.vr != 0.0 || self.ar != 0.0 || self.jr != 0.0 {
+            return (f64::NEG_INFINITY, f64::INFINITY);
+        }
+        let slack = 1e-9 * (1.0 + libm::fabs(l.max) + libm::fabs(l.min));
+        let up = stop_distance_third_order(self.v, self.a, w.amin, w.jmax);
+        let down = stop_distance_third_order(-self.v, -self.a, -w.amax, w.jmax);
+        let hi = (l.max - self.rp).max(self.p + up + slack).max(slack);
+        let lo = (l.min - self.rp).min(self.p - down - slack).min(-slack);
+        (lo, hi)
+    }
 }
 
 impl ErrorWindow {
@@ -172,15 +197,17 @@ impl ErrorWindow {
         }
         let a_end = e.ar + e.jr * t;
         let (a_lo, a_hi) = (e.ar.min(a_end), e.ar.max(a_end));
-        // The reference's jerk may itself change by its size over the horizon.
-        let jr = libm::fabs(e.jr);
-        let mv = 0.02 * l.vmax + 0.25 * jr * t * t;
-        let ma = 0.02 * l.amax + 0.5 * jr * t;
+        // The windows contain the current error state as long as it keeps 0.5 % off the
+        // joint limits at the reference's current state, so that Ruckig does not brake a
+        // state that is fine (e.g. a hard deceleration toward a position limit).
+        let (v_in, a_in) = (0.995 * l.vmax, 0.995 * l.amax);
+        let ev = e.v.clamp(-v_in - e.vr, v_in - e.vr);
+        let ea = e.a.clamp(-a_in - e.ar, a_in - e.ar);
         Self {
-            vmin: (-l.vmax - v_lo + mv).min(-0.05 * l.vmax),
-            vmax: (l.vmax - v_hi - mv).max(0.05 * l.vmax),
-            amin: (-l.amax - a_lo + ma).min(-0.05 * l.amax),
-            amax: (l.amax - a_hi - ma).max(0.05 * l.amax),
+            vmin: (-l.vmax - v_lo + 0.02 * l.vmax).min(-0.05 * l.vmax).min(ev),
+            vmax: (l.vmax - v_hi - 0.02 * l.vmax).max(0.05 * l.vmax).max(ev),
+            amin: (-l.amax - a_lo + 0.02 * l.amax).min(-0.05 * l.amax).min(ea),
+            amax: (l.amax - a_hi - 0.02 * l.amax).max(0.05 * l.amax).max(ea),
             jmax: (0.98 * l.jmax - 2.0 * libm::fabs(e.jr)).max(0.05 * l.jmax),
         }
     }
@@ -192,6 +219,8 @@ impl<const N: usize> Planner<N> {
         input.synchronization = Synchronization::None;
         input.min_velocity = Some(DataArrayOrVec::new(None, -1.0));
         input.min_acceleration = Some(DataArrayOrVec::new(None, -1.0));
+        input.min_position = Some(DataArrayOrVec::new(None, f64::NEG_INFINITY));
+        input.max_position = Some(DataArrayOrVec::new(None, f64::INFINITY));
         for i in 0..N {
             put(&mut input.max_velocity, i, 1.0);
             put(&mut input.max_acceleration, i, 1.0);
@@ -219,17 +248,17 @@ impl<const N: usize> Planner<N> {
             put(&mut self.input.target_position, i, 0.0);
             put(&mut self.input.target_velocity, i, 0.0);
             put(&mut self.input.target_acceleration, i, 0.0);
+            put_opt(&mut self.input.min_position, i, f64::NEG_INFINITY);
+            put_opt(&mut self.input.max_position, i, f64::INFINITY);
         }
     }
 
     /// Runs Ruckig on the prepared input. `true` on success.
     fn calculate(&mut self) -> bool {
-        let r = self.otg.calculate(&self.input, &mut self.traj);
-        #[cfg(feature = "std")]
-        if !matches!(r, Ok(RuckigResult::Working)) {
-            std::eprintln!("RUCKIG FAIL {r:?}");
-        }
-        matches!(r, Ok(RuckigResult::Working))
+        matches!(
+            self.otg.calculate(&self.input, &mut self.traj),
+            Ok(RuckigResult::Working)
+        )
     }
 
     /// Samples the plan at `t` into `self.pos`.
@@ -553,17 +582,6 @@ impl<const N: usize> Limiter<N> {
             return false;
         }
         let c = b.clamp(&s, x);
-        #[cfg(feature = "std")]
-        {
-            let (nn, j) = s.next(x, dt);
-            std::eprintln!(
-                "FALLBACK dof {i} tick {} state {s:?} want v {} a {} j {j}; why {}",
-                self.plan_tick,
-                nn.v,
-                nn.a,
-                b.why(&s, x)
-            );
-        }
         *n = c.x;
         self.stats.fallbacks += 1;
         if c.position_clamped {
@@ -601,6 +619,7 @@ impl<const N: usize> Limiter<N> {
             let tiny = 1e-12 * (1.0 + libm::fabs(o.p));
             e.on =
                 libm::fabs(p) > tiny || libm::fabs(v) * dt > tiny || libm::fabs(a) * dt * dt > tiny;
+            e.rp = s.p;
             e.p = p;
             e.v = v + 0.5 * a * dt;
             e.a = a;
@@ -626,6 +645,8 @@ impl<const N: usize> Limiter<N> {
                 if !on {
                     continue;
                 }
+                // The second pass plans with the reference's sweep over the first
+                // pass's duration.
                 let horizon = if pass == 0 {
                     0.0
                 } else {
@@ -644,6 +665,9 @@ impl<const N: usize> Limiter<N> {
                 put_opt(&mut inp.min_acceleration, i, w.amin);
                 put(&mut inp.max_velocity, i, w.vmax);
                 put_opt(&mut inp.min_velocity, i, w.vmin);
+                let (lo, hi) = e.position_window(&b.lim, &w);
+                put_opt(&mut inp.min_position, i, lo);
+                put_opt(&mut inp.max_position, i, hi);
             }
             if !pl.calculate() {
                 ok = false;
@@ -729,6 +753,8 @@ impl<const N: usize> Limiter<N> {
             put_opt(&mut inp.min_acceleration, i, -0.99 * l.amax);
             put(&mut inp.max_velocity, i, l.vmax);
             put_opt(&mut inp.min_velocity, i, -l.vmax);
+            put_opt(&mut inp.min_position, i, f64::NEG_INFINITY);
+            put_opt(&mut inp.max_position, i, f64::INFINITY);
         }
         self.plan_valid = pl.calculate();
         if !self.plan_valid {
@@ -815,5 +841,125 @@ impl<const N: usize> Limiter<N> {
             Mode::Holding => self.stats.holding_ticks += 1,
         }
         self.pos.get(..self.dof).unwrap_or(&[])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DT: f64 = 0.004;
+    const J: JointLimits = JointLimits {
+        min: -1.0,
+        max: 1.0,
+        vmax: 2.0,
+        amax: 10.0,
+        jmax: 100.0,
+    };
+
+    #[test]
+    fn new_refuses_bad_arguments() {
+        assert_eq!(Limiter::<2>::new(&[], DT).err(), Some(LimiterError::NoDof));
+        assert_eq!(
+            Limiter::<2>::new(&[J; 3], DT).err(),
+            Some(LimiterError::TooManyDof)
+        );
+        assert_eq!(
+            Limiter::<2>::new(&[J], 0.0).err(),
+            Some(LimiterError::InvalidPeriod)
+        );
+        assert_eq!(
+            Limiter::<2>::new(&[J], f64::NAN).err(),
+            Some(LimiterError::InvalidPeriod)
+        );
+        let bad = JointLimits { jmax: -1.0, ..J };
+        assert_eq!(
+            Limiter::<2>::new(&[J, bad], DT).err(),
+            Some(LimiterError::InvalidLimits {
+                dof: 1,
+                error: LimitsError::NonPositiveRate
+            })
+        );
+    }
+
+    #[test]
+    fn starts_at_rest_at_zero_clamped() {
+        let high = JointLimits {
+            min: 0.5,
+            max: 2.0,
+            ..J
+        };
+        let lim = Limiter::<4>::new(&[J, high], DT).unwrap();
+        assert_eq!(lim.dof(), 2);
+        assert_eq!(lim.position(), &[0.0, 0.5]);
+        assert_eq!(lim.velocity(), &[0.0, 0.0]);
+        assert_eq!(lim.mode(), Mode::Holding);
+        assert_eq!(lim.plan_duration(), None);
+    }
+
+    #[test]
+    fn reset_clamps_and_keeps_non_finite_entries() {
+        let mut lim = Limiter::<4>::new(&[J, J], DT).unwrap();
+        lim.reset(&[5.0, 0.25]);
+        assert_eq!(lim.position(), &[1.0, 0.25]);
+        lim.reset(&[f64::NAN]);
+        assert_eq!(lim.position(), &[1.0, 0.25]);
+    }
+
+    #[test]
+    fn holding_reference_passes_through() {
+        let mut lim = Limiter::<4>::new(&[J], DT).unwrap();
+        assert_eq!(lim.step(&[0.0]), &[0.0]);
+        assert_eq!(lim.mode(), Mode::PassThrough);
+        // A feasible nudge (jerk 50) passes through unchanged.
+        let x = 50.0 * DT * DT * DT;
+        assert_eq!(lim.step(&[x]), &[x]);
+    }
+
+    #[test]
+    fn a_jump_starts_a_rejoin_with_a_plan() {
+        let mut lim = Limiter::<4>::new(&[J], DT).unwrap();
+        let out = lim.step(&[0.1])[0];
+        assert!(out > 0.0 && out < 1e-5, "{out}");
+        assert_eq!(lim.mode(), Mode::Rejoin);
+        let t = lim.plan_duration().unwrap();
+        assert!(t > 0.2 && t < 0.4, "{t}");
+        assert_eq!(lim.stats().rejoins_started, 1);
+        assert_eq!(lim.stats().jumps, 1);
+    }
+
+    #[test]
+    fn error_window_shifts_by_the_reference_state() {
+        let e = ErrorStart {
+            on: true,
+            vr: 1.0,
+            ar: 2.0,
+            ..ErrorStart::default()
+        };
+        let w = ErrorWindow::new(&J, &e, 0.0);
+        assert!((w.vmax - (2.0 - 1.0 - 0.04)).abs() < 1e-12);
+        assert!((w.vmin - (-2.0 - 1.0 + 0.04)).abs() < 1e-12);
+        assert!((w.amax - (10.0 - 2.0 - 0.2)).abs() < 1e-12);
+        assert!((w.amin - (-10.0 - 2.0 + 0.2)).abs() < 1e-12);
+        assert!((w.jmax - 98.0).abs() < 1e-12);
+        // A reference beyond the limits keeps 5 % of each window.
+        let fast = ErrorStart { vr: 5.0, ..e };
+        assert!((ErrorWindow::new(&J, &fast, 0.0).vmax - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn position_window_only_for_a_reference_at_rest() {
+        let w = ErrorWindow::new(&J, &ErrorStart::default(), 0.0);
+        let at_rest = ErrorStart {
+            rp: 0.5,
+            p: -0.1,
+            ..ErrorStart::default()
+        };
+        assert_eq!(at_rest.position_window(&J, &w), (-1.5, 0.5));
+        let moving = ErrorStart { vr: 0.1, ..at_rest };
+        assert_eq!(
+            moving.position_window(&J, &w),
+            (f64::NEG_INFINITY, f64::INFINITY)
+        );
     }
 }

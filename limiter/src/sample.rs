@@ -17,6 +17,7 @@ const BRAKE_FACTOR: f64 = 1.0 - 1e-6;
 /// equals the fraction the limiter's own plans use (`limiter.rs`), so that a state on the
 /// edge of viability is exactly one from which a plan can still stop at the limit.
 pub(crate) const POSITION_BRAKE: f64 = 0.98;
+const MARGIN: f64 = 0.0;
 /// Bisection steps of the clamp (interval shrinks by 2^-48).
 const BISECT_STEPS: u32 = 48;
 
@@ -144,30 +145,6 @@ impl Bounds {
             && self.viable(&n, j, Side::Down)
     }
 
-    #[cfg(feature = "std")]
-    pub(crate) fn why(&self, s: &FdState, x: f64) -> &'static str {
-        let (n, j) = s.next(x, self.dt);
-        if x < self.lim.min || x > self.lim.max {
-            return "range";
-        }
-        if libm::fabs(n.v) > self.lim.vmax {
-            return "v";
-        }
-        if libm::fabs(n.a) > self.lim.amax {
-            return "a";
-        }
-        if libm::fabs(j) > self.lim.jmax {
-            return "j";
-        }
-        if !self.viable(&n, j, Side::Up) {
-            return "up";
-        }
-        if !self.viable(&n, j, Side::Down) {
-            return "down";
-        }
-        "ok"
-    }
-
     /// Largest velocity reached (beyond `v`) when braking acceleration `a > 0` with jerk
     /// `−jb` per tick: `dt·Σ_{n≥1} max(a − n·jb·dt, 0)` (exact for the discrete dynamics).
     fn discrete_overshoot(&self, a: f64, jb: f64) -> f64 {
@@ -200,18 +177,18 @@ impl Bounds {
         let j = sign * j;
         let vc = v + 0.5 * a * dt + j * dt * dt / 3.0;
         let ac = a + j * dt;
-        let margin = (2.0 * self.lim.jmax * dt * dt * dt)
-            .min(libm::fabs(vc) * dt + libm::fabs(ac) * dt * dt);
+        let margin = MARGIN
+            * (2.0 * self.lim.jmax * dt * dt * dt)
+                .min(libm::fabs(vc) * dt + libm::fabs(ac) * dt * dt);
         let stop = stop_distance_third_order(
             vc,
             ac,
             -self.lim.amax * POSITION_BRAKE,
             self.lim.jmax * POSITION_BRAKE,
         );
-        let slack = 1e-12 * (1.0 + libm::fabs(n.p));
         match side {
-            Side::Up => n.p + stop + margin <= self.lim.max + slack,
-            Side::Down => n.p - stop - margin >= self.lim.min - slack,
+            Side::Up => n.p + stop + margin <= self.lim.max,
+            Side::Down => n.p - stop - margin >= self.lim.min,
         }
     }
 

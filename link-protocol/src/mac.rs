@@ -1,0 +1,89 @@
+//! Datagram authentication: HMAC-SHA256 over header and payload, truncated to 16 bytes.
+
+use hmac::{Hmac, Mac};
+use sha2::Sha256;
+
+/// Length of the MAC trailer in bytes.
+pub const MAC_LEN: usize = 16;
+/// Length of the pre-shared key in bytes.
+pub const KEY_LEN: usize = 32;
+
+type HmacSha256 = Hmac<Sha256>;
+
+/// A 32-byte pre-shared key.
+#[derive(Clone)]
+pub struct Key([u8; KEY_LEN]);
+
+impl Key {
+    /// A key from its 32 bytes.
+    #[must_use]
+    pub const fn new(bytes: [u8; KEY_LEN]) -> Self {
+        Key(bytes)
+    }
+
+    fn hmac(&self) -> HmacSha256 {
+        // HMAC pads a short key with zeros to the block size; doing it here makes the
+        // constructor infallible.
+        let mut block = [0u8; 64];
+        for (b, k) in block.iter_mut().zip(self.0.iter()) {
+            *b = *k;
+        }
+        <HmacSha256 as hmac::digest::KeyInit>::new(&block.into())
+    }
+
+    /// The 16-byte tag for `data`: the first 16 bytes of HMAC-SHA256(key, data).
+    #[must_use]
+    pub fn tag(&self, data: &[u8]) -> [u8; MAC_LEN] {
+        let mut mac = self.hmac();
+        mac.update(data);
+        let full = mac.finalize().into_bytes();
+        let mut out = [0u8; MAC_LEN];
+        for (o, b) in out.iter_mut().zip(full.iter()) {
+            *o = *b;
+        }
+        out
+    }
+
+    /// `true` if `tag` is the tag of `data`, compared in constant time.
+    #[must_use]
+    pub fn verify(&self, data: &[u8], tag: &[u8]) -> bool {
+        if tag.len() != MAC_LEN {
+            return false;
+        }
+        let mut mac = self.hmac();
+        mac.update(data);
+        mac.verify_truncated_left(tag).is_ok()
+    }
+}
+
+impl core::fmt::Debug for Key {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("Key(..)")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rfc4231_case_2_truncated() {
+        // RFC 4231 test case 2: key "Jefe" (zero-padded to 32 bytes gives the same HMAC).
+        let mut k = [0u8; 32];
+        k[..4].copy_from_slice(b"Jefe");
+        let key = Key::new(k);
+        let tag = key.tag(b"what do ya want for nothing?");
+        assert_eq!(
+            tag,
+            [
+                0x5b, 0xdc, 0xc1, 0x46, 0xbf, 0x60, 0x75, 0x4e, 0x6a, 0x04, 0x24, 0x26, 0x08, 0x95,
+                0x75, 0xc7
+            ]
+        );
+        assert!(key.verify(b"what do ya want for nothing?", &tag));
+        let mut bad = tag;
+        bad[15] ^= 1;
+        assert!(!key.verify(b"what do ya want for nothing?", &bad));
+        assert!(!key.verify(b"what do ya want for nothing?", &tag[..15]));
+    }
+}

@@ -1,0 +1,479 @@
+//! The messages and their postcard bodies.
+//!
+//! A body is the postcard encoding of one of the structs below; its kind travels in the
+//! header, so a body carries no enum tag of its own. Field order on the wire is the
+//! declaration order here (see `docs/protocol.md`).
+
+use heapless::Vec;
+use serde::{Deserialize, Serialize};
+
+use crate::header::Kind;
+use crate::{MAX_DOF, MAX_H, MAX_PLAN};
+
+/// How the policy and the controller reconcile consecutive chunks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Method {
+    /// Execute, hold the last action while inference runs, switch at frame 0.
+    Sync,
+    /// Switch at the measured frame k, no blending.
+    Async,
+    /// Switch at k and blend over the overlap on the controller.
+    AsyncBlend,
+    /// Blend with the committed plan at every denoising step (policy side).
+    Simple,
+    /// Guided diffusion toward the committed plan (real-time chunking, policy side).
+    Infer,
+    /// Prefix-conditioned model: the delay region is fixed to the committed plan.
+    Train,
+}
+
+/// Version and robot configuration, sent by each side when it starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Hello {
+    /// Protocol version of the sender ([`crate::VERSION`]).
+    pub protocol_version: u8,
+    /// Robot degrees of freedom.
+    pub dof: u8,
+    /// Frames per chunk.
+    pub h: u8,
+    /// Execution horizon in frames.
+    pub s: u8,
+    /// Frame period Δ in µs.
+    pub frame_period_us: u32,
+    /// Servo period δ in µs.
+    pub servo_period_us: u32,
+}
+
+/// Controller → policy: predict a chunk from this observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InferenceRequest {
+    /// Request id, echoed by the chunk.
+    pub request_id: u32,
+    /// Observation time in the controller's clock, µs.
+    pub t_obs_us: u64,
+    /// Delay in frames the controller plans with.
+    pub d_est: u8,
+    /// Execution horizon in frames.
+    pub s: u8,
+    /// Frames per chunk.
+    pub h: u8,
+    /// Method in force.
+    pub method: Method,
+    /// Robot state: one position per DoF.
+    pub state: Vec<f32, MAX_DOF>,
+    /// Committed plan over the new chunk's first frames, frame-major
+    /// (`plan[j·dof + i]`), at most `h − s` frames; empty when the method needs none.
+    pub plan: Vec<f32, MAX_PLAN>,
+    /// Weight per frame of the new chunk (`h` values in `[0, 1]`), or empty with an empty plan.
+    pub weights: Vec<f32, MAX_H>,
+}
+
+impl InferenceRequest {
+    /// Number of frames in the committed plan (0 if the state is empty).
+    #[must_use]
+    pub fn plan_frames(&self) -> usize {
+        self.plan.len().checked_div(self.state.len()).unwrap_or(0)
+    }
+}
+
+/// Policy → controller: the predicted chunk.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Chunk {
+    /// Id of the request this answers.
+    pub request_id: u32,
+    /// Observation time in the controller's clock, µs (copied from the request).
+    pub t_obs_us: u64,
+    /// Degrees of freedom per frame.
+    pub dof: u8,
+    /// Number of frames.
+    pub h: u8,
+    /// `h × dof` positions, frame-major (`frames[j·dof + i]` is DoF i at frame j).
+    pub frames: Vec<f32, MAX_PLAN>,
+}
+
+impl Chunk {
+    /// Frame `j` as a slice of `dof` positions, or `None` if out of range.
+    #[must_use]
+    pub fn frame(&self, j: usize) -> Option<&[f32]> {
+        let dof = usize::from(self.dof);
+        let start = j.checked_mul(dof)?;
+        self.frames.get(start..start.checked_add(dof)?)
+    }
+}
+
+/// First half of a clock-sync exchange.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TimeSyncRequest {
+    /// Requester's clock when sending, µs.
+    pub t1_us: u64,
+}
+
+/// Second half of a clock-sync exchange.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TimeSyncReply {
+    /// Echo of the request's `t1`.
+    pub t1_us: u64,
+    /// Responder's clock on receiving the request, µs.
+    pub t2_us: u64,
+    /// Responder's clock on sending this reply, µs.
+    pub t3_us: u64,
+}
+
+/// Coarse state of the sender.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RunState {
+    /// Started, not executing.
+    Idle,
+    /// Executing chunks.
+    Running,
+    /// Holding position (no fresh chunk).
+    Holding,
+    /// A fault stopped execution.
+    Fault,
+    /// The emergency stop is asserted.
+    EStop,
+}
+
+/// Counters carried by [`Status`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StatusCounters {
+    /// Inference requests sent.
+    pub requests_sent: u32,
+    /// Chunks received and accepted by the link.
+    pub chunks_received: u32,
+    /// Chunks executed.
+    pub chunks_executed: u32,
+    /// Chunks discarded as stale.
+    pub chunks_stale: u32,
+    /// Datagrams dropped by the link for any reason.
+    pub datagrams_dropped: u32,
+}
+
+/// State and counters, sent periodically.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Status {
+    /// Coarse state.
+    pub state: RunState,
+    /// Counters since start.
+    pub counters: StatusCounters,
+}
+
+/// A few figures from the control loop.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Telemetry {
+    /// Sender's clock, µs.
+    pub t_us: u64,
+    /// Delay in frames in force.
+    pub d_est: u8,
+    /// Median measured delay, frames.
+    pub d_median: f32,
+    /// 95th percentile of the measured delay, frames.
+    pub d_p95: f32,
+    /// Largest tracking error over the last frame, in position units.
+    pub tracking_error_max: f32,
+    /// Servo ticks that overran their period.
+    pub servo_overruns: u32,
+}
+
+/// Why a datagram or message was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RejectReason {
+    /// Datagram shorter than its header and MAC, or than its header declares.
+    Truncated,
+    /// Datagram longer than the maximum or than its header declares.
+    Oversized,
+    /// Bad magic byte.
+    BadMagic,
+    /// Unsupported protocol version.
+    BadVersion,
+    /// Unknown message kind.
+    UnknownKind,
+    /// Inconsistent fragment fields.
+    BadFragment,
+    /// MAC did not verify.
+    BadMac,
+    /// Counter already seen.
+    Duplicate,
+    /// Counter older than the replay window.
+    TooOld,
+    /// No room for another sender.
+    TooManySenders,
+    /// A fragment disagreed with the message being reassembled.
+    FragmentMismatch,
+    /// The body did not decode.
+    Malformed,
+    /// DoF, H or counts do not match the configuration.
+    WrongShape,
+    /// A value is NaN or infinite.
+    NonFinite,
+    /// A value is outside its limits.
+    OutOfLimits,
+    /// The chunk arrived too late to execute.
+    Stale,
+    /// The chunk's observation time lies in the future.
+    FromFuture,
+    /// The chunk answers no outstanding request.
+    UnknownRequest,
+}
+
+/// Tells the peer a datagram or message was dropped, and why.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Reject {
+    /// Why.
+    pub reason: RejectReason,
+    /// Counter of the offending datagram (0 if unknown).
+    pub counter: u64,
+    /// Request id of the offending message (0 if none).
+    pub request_id: u32,
+}
+
+/// Any message.
+#[allow(clippy::large_enum_variant)] // no allocator: variants are held by value on purpose
+#[derive(Clone, Debug, PartialEq)]
+pub enum Message {
+    /// See [`Hello`].
+    Hello(Hello),
+    /// See [`InferenceRequest`].
+    InferenceRequest(InferenceRequest),
+    /// See [`Chunk`].
+    Chunk(Chunk),
+    /// See [`TimeSyncRequest`].
+    TimeSyncRequest(TimeSyncRequest),
+    /// See [`TimeSyncReply`].
+    TimeSyncReply(TimeSyncReply),
+    /// See [`Status`].
+    Status(Status),
+    /// See [`Telemetry`].
+    Telemetry(Telemetry),
+    /// See [`Reject`].
+    Reject(Reject),
+}
+
+impl Message {
+    /// The header kind of this message.
+    #[must_use]
+    pub fn kind(&self) -> Kind {
+        match self {
+            Message::Hello(_) => Kind::Hello,
+            Message::InferenceRequest(_) => Kind::InferenceRequest,
+            Message::Chunk(_) => Kind::Chunk,
+            Message::TimeSyncRequest(_) => Kind::TimeSyncRequest,
+            Message::TimeSyncReply(_) => Kind::TimeSyncReply,
+            Message::Status(_) => Kind::Status,
+            Message::Telemetry(_) => Kind::Telemetry,
+            Message::Reject(_) => Kind::Reject,
+        }
+    }
+
+    /// Request id carried by the message, if it has one.
+    #[must_use]
+    pub fn request_id(&self) -> Option<u32> {
+        match self {
+            Message::InferenceRequest(r) => Some(r.request_id),
+            Message::Chunk(c) => Some(c.request_id),
+            Message::Reject(r) => Some(r.request_id),
+            _ => None,
+        }
+    }
+
+    /// Writes the postcard body into `out` and returns its length.
+    pub fn encode_body(&self, out: &mut [u8]) -> Result<usize, postcard::Error> {
+        let used = match self {
+            Message::Hello(m) => postcard::to_slice(m, out)?.len(),
+            Message::InferenceRequest(m) => postcard::to_slice(m, out)?.len(),
+            Message::Chunk(m) => postcard::to_slice(m, out)?.len(),
+            Message::TimeSyncRequest(m) => postcard::to_slice(m, out)?.len(),
+            Message::TimeSyncReply(m) => postcard::to_slice(m, out)?.len(),
+            Message::Status(m) => postcard::to_slice(m, out)?.len(),
+            Message::Telemetry(m) => postcard::to_slice(m, out)?.len(),
+            Message::Reject(m) => postcard::to_slice(m, out)?.len(),
+        };
+        Ok(used)
+    }
+
+    /// Decodes a body of `kind`. The whole of `body` must be consumed.
+    pub fn decode_body(kind: Kind, body: &[u8]) -> Result<Self, BodyError> {
+        Ok(match kind {
+            Kind::Hello => Message::Hello(whole(body)?),
+            Kind::InferenceRequest => Message::InferenceRequest(whole(body)?),
+            Kind::Chunk => Message::Chunk(whole(body)?),
+            Kind::TimeSyncRequest => Message::TimeSyncRequest(whole(body)?),
+            Kind::TimeSyncReply => Message::TimeSyncReply(whole(body)?),
+            Kind::Status => Message::Status(whole(body)?),
+            Kind::Telemetry => Message::Telemetry(whole(body)?),
+            Kind::Reject => Message::Reject(whole(body)?),
+        })
+    }
+}
+
+/// Why a body did not decode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BodyError {
+    /// postcard refused the bytes (truncated, bad varint, bad enum index, overlong list).
+    Malformed,
+    /// Bytes were left over after the message.
+    TrailingBytes,
+}
+
+impl core::fmt::Display for BodyError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            BodyError::Malformed => "body does not decode",
+            BodyError::TrailingBytes => "bytes left after the body",
+        })
+    }
+}
+
+impl core::error::Error for BodyError {}
+
+fn whole<'de, T: Deserialize<'de>>(body: &'de [u8]) -> Result<T, BodyError> {
+    let (value, rest) = postcard::take_from_bytes(body).map_err(|_| BodyError::Malformed)?;
+    if rest.is_empty() {
+        Ok(value)
+    } else {
+        Err(BodyError::TrailingBytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn body(m: &Message) -> std::vec::Vec<u8> {
+        let mut buf = [0u8; crate::MAX_BODY];
+        let n = m.encode_body(&mut buf).unwrap();
+        buf[..n].to_vec()
+    }
+
+    #[test]
+    fn hello_bytes() {
+        let m = Message::Hello(Hello {
+            protocol_version: 1,
+            dof: 20,
+            h: 24,
+            s: 4,
+            frame_period_us: 100_000,
+            servo_period_us: 4_000,
+        });
+        // 100000 = 0x186a0 → a0 8d 06; 4000 = 0xfa0 → a0 1f.
+        let b = body(&m);
+        assert_eq!(b, [1, 20, 24, 4, 0xa0, 0x8d, 0x06, 0xa0, 0x1f]);
+        assert_eq!(Message::decode_body(Kind::Hello, &b), Ok(m));
+    }
+
+    #[test]
+    fn time_sync_bytes() {
+        let m = Message::TimeSyncReply(TimeSyncReply {
+            t1_us: 1,
+            t2_us: 300,
+            t3_us: 0,
+        });
+        let b = body(&m);
+        assert_eq!(b, [0x01, 0xac, 0x02, 0x00]);
+        assert_eq!(Message::decode_body(Kind::TimeSyncReply, &b), Ok(m));
+    }
+
+    #[test]
+    fn request_bytes() {
+        let mut state = Vec::new();
+        state.extend_from_slice(&[1.0f32, -0.5]).unwrap();
+        let mut plan = Vec::new();
+        plan.extend_from_slice(&[1.0f32, -0.5]).unwrap();
+        let mut weights = Vec::new();
+        weights.extend_from_slice(&[1.0f32, 0.0]).unwrap();
+        let m = Message::InferenceRequest(InferenceRequest {
+            request_id: 7,
+            t_obs_us: 128,
+            d_est: 1,
+            s: 1,
+            h: 2,
+            method: Method::Train,
+            state,
+            plan,
+            weights,
+        });
+        let b = body(&m);
+        #[rustfmt::skip]
+        let expected = [
+            0x07, 0x80, 0x01, 0x01, 0x01, 0x02, 0x05,
+            0x02, 0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0xbf,
+            0x02, 0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0xbf,
+            0x02, 0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0x00,
+        ];
+        assert_eq!(b, expected);
+        assert_eq!(Message::decode_body(Kind::InferenceRequest, &b), Ok(m));
+    }
+
+    #[test]
+    fn every_kind_round_trips() {
+        let mut frames = Vec::new();
+        frames.extend_from_slice(&[0.25f32; 6]).unwrap();
+        let msgs = [
+            Message::Chunk(Chunk {
+                request_id: 300,
+                t_obs_us: u64::MAX,
+                dof: 3,
+                h: 2,
+                frames,
+            }),
+            Message::TimeSyncRequest(TimeSyncRequest { t1_us: 5 }),
+            Message::Status(Status {
+                state: RunState::Holding,
+                counters: StatusCounters {
+                    requests_sent: 1,
+                    chunks_received: 2,
+                    chunks_executed: 3,
+                    chunks_stale: 4,
+                    datagrams_dropped: 5,
+                },
+            }),
+            Message::Telemetry(Telemetry {
+                t_us: 9,
+                d_est: 8,
+                d_median: 7.5,
+                d_p95: 9.25,
+                tracking_error_max: 0.001,
+                servo_overruns: 0,
+            }),
+            Message::Reject(Reject {
+                reason: RejectReason::UnknownRequest,
+                counter: 77,
+                request_id: 3,
+            }),
+        ];
+        for m in msgs {
+            let b = body(&m);
+            assert_eq!(Message::decode_body(m.kind(), &b), Ok(m.clone()));
+        }
+    }
+
+    #[test]
+    fn trailing_and_truncated_bodies() {
+        assert_eq!(
+            Message::decode_body(Kind::TimeSyncRequest, &[0x05, 0x00]),
+            Err(BodyError::TrailingBytes)
+        );
+        assert_eq!(
+            Message::decode_body(Kind::TimeSyncRequest, &[0x85]),
+            Err(BodyError::Malformed)
+        );
+        // Method index 6 does not exist.
+        assert_eq!(
+            Message::decode_body(Kind::Status, &[0x09, 0, 0, 0, 0, 0]),
+            Err(BodyError::Malformed)
+        );
+        // A u32 varint wider than 32 bits (frame_period_us = 2^35 − 1).
+        assert_eq!(
+            Message::decode_body(
+                Kind::Hello,
+                &[1, 2, 4, 1, 0xff, 0xff, 0xff, 0xff, 0x7f, 0xa0, 0x1f]
+            ),
+            Err(BodyError::Malformed)
+        );
+        // A state list longer than MAX_DOF.
+        assert_eq!(
+            Message::decode_body(Kind::InferenceRequest, &[0, 0, 0, 0, 0, 0, 33]),
+            Err(BodyError::Malformed)
+        );
+    }
+}

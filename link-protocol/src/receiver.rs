@@ -1,0 +1,347 @@
+//! Decoding and checking received datagrams.
+//!
+//! Order of checks, each failure with its own [`DecodeError`] and counter:
+//! length → header (magic, version, kind, fragment fields) → payload length → MAC
+//! (constant time) → replay window → reassembly → body (postcard) → shape → values.
+//! The replay window advances only once the MAC verified, so forged datagrams cannot
+//! move it.
+
+use core::fmt;
+
+use seam_hal::Instant;
+
+use crate::fragment::{FragmentError, Reassembler};
+use crate::header::{Header, HeaderError, HEADER_LEN};
+use crate::mac::{Key, MAC_LEN};
+use crate::message::{BodyError, Message, Reject, RejectReason};
+use crate::replay::{ReplayError, ReplayTable};
+use crate::validate::{LinkConfig, ValidationError};
+use crate::MAX_DATAGRAM;
+
+/// Sender ids a [`Receiver`] keeps replay windows for.
+pub const MAX_SENDERS: usize = 4;
+/// Fragmented messages a [`Receiver`] reassembles at once.
+pub const REASSEMBLY_SLOTS: usize = 2;
+
+/// Why a datagram was dropped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DecodeError {
+    /// Shorter than header and MAC, or than the header declares.
+    Truncated,
+    /// Longer than [`MAX_DATAGRAM`] or than the header declares.
+    Oversized,
+    /// Byte 0 is not the magic byte.
+    BadMagic,
+    /// Unsupported protocol version.
+    BadVersion,
+    /// Unknown message kind.
+    UnknownKind,
+    /// Fragment index, count and body length are inconsistent.
+    BadFragment,
+    /// The MAC did not verify.
+    BadMac,
+    /// Authenticated, but the counter was already accepted (duplicate or replay inside
+    /// the window).
+    Duplicate,
+    /// Authenticated, but the counter is older than the replay window (replay, or
+    /// reordering by 64 or more).
+    TooOld,
+    /// Authenticated, but no replay window is free for this sender id.
+    TooManySenders,
+    /// A fragment disagrees with the message reassembled under its base counter.
+    FragmentMismatch,
+    /// The body does not decode, or bytes are left over.
+    Malformed,
+    /// DoF, H or counts do not match the configuration.
+    WrongShape,
+    /// A value is NaN or infinite.
+    NonFinite,
+    /// A value is outside its limits.
+    OutOfLimits,
+}
+
+impl DecodeError {
+    /// All variants, in check order.
+    pub const ALL: [DecodeError; 15] = [
+        DecodeError::Truncated,
+        DecodeError::Oversized,
+        DecodeError::BadMagic,
+        DecodeError::BadVersion,
+        DecodeError::UnknownKind,
+        DecodeError::BadFragment,
+        DecodeError::BadMac,
+        DecodeError::Duplicate,
+        DecodeError::TooOld,
+        DecodeError::TooManySenders,
+        DecodeError::FragmentMismatch,
+        DecodeError::Malformed,
+        DecodeError::WrongShape,
+        DecodeError::NonFinite,
+        DecodeError::OutOfLimits,
+    ];
+
+    /// The reason to tell the peer.
+    #[must_use]
+    pub const fn reason(self) -> RejectReason {
+        match self {
+            DecodeError::Truncated => RejectReason::Truncated,
+            DecodeError::Oversized => RejectReason::Oversized,
+            DecodeError::BadMagic => RejectReason::BadMagic,
+            DecodeError::BadVersion => RejectReason::BadVersion,
+            DecodeError::UnknownKind => RejectReason::UnknownKind,
+            DecodeError::BadFragment => RejectReason::BadFragment,
+            DecodeError::BadMac => RejectReason::BadMac,
+            DecodeError::Duplicate => RejectReason::Duplicate,
+            DecodeError::TooOld => RejectReason::TooOld,
+            DecodeError::TooManySenders => RejectReason::TooManySenders,
+            DecodeError::FragmentMismatch => RejectReason::FragmentMismatch,
+            DecodeError::Malformed => RejectReason::Malformed,
+            DecodeError::WrongShape => RejectReason::WrongShape,
+            DecodeError::NonFinite => RejectReason::NonFinite,
+            DecodeError::OutOfLimits => RejectReason::OutOfLimits,
+        }
+    }
+}
+
+impl fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            DecodeError::Truncated => "datagram truncated",
+            DecodeError::Oversized => "datagram oversized",
+            DecodeError::BadMagic => "bad magic byte",
+            DecodeError::BadVersion => "unsupported protocol version",
+            DecodeError::UnknownKind => "unknown message kind",
+            DecodeError::BadFragment => "inconsistent fragment fields",
+            DecodeError::BadMac => "MAC did not verify",
+            DecodeError::Duplicate => "duplicate counter",
+            DecodeError::TooOld => "counter older than the replay window",
+            DecodeError::TooManySenders => "too many senders",
+            DecodeError::FragmentMismatch => "fragment mismatch",
+            DecodeError::Malformed => "malformed body",
+            DecodeError::WrongShape => "wrong shape",
+            DecodeError::NonFinite => "non-finite value",
+            DecodeError::OutOfLimits => "value out of limits",
+        })
+    }
+}
+
+impl core::error::Error for DecodeError {}
+
+impl From<HeaderError> for DecodeError {
+    fn from(e: HeaderError) -> Self {
+        match e {
+            HeaderError::Truncated => DecodeError::Truncated,
+            HeaderError::BadMagic => DecodeError::BadMagic,
+            HeaderError::BadVersion => DecodeError::BadVersion,
+            HeaderError::UnknownKind => DecodeError::UnknownKind,
+            HeaderError::BadFragment => DecodeError::BadFragment,
+        }
+    }
+}
+
+impl From<ReplayError> for DecodeError {
+    fn from(e: ReplayError) -> Self {
+        match e {
+            ReplayError::Duplicate => DecodeError::Duplicate,
+            ReplayError::TooOld => DecodeError::TooOld,
+            ReplayError::TooManySenders => DecodeError::TooManySenders,
+        }
+    }
+}
+
+impl From<FragmentError> for DecodeError {
+    fn from(_: FragmentError) -> Self {
+        DecodeError::FragmentMismatch
+    }
+}
+
+impl From<BodyError> for DecodeError {
+    fn from(_: BodyError) -> Self {
+        DecodeError::Malformed
+    }
+}
+
+impl From<ValidationError> for DecodeError {
+    fn from(e: ValidationError) -> Self {
+        match e {
+            ValidationError::WrongShape => DecodeError::WrongShape,
+            ValidationError::NonFinite => DecodeError::NonFinite,
+            ValidationError::OutOfLimits => DecodeError::OutOfLimits,
+        }
+    }
+}
+
+/// Counts per outcome.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LinkCounters {
+    /// Datagrams that passed MAC and replay checks.
+    pub datagrams_accepted: u64,
+    /// Messages delivered.
+    pub messages: u64,
+    /// Fragmented messages dropped incomplete (timeout or eviction).
+    pub incomplete_dropped: u64,
+    /// Drops per [`DecodeError`], indexed as [`DecodeError::ALL`].
+    pub dropped: [u64; 15],
+}
+
+impl LinkCounters {
+    /// Drops counted for `e`.
+    #[must_use]
+    pub fn count(&self, e: DecodeError) -> u64 {
+        self.dropped.get(e as usize).copied().unwrap_or(0)
+    }
+
+    /// All drops, whatever the reason (incomplete messages not included).
+    #[must_use]
+    pub fn total_dropped(&self) -> u64 {
+        self.dropped.iter().fold(0u64, |a, b| a.saturating_add(*b))
+    }
+
+    fn record(&mut self, e: DecodeError) {
+        if let Some(c) = self.dropped.get_mut(e as usize) {
+            *c = c.saturating_add(1);
+        }
+    }
+}
+
+/// A message that passed every check.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Received {
+    /// Header of the datagram that completed the message (for a fragmented message, its
+    /// last-arriving fragment).
+    pub header: Header,
+    /// The message.
+    pub message: Message,
+}
+
+/// The receiving side: key, replay windows, reassembly, configuration and counters.
+pub struct Receiver {
+    key: Key,
+    config: LinkConfig,
+    replay: ReplayTable<MAX_SENDERS>,
+    reassembly: Reassembler<REASSEMBLY_SLOTS>,
+    counters: LinkCounters,
+    last_reject: Option<Reject>,
+    pending_request_id: Option<u32>,
+}
+
+impl Receiver {
+    /// A receiver checking against `config`.
+    #[must_use]
+    pub fn new(key: Key, config: LinkConfig) -> Self {
+        Receiver {
+            key,
+            config,
+            replay: ReplayTable::new(),
+            reassembly: Reassembler::new(),
+            counters: LinkCounters::default(),
+            last_reject: None,
+            pending_request_id: None,
+        }
+    }
+
+    /// Counters so far.
+    #[must_use]
+    pub fn counters(&self) -> &LinkCounters {
+        &self.counters
+    }
+
+    /// The configuration in force.
+    #[must_use]
+    pub fn config(&self) -> &LinkConfig {
+        &self.config
+    }
+
+    /// A [`Reject`] to answer the last dropped datagram with, if it came from an
+    /// authenticated peer (its MAC verified); `None` for unauthenticated garbage, which is
+    /// never answered.
+    #[must_use]
+    pub fn last_reject(&self) -> Option<Reject> {
+        self.last_reject
+    }
+
+    /// Forgets the replay window of `sender` (operator-driven, after a peer re-keyed).
+    pub fn forget_sender(&mut self, sender: u8) {
+        self.replay.forget(sender);
+    }
+
+    /// Drops partly reassembled messages older than the reassembly timeout.
+    pub fn poll(&mut self, now: Instant) {
+        self.reassembly.expire(now, self.config.reassembly_timeout);
+        self.counters.incomplete_dropped = self.reassembly.dropped();
+    }
+
+    /// Checks one datagram received at `now`. `Ok(None)`: an authenticated fragment of a
+    /// message not yet complete.
+    pub fn receive(
+        &mut self,
+        now: Instant,
+        datagram: &[u8],
+    ) -> Result<Option<Received>, DecodeError> {
+        self.poll(now);
+        self.last_reject = None;
+        self.pending_request_id = None;
+        let mut authenticated: Option<Header> = None;
+        let result = self.receive_inner(now, datagram, &mut authenticated);
+        self.counters.incomplete_dropped = self.reassembly.dropped();
+        match &result {
+            Ok(Some(_)) => self.counters.messages = self.counters.messages.saturating_add(1),
+            Ok(None) => {}
+            Err(e) => {
+                self.counters.record(*e);
+                if let Some(h) = authenticated {
+                    self.last_reject = Some(Reject {
+                        reason: e.reason(),
+                        counter: h.counter,
+                        request_id: self.pending_request_id.unwrap_or(0),
+                    });
+                }
+            }
+        }
+        result
+    }
+
+    fn receive_inner(
+        &mut self,
+        now: Instant,
+        datagram: &[u8],
+        authenticated: &mut Option<Header>,
+    ) -> Result<Option<Received>, DecodeError> {
+        if datagram.len() < HEADER_LEN + MAC_LEN {
+            return Err(DecodeError::Truncated);
+        }
+        if datagram.len() > MAX_DATAGRAM {
+            return Err(DecodeError::Oversized);
+        }
+        let header = Header::parse(datagram)?;
+        let payload_len = datagram.len() - HEADER_LEN - MAC_LEN;
+        let expected = header.payload_len();
+        if payload_len < expected {
+            return Err(DecodeError::Truncated);
+        }
+        if payload_len > expected {
+            return Err(DecodeError::Oversized);
+        }
+        let (signed, tag) = datagram.split_at(HEADER_LEN + payload_len);
+        if !self.key.verify(signed, tag) {
+            return Err(DecodeError::BadMac);
+        }
+        *authenticated = Some(header);
+        self.replay.accept(header.sender, header.counter)?;
+        self.counters.datagrams_accepted = self.counters.datagrams_accepted.saturating_add(1);
+        let payload = signed.get(HEADER_LEN..).unwrap_or(&[]);
+        let message = if header.fragment_count == 1 {
+            Message::decode_body(header.kind, payload)?
+        } else {
+            match self.reassembly.insert(now, &header, payload)? {
+                None => return Ok(None),
+                Some((kind, body)) => Message::decode_body(kind, body)?,
+            }
+        };
+        if let Err(e) = self.config.validate(&message) {
+            self.pending_request_id = message.request_id();
+            return Err(e.into());
+        }
+        Ok(Some(Received { header, message }))
+    }
+}

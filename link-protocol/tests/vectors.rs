@@ -1,0 +1,263 @@
+//! Golden vectors: `tests/vectors/link_vectors.json` (and `docs/protocol.md`) must match
+//! the encoder byte for byte, and the decoder must give back the message.
+//!
+//! `SEAM_WRITE_VECTORS=1 cargo test -p seam-link-protocol --test vectors` rewrites the
+//! file from the messages below (review the diff: the bytes are the protocol).
+
+use seam_hal::Instant;
+use seam_link_protocol::*;
+use serde_json::{json, Value};
+
+const PATH: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/vectors/link_vectors.json"
+);
+
+fn key() -> [u8; 32] {
+    core::array::from_fn(|i| i as u8)
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn v<const N: usize>(x: &[f32]) -> heapless::Vec<f32, N> {
+    heapless::Vec::from_slice(x).unwrap()
+}
+
+struct Vector {
+    name: &'static str,
+    sender: u8,
+    counter: u64,
+    dof: u8,
+    h: u8,
+    message: Message,
+}
+
+fn vectors() -> Vec<Vector> {
+    let mut big = heapless::Vec::new();
+    for j in 0..24 {
+        for i in 0..20 {
+            big.push((j as f32 - i as f32) / 16.0).unwrap();
+        }
+    }
+    let small = |name, sender, counter, message| Vector {
+        name,
+        sender,
+        counter,
+        dof: 2,
+        h: 4,
+        message,
+    };
+    vec![
+        small(
+            "hello",
+            1,
+            1,
+            Message::Hello(Hello {
+                protocol_version: 1,
+                dof: 2,
+                h: 4,
+                s: 1,
+                frame_period_us: 100_000,
+                servo_period_us: 4_000,
+            }),
+        ),
+        small(
+            "time_sync_request",
+            1,
+            2,
+            Message::TimeSyncRequest(TimeSyncRequest { t1_us: 1_000_000 }),
+        ),
+        small(
+            "time_sync_reply",
+            2,
+            7,
+            Message::TimeSyncReply(TimeSyncReply {
+                t1_us: 1_000_000,
+                t2_us: 6_000_150,
+                t3_us: 6_000_200,
+            }),
+        ),
+        small(
+            "inference_request",
+            1,
+            3,
+            Message::InferenceRequest(InferenceRequest {
+                request_id: 42,
+                t_obs_us: 2_000_000,
+                d_est: 2,
+                s: 1,
+                h: 4,
+                method: Method::Infer,
+                state: v(&[0.5, -0.25]),
+                plan: v(&[0.5, -0.25, 0.75, -0.5]),
+                weights: v(&[1.0, 1.0, 0.5, 0.0]),
+            }),
+        ),
+        small(
+            "chunk",
+            2,
+            8,
+            Message::Chunk(Chunk {
+                request_id: 42,
+                t_obs_us: 2_000_000,
+                dof: 2,
+                h: 4,
+                frames: v(&[0.5, -0.25, 0.625, -0.375, 0.75, -0.5, 0.875, -0.625]),
+            }),
+        ),
+        small(
+            "status",
+            1,
+            4,
+            Message::Status(Status {
+                state: RunState::Running,
+                counters: StatusCounters {
+                    requests_sent: 300,
+                    chunks_received: 299,
+                    chunks_executed: 298,
+                    chunks_stale: 1,
+                    datagrams_dropped: 0,
+                },
+            }),
+        ),
+        small(
+            "telemetry",
+            1,
+            5,
+            Message::Telemetry(Telemetry {
+                t_us: 3_000_000,
+                d_est: 8,
+                d_median: 7.5,
+                d_p95: 11.25,
+                tracking_error_max: 0.0009765625,
+                servo_overruns: 2,
+            }),
+        ),
+        small(
+            "reject",
+            2,
+            9,
+            Message::Reject(Reject {
+                reason: RejectReason::Stale,
+                counter: 3,
+                request_id: 42,
+            }),
+        ),
+        Vector {
+            name: "chunk_20x24_fragmented",
+            sender: 2,
+            counter: 100,
+            dof: 20,
+            h: 24,
+            message: Message::Chunk(Chunk {
+                request_id: 43,
+                t_obs_us: 2_400_000,
+                dof: 20,
+                h: 24,
+                frames: big,
+            }),
+        },
+    ]
+}
+
+fn fields(m: &Message) -> Value {
+    match m {
+        Message::Hello(x) => serde_json::to_value(x),
+        Message::InferenceRequest(x) => serde_json::to_value(x),
+        Message::Chunk(x) => serde_json::to_value(x),
+        Message::TimeSyncRequest(x) => serde_json::to_value(x),
+        Message::TimeSyncReply(x) => serde_json::to_value(x),
+        Message::Status(x) => serde_json::to_value(x),
+        Message::Telemetry(x) => serde_json::to_value(x),
+        Message::Reject(x) => serde_json::to_value(x),
+    }
+    .unwrap()
+}
+
+fn render(vec: &Vector) -> Value {
+    let mut body = vec![0u8; MAX_BODY];
+    let n = vec.message.encode_body(&mut body).unwrap();
+    let mut out = vec![0u8; 8192];
+    let used = Sender::new(Key::new(key()), vec.sender, vec.counter)
+        .encode(&vec.message, &mut out)
+        .unwrap();
+    json!({
+        "name": vec.name,
+        "kind": format!("{:?}", vec.message.kind()),
+        "kind_byte": vec.message.kind() as u8,
+        "sender": vec.sender,
+        "counter": vec.counter,
+        "config": { "dof": vec.dof, "h": vec.h },
+        "message": fields(&vec.message),
+        "body_hex": hex(&body[..n]),
+        "datagrams_hex": datagrams(&out[..used]).map(hex).collect::<Vec<_>>(),
+    })
+}
+
+fn document() -> Value {
+    json!({
+        "description": "seam link protocol v1 golden vectors: HMAC-SHA256/16 over header||payload; see docs/protocol.md",
+        "version": VERSION,
+        "key_hex": hex(&key()),
+        "max_datagram": MAX_DATAGRAM,
+        "vectors": vectors().iter().map(render).collect::<Vec<_>>(),
+    })
+}
+
+fn unhex(s: &str) -> Vec<u8> {
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+        .collect()
+}
+
+#[test]
+fn golden_file_matches_encoder_and_decoder() {
+    if std::env::var_os("SEAM_WRITE_VECTORS").is_some() {
+        let text = serde_json::to_string_pretty(&document()).unwrap() + "\n";
+        std::fs::write(PATH, text).unwrap();
+    }
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(PATH).unwrap()).unwrap();
+    assert_eq!(file["key_hex"], hex(&key()));
+    let golden = file["vectors"].as_array().unwrap();
+    let ours = vectors();
+    assert_eq!(golden.len(), ours.len());
+    for (g, vec) in golden.iter().zip(&ours) {
+        // Encoder: same message fields, same bytes.
+        assert_eq!(g, &render(vec), "vector {}", vec.name);
+        // Decoder: the golden datagrams give back the message.
+        let cfg = LinkConfig::new(vec.dof, vec.h).unwrap();
+        let mut r = Receiver::new(Key::new(key()), cfg);
+        let dgs = g["datagrams_hex"].as_array().unwrap();
+        let mut got = None;
+        for d in dgs {
+            got = r
+                .receive(Instant::ZERO, &unhex(d.as_str().unwrap()))
+                .unwrap();
+        }
+        assert_eq!(
+            got.map(|x| x.message),
+            Some(vec.message.clone()),
+            "{}",
+            vec.name
+        );
+    }
+}
+
+#[test]
+fn documented_vectors_appear_in_protocol_md() {
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/protocol.md"))
+        .unwrap();
+    let flat: String = doc.split_whitespace().collect();
+    for vec in vectors().iter().filter(|v| v.dof == 2) {
+        let g = render(vec);
+        let d = g["datagrams_hex"][0].as_str().unwrap();
+        assert!(
+            flat.contains(d),
+            "{} datagram not in docs/protocol.md",
+            vec.name
+        );
+    }
+}

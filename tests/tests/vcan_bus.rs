@@ -1,0 +1,198 @@
+//! The SocketCAN adapter on a real kernel: two `SocketCanBus` sockets on `vcan1` exchange
+//! frames of every shape; an interface created over netlink carries frames and reports
+//! being down. Run by `bash tests/vcan/run.sh` (the tests are ignored on the host).
+
+use embedded_can::nb::Can;
+use embedded_can::{ExtendedId, Frame};
+use seam_hal::socketcan::SocketCanBus;
+use seam_hal::time::{Clock, SystemClock};
+use seam_hal::{BusError, CanFrame, Duration};
+use seam_tests::vcan::{receive_within, transmit_within, Recording, WaitError};
+use socketcan::CanInterface;
+
+const IFACE: &str = "vcan1";
+const WAIT: Duration = Duration::from_millis(500);
+
+fn frame(text: &str) -> CanFrame {
+    text.parse().unwrap()
+}
+
+/// Frames of every shape seam handles: 8, 6, 2 and 0 data bytes, a remote frame, an
+/// extended identifier.
+fn shapes() -> Vec<CanFrame> {
+    let mut v: Vec<CanFrame> = [
+        "201#0F0001020304",
+        "7FF#0102030405060708",
+        "000#0100",
+        "080#",
+        "701#R",
+    ]
+    .iter()
+    .map(|t| frame(t))
+    .collect();
+    v.push(
+        CanFrame::new(
+            ExtendedId::new(0x1234_5678).unwrap(),
+            &[0xDE, 0xAD, 0xBE, 0xEF],
+        )
+        .unwrap(),
+    );
+    v
+}
+
+#[test]
+#[ignore = "needs vcan1: run by bash tests/vcan/run.sh"]
+fn frames_cross_between_two_sockets_unchanged_and_in_order() {
+    let clock = SystemClock::new();
+    let mut a = Recording::new(SocketCanBus::open(IFACE).unwrap(), IFACE, clock);
+    let mut b = Recording::new(SocketCanBus::open(IFACE).unwrap(), IFACE, clock);
+
+    // Non-blocking: nothing waiting is WouldBlock, not an error and not a hang.
+    assert_eq!(a.receive(), Err(nb::Error::WouldBlock));
+
+    let frames = shapes();
+    for f in &frames {
+        transmit_within(&mut a, f, &clock, WAIT).unwrap();
+    }
+    for f in &frames {
+        let got = receive_within(&mut b, &clock, WAIT).unwrap();
+        assert_eq!(&got, f);
+        assert_eq!(got.is_remote_frame(), f.is_remote_frame());
+        assert_eq!(got.is_extended(), f.is_extended());
+        assert_eq!(got.dlc(), f.dlc());
+    }
+    let reply = frame("181#2706E8030000");
+    transmit_within(&mut b, &reply, &clock, WAIT).unwrap();
+    assert_eq!(receive_within(&mut a, &clock, WAIT), Ok(reply));
+
+    // A raw socket does not receive its own frames, and nothing else was on the bus.
+    assert_eq!(
+        receive_within(&mut a, &clock, Duration::from_millis(20)),
+        Err(WaitError::Timeout)
+    );
+    assert_eq!(
+        receive_within(&mut b, &clock, Duration::from_millis(20)),
+        Err(WaitError::Timeout)
+    );
+    assert_eq!(a.inner_mut().discarded, 0);
+    assert_eq!(b.inner_mut().discarded, 0);
+
+    let pa = a.write_log("vcan_bus-shapes-a").unwrap();
+    let pb = b.write_log("vcan_bus-shapes-b").unwrap();
+    println!("sent by a ({}):\n{}", pa.display(), a.candump_log());
+    println!("sent by b ({}):\n{}", pb.display(), b.candump_log());
+}
+
+#[test]
+#[ignore = "needs vcan1: run by bash tests/vcan/run.sh"]
+fn ping_pong_keeps_every_frame() {
+    const N: u32 = 500;
+    let clock = SystemClock::new();
+    let mut a = Recording::new(SocketCanBus::open(IFACE).unwrap(), IFACE, clock);
+    let mut b = Recording::new(SocketCanBus::open(IFACE).unwrap(), IFACE, clock);
+    let start = clock.now();
+    for i in 0..N {
+        let bytes = i.to_le_bytes();
+        let ping = CanFrame::new_standard(0x601, &bytes).unwrap();
+        transmit_within(&mut a, &ping, &clock, WAIT).unwrap();
+        assert_eq!(receive_within(&mut b, &clock, WAIT), Ok(ping), "ping {i}");
+        let pong = CanFrame::new_standard(0x581, &[bytes[0], bytes[1], 0xA5]).unwrap();
+        transmit_within(&mut b, &pong, &clock, WAIT).unwrap();
+        assert_eq!(receive_within(&mut a, &clock, WAIT), Ok(pong), "pong {i}");
+    }
+    let took = clock.now() - start;
+    println!(
+        "ping-pong: {} round trips in {:.3} s, {:.0} us per round trip",
+        N,
+        took.as_secs_f64(),
+        took.as_secs_f64() * 1e6 / f64::from(N)
+    );
+    a.write_log("vcan_bus-pingpong-a").unwrap();
+    b.write_log("vcan_bus-pingpong-b").unwrap();
+    assert_eq!(a.sent().len() as u32, N);
+    assert_eq!(b.sent().len() as u32, N);
+}
+
+#[test]
+#[ignore = "needs CAN support in the kernel: run by bash tests/vcan/run.sh"]
+fn opening_a_missing_interface_fails() {
+    let err = SocketCanBus::open("seamnone0").unwrap_err();
+    println!("open(seamnone0): {err}");
+}
+
+#[test]
+#[ignore = "needs root and the vcan module: run by bash tests/vcan/run.sh"]
+fn netlink_created_interface_carries_frames_and_reports_down() {
+    let name = "seamvcan9";
+    let clock = SystemClock::new();
+    let iface = CanInterface::create_vcan(name, None).unwrap();
+    iface.bring_up().unwrap();
+    let mut a = SocketCanBus::open(name).unwrap();
+    let mut b = SocketCanBus::open(name).unwrap();
+    let f = frame("080#");
+    transmit_within(&mut a, &f, &clock, WAIT).unwrap();
+    assert_eq!(receive_within(&mut b, &clock, WAIT), Ok(f));
+
+    // Down: transmit reports the interface as not sending (not WouldBlock) for as long as
+    // it is down.
+    iface.bring_down().unwrap();
+    let down = nb::Error::Other(BusError::BusOff);
+    assert_eq!(a.transmit(&f), Err(down));
+    assert_eq!(a.transmit(&f), Err(down));
+    iface.bring_up().unwrap();
+    // The kernel also leaves every socket on the interface a pending ENETDOWN, reported
+    // once by its next operation, even after the interface is back up. `a` consumed its
+    // own with the first failed transmit; `b` reports it on its next receive.
+    assert_eq!(a.receive(), Err(nb::Error::WouldBlock));
+    transmit_within(&mut a, &f, &clock, WAIT).unwrap();
+    assert_eq!(b.receive(), Err(down));
+    assert_eq!(receive_within(&mut b, &clock, WAIT), Ok(f));
+    assert_eq!(b.receive(), Err(nb::Error::WouldBlock));
+
+    drop(a);
+    drop(b);
+    iface.delete().map_err(|(_, e)| e).unwrap();
+    assert!(SocketCanBus::open(name).is_err(), "{name} still exists");
+}
+
+#[test]
+#[ignore = "needs vcan1: run by bash tests/vcan/run.sh"]
+fn receive_timeout_waits_for_a_frame_or_gives_up() {
+    let clock = SystemClock::new();
+    let mut a = Recording::new(SocketCanBus::open(IFACE).unwrap(), IFACE, clock);
+    let mut b = SocketCanBus::open(IFACE).unwrap();
+    let ms = std::time::Duration::from_millis;
+
+    // Nothing comes: WouldBlock after about the timeout, not at once and not much later.
+    let t0 = clock.now();
+    assert_eq!(b.receive_timeout(ms(30)), Err(nb::Error::WouldBlock));
+    let waited = clock.now() - t0;
+    assert!(
+        waited >= Duration::from_millis(29) && waited < Duration::from_millis(500),
+        "waited {waited}"
+    );
+    // A zero timeout does not wait.
+    let t0 = clock.now();
+    assert_eq!(b.receive_timeout(ms(0)), Err(nb::Error::WouldBlock));
+    assert!(clock.now() - t0 < Duration::from_millis(20));
+
+    // A frame already waiting is returned at once.
+    let f = frame("080#");
+    transmit_within(&mut a, &f, &clock, WAIT).unwrap();
+    assert_eq!(b.receive_timeout(ms(1_000)), Ok(f));
+
+    // A frame sent while the receiver waits ends the wait early.
+    let g = frame("201#0F0088130000");
+    let sender = std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        transmit_within(&mut a, &g, &clock, WAIT).unwrap();
+        a
+    });
+    let t0 = clock.now();
+    assert_eq!(b.receive_timeout(ms(2_000)), Ok(g));
+    let waited = clock.now() - t0;
+    assert!(waited < Duration::from_millis(1_500), "waited {waited}");
+    let a = sender.join().unwrap();
+    println!("receive_timeout: frame sent 20 ms into a 2 s wait came after {waited}");
+    a.write_log("vcan_bus-timeout-a").unwrap();
+}

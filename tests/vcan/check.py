@@ -1,0 +1,184 @@
+#!/usr/bin/env python3
+"""Host-side check of a vcan test VM's console output.
+
+Usage: check.py CONSOLE_LOG OUT_DIR
+       check.py --self-test
+
+Extracts the candump log and the frames each sender recorded (sent-*.log, candump -L format)
+from the console, writes them to OUT_DIR/candump.log and OUT_DIR/sent.log, and checks that
+on every interface the frames candump saw are exactly an interleaving of what the senders
+sent: the same frames, each sender's in the order it sent them, nothing missing, nothing
+extra. Prints a summary (frames per interface and COB-ID, first lines) and exits 0 only if
+the VM's result line is PASS and the check holds.
+"""
+
+import collections
+import re
+import sys
+
+LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#(R\d?|(?:[0-9A-F]{2}){0,8})$")
+
+
+def parse(lines, what):
+    """Parses candump -L lines into (iface, 'ID#DATA') tuples."""
+    frames = []
+    for n, line in enumerate(lines, 1):
+        m = LINE.match(line.strip())
+        if not m:
+            raise ValueError(f"{what} line {n} is not candump -L format: {line!r}")
+        frames.append((m.group(2), f"{m.group(3)}#{m.group(4)}"))
+    return frames
+
+
+def blocks(console):
+    """The candump block, the sent blocks by sender and the result line of a console log."""
+    candump, sent, result = None, {}, None
+    current, name = None, None
+    for raw in console.splitlines():
+        line = raw.rstrip()
+        if line == "=== VCAN CANDUMP BEGIN ===":
+            current, name = [], "candump"
+        elif line.startswith("=== VCAN SENT BEGIN ") and line.endswith(" ==="):
+            current, name = [], line[len("=== VCAN SENT BEGIN ") : -len(" ===")]
+        elif line in ("=== VCAN CANDUMP END ===", "=== VCAN SENT END ===") and current is not None:
+            if name == "candump":
+                candump = current
+            else:
+                sent[name] = current
+            current, name = None, None
+        elif current is not None:
+            if line:
+                current.append(line)
+        elif line.startswith("VCAN RESULT: "):
+            result = line[len("VCAN RESULT: ") :].strip()
+    return candump, sent, result
+
+
+def interleaves(seen, senders):
+    """True if `seen` is an interleaving of the sequences in `senders` (all of them, fully).
+
+    Breadth-first over the senders' positions; the frontier stays tiny unless several
+    senders send identical frames at the same time.
+    """
+    names = sorted(senders)
+    frontier = {tuple(0 for _ in names)}
+    for k, frame in enumerate(seen):
+        nxt = set()
+        for state in frontier:
+            for i, name in enumerate(names):
+                seq = senders[name]
+                if state[i] < len(seq) and seq[state[i]] == frame:
+                    nxt.add(state[:i] + (state[i] + 1,) + state[i + 1 :])
+        if not nxt:
+            return False, k
+        frontier = nxt
+    full = tuple(len(senders[n]) for n in names)
+    return full in frontier, len(seen)
+
+
+def main():
+    console_path, out_dir = sys.argv[1], sys.argv[2]
+    with open(console_path, errors="replace") as f:
+        console = f.read()
+    candump_lines, sent_lines, result = blocks(console)
+    ok = True
+    if result is None:
+        print("[check] no 'VCAN RESULT:' line on the console")
+        return 1
+    print(f"[check] VM result: {result}")
+    if result != "PASS":
+        ok = False
+    if candump_lines is None:
+        print("[check] no candump block on the console")
+        return 1
+    try:
+        seen = parse(candump_lines, "candump")
+        sent = {name: parse(lines, f"sent-{name}") for name, lines in sent_lines.items()}
+    except ValueError as e:
+        print(f"[check] {e}")
+        return 1
+    with open(f"{out_dir}/candump.log", "w") as f:
+        f.write("".join(line + "\n" for line in candump_lines))
+    with open(f"{out_dir}/sent.log", "w") as f:
+        for name in sorted(sent_lines):
+            f.write(f"# {name}\n")
+            f.write("".join(line + "\n" for line in sent_lines[name]))
+
+    ifaces = sorted({i for i, _ in seen} | {i for s in sent.values() for i, _ in s})
+    for iface in ifaces:
+        on_iface = [fr for i, fr in seen if i == iface]
+        senders = {n: [fr for i, fr in s if i == iface] for n, s in sent.items()}
+        senders = {n: s for n, s in senders.items() if s}
+        total = sum(len(s) for s in senders.values())
+        good, upto = interleaves(on_iface, senders)
+        verdict = "OK" if good and total == len(on_iface) else "MISMATCH"
+        print(
+            f"[check] {iface}: candump saw {len(on_iface)} frames, senders sent {total} "
+            f"({', '.join(f'{n} {len(s)}' for n, s in sorted(senders.items()))}): {verdict}"
+        )
+        if verdict != "OK":
+            ok = False
+            if upto < len(on_iface):
+                print(f"[check]   first unexplained frame: #{upto} {on_iface[upto]}")
+            else:
+                print("[check]   candump is missing frames at the end")
+        per_id = collections.Counter(fr.split("#")[0] for fr in on_iface)
+        print("[check]   frames per COB-ID: " + ", ".join(f"{k} x{v}" for k, v in sorted(per_id.items())))
+    for iface in ifaces:
+        lines = [line for line in candump_lines if f") {iface} " in line]
+        print(f"[check] {iface}, first frames:")
+        for line in lines[:10]:
+            print("[check]   " + line)
+        if len(lines) > 10:
+            print(f"[check]   ... ({len(lines) - 12} more) ...")
+            for line in lines[-2:]:
+                print("[check]   " + line)
+    if not seen:
+        print("[check] candump logged nothing")
+        ok = False
+    print(f"[check] {'PASS' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
+
+def self_test():
+    """The checker accepts an honest log and rejects a reordered, short or padded one."""
+    a = ["(0.000001) vcan0 000#0101", "(0.000002) vcan0 201#0F0000000000", "(0.000003) vcan0 080#"]
+    b = ["(0.000004) vcan0 181#370200000000", "(0.000005) vcan0 281#00000000"]
+    seen = [a[0], a[1], b[0], a[2], b[1]]
+    senders = {"a": [fr for _, fr in parse(a, "a")], "b": [fr for _, fr in parse(b, "b")]}
+
+    def ok(lines):
+        return interleaves([fr for _, fr in parse(lines, "t")], senders)
+
+    cases = [
+        (seen, (True, 5)),
+        ([a[1], a[0], b[0], a[2], b[1]], (False, 0)),  # one sender's order swapped
+        (seen[:-1], (False, 4)),  # a frame missing
+        (seen + [b[1]], (False, 5)),  # a frame extra
+        ([b[0], b[1]] + a, (True, 5)),  # senders interleaved differently: fine
+    ]
+    for lines, want in cases:
+        got = ok(lines)
+        assert got == want, (lines, got, want)
+    console = "\n".join(
+        ["noise", "=== VCAN CANDUMP BEGIN ===", *seen, "=== VCAN CANDUMP END ===",
+         "=== VCAN SENT BEGIN x-a ===", *a, "=== VCAN SENT END ===", "VCAN RESULT: PASS"]
+    )
+    candump, sent, result = blocks(console)
+    assert candump == seen and sent == {"x-a": a} and result == "PASS", (candump, sent, result)
+    for bad in ["(0.1) vcan0 201#0", "vcan0 201#00", "(0.1) vcan0 1234#00", "(0.1) vcan0 201#" + "00" * 9]:
+        try:
+            parse([bad], "t")
+        except ValueError:
+            continue
+        raise AssertionError(f"accepted {bad!r}")
+    print("[check] self-test passed")
+    return 0
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--self-test"]:
+        sys.exit(self_test())
+    if len(sys.argv) != 3:
+        sys.exit(__doc__)
+    sys.exit(main())

@@ -1,0 +1,79 @@
+#!/bin/busybox sh
+# /init of the vcan test VM (a template: run.sh replaces @TESTS@ with the test binaries'
+# names in /tests). Brings up vcan0 and vcan1, logs both with candump, runs the #[ignore]d
+# vcan tests, prints the logs between markers and a result line, and powers off.
+/bin/busybox --install -s /bin
+export PATH=/bin
+export LD_LIBRARY_PATH=/lib/x86_64-linux-gnu:/usr/lib/x86_64-linux-gnu
+mount -t proc proc /proc
+mount -t sysfs sysfs /sys
+mount -t devtmpfs devtmpfs /dev 2>/dev/null
+mount -t tmpfs tmpfs /tmp
+
+RESULT=PASS
+fail() {
+	echo "VCAN: $*"
+	RESULT=FAIL
+}
+finish() {
+	echo "VCAN RESULT: $RESULT"
+	sync
+	poweroff -f
+	sleep 5
+}
+
+echo "VCAN: kernel $(uname -r), $(grep -c ^processor /proc/cpuinfo) cpu(s)"
+for m in can can-raw can-dev vcan; do
+	insmod /lib/modules/$m.ko || fail "insmod $m failed"
+done
+[ "$RESULT" = PASS ] || finish
+
+ip link set lo up
+for i in vcan0 vcan1; do
+	ip link add dev $i type vcan || fail "ip link add $i failed"
+	ip link set $i up || fail "ip link set $i up failed"
+done
+[ "$RESULT" = PASS ] || finish
+ip link show vcan0
+ip link show vcan1
+
+# Room for bursts: a slow (emulated) candump must not lose frames from a full socket queue.
+echo 4194304 >/proc/sys/net/core/rmem_max
+echo 4194304 >/proc/sys/net/core/rmem_default
+
+# candump binds before the first test opens its sockets; -L is the log-file format.
+candump -L vcan0 vcan1 >/log/candump.log 2>/log/candump.err &
+CANDUMP_PID=$!
+renice -n -10 -p $CANDUMP_PID >/dev/null
+sleep 0.5
+kill -0 $CANDUMP_PID 2>/dev/null || fail "candump did not start: $(cat /log/candump.err)"
+# A frame from can-utils itself, so the log is known to work even before the tests run.
+cansend vcan1 7FF#5EA3 || fail "cansend failed"
+echo "(0000000000.000000) vcan1 7FF#5EA3" >/log/sent-cansend.log
+
+export SEAM_VCAN_LOG_DIR=/log
+for t in @TESTS@; do
+	echo "VCAN: running $t"
+	if /tests/$t --ignored --test-threads=1 --nocapture; then
+		echo "VCAN: $t passed"
+	else
+		fail "$t failed"
+	fi
+done
+
+# Let candump drain its socket, then stop it (SIGTERM: it flushes and exits).
+sleep 0.5
+kill $CANDUMP_PID
+wait $CANDUMP_PID
+
+echo "=== VCAN CANDUMP BEGIN ==="
+cat /log/candump.log
+echo "=== VCAN CANDUMP END ==="
+for f in /log/sent-*.log; do
+	[ -e "$f" ] || continue
+	echo "=== VCAN SENT BEGIN $(basename "$f" .log | sed 's/^sent-//') ==="
+	cat "$f"
+	echo "=== VCAN SENT END ==="
+done
+[ -s /log/candump.log ] || fail "candump logged nothing"
+finish

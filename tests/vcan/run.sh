@@ -1,0 +1,280 @@
+#!/usr/bin/env bash
+# Real SocketCAN tests for seam.
+#
+# The host kernel may lack AF_CAN, so this boots a Debian kernel under qemu (tcg) with an
+# initramfs holding busybox, the CAN modules (can, can-raw, can-dev, vcan), can-utils'
+# candump, and the seam-tests vcan test binaries. Inside the VM the init script brings up
+# vcan0 and vcan1, logs both with candump, runs the #[ignore]d vcan tests, and prints the
+# candump log, the frames each test sent, and a result line. On the host this script then
+# checks that candump saw exactly the frames the tests sent, in the order each sender sent
+# them, and prints a summary.
+#
+# Usage (from anywhere):   bash tests/vcan/run.sh
+# Environment:
+#   SEAM_VCAN_PROFILE   cargo profile for the test binaries: dev (default) or release
+#   SEAM_VCAN_TIMEOUT   seconds before the VM is killed (default 300)
+#   CARGO_TARGET_DIR    honoured as usual
+# Downloads and unpacked packages are cached in tests/vcan/build/ (gitignored).
+# Exit status: 0 only if every vcan test passed inside the VM and the host-side checks hold.
+set -euo pipefail
+shopt -s inherit_errexit
+
+START_NS=$(date +%s%N)
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+ROOT="$(cd "$HERE/../.." && pwd)"
+BUILD="$HERE/build"
+DEBS="$BUILD/debs"
+PROFILE="${SEAM_VCAN_PROFILE:-dev}"
+TIMEOUT="${SEAM_VCAN_TIMEOUT:-300}"
+# Modules in insmod order: each one's dependencies come before it.
+MODULES=(can can-raw can-dev vcan)
+
+say() { printf '[vcan] %s\n' "$*"; }
+die() {
+	printf '[vcan] ERROR: %s\n' "$*" >&2
+	printf 'VCAN HOST RESULT: FAIL\n' >&2
+	exit 1
+}
+# Seconds since $1 (nanoseconds since the epoch; default: the start of this script).
+elapsed() {
+	local ms=$((($(date +%s%N) - ${1:-$START_NS}) / 1000000))
+	printf '%d.%03d' $((ms / 1000)) $((ms % 1000))
+}
+
+mkdir -p "$BUILD" "$DEBS"
+
+# ---------------------------------------------------------------------------------------
+# 1. Host tools.
+# ---------------------------------------------------------------------------------------
+SUDO=()
+if [ "$(id -u)" -ne 0 ]; then
+	if command -v sudo >/dev/null 2>&1; then SUDO=(sudo); fi
+fi
+
+APT_UPDATED=0
+apt_update() {
+	if [ "$APT_UPDATED" -eq 0 ]; then
+		say "apt-get update"
+		"${SUDO[@]}" apt-get update -qq || die "apt-get update failed"
+		APT_UPDATED=1
+	fi
+}
+
+apt_install() {
+	if [ "$(id -u)" -ne 0 ] && [ ${#SUDO[@]} -eq 0 ]; then
+		die "missing $*; install them (apt-get install $*) or run as root"
+	fi
+	say "apt-get install $*"
+	if ! DEBIAN_FRONTEND=noninteractive "${SUDO[@]}" apt-get install -y -qq --no-install-recommends "$@" >/dev/null; then
+		apt_update
+		DEBIAN_FRONTEND=noninteractive "${SUDO[@]}" apt-get install -y -qq --no-install-recommends "$@" >/dev/null ||
+			die "apt-get install $* failed"
+	fi
+}
+
+need=()
+command -v qemu-system-x86_64 >/dev/null 2>&1 || need+=(qemu-system-x86)
+command -v cpio >/dev/null 2>&1 || need+=(cpio)
+command -v dpkg >/dev/null 2>&1 || die "dpkg not found: this script needs a Debian-based host"
+command -v apt-get >/dev/null 2>&1 || die "apt-get not found: this script needs a Debian-based host"
+if [ ${#need[@]} -gt 0 ]; then apt_install "${need[@]}"; fi
+for tool in qemu-system-x86_64 cpio gzip python3 cargo ldd timeout; do
+	command -v "$tool" >/dev/null 2>&1 || die "required tool '$tool' not found"
+done
+
+# ---------------------------------------------------------------------------------------
+# 2. Packages for the VM, downloaded once into tests/vcan/build/debs.
+# ---------------------------------------------------------------------------------------
+# Prints the newest cached .deb whose name matches the glob $1, or nothing.
+cached_deb() {
+	find "$DEBS" -maxdepth 1 -name "${1}_*.deb" -print | sort | tail -n 1
+}
+
+# Prints the cached .deb for package glob $1, downloading package $2 if there is none.
+fetch_deb() {
+	local glob="$1" pkg="$2" found
+	found=$(cached_deb "$glob")
+	if [ -z "$found" ]; then
+		say "apt-get download $pkg" >&2
+		if ! (cd "$DEBS" && apt-get download -qq "$pkg" >/dev/null 2>&1); then
+			apt_update >&2
+			(cd "$DEBS" && apt-get download -qq "$pkg" >/dev/null) || die "apt-get download $pkg failed"
+		fi
+		found=$(cached_deb "$glob")
+		[ -n "$found" ] || die "apt-get download $pkg left no ${glob}_*.deb in $DEBS"
+	fi
+	printf '%s\n' "$found"
+}
+
+kernel_pkg() {
+	local dep
+	dep=$(apt-cache depends linux-image-amd64 2>/dev/null | awk '/Depends: linux-image-[0-9]/ {print $2; exit}')
+	if [ -z "$dep" ]; then
+		apt_update >&2
+		dep=$(apt-cache depends linux-image-amd64 2>/dev/null | awk '/Depends: linux-image-[0-9]/ {print $2; exit}')
+	fi
+	[ -n "$dep" ] || die "cannot resolve the kernel package behind linux-image-amd64"
+	printf '%s\n' "$dep"
+}
+
+KERNEL_DEB=$(cached_deb 'linux-image-6.*-amd64')
+if [ -z "$KERNEL_DEB" ]; then
+	KERNEL_PKG=$(kernel_pkg)
+	KERNEL_DEB=$(fetch_deb "$KERNEL_PKG" "$KERNEL_PKG")
+fi
+CANUTILS_DEB=$(fetch_deb can-utils can-utils)
+BUSYBOX_DEB=$(fetch_deb busybox-static busybox-static)
+
+# Unpacks $1 into $2 unless that was already done for this exact file.
+unpack() {
+	local deb="$1" dir="$2"
+	if [ ! -f "$dir/.unpacked" ] || [ "$(cat "$dir/.unpacked")" != "$(basename "$deb")" ]; then
+		say "dpkg -x $(basename "$deb")"
+		rm -rf "$dir"
+		mkdir -p "$dir"
+		dpkg -x "$deb" "$dir" || die "dpkg -x $deb failed"
+		basename "$deb" >"$dir/.unpacked"
+	fi
+}
+unpack "$KERNEL_DEB" "$BUILD/kernel"
+unpack "$CANUTILS_DEB" "$BUILD/can-utils"
+unpack "$BUSYBOX_DEB" "$BUILD/busybox"
+
+VMLINUZ=$(find "$BUILD/kernel/boot" -maxdepth 1 -name 'vmlinuz-*' | sort | tail -n 1)
+[ -n "$VMLINUZ" ] || die "no vmlinuz in $KERNEL_DEB"
+KVER=$(basename "$VMLINUZ" | sed 's/^vmlinuz-//')
+MODDIR="$BUILD/kernel/lib/modules/$KVER"
+[ -d "$MODDIR" ] || MODDIR="$BUILD/kernel/usr/lib/modules/$KVER"
+[ -d "$MODDIR" ] || die "no modules directory for $KVER in $KERNEL_DEB"
+BUSYBOX="$BUILD/busybox/bin/busybox"
+[ -x "$BUSYBOX" ] || die "no bin/busybox in $BUSYBOX_DEB"
+CANDUMP="$BUILD/can-utils/usr/bin/candump"
+CANSEND="$BUILD/can-utils/usr/bin/cansend"
+[ -x "$CANDUMP" ] && [ -x "$CANSEND" ] || die "no candump/cansend in $CANUTILS_DEB"
+say "kernel $KVER, $(basename "$CANUTILS_DEB"), $(basename "$BUSYBOX_DEB") ($(elapsed) s so far)"
+
+# ---------------------------------------------------------------------------------------
+# 3. Test binaries.
+# ---------------------------------------------------------------------------------------
+say "cargo test -p seam-tests --no-run (profile $PROFILE)"
+CARGO_JSON="$BUILD/cargo-build.json"
+if ! (cd "$ROOT" && cargo test -p seam-tests --profile "$PROFILE" --no-run --message-format=json >"$CARGO_JSON"); then
+	# Show the compiler's messages in the usual form.
+	python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    try: m = json.loads(l)
+    except ValueError: continue
+    r = (m.get("message") or {}).get("rendered")
+    if m.get("reason") == "compiler-message" and r: sys.stderr.write(r)' "$CARGO_JSON" || true
+	die "cargo test -p seam-tests --no-run failed"
+fi
+mapfile -t TEST_BINS < <(python3 - "$CARGO_JSON" <<'EOF'
+import json, sys
+seen = []
+for line in open(sys.argv[1]):
+    try:
+        msg = json.loads(line)
+    except ValueError:
+        continue
+    if msg.get("reason") != "compiler-artifact" or not msg.get("executable"):
+        continue
+    target = msg.get("target", {})
+    name = target.get("name", "")
+    if "test" in target.get("kind", []) and name.startswith("vcan_"):
+        if (name, msg["executable"]) not in seen:
+            seen.append((name, msg["executable"]))
+print("\n".join(exe for _, exe in sorted(seen)))
+EOF
+)
+[ ${#TEST_BINS[@]} -gt 0 ] && [ -n "${TEST_BINS[0]}" ] || die "no vcan_* test executables in cargo's output"
+for bin in "${TEST_BINS[@]}"; do say "test binary $(basename "$bin")"; done
+say "test binaries built ($(elapsed) s so far)"
+
+# ---------------------------------------------------------------------------------------
+# 4. The initramfs.
+# ---------------------------------------------------------------------------------------
+RD="$BUILD/initramfs"
+rm -rf "$RD"
+mkdir -p "$RD"/{bin,dev,proc,sys,tmp,log,lib/modules,tests}
+cp "$BUSYBOX" "$RD/bin/busybox"
+cp "$CANDUMP" "$CANSEND" "$RD/bin/"
+
+# Kernel modules, decompressed (busybox insmod takes plain ELF objects).
+prev_mods=" "
+for m in "${MODULES[@]}"; do
+	src=$(find "$MODDIR/kernel" \( -name "$m.ko" -o -name "$m.ko.xz" -o -name "$m.ko.zst" -o -name "$m.ko.gz" \) -print -quit)
+	[ -n "$src" ] || die "module $m not found under $MODDIR/kernel"
+	dst="$RD/lib/modules/$m.ko"
+	case "$src" in
+	*.ko) cp "$src" "$dst" ;;
+	*.ko.xz) xz -dc "$src" >"$dst" || die "xz -d $src failed" ;;
+	*.ko.zst) zstd -qdc "$src" >"$dst" || die "zstd -d $src failed" ;;
+	*.ko.gz) gzip -dc "$src" >"$dst" || die "gzip -d $src failed" ;;
+	esac
+	# modinfo's depends= line lists modules by name with '_' for '-'.
+	deps=$(grep -a -o -m 1 'depends=[a-z0-9_,-]*' "$dst" | sed 's/^depends=//; s/,/ /g' || true)
+	for d in $deps; do
+		case "$prev_mods" in
+		*" ${d//_/-} "*) ;;
+		*) die "module $m depends on $d, which is not loaded before it" ;;
+		esac
+	done
+	prev_mods="$prev_mods$m "
+	mod_summary="${mod_summary:-}${mod_summary:+, }$m.ko${src##*/$m.ko} (depends: ${deps:--})"
+done
+say "modules: $mod_summary"
+
+# Shared libraries, at the paths ldd names (the loader's default search path).
+copy_libs() {
+	local lib
+	for lib in $(ldd "$1" 2>/dev/null | grep -o '/[^ ]*' | sort -u); do
+		if [ ! -e "$RD$lib" ]; then
+			mkdir -p "$RD$(dirname "$lib")"
+			cp -L "$lib" "$RD$lib"
+		fi
+	done
+}
+copy_libs "$CANDUMP"
+copy_libs "$CANSEND"
+TEST_NAMES=()
+for bin in "${TEST_BINS[@]}"; do
+	name=$(basename "$bin" | sed -E 's/-[0-9a-f]{16}$//')
+	TEST_NAMES+=("$name")
+	strip --strip-debug -o "$RD/tests/$name" "$bin" 2>/dev/null || cp "$bin" "$RD/tests/$name"
+	copy_libs "$bin"
+done
+[ -e "$RD/lib64/ld-linux-x86-64.so.2" ] || die "ldd named no ld-linux-x86-64.so.2"
+
+sed -e "s|@TESTS@|${TEST_NAMES[*]}|" "$HERE/init.sh" >"$RD/init"
+chmod +x "$RD/init"
+INITRD="$BUILD/initrd.gz"
+(cd "$RD" && find . -print0 | sort -z | cpio --null -o -H newc --quiet | gzip -1 >"$INITRD") ||
+	die "building the initramfs failed"
+say "initramfs $(du -h "$INITRD" | cut -f1) ($(elapsed) s so far)"
+
+# ---------------------------------------------------------------------------------------
+# 5. Boot.
+# ---------------------------------------------------------------------------------------
+CONSOLE="$BUILD/console.log"
+say "booting $KVER under qemu (tcg, timeout ${TIMEOUT}s)"
+BOOT_NS=$(date +%s%N)
+set +e
+timeout -k 5 "$TIMEOUT" qemu-system-x86_64 -accel tcg -m 512 -nographic -no-reboot \
+	-nic none -kernel "$VMLINUZ" -initrd "$INITRD" \
+	-append "console=ttyS0 quiet panic=-1" </dev/null 2>&1 | tr -d '\r' | tee "$CONSOLE"
+QEMU_RC=${PIPESTATUS[0]}
+set -e
+VM_S=$(elapsed "$BOOT_NS")
+say "qemu exited with status $QEMU_RC after $VM_S s"
+[ "$QEMU_RC" -ne 124 ] || die "the VM did not finish within ${TIMEOUT}s (console: $CONSOLE)"
+[ "$QEMU_RC" -eq 0 ] || die "qemu failed with status $QEMU_RC (console: $CONSOLE)"
+
+# ---------------------------------------------------------------------------------------
+# 6. Host-side checks.
+# ---------------------------------------------------------------------------------------
+python3 "$HERE/check.py" --self-test || die "the host-side checker failed its self-test"
+if ! python3 "$HERE/check.py" "$CONSOLE" "$BUILD"; then
+	die "host-side checks failed (console: $CONSOLE)"
+fi
+say "elapsed $(elapsed) s (VM $VM_S s)"
+echo "VCAN HOST RESULT: PASS"
