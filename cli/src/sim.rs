@@ -24,6 +24,19 @@ use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
 use serde::Serialize;
 
+/// Which controller call a [`SimOptions::control_scope`] hook brackets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Call {
+    /// `on_can_frame`.
+    Frame,
+    /// `on_chunk`: validate, align, blend, spline.
+    Chunk,
+    /// `tick`: supervise, reference, limiter, CAN encode.
+    Tick,
+    /// `take_request`.
+    Request,
+}
+
 /// A request as a chunk source sees it (owned copy of the controller's view).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Request {
@@ -100,8 +113,8 @@ pub struct SimOptions {
     /// Inject a fault into the drive of one DoF at a time (virtual seconds from start).
     pub drive_fault: Option<(f64, usize, InjectedFault)>,
     /// Called with `true` right before and `false` right after every call into the
-    /// controller (for the allocation-counting test).
-    pub control_scope: Option<fn(bool)>,
+    /// controller (for the allocation-counting test and the tick benchmark).
+    pub control_scope: Option<fn(Call, bool)>,
 }
 
 impl SimOptions {
@@ -319,9 +332,9 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
     let mut util_max = 0.0f64;
     let end = start + Duration::from_micros((opts.seconds * 1e6) as i64);
     let mut now = start;
-    let scope = |inside: bool| {
+    let scope = |call: Call, inside: bool| {
         if let Some(f) = opts.control_scope {
-            f(inside);
+            f(call, inside);
         }
     };
     let mut fault_done = false;
@@ -333,9 +346,9 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
         world.run_until(now);
         for (bus, port) in ports.iter().enumerate() {
             while let Some((t, f)) = port.receive() {
-                scope(true);
+                scope(Call::Frame, true);
                 ctl.on_can_frame(t, bus as u8, &f);
-                scope(false);
+                scope(Call::Frame, false);
             }
         }
         // Deliver the chunks that have arrived, in arrival order.
@@ -353,9 +366,9 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
             let hold: Vec<f64> = ctl.command().to_vec();
             let had_plan = ctl.scheduler().plan().is_some();
             let _ = ctl.scheduler().reference(now, &hold, &mut before);
-            scope(true);
+            scope(Call::Chunk, true);
             let accepted = ctl.on_chunk(t_arr, &chunk).is_ok();
-            scope(false);
+            scope(Call::Chunk, false);
             if accepted && had_plan && running {
                 let _ = ctl.scheduler().reference(now, &hold, &mut after);
                 let jump = (0..dof)
@@ -383,14 +396,14 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
             }
         }
         tx_buf.clear();
-        scope(true);
+        scope(Call::Tick, true);
         ctl.tick(now, TickInput { estop }, &mut |bus, f: CanFrame| {
             // Capacity is reserved up front: pushing here does not allocate.
             if tx_buf.len() < tx_buf.capacity() {
                 tx_buf.push((bus, f));
             }
         });
-        scope(false);
+        scope(Call::Tick, false);
         for (bus, f) in tx_buf.iter().copied() {
             can_frames += 1;
             if let Ok(Message::Rpdo1(p)) = Message::parse(&f, Direction::ToNodes) {
@@ -463,9 +476,9 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
                 }
             }
         }
-        scope(true);
+        scope(Call::Request, true);
         let taken = ctl.take_request();
-        scope(false);
+        scope(Call::Request, false);
         if let Some((view, state)) = taken {
             let req = Request::from_view(&view, state);
             if let Some(resp) = source.respond(&req) {

@@ -3,7 +3,7 @@
 //! more than 10^5 ticks covering all six methods, underruns, timeouts, drive faults and the
 //! e-stop. Construction (which sizes the jerk limiters' buffers) is outside the count.
 
-use seam_cli::sim::{run, ChunkSource, Request, Response, SimOptions};
+use seam_cli::sim::{run, Call, ChunkSource, Request, Response, SimOptions};
 use seam_cli::source::ScriptedChunks;
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
@@ -52,7 +52,7 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn scope(inside: bool) {
+fn scope(_call: Call, inside: bool) {
     INSIDE.with(|c| c.set(inside));
 }
 
@@ -119,9 +119,9 @@ fn control_path_allocates_nothing() {
 fn the_counter_sees_allocations() {
     // The instrument works: an allocation inside the scope is counted.
     let before = allocs();
-    scope(true);
+    scope(Call::Tick, true);
     let v: Vec<u8> = Vec::with_capacity(64);
-    scope(false);
+    scope(Call::Tick, false);
     drop(v);
     assert_eq!(allocs(), before + 1);
 }

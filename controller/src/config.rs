@@ -38,6 +38,7 @@ impl Name {
 
     /// `s` as a name, or `None` if it is longer than 23 bytes.
     #[must_use]
+    #[allow(clippy::indexing_slicing)] // const fn; every index is below the length checked first
     pub const fn new(s: &str) -> Option<Name> {
         let src = s.as_bytes();
         if src.len() > 23 {
@@ -57,6 +58,7 @@ impl Name {
 
     /// `s` with a decimal suffix (`arm_left_3`), for generated joint names; `None` if too long.
     #[must_use]
+    #[allow(clippy::indexing_slicing)] // const fn; every index is below the length checked first
     pub const fn with_index(s: &str, index: u8) -> Option<Name> {
         let Some(mut n) = Name::new(s) else {
             return None;
@@ -215,6 +217,7 @@ impl GroupConfig {
     }
 
     /// Adds a joint; gives it back if the group is full.
+    #[allow(clippy::indexing_slicing)] // const fn; the index is checked against the capacity first
     pub const fn push(&mut self, joint: JointConfig) -> Result<(), JointConfig> {
         if self.len as usize >= MAX_GROUP_DOF {
             return Err(joint);
@@ -441,6 +444,7 @@ impl RobotConfig {
     }
 
     /// Adds a bus and returns its index; gives it back if the table is full.
+    #[allow(clippy::indexing_slicing)] // const fn; the index is checked against the capacity first
     pub const fn push_bus(&mut self, bus: BusConfig) -> Result<u8, BusConfig> {
         if self.bus_count as usize >= MAX_BUSES {
             return Err(bus);
@@ -450,7 +454,8 @@ impl RobotConfig {
         Ok(self.bus_count - 1)
     }
 
-    /// Adds a group; gives it back if the table is full.
+    /// Adds a group; gives it back if the table is full (heapless-style, so it is large).
+    #[allow(clippy::indexing_slicing, clippy::result_large_err)]
     pub const fn push_group(&mut self, group: GroupConfig) -> Result<(), GroupConfig> {
         if self.group_count as usize >= MAX_GROUPS {
             return Err(group);
@@ -496,10 +501,9 @@ impl RobotConfig {
     /// Servo ticks per frame, Δ/δ.
     #[must_use]
     pub const fn ticks_per_frame(&self) -> u32 {
-        if self.frame_hz == 0 {
-            0
-        } else {
-            self.servo_hz / self.frame_hz
+        match self.servo_hz.checked_div(self.frame_hz) {
+            Some(n) => n,
+            None => 0,
         }
     }
 
@@ -548,8 +552,8 @@ impl RobotConfig {
         }
         if self.servo_hz == 0
             || self.frame_hz == 0
-            || self.servo_hz % self.frame_hz != 0
-            || 1_000_000 % self.servo_hz != 0
+            || !self.servo_hz.is_multiple_of(self.frame_hz)
+            || !1_000_000u32.is_multiple_of(self.servo_hz)
         {
             return Err(ConfigError::BadRates);
         }
@@ -607,7 +611,10 @@ impl RobotConfig {
         }
         for (i, bus) in self.buses().iter().enumerate() {
             let load = self.bus_load(i).map_or(f64::INFINITY, |l| l.fraction);
-            if !(load <= self.max_bus_load) {
+            // NaN load or limit counts as over.
+            if load.partial_cmp(&self.max_bus_load) != Some(core::cmp::Ordering::Less)
+                && load != self.max_bus_load
+            {
                 return Err(ConfigError::BusOverloaded {
                     bus: bus.name,
                     load,
@@ -660,6 +667,7 @@ impl RobotConfig {
                 None => Name::EMPTY,
             }
         }
+        #[allow(clippy::indexing_slicing)] // const fn; i < 7 = ARM.len()
         const fn arm(side: &str, bus: u8) -> GroupConfig {
             // Shoulder joints carry more inertia than the wrist: lower limits.
             const ARM: [JointLimits; 7] = [

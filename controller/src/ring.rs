@@ -243,9 +243,9 @@ impl<const SLOTS: usize> ChunkRing<SLOTS> {
                 // Split the array so both borrows are disjoint.
                 let (lo, hi) = self.slots.split_at_mut(next.max(a));
                 if next < a {
-                    (lo.get_mut(next), hi.first().map(|c| &*c))
+                    (lo.get_mut(next), hi.first())
                 } else {
-                    (hi.first_mut(), lo.get(a).map(|c| &*c))
+                    (hi.first_mut(), lo.get(a))
                 }
             }
         }

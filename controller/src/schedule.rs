@@ -659,7 +659,7 @@ mod tests {
         let (id, t_obs) = request(&mut s, Instant::from_millis(0));
         let arr = Instant::from_millis(800);
         let mut f = frames(0.0, c.dof(), c.h);
-        let mut offer = |s: &mut Scheduler, f: &[f32], id: u32, t_obs: Instant, h: usize| {
+        let offer = |s: &mut Scheduler, f: &[f32], id: u32, t_obs: Instant, h: usize| {
             s.on_chunk(
                 arr,
                 &ChunkIn {

@@ -107,7 +107,7 @@ impl Weights {
     /// The weight at a fractional frame index, linearly interpolated.
     #[must_use]
     pub fn at(&self, x: f64) -> f32 {
-        if !(x >= 0.0) {
+        if x.is_nan() || x < 0.0 {
             return self.get(0);
         }
         let i = x as usize;
