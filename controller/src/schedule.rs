@@ -525,9 +525,9 @@ impl Scheduler {
         if let Err(e @ AlignError::Future { .. }) = k {
             return Err(ChunkError::Align(e));
         }
-        let Some(req) = self.in_flight.take(c.request_id) else {
+        if self.in_flight.take(c.request_id).is_none() {
             return Err(ChunkError::UnknownRequest);
-        };
+        }
         if self.method == Method::Sync {
             self.sync_pending = false;
         }
@@ -541,7 +541,6 @@ impl Scheduler {
             }
         }
         let k = k.map_err(ChunkError::Align)?;
-        let _ = req;
         if let Some(active) = self.ring.active() {
             if self.method.is_aligned() && c.t_obs <= active.t_obs {
                 return Err(ChunkError::Superseded);
