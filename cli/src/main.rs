@@ -49,6 +49,18 @@ enum Command {
         #[arg(long)]
         can_log: Option<PathBuf>,
     },
+    /// The daemon: the controller in a real-time loop (SocketCAN or simulated drives).
+    Run(seam_cli::daemon::Args),
+    /// Simulated CiA 402 drives on a real CAN interface.
+    Drives(seam_cli::drives_host::Args),
+    /// The policy server: the reference model behind the link.
+    Serve(seam_cli::serve::Args),
+    /// Offline inter-chunk error analysis.
+    Analyze(seam_cli::analyze::Args),
+    /// Closed-loop evaluation of the methods on simulated tasks.
+    Eval(seam_cli::eval::Args),
+    /// The default robot, one task, all six methods: a table and figures.
+    Demo(seam_cli::demo::Args),
 }
 
 #[derive(Subcommand)]
@@ -145,6 +157,12 @@ fn main() -> ExitCode {
             }
             Ok(())
         })(),
+        Command::Run(a) => seam_cli::daemon::main(a),
+        Command::Drives(a) => seam_cli::drives_host::main(a),
+        Command::Serve(a) => seam_cli::serve::main(a),
+        Command::Analyze(a) => seam_cli::analyze::main(a),
+        Command::Eval(a) => seam_cli::eval::main(a),
+        Command::Demo(a) => seam_cli::demo::main(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

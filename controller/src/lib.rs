@@ -18,6 +18,7 @@ pub mod drives;
 pub mod ring;
 pub mod safety;
 pub mod schedule;
+pub mod uplink;
 pub mod weights;
 
 pub use config::RobotConfig;

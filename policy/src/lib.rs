@@ -9,6 +9,7 @@
     )
 )]
 
+pub mod analysis;
 pub mod chunk;
 pub mod delay;
 pub mod denoiser;
@@ -17,6 +18,8 @@ pub mod model;
 pub mod noise;
 pub mod sampler;
 pub mod scripted;
+pub mod server;
+pub mod task;
 pub mod weights;
 
 pub use chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError, DEFAULT_BETA};

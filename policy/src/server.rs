@@ -1,0 +1,1 @@
+//! The policy side of the link: decodes inference requests, answers with chunks, keeps the clock in sync.

@@ -1,0 +1,1 @@
+//! Closed-loop evaluation tasks: observation-dependent trajectory models and scoring.
