@@ -25,10 +25,10 @@ pub mod timesync;
 pub mod validate;
 
 pub use header::{Header, Kind, HEADER_LEN, MAGIC, VERSION};
-pub use mac::{Key, KEY_LEN, MAC_LEN};
+pub use mac::{Key, KeyError, KEY_LEN, MAC_LEN};
 pub use message::{
     Chunk, Hello, InferenceRequest, Message, Method, Reject, RejectReason, RunState, Status,
-    StatusCounters, Telemetry, TimeSyncReply, TimeSyncRequest,
+    StatusCounters, Telemetry, TimeSyncReply, TimeSyncRequest, REJECT_REASONS,
 };
 pub use receiver::{DecodeError, LinkCounters, Received, Receiver};
 pub use sender::{datagrams, encoded_len, EncodeError, Sender};

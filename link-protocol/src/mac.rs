@@ -21,6 +21,31 @@ impl Key {
         Key(bytes)
     }
 
+    /// A key from the key-file format: 64 hexadecimal digits (either case), surrounding
+    /// whitespace ignored.
+    ///
+    /// # Errors
+    /// [`KeyError`] if the text is not exactly 64 hex digits.
+    pub fn from_hex(text: &str) -> Result<Self, KeyError> {
+        let t = text.trim().as_bytes();
+        if t.len() != 2 * KEY_LEN {
+            return Err(KeyError::Length);
+        }
+        let digit = |c: u8| match c {
+            b'0'..=b'9' => Ok(c - b'0'),
+            b'a'..=b'f' => Ok(c - b'a' + 10),
+            b'A'..=b'F' => Ok(c - b'A' + 10),
+            _ => Err(KeyError::NotHex),
+        };
+        let mut k = [0u8; KEY_LEN];
+        for (b, pair) in k.iter_mut().zip(t.chunks_exact(2)) {
+            if let [hi, lo] = pair {
+                *b = (digit(*hi)? << 4) | digit(*lo)?;
+            }
+        }
+        Ok(Key(k))
+    }
+
     fn hmac(&self) -> HmacSha256 {
         // HMAC pads a short key with zeros to the block size; doing it here makes the
         // constructor infallible.
@@ -56,6 +81,26 @@ impl Key {
     }
 }
 
+/// Why a key text was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeyError {
+    /// Not 64 characters once surrounding whitespace is removed.
+    Length,
+    /// A character is not a hexadecimal digit.
+    NotHex,
+}
+
+impl core::fmt::Display for KeyError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            KeyError::Length => "key must be 64 hexadecimal digits (32 bytes)",
+            KeyError::NotHex => "key contains a character that is not a hexadecimal digit",
+        })
+    }
+}
+
+impl core::error::Error for KeyError {}
+
 impl core::fmt::Debug for Key {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.write_str("Key(..)")
@@ -65,6 +110,20 @@ impl core::fmt::Debug for Key {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn key_from_hex() {
+        let text = "  000102030405060708090a0b0c0d0e0f101112131415161718191A1B1C1D1E1F\n";
+        let key = Key::from_hex(text).unwrap();
+        let expected = Key::new(core::array::from_fn(|i| i as u8));
+        assert_eq!(key.tag(b"x"), expected.tag(b"x"));
+        assert!(matches!(
+            Key::from_hex(&text.trim()[1..]),
+            Err(KeyError::Length)
+        ));
+        let bad = text.replace('A', "g");
+        assert!(matches!(Key::from_hex(&bad), Err(KeyError::NotHex)));
+    }
 
     #[test]
     fn rfc4231_case_2_truncated() {

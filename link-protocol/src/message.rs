@@ -134,19 +134,61 @@ pub enum RunState {
     EStop,
 }
 
-/// Counters carried by [`Status`].
+/// Number of [`RejectReason`]s: the length of [`StatusCounters::dropped`].
+pub const REJECT_REASONS: usize = 18;
+
+/// Counters carried by [`Status`]. All saturate at `u32::MAX`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StatusCounters {
     /// Inference requests sent.
     pub requests_sent: u32,
-    /// Chunks received and accepted by the link.
+    /// Chunks that passed the link and were offered to the scheduler.
     pub chunks_received: u32,
-    /// Chunks executed.
+    /// Chunks that became the plan.
     pub chunks_executed: u32,
-    /// Chunks discarded as stale.
+    /// Chunks discarded as stale (too late, too old, or overtaken by a newer chunk).
     pub chunks_stale: u32,
-    /// Datagrams dropped by the link for any reason.
-    pub datagrams_dropped: u32,
+    /// Chunks not executed because they answer a request committed to a plan no longer in
+    /// force while one committed to the plan in force is on its way (policy-side methods).
+    pub chunks_skipped: u32,
+    /// Chunks refused by the scheduler (future observation time, unknown request, shape
+    /// or values).
+    pub chunks_rejected: u32,
+    /// Requests given up unanswered.
+    pub requests_lost: u32,
+    /// Plan ran out while running.
+    pub underruns: u32,
+    /// Upstream silent past the timeout.
+    pub timeouts: u32,
+    /// Faults latched (drive fault, EMCY, lost heartbeat, e-stop).
+    pub faults: u32,
+    /// Emergency stops.
+    pub estops: u32,
+    /// Servo ticks that overran their period (measured by the real-time loop).
+    pub servo_overruns: u32,
+    /// Datagrams that passed the MAC and the replay window.
+    pub datagrams_accepted: u32,
+    /// Messages delivered by the link.
+    pub messages: u32,
+    /// Fragmented messages dropped incomplete.
+    pub incomplete_dropped: u32,
+    /// [`Reject`] messages sent.
+    pub rejects_sent: u32,
+    /// Rejects not sent because of the rate limit.
+    pub rejects_suppressed: u32,
+    /// [`Reject`] messages received from the peer.
+    pub rejects_received: u32,
+    /// Refusals per [`RejectReason`] (indexed by its wire number): drops by the link
+    /// (0–14) and refusals of chunks by the scheduler (12–17).
+    pub dropped: [u32; REJECT_REASONS],
+}
+
+impl StatusCounters {
+    /// Refusals counted for `reason`.
+    #[must_use]
+    pub fn dropped_for(&self, reason: RejectReason) -> u32 {
+        self.dropped.get(reason as usize).copied().unwrap_or(0)
+    }
 }
 
 /// State and counters, sent periodically.
@@ -154,6 +196,8 @@ pub struct StatusCounters {
 pub struct Status {
     /// Coarse state.
     pub state: RunState,
+    /// Sender's clock when the status was made, µs.
+    pub t_us: u64,
     /// Counters since start.
     pub counters: StatusCounters,
 }
@@ -214,6 +258,61 @@ pub enum RejectReason {
     FromFuture,
     /// The chunk answers no outstanding request.
     UnknownRequest,
+}
+
+impl RejectReason {
+    /// Every reason, in wire order (index = wire number).
+    pub const ALL: [RejectReason; REJECT_REASONS] = [
+        RejectReason::Truncated,
+        RejectReason::Oversized,
+        RejectReason::BadMagic,
+        RejectReason::BadVersion,
+        RejectReason::UnknownKind,
+        RejectReason::BadFragment,
+        RejectReason::BadMac,
+        RejectReason::Duplicate,
+        RejectReason::TooOld,
+        RejectReason::TooManySenders,
+        RejectReason::FragmentMismatch,
+        RejectReason::Malformed,
+        RejectReason::WrongShape,
+        RejectReason::NonFinite,
+        RejectReason::OutOfLimits,
+        RejectReason::Stale,
+        RejectReason::FromFuture,
+        RejectReason::UnknownRequest,
+    ];
+
+    /// Short name (the variant's).
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            RejectReason::Truncated => "Truncated",
+            RejectReason::Oversized => "Oversized",
+            RejectReason::BadMagic => "BadMagic",
+            RejectReason::BadVersion => "BadVersion",
+            RejectReason::UnknownKind => "UnknownKind",
+            RejectReason::BadFragment => "BadFragment",
+            RejectReason::BadMac => "BadMac",
+            RejectReason::Duplicate => "Duplicate",
+            RejectReason::TooOld => "TooOld",
+            RejectReason::TooManySenders => "TooManySenders",
+            RejectReason::FragmentMismatch => "FragmentMismatch",
+            RejectReason::Malformed => "Malformed",
+            RejectReason::WrongShape => "WrongShape",
+            RejectReason::NonFinite => "NonFinite",
+            RejectReason::OutOfLimits => "OutOfLimits",
+            RejectReason::Stale => "Stale",
+            RejectReason::FromFuture => "FromFuture",
+            RejectReason::UnknownRequest => "UnknownRequest",
+        }
+    }
+}
+
+impl core::fmt::Display for RejectReason {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// Tells the peer a datagram or message was dropped, and why.
@@ -348,7 +447,7 @@ mod tests {
     #[test]
     fn hello_bytes() {
         let m = Message::Hello(Hello {
-            protocol_version: 1,
+            protocol_version: 2,
             dof: 20,
             h: 24,
             s: 4,
@@ -357,7 +456,7 @@ mod tests {
         });
         // 100000 = 0x186a0 → a0 8d 06; 4000 = 0xfa0 → a0 1f.
         let b = body(&m);
-        assert_eq!(b, [1, 20, 24, 4, 0xa0, 0x8d, 0x06, 0xa0, 0x1f]);
+        assert_eq!(b, [2, 20, 24, 4, 0xa0, 0x8d, 0x06, 0xa0, 0x1f]);
         assert_eq!(Message::decode_body(Kind::Hello, &b), Ok(m));
     }
 
@@ -419,12 +518,27 @@ mod tests {
             Message::TimeSyncRequest(TimeSyncRequest { t1_us: 5 }),
             Message::Status(Status {
                 state: RunState::Holding,
+                t_us: 12_345_678,
                 counters: StatusCounters {
                     requests_sent: 1,
                     chunks_received: 2,
                     chunks_executed: 3,
                     chunks_stale: 4,
-                    datagrams_dropped: 5,
+                    chunks_skipped: 40,
+                    chunks_rejected: 5,
+                    requests_lost: 6,
+                    underruns: 7,
+                    timeouts: 8,
+                    faults: 9,
+                    estops: 10,
+                    servo_overruns: 11,
+                    datagrams_accepted: 12,
+                    messages: 13,
+                    incomplete_dropped: 14,
+                    rejects_sent: 15,
+                    rejects_suppressed: 16,
+                    rejects_received: 17,
+                    dropped: core::array::from_fn(|i| u32::MAX - i as u32),
                 },
             }),
             Message::Telemetry(Telemetry {
@@ -457,9 +571,18 @@ mod tests {
             Message::decode_body(Kind::TimeSyncRequest, &[0x85]),
             Err(BodyError::Malformed)
         );
-        // Method index 6 does not exist.
+        // RunState index 9 does not exist.
+        let mut status = [0u8; 2 + 18 + REJECT_REASONS];
+        status[0] = 0x09;
         assert_eq!(
-            Message::decode_body(Kind::Status, &[0x09, 0, 0, 0, 0, 0]),
+            Message::decode_body(Kind::Status, &status),
+            Err(BodyError::Malformed)
+        );
+        status[0] = 0x01;
+        assert!(Message::decode_body(Kind::Status, &status).is_ok());
+        // One dropped counter short.
+        assert_eq!(
+            Message::decode_body(Kind::Status, &status[..status.len() - 1]),
             Err(BodyError::Malformed)
         );
         // A u32 varint wider than 32 bits (frame_period_us = 2^35 − 1).

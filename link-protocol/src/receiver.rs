@@ -11,7 +11,7 @@ use core::fmt;
 use seam_hal::Instant;
 
 use crate::fragment::{FragmentError, Reassembler};
-use crate::header::{Header, HeaderError, HEADER_LEN};
+use crate::header::{Header, HeaderError, Kind, HEADER_LEN};
 use crate::mac::{Key, MAC_LEN};
 use crate::message::{BodyError, Message, Reject, RejectReason};
 use crate::replay::{ReplayError, ReplayTable};
@@ -223,6 +223,7 @@ pub struct Receiver {
     counters: LinkCounters,
     last_reject: Option<Reject>,
     pending_request_id: Option<u32>,
+    refused_kind: Option<Kind>,
 }
 
 impl Receiver {
@@ -237,6 +238,7 @@ impl Receiver {
             counters: LinkCounters::default(),
             last_reject: None,
             pending_request_id: None,
+            refused_kind: None,
         }
     }
 
@@ -260,6 +262,13 @@ impl Receiver {
         self.last_reject
     }
 
+    /// The kind of the last message that decoded but failed validation (shape, finite
+    /// values, limits), or `None` if the last datagram failed earlier or passed.
+    #[must_use]
+    pub fn last_refused_kind(&self) -> Option<Kind> {
+        self.refused_kind
+    }
+
     /// Forgets the replay window of `sender` (operator-driven, after a peer re-keyed).
     pub fn forget_sender(&mut self, sender: u8) {
         self.replay.forget(sender);
@@ -281,6 +290,7 @@ impl Receiver {
         self.poll(now);
         self.last_reject = None;
         self.pending_request_id = None;
+        self.refused_kind = None;
         let mut authenticated: Option<Header> = None;
         let result = self.receive_inner(now, datagram, &mut authenticated);
         self.counters.incomplete_dropped = self.reassembly.dropped();
@@ -340,6 +350,7 @@ impl Receiver {
         };
         if let Err(e) = self.config.validate(&message) {
             self.pending_request_id = message.request_id();
+            self.refused_kind = Some(message.kind());
             return Err(e.into());
         }
         Ok(Some(Received { header, message }))

@@ -83,12 +83,15 @@ fn all_messages() -> Vec<Message> {
         }),
         Message::Status(Status {
             state: RunState::Running,
+            t_us: 4_000_000,
             counters: StatusCounters {
                 requests_sent: 10,
                 chunks_received: 9,
                 chunks_executed: 8,
                 chunks_stale: 1,
-                datagrams_dropped: 0,
+                underruns: 1,
+                dropped: core::array::from_fn(|i| i as u32),
+                ..StatusCounters::default()
             },
         }),
         Message::Telemetry(Telemetry {
@@ -231,7 +234,7 @@ fn header_refusals() {
     bad[0] = 0x00;
     expect(&mut r, &bad, DecodeError::BadMagic);
     let mut bad = d.clone();
-    bad[1] = 2;
+    bad[1] = VERSION + 1;
     expect(&mut r, &bad, DecodeError::BadVersion);
     let mut bad = d.clone();
     bad[2] = 99;
@@ -316,7 +319,9 @@ fn malformed_body() {
     // An authenticated datagram whose body is not a TimeSyncRequest (a lone
     // continuation byte), built by hand.
     let key = Key::new(KEY);
-    let mut d = vec![0x53, 1, 4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0, 0x80];
+    let mut d = vec![
+        0x53, VERSION, 4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0, 0x80,
+    ];
     let tag = key.tag(&d);
     d.extend_from_slice(&tag);
     let mut r = receiver();
@@ -380,7 +385,7 @@ fn shape_non_finite_and_limits() {
     expect(&mut r, &dgs[1], DecodeError::OutOfLimits);
     // A Hello for another robot.
     let hello = Message::Hello(Hello {
-        protocol_version: 1,
+        protocol_version: VERSION,
         dof: 7,
         h: 24,
         s: 4,

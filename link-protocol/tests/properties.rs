@@ -94,7 +94,7 @@ proptest! {
         kind in 1u8..=8, count in 1u8..=4, index in 0u8..4, len in 0u16..6000,
         tail in proptest::collection::vec(any::<u8>(), 16..1460),
     ) {
-        let mut d = vec![0x53, 1, kind, 3, 9, 0, 0, 0, 0, 0, 0, 0, index, count];
+        let mut d = vec![0x53, VERSION, kind, 3, 9, 0, 0, 0, 0, 0, 0, 0, index, count];
         d.extend_from_slice(&len.to_le_bytes());
         d.extend_from_slice(&tail);
         let mut r = receiver();

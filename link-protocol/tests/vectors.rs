@@ -55,7 +55,7 @@ fn vectors() -> Vec<Vector> {
             1,
             1,
             Message::Hello(Hello {
-                protocol_version: 1,
+                protocol_version: VERSION,
                 dof: 2,
                 h: 4,
                 s: 1,
@@ -113,12 +113,27 @@ fn vectors() -> Vec<Vector> {
             4,
             Message::Status(Status {
                 state: RunState::Running,
+                t_us: 30_000_000,
                 counters: StatusCounters {
                     requests_sent: 300,
                     chunks_received: 299,
-                    chunks_executed: 298,
-                    chunks_stale: 1,
-                    datagrams_dropped: 0,
+                    chunks_executed: 296,
+                    chunks_stale: 2,
+                    chunks_skipped: 130,
+                    chunks_rejected: 1,
+                    requests_lost: 1,
+                    underruns: 1,
+                    timeouts: 0,
+                    faults: 0,
+                    estops: 0,
+                    servo_overruns: 3,
+                    datagrams_accepted: 1_000,
+                    messages: 700,
+                    incomplete_dropped: 1,
+                    rejects_sent: 5,
+                    rejects_suppressed: 1,
+                    rejects_received: 0,
+                    dropped: [0, 0, 0, 0, 0, 0, 2, 1, 0, 0, 0, 0, 0, 0, 1, 2, 0, 1],
                 },
             }),
         ),
@@ -198,7 +213,7 @@ fn render(vec: &Vector) -> Value {
 
 fn document() -> Value {
     json!({
-        "description": "seam link protocol v1 golden vectors: HMAC-SHA256/16 over header||payload; see docs/protocol.md",
+        "description": "seam link protocol v2 golden vectors: HMAC-SHA256/16 over header||payload; see docs/protocol.md",
         "version": VERSION,
         "key_hex": hex(&key()),
         "max_datagram": MAX_DATAGRAM,

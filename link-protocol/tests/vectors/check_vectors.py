@@ -12,6 +12,7 @@ import os
 import struct
 import sys
 
+VERSION = 2
 MAX_DATAGRAM = 1472
 FRAG = MAX_DATAGRAM - 32  # body bytes per fragment
 
@@ -26,10 +27,17 @@ SCHEMA = {
               ("frames", "[f32]")],
     "TimeSyncRequest": [("t1_us", "u64")],
     "TimeSyncReply": [("t1_us", "u64"), ("t2_us", "u64"), ("t3_us", "u64")],
-    "Status": [("state", "enum:RunState"), ("counters", "struct:StatusCounters")],
+    "Status": [("state", "enum:RunState"), ("t_us", "u64"),
+               ("counters", "struct:StatusCounters")],
     "StatusCounters": [("requests_sent", "u32"), ("chunks_received", "u32"),
                        ("chunks_executed", "u32"), ("chunks_stale", "u32"),
-                       ("datagrams_dropped", "u32")],
+                       ("chunks_skipped", "u32"), ("chunks_rejected", "u32"), ("requests_lost", "u32"),
+                       ("underruns", "u32"), ("timeouts", "u32"), ("faults", "u32"),
+                       ("estops", "u32"), ("servo_overruns", "u32"),
+                       ("datagrams_accepted", "u32"), ("messages", "u32"),
+                       ("incomplete_dropped", "u32"), ("rejects_sent", "u32"),
+                       ("rejects_suppressed", "u32"), ("rejects_received", "u32"),
+                       ("dropped", "u32x18")],
     "Telemetry": [("t_us", "u64"), ("d_est", "u8"), ("d_median", "f32"), ("d_p95", "f32"),
                   ("tracking_error_max", "f32"), ("servo_overruns", "u32")],
     "Reject": [("reason", "enum:RejectReason"), ("counter", "u64"), ("request_id", "u32")],
@@ -66,6 +74,10 @@ def encode(kind, fields):
             out += varint(v)
         elif ty == "f32":
             out += struct.pack("<f", v)
+        elif ty == "u32x18":
+            # A fixed-length array: no count prefix, one varint per element.
+            assert len(v) == 18, (name, len(v))
+            out += b"".join(varint(x) for x in v)
         elif ty == "[f32]":
             out += varint(len(v)) + b"".join(struct.pack("<f", x) for x in v)
         elif ty.startswith("enum:"):
@@ -80,7 +92,7 @@ def datagrams(key, kind_byte, sender, counter, body):
     out = []
     for i in range(count):
         payload = body[i * FRAG:(i + 1) * FRAG]
-        header = struct.pack("<BBBBQBBH", 0x53, 1, kind_byte, sender, counter + i, i, count,
+        header = struct.pack("<BBBBQBBH", 0x53, VERSION, kind_byte, sender, counter + i, i, count,
                              len(body))
         tag = hmac.new(key, header + payload, hashlib.sha256).digest()[:16]
         out.append((header + payload + tag).hex())
@@ -91,6 +103,7 @@ def main():
     path = sys.argv[1] if len(sys.argv) > 1 else os.path.join(
         os.path.dirname(__file__), "link_vectors.json")
     doc = json.load(open(path))
+    assert doc["version"] == VERSION, doc["version"]
     key = bytes.fromhex(doc["key_hex"])
     for v in doc["vectors"]:
         body = encode(v["kind"], v["message"])
