@@ -25,3 +25,4 @@ pub use config::RobotConfig;
 pub use controller::{Controller, InitError, TickInput};
 pub use safety::SafetyState;
 pub use schedule::{ChunkIn, Method};
+pub use uplink::{Uplink, UplinkConfig};

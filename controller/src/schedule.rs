@@ -13,6 +13,40 @@
 //! - `async+blend`: on arrival the new chunk's overlap is blended with the plan in force:
 //!   new(i) ← w(i)·plan(t_i) + (1 − w(i))·new(i), with t_i = t_obs + i·Δ and w the
 //!   precomputed blend weights.
+//!
+//! # Requests in flight (policy-side methods)
+//! With d_est > s a request goes out before the answer to the previous one has arrived
+//! (two in flight with the defaults). The plan in force at request n+1 is then chunk n−1,
+//! but by the time chunk n+1 is switched in the robot executes chunk n, which conformed to
+//! the older plan only in its own delay region: chunk n+1 matches a plan that is no longer
+//! executed, and the seam is as large as with `async`. [`Pipeline`] chooses what to do:
+//!
+//! - [`Pipeline::InForce`]: the literal scheme: commit to the plan in force, switch to every
+//!   chunk.
+//! - [`Pipeline::Expected`]: commit to the plan as it is expected to stand once the chunks in
+//!   flight are switched in: the latest in-flight request's committed plan weighted by its
+//!   weights, the plan in force for the rest (the part of that chunk the controller cannot
+//!   know).
+//! - [`Pipeline::Committed`]: as `Expected`, and while requests overlap the weights are 1 up
+//!   to d_est + s instead of d_est, so that the frames an in-flight chunk will execute are
+//!   known when the next request goes out. The executed trajectory is then the committed
+//!   plan only: the policy's own frames reach the robot two requests later, blended in by
+//!   the controller.
+//! - [`Pipeline::Conditioned`] (the default): commit to the plan in force and switch only to
+//!   chunks whose request committed to the plan in force at arrival. Another chunk is not
+//!   executed (counted as `skipped`, answered as superseded) while a request committed to
+//!   the plan in force is still expected in time (by t_obs + (d_est + s)·Δ, before the plan
+//!   runs out); otherwise it is switched in as usual. Requests still go out every s frames;
+//!   with two in flight every other chunk is executed (for s frames more each) and the
+//!   others cover the loss of one.
+//!
+//! The controller-side methods ignore the choice: `sync` has one request in flight by
+//! construction, `async` and `async+blend` execute every chunk.
+//!
+//! A policy server that composes the prior itself (request ids are consecutive; it knows the
+//! chunks it sent and when they arrive, and can lay them over the plan from their arrival
+//! on) should run with `InForce`: `Conditioned` would skip the very chunks it composed for.
+//! `tests/schedule_pipeline.rs` measures every choice.
 
 use crate::align::{switch_frame, AlignBounds, AlignError};
 use crate::config::{RobotConfig, MAX_DOF, MAX_H};
@@ -100,6 +134,68 @@ impl fmt::Display for Method {
     }
 }
 
+/// How the policy-side methods handle requests in flight (see the module documentation).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum Pipeline {
+    /// Commit to the plan in force; switch to every chunk.
+    InForce,
+    /// Commit to the plan expected once the chunks in flight are switched in.
+    Expected,
+    /// `Expected`, with the frames in-flight chunks will execute committed as well.
+    Committed,
+    /// Commit to the plan in force; switch only to chunks conditioned on the plan in force
+    /// while one is expected in time.
+    #[default]
+    Conditioned,
+}
+
+impl Pipeline {
+    /// All four.
+    pub const ALL: [Pipeline; 4] = [
+        Pipeline::InForce,
+        Pipeline::Expected,
+        Pipeline::Committed,
+        Pipeline::Conditioned,
+    ];
+
+    /// Lower-case name (`in-force`).
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Pipeline::InForce => "in-force",
+            Pipeline::Expected => "expected",
+            Pipeline::Committed => "committed",
+            Pipeline::Conditioned => "conditioned",
+        }
+    }
+
+    /// Parses a name.
+    #[must_use]
+    pub fn from_name(s: &str) -> Option<Pipeline> {
+        Pipeline::ALL.into_iter().find(|p| p.as_str() == s)
+    }
+
+    /// `true` if a request's plan is composed from the latest in-flight request's plan.
+    const fn composes(self) -> bool {
+        matches!(self, Pipeline::Expected | Pipeline::Committed)
+    }
+
+    /// The frames a request commits with weight 1 (where its schedule starts to fall).
+    const fn commit_start(self, d_est: usize, s: usize) -> usize {
+        if matches!(self, Pipeline::Committed) && d_est > s {
+            d_est + s
+        } else {
+            d_est
+        }
+    }
+}
+
+impl fmt::Display for Pipeline {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// A chunk as it arrives from the link (already authenticated and decoded).
 #[derive(Clone, Copy, Debug)]
 pub struct ChunkIn<'a> {
@@ -136,7 +232,10 @@ pub enum ChunkError {
     },
     /// No request with this id is in flight (never sent, answered already, or given up).
     UnknownRequest,
-    /// An older observation than the plan in force: a late chunk overtaken by a newer one.
+    /// Not executed because the plan in force supersedes it: an older observation than the
+    /// plan in force (a late chunk overtaken by a newer one), or, with
+    /// [`Pipeline::Conditioned`], a chunk conditioned on a plan no longer in force while one
+    /// conditioned on the plan in force is on its way.
     Superseded,
     /// The timing does not align (stale or from the future).
     Align(AlignError),
@@ -182,8 +281,11 @@ pub struct ScheduleCounters {
     pub received: u32,
     /// Chunks that became the plan.
     pub executed: u32,
-    /// Stale chunks (k ≥ H − s, too old, or superseded).
+    /// Stale chunks (k ≥ H − s, too old, or superseded by a newer plan).
     pub stale: u32,
+    /// Chunks not executed because they were conditioned on a plan no longer in force while
+    /// one conditioned on the plan in force was expected ([`Pipeline::Conditioned`]).
+    pub skipped: u32,
     /// Chunks refused for shape, values, timing in the future or unknown request.
     pub rejected: u32,
     /// Requests dropped from the in-flight table unanswered.
@@ -229,13 +331,41 @@ pub struct RequestView<'a> {
     pub weights: &'a [f32],
 }
 
+/// A request in flight, as the pipeline sees it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Pending {
+    id: u32,
+    /// Request id of the plan in force when it was sent (0: none).
+    base: u32,
+    t_obs: Instant,
+}
+
+/// The plan sent with the latest request.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Sent {
+    id: u32,
+    t_obs: Instant,
+    frames: usize,
+    /// The weights its chunk is expected to honour the plan with.
+    weights: Weights,
+}
+
 /// The scheduler: chunk ring, weights, alignment, delay estimate, requests.
 #[derive(Debug)]
 pub struct Scheduler {
     method: Method,
+    pipeline: Pipeline,
     ring: ChunkRing<RING_SLOTS>,
     blend: Weights,
     upstream: Option<Weights>,
+    /// The weights an in-flight chunk is expected to honour its plan with (the upstream
+    /// weights, a `step` replaced by the `linear` ramp of the same start: a prefix-conditioned
+    /// chunk continues smoothly from its prefix).
+    estimate: Option<Weights>,
+    pending: heapless::Vec<Pending, MAX_IN_FLIGHT>,
+    sent: Option<Sent>,
+    /// The plan sent with the previous request, while the next one is composed.
+    prev_buf: [f32; MAX_H * MAX_DOF],
     delay: DelayEstimator,
     in_flight: InFlightTable<MAX_IN_FLIGHT>,
     bounds: AlignBounds,
@@ -253,10 +383,18 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
-    /// A scheduler for `config` executing `method`.
+    /// A scheduler for `config` executing `method`, with the default [`Pipeline`].
     #[must_use]
     pub fn new(config: &RobotConfig, method: Method) -> Scheduler {
+        Scheduler::with_pipeline(config, method, Pipeline::default())
+    }
+
+    /// A scheduler for `config` executing `method` with `pipeline` (which only the
+    /// policy-side methods use).
+    #[must_use]
+    pub fn with_pipeline(config: &RobotConfig, method: Method, pipeline: Pipeline) -> Scheduler {
         let (h, s, d_est) = (config.h, config.s, config.d_est);
+        let start = pipeline.commit_start(d_est, s);
         let mut min = [0.0f32; MAX_DOF];
         let mut max = [0.0f32; MAX_DOF];
         for j in config.joints() {
@@ -268,11 +406,18 @@ impl Scheduler {
         let frame = Duration::from_micros(config.frame_period_us() as i64);
         Scheduler {
             method,
+            pipeline,
             ring: ChunkRing::new(),
             blend: Weights::new(Schedule::Linear, h, s, d_est),
             upstream: method
                 .upstream_schedule()
-                .map(|sch| Weights::new(sch, h, s, d_est)),
+                .map(|sch| Weights::new(sch, h, s, start)),
+            estimate: method
+                .upstream_schedule()
+                .map(|sch| Weights::new(estimate_schedule(sch), h, s, start)),
+            pending: heapless::Vec::new(),
+            sent: None,
+            prev_buf: [0.0; MAX_H * MAX_DOF],
             delay: DelayEstimator::new(
                 config.delay_mode,
                 d_est,
@@ -305,6 +450,12 @@ impl Scheduler {
     #[must_use]
     pub const fn method(&self) -> Method {
         self.method
+    }
+
+    /// The pipeline.
+    #[must_use]
+    pub const fn pipeline(&self) -> Pipeline {
+        self.pipeline
     }
 
     /// Counters.
@@ -345,6 +496,8 @@ impl Scheduler {
             .lost_requests
             .saturating_add(self.in_flight.len() as u32);
         self.in_flight.clear();
+        self.pending.clear();
+        self.sent = None;
         self.sync_pending = false;
         self.next_request = Some(now);
         self.request_ready = None;
@@ -388,7 +541,15 @@ impl Scheduler {
         }
         let due = match self.method {
             Method::Sync => {
-                !self.sync_pending
+                // A request whose answer would now be stale is given up: ask again, so one
+                // lost request or chunk cannot stall sync for good.
+                let give_up = Duration::from_micros(
+                    self.frame_us() * self.bounds.h.saturating_sub(self.bounds.s).max(1) as i64,
+                )
+                .min(self.bounds.max_age);
+                let waiting = self.sync_pending
+                    && self.pending.last().is_some_and(|p| now - p.t_obs < give_up);
+                !waiting
                     && match self.ring.active() {
                         None => true,
                         Some(p) => self.plan_x(p, now) >= self.bounds.s as f64,
@@ -413,11 +574,24 @@ impl Scheduler {
         }
         let id = self.next_id;
         self.next_id = self.next_id.wrapping_add(1).max(1);
+        // Compose from the latest request's plan while its chunk is still to come.
+        let compose = self.pipeline.composes()
+            && self
+                .sent
+                .is_some_and(|s| self.pending.last().is_some_and(|p| p.id == s.id));
         let before = self.in_flight.evicted;
         self.in_flight.insert(InFlight {
             id,
             t_obs: now,
             sent: now,
+        });
+        if self.pending.is_full() && !self.pending.is_empty() {
+            self.pending.remove(0);
+        }
+        let _ = self.pending.push(Pending {
+            id,
+            base: self.ring.active().map_or(0, |p| p.request_id),
+            t_obs: now,
         });
         self.counters.lost_requests = self
             .counters
@@ -425,38 +599,83 @@ impl Scheduler {
             .saturating_add(self.in_flight.evicted - before);
         self.sync_pending = self.method == Method::Sync;
         self.counters.requests = self.counters.requests.saturating_add(1);
-        self.fill_committed_plan(now);
+        self.fill_committed_plan(id, now, compose);
         self.request_ready = Some((id, now));
     }
 
     /// The committed plan over frames [0, H − s) of a chunk observed at `t_obs`, as far as
-    /// the plan in force reaches.
-    fn fill_committed_plan(&mut self, t_obs: Instant) {
-        self.plan_frames = 0;
-        if self.upstream.is_none() {
-            return;
+    /// the plan in force (or, when composing, the previous request's plan) reaches.
+    ///
+    /// Composed frames are the chunk the previous request is expected to bring:
+    /// w(x)·sent(x) + (1 − w(x))·plan(x) with x its frame index and w its estimate weights.
+    fn fill_committed_plan(&mut self, id: u32, t_obs: Instant, compose: bool) {
+        let dof = self.dof;
+        let prev = if compose { self.sent } else { None };
+        if let Some(p) = prev {
+            let n = (p.frames * dof).min(self.plan_buf.len());
+            if let (Some(dst), Some(src)) = (self.prev_buf.get_mut(..n), self.plan_buf.get(..n)) {
+                dst.copy_from_slice(src);
+            }
         }
-        let Some(plan) = self.ring.active() else {
+        self.plan_frames = 0;
+        self.sent = None;
+        let Some(estimate) = self.estimate else {
             return;
         };
+        let plan = self.ring.active();
         let overlap = self.bounds.h.saturating_sub(self.bounds.s);
-        let dof = self.dof;
-        let x0 = self.plan_x(plan, t_obs);
+        let frame_us = self.frame_us() as f64;
+        let x_plan = plan.map(|p| self.plan_x(p, t_obs));
+        let x_prev = prev.map(|p| (t_obs - p.t_obs).as_micros() as f64 / frame_us);
         let mut frames = 0;
         for i in 0..overlap {
-            let x = x0 + i as f64;
-            if x > plan.last_index() {
+            let xa = x_plan
+                .map(|x| x + i as f64)
+                .filter(|x| plan.is_some_and(|p| *x <= p.last_index()));
+            let xp = prev.zip(x_prev).and_then(|(p, x)| {
+                let x = x + i as f64;
+                (x >= 0.0 && x <= p.frames.saturating_sub(1) as f64)
+                    .then(|| (x, f64::from(p.weights.at(x))))
+            });
+            if xa.is_none() && xp.is_none() {
                 break;
             }
             let Some(row) = self.plan_buf.get_mut(i * dof..(i + 1) * dof) else {
                 break;
             };
             for (d, v) in row.iter_mut().enumerate() {
-                *v = plan.sample(d, x) as f32;
+                let a = plan.zip(xa).map(|(p, x)| p.sample(d, x));
+                let e = xp.map(|(x, w)| (sample_frames(&self.prev_buf, dof, x, d), w));
+                *v = match (e, a) {
+                    (Some((e, w)), Some(a)) => w * e + (1.0 - w) * a,
+                    (Some((e, _)), None) => e,
+                    (None, Some(a)) => a,
+                    (None, None) => 0.0,
+                } as f32;
             }
             frames = i + 1;
         }
         self.plan_frames = frames;
+        if frames > 0 {
+            self.sent = Some(Sent {
+                id,
+                t_obs,
+                frames,
+                weights: estimate,
+            });
+        }
+    }
+
+    /// `true` if a request committed to `active` is still expected in time: by
+    /// t_obs + (d_est + s)·Δ, after `now` and before `active` runs out.
+    fn conditioned_expected(&self, now: Instant, active: &Chunk) -> bool {
+        let frame = self.frame_us();
+        let wait = Duration::from_micros(frame * (self.delay.d_est() + self.bounds.s) as i64);
+        let end = active.t0 + Duration::from_micros((active.last_index() * frame as f64) as i64);
+        self.pending.iter().any(|p| {
+            let by = p.t_obs + wait;
+            p.base == active.request_id && by > now && by <= end
+        })
     }
 
     /// The request prepared by the last [`Scheduler::poll`], once.
@@ -506,28 +725,43 @@ impl Scheduler {
     /// Offers a chunk that arrived at `now`. On success it is the plan from now on.
     pub fn on_chunk(&mut self, now: Instant, c: &ChunkIn<'_>) -> Result<Accepted, ChunkError> {
         self.counters.received = self.counters.received.saturating_add(1);
-        let r = self.accept(now, c);
-        match r {
-            Ok(_) => self.counters.executed = self.counters.executed.saturating_add(1),
-            Err(ChunkError::Superseded | ChunkError::Align(AlignError::Stale { .. })) => {
-                self.counters.stale = self.counters.stale.saturating_add(1);
+        match self.accept(now, c) {
+            Ok(a) => {
+                self.counters.executed = self.counters.executed.saturating_add(1);
+                Ok(a)
             }
-            Err(_) => self.counters.rejected = self.counters.rejected.saturating_add(1),
+            Err(Refusal::Skipped) => {
+                self.counters.skipped = self.counters.skipped.saturating_add(1);
+                Err(ChunkError::Superseded)
+            }
+            Err(Refusal::Error(
+                e @ (ChunkError::Superseded | ChunkError::Align(AlignError::Stale { .. })),
+            )) => {
+                self.counters.stale = self.counters.stale.saturating_add(1);
+                Err(e)
+            }
+            Err(Refusal::Error(e)) => {
+                self.counters.rejected = self.counters.rejected.saturating_add(1);
+                Err(e)
+            }
         }
-        r
     }
 
-    fn accept(&mut self, now: Instant, c: &ChunkIn<'_>) -> Result<Accepted, ChunkError> {
+    fn accept(&mut self, now: Instant, c: &ChunkIn<'_>) -> Result<Accepted, Refusal> {
         self.validate(c)?;
         // Shape, values and a future t_obs are checked before the request is consumed, so a
         // broken chunk cannot cancel a genuine request; a stale answer does consume it.
         let k = switch_frame(c.t_obs, now, &self.bounds);
         if let Err(e @ AlignError::Future { .. }) = k {
-            return Err(ChunkError::Align(e));
+            return Err(ChunkError::Align(e).into());
         }
         if self.in_flight.take(c.request_id).is_none() {
-            return Err(ChunkError::UnknownRequest);
+            return Err(ChunkError::UnknownRequest.into());
         }
+        let base = match self.pending.iter().position(|p| p.id == c.request_id) {
+            Some(i) => Some(self.pending.remove(i).base),
+            None => None,
+        };
         if self.method == Method::Sync {
             self.sync_pending = false;
         }
@@ -536,14 +770,25 @@ impl Scheduler {
         {
             let d = self.delay.d_est();
             self.blend.update_d_est(d);
+            let start = self.pipeline.commit_start(d, self.bounds.s);
             if let Some(w) = self.upstream.as_mut() {
-                w.update_d_est(d);
+                w.update_d_est(start);
+            }
+            if let Some(w) = self.estimate.as_mut() {
+                w.update_d_est(start);
             }
         }
         let k = k.map_err(ChunkError::Align)?;
         if let Some(active) = self.ring.active() {
             if self.method.is_aligned() && c.t_obs <= active.t_obs {
-                return Err(ChunkError::Superseded);
+                return Err(ChunkError::Superseded.into());
+            }
+            if self.pipeline == Pipeline::Conditioned
+                && self.upstream.is_some()
+                && base.is_some_and(|b| b != active.request_id)
+                && self.conditioned_expected(now, active)
+            {
+                return Err(Refusal::Skipped);
             }
         }
         let method = self.method;
@@ -551,10 +796,10 @@ impl Scheduler {
         let frame_us = self.frame_us();
         let (staging, active) = self.ring.staging_and_active();
         let Some(slot) = staging else {
-            return Err(ChunkError::Shape);
+            return Err(ChunkError::Shape.into());
         };
         if !slot.fill(c.h, c.dof, c.frames) {
-            return Err(ChunkError::Shape);
+            return Err(ChunkError::Shape.into());
         }
         slot.request_id = c.request_id;
         slot.t_obs = c.t_obs;
@@ -570,6 +815,44 @@ impl Scheduler {
             k: if method.is_aligned() { k } else { 0.0 },
             delay_frames,
         })
+    }
+}
+
+/// Why [`Scheduler::accept`] did not execute a chunk.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Refusal {
+    /// Refused or stale.
+    Error(ChunkError),
+    /// Conditioned on a plan no longer in force ([`Pipeline::Conditioned`]).
+    Skipped,
+}
+
+impl From<ChunkError> for Refusal {
+    fn from(e: ChunkError) -> Self {
+        Refusal::Error(e)
+    }
+}
+
+/// The schedule an in-flight chunk is expected to follow its plan with: its own, except that
+/// a hard prefix (`step`) is continued smoothly (`linear` of the same start).
+const fn estimate_schedule(s: Schedule) -> Schedule {
+    match s {
+        Schedule::Step => Schedule::Linear,
+        other => other,
+    }
+}
+
+/// Frame-major `buf` (`dof` values per frame) of DoF `d` at fractional frame `x`, linearly
+/// interpolated between frames.
+fn sample_frames(buf: &[f32], dof: usize, x: f64, d: usize) -> f64 {
+    let at = |i: usize| f64::from(buf.get(i * dof + d).copied().unwrap_or(0.0));
+    let x = if x.is_nan() { 0.0 } else { x.max(0.0) };
+    let i = x as usize;
+    let f = x - i as f64;
+    if f <= 0.0 {
+        at(i)
+    } else {
+        (1.0 - f) * at(i) + f * at(i + 1)
     }
 }
 
@@ -631,6 +914,27 @@ mod tests {
             let a = s.on_chunk(arr, &chunk).unwrap();
             assert!((a.k - d as f64).abs() < 1e-9, "d = {d}: k = {}", a.k);
         }
+    }
+
+    #[test]
+    fn sync_asks_again_when_its_answer_is_lost() {
+        let c = cfg();
+        let mut s = Scheduler::new(&c, Method::Sync);
+        let (first, _) = request(&mut s, Instant::from_millis(0));
+        // Waiting for the answer: no new request while it can still arrive in time.
+        let stale_after = 100 * (c.h - c.s) as u64;
+        let mut t = Instant::from_millis(4);
+        while t < Instant::from_millis(stale_after) {
+            s.poll(t, true);
+            assert!(s.take_request().is_none(), "asked again at {t}");
+            t += Duration::from_millis(4);
+        }
+        // The answer never came: once it would be stale, sync asks again.
+        s.poll(Instant::from_millis(stale_after), true);
+        let again = s
+            .take_request()
+            .expect("a new request after the give-up time");
+        assert_ne!(again.id, first);
     }
 
     #[test]
@@ -796,6 +1100,143 @@ mod tests {
         assert!((out[0] - 0.04).abs() < 1e-6, "holds frame s = 4");
         s.poll(late, true);
         assert!(s.take_request().is_some());
+    }
+
+    fn offer(
+        s: &mut Scheduler,
+        at_ms: u64,
+        id: u32,
+        t_obs: Instant,
+        f: &[f32],
+    ) -> Result<Accepted, ChunkError> {
+        let c = cfg();
+        s.on_chunk(
+            Instant::from_millis(at_ms),
+            &ChunkIn {
+                request_id: id,
+                t_obs,
+                h: c.h,
+                dof: c.dof(),
+                frames: f,
+            },
+        )
+    }
+
+    #[test]
+    fn pipeline_names_round_trip() {
+        for p in Pipeline::ALL {
+            assert_eq!(Pipeline::from_name(p.as_str()), Some(p));
+        }
+        assert_eq!(Pipeline::from_name("every"), None);
+        assert_eq!(Pipeline::default(), Pipeline::Conditioned);
+    }
+
+    #[test]
+    fn conditioned_skips_chunks_made_for_a_replaced_plan() {
+        let c = cfg();
+        let f = frames(0.1, c.dof(), c.h);
+        let mut s = Scheduler::new(&c, Method::Train);
+        let r1 = request(&mut s, Instant::from_millis(0));
+        let r2 = request(&mut s, Instant::from_millis(400)); // no plan yet: base 0
+        assert!(offer(&mut s, 740, r1.0, r1.1, &f).is_ok());
+        let r3 = request(&mut s, Instant::from_millis(800)); // base: chunk 1
+                                                             // Chunk 2 was made for no plan; chunk 3, made for chunk 1, is due by 2 s.
+        assert_eq!(
+            offer(&mut s, 1_140, r2.0, r2.1, &f),
+            Err(ChunkError::Superseded)
+        );
+        assert_eq!(s.plan().unwrap().request_id, r1.0);
+        let r4 = request(&mut s, Instant::from_millis(1_200)); // base: chunk 1
+        assert!(offer(&mut s, 1_540, r3.0, r3.1, &f).is_ok());
+        let r5 = request(&mut s, Instant::from_millis(1_600)); // base: chunk 3
+        assert_eq!(
+            offer(&mut s, 1_940, r4.0, r4.1, &f),
+            Err(ChunkError::Superseded)
+        );
+        // Chunk 5 is lost: chunk 6, made for chunk 3 as well, takes over seamlessly.
+        let r6 = request(&mut s, Instant::from_millis(2_000)); // base: chunk 3
+        let r7 = request(&mut s, Instant::from_millis(2_400)); // base: chunk 3
+        assert!(offer(&mut s, 2_740, r6.0, r6.1, &f).is_ok());
+        let r8 = request(&mut s, Instant::from_millis(2_800)); // base: chunk 6
+        let r9 = request(&mut s, Instant::from_millis(3_200)); // base: chunk 6
+                                                               // Chunk 7 (made for chunk 3) comes late, when chunk 8 is overdue (due by 4.0 s) and
+                                                               // chunk 9 would be due only after chunk 6 runs out (4.4 s > 4.3 s): it is executed
+                                                               // rather than waited for.
+        assert!(offer(&mut s, 4_050, r7.0, r7.1, &f).is_ok());
+        assert_eq!(s.plan().unwrap().request_id, r7.0);
+        let _ = (r5, r8, r9);
+        let n = s.counters();
+        assert_eq!((n.executed, n.skipped, n.stale, n.rejected), (4, 2, 0, 0));
+    }
+
+    #[test]
+    fn conditioned_leaves_the_controller_side_methods_alone() {
+        let c = cfg();
+        let f = frames(0.1, c.dof(), c.h);
+        for m in [Method::Async, Method::AsyncBlend] {
+            let mut s = Scheduler::with_pipeline(&c, m, Pipeline::Conditioned);
+            let r1 = request(&mut s, Instant::from_millis(0));
+            let r2 = request(&mut s, Instant::from_millis(400));
+            assert!(offer(&mut s, 740, r1.0, r1.1, &f).is_ok());
+            let _ = request(&mut s, Instant::from_millis(800));
+            assert!(offer(&mut s, 1_140, r2.0, r2.1, &f).is_ok(), "{m}");
+            assert_eq!(s.counters().skipped, 0);
+        }
+    }
+
+    #[test]
+    fn expected_plan_is_the_in_flight_chunk_as_committed() {
+        let c = cfg();
+        let dof = c.dof();
+        let ramp: heapless::Vec<f32, { MAX_H * MAX_DOF }> =
+            (0..c.h * dof).map(|i| (i / dof) as f32 * 0.01).collect();
+        let flat = frames(0.4, dof, c.h);
+        let plan_at = |p: Pipeline, i: usize| {
+            let mut s = Scheduler::with_pipeline(&c, Method::Simple, p);
+            let r1 = request(&mut s, Instant::from_millis(0));
+            let _r2 = request(&mut s, Instant::from_millis(400));
+            let r3 = request(&mut s, Instant::from_millis(800));
+            assert!(offer(&mut s, 700, r1.0, r1.1, &ramp).is_ok());
+            // Request 4 commits to chunk 1 (frames 12..23 of the ramp); chunk 3 (flat) is
+            // switched in before request 5 goes out while chunk 4 is still in flight.
+            let _r4 = request(&mut s, Instant::from_millis(1_200));
+            assert!(offer(&mut s, 1_500, r3.0, r3.1, &flat).is_ok());
+            s.poll(Instant::from_millis(1_600), true);
+            let r = s.take_request().unwrap();
+            r.plan[i * dof]
+        };
+        let w = Weights::new(Schedule::Linear, c.h, c.s, c.d_est);
+        for i in [0, 3, 5, 7, 8, 12] {
+            let x = i + 4; // frame of chunk 4
+            let want = if x < 12 {
+                let committed = 0.01 * (12 + x) as f32;
+                w.get(x) * committed + (1.0 - w.get(x)) * 0.4
+            } else {
+                0.4
+            };
+            let got = plan_at(Pipeline::Expected, i);
+            assert!((got - want).abs() < 1e-5, "frame {i}: {got} vs {want}");
+            assert!((plan_at(Pipeline::InForce, i) - 0.4).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn committed_weights_cover_the_in_flight_window() {
+        let c = cfg();
+        let mut s = Scheduler::with_pipeline(&c, Method::Train, Pipeline::Committed);
+        s.poll(Instant::from_millis(0), true);
+        let r = s.take_request().unwrap();
+        assert_eq!(r.d_est, c.d_est);
+        assert_eq!(r.weights[..c.d_est + c.s], [1.0; 12]);
+        assert_eq!(r.weights[c.d_est + c.s], 0.0);
+        // One in flight (s ≥ d_est): the paper's weights.
+        let mut one = c;
+        one.s = 8;
+        let mut s = Scheduler::with_pipeline(&one, Method::Train, Pipeline::Committed);
+        s.poll(Instant::from_millis(0), true);
+        let r = s.take_request().unwrap();
+        assert_eq!(r.weights[..8], [1.0; 8]);
+        assert_eq!(r.weights[8], 0.0);
     }
 
     #[test]

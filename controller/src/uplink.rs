@@ -1,2 +1,1014 @@
 //! The controller side of the upstream link: datagrams in, chunks to the scheduler; requests,
 //! time-sync replies, status and rejects out.
+//!
+//! ```text
+//! datagram ──► Receiver (length, header, MAC, replay, reassembly, body, shape, limits)
+//!                 │ Hello            ──► the controller's Hello back
+//!                 │ TimeSyncRequest  ──► TimeSyncReply (t2 = t3 = controller time)
+//!                 │ Chunk            ──► Controller::on_chunk ──► Reject if refused
+//!                 │ any refusal      ──► counted; Reject if the MAC verified (rate-limited)
+//! poll ──► Controller::take_request ──► InferenceRequest (fragmented) ; Status every period
+//! ```
+//!
+//! Every datagram that passes the MAC and the replay window keeps the upstream alive
+//! ([`Controller::on_upstream_alive`]); a replayed or forged datagram does not. Nothing that
+//! fails a check reaches the scheduler. Output goes through `tx`, one datagram per call; the
+//! transport (UDP socket, serial port with COBS) is the caller's.
+//!
+//! [`Uplink`] allocates nothing and never panics: messages are built in place in fixed
+//! buffers owned by the uplink (about 24 KiB with the receiver's reassembly buffers).
+
+use core::fmt;
+
+use seam_hal::{Duration, Instant};
+use seam_link_protocol::header::Kind;
+use seam_link_protocol::{
+    datagrams, Chunk, DecodeError, EncodeError, Hello, InferenceRequest, Key, LinkConfig,
+    LinkCounters, Message, Receiver, Reject, RejectReason, RunState, Sender, Status,
+    StatusCounters, TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, REJECT_REASONS, VERSION,
+};
+
+use crate::align::AlignError;
+use crate::config::{RobotConfig, MAX_DOF};
+use crate::controller::Controller;
+use crate::safety::{FaultReason, SafetyState};
+use crate::schedule::{Accepted, ChunkError, ChunkIn, Method};
+
+/// Bytes of the transmit buffer: the largest message, fragmented.
+pub const TX_BUFFER: usize = MAX_FRAGMENTS * MAX_DATAGRAM;
+
+/// Settings of an [`Uplink`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct UplinkConfig {
+    /// Sender id of the controller's datagrams (0 by convention; the policy uses 1).
+    pub sender_id: u8,
+    /// Counter of the first datagram. Counters never repeat under one key: a board
+    /// without persistent storage starts each run at `boot_epoch << 32`.
+    pub first_counter: u64,
+    /// Period of the [`Status`] messages.
+    pub status_period: Duration,
+    /// Smallest interval between two Rejects with the same reason.
+    pub reject_interval: Duration,
+}
+
+impl Default for UplinkConfig {
+    fn default() -> Self {
+        UplinkConfig {
+            sender_id: 0,
+            first_counter: 1,
+            status_period: Duration::from_secs(1),
+            reject_interval: Duration::from_millis(100),
+        }
+    }
+}
+
+/// Why an [`Uplink`] could not be made.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SetupError {
+    /// The robot's DoF, H or position limits do not fit the link protocol.
+    Link(seam_link_protocol::ConfigError),
+    /// The frame or servo period, or s, does not fit its field in [`Hello`].
+    Timing,
+}
+
+impl fmt::Display for SetupError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SetupError::Link(e) => write!(f, "link configuration: {e}"),
+            SetupError::Timing => f.write_str("frame period, servo period or s out of range"),
+        }
+    }
+}
+
+impl core::error::Error for SetupError {}
+
+/// What an accepted datagram was.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Event {
+    /// An authenticated fragment of a message not yet complete.
+    Fragment,
+    /// The policy's Hello; the controller's Hello was sent back.
+    Hello(Hello),
+    /// A time-sync request; the reply was sent.
+    TimeSync,
+    /// A chunk the scheduler accepted: it is the plan from now on.
+    Chunk(Accepted),
+    /// A Status from the peer.
+    Status(Status),
+    /// A Reject from the peer (counted).
+    Reject(Reject),
+    /// An authenticated message the controller has no use for (a request, a time-sync
+    /// reply, telemetry).
+    Ignored(Kind),
+}
+
+/// A datagram or message that was refused (and counted).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dropped {
+    /// Why.
+    pub reason: RejectReason,
+    /// The MAC verified and the counter was fresh: the datagram comes from the peer, and
+    /// its source address may be taken as the reply address. `false` for unauthenticated,
+    /// replayed and duplicated datagrams.
+    pub fresh: bool,
+    /// A [`Reject`] was sent (authenticated sender, not rate-limited).
+    pub answered: bool,
+}
+
+impl fmt::Display for Dropped {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "dropped: {}", self.reason)?;
+        if self.answered {
+            f.write_str(" (answered)")?;
+        }
+        Ok(())
+    }
+}
+
+/// Counters of the uplink, beyond the link's own [`LinkCounters`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct UplinkCounters {
+    /// Hellos received and answered.
+    pub hellos: u32,
+    /// Time-sync requests answered.
+    pub time_syncs: u32,
+    /// Chunk messages delivered by the link (accepted or refused by the scheduler).
+    pub chunks: u32,
+    /// Chunk messages the link refused for their shape or values (never offered to the
+    /// scheduler).
+    pub chunks_invalid: u32,
+    /// Status messages received.
+    pub statuses_received: u32,
+    /// Reject messages received.
+    pub rejects_received: u32,
+    /// Authenticated messages of no use to the controller.
+    pub ignored: u32,
+    /// Inference requests sent.
+    pub requests_sent: u32,
+    /// Status messages sent.
+    pub statuses_sent: u32,
+    /// Reject messages sent.
+    pub rejects_sent: u32,
+    /// Rejects not sent because of the rate limit.
+    pub rejects_suppressed: u32,
+    /// Messages that could not be encoded (counter exhausted, oversized).
+    pub send_errors: u32,
+    /// Refusals after the link's checks, by [`RejectReason`] wire number: chunks the
+    /// scheduler refused, Hellos that do not match.
+    pub refused: [u32; REJECT_REASONS],
+}
+
+/// The controller end of the upstream link.
+pub struct Uplink {
+    config: UplinkConfig,
+    sender: Sender,
+    receiver: Receiver,
+    hello: Hello,
+    peer_hello: Option<Hello>,
+    request: Message,
+    tx_buf: [u8; TX_BUFFER],
+    next_status: Option<Instant>,
+    last_reject: [Option<Instant>; REJECT_REASONS],
+    servo_overruns: u32,
+    counters: UplinkCounters,
+}
+
+impl fmt::Debug for Uplink {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Uplink")
+            .field("hello", &self.hello)
+            .field("peer_hello", &self.peer_hello)
+            .field("counters", &self.counters)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The wire method for a controller method.
+#[must_use]
+pub const fn wire_method(m: Method) -> seam_link_protocol::Method {
+    use seam_link_protocol::Method as W;
+    match m {
+        Method::Sync => W::Sync,
+        Method::Async => W::Async,
+        Method::AsyncBlend => W::AsyncBlend,
+        Method::Simple => W::Simple,
+        Method::Infer => W::Infer,
+        Method::Train => W::Train,
+    }
+}
+
+/// The reason told upstream for a chunk the scheduler refused.
+#[must_use]
+pub const fn chunk_reason(e: &ChunkError) -> RejectReason {
+    match e {
+        ChunkError::Shape => RejectReason::WrongShape,
+        ChunkError::NonFinite { .. } => RejectReason::NonFinite,
+        ChunkError::OutOfLimits { .. } => RejectReason::OutOfLimits,
+        ChunkError::UnknownRequest => RejectReason::UnknownRequest,
+        ChunkError::Superseded | ChunkError::Align(AlignError::Stale { .. }) => RejectReason::Stale,
+        ChunkError::Align(AlignError::Future { .. }) => RejectReason::FromFuture,
+    }
+}
+
+/// The coarse state sent upstream.
+#[must_use]
+pub const fn run_state(s: SafetyState) -> RunState {
+    match s {
+        SafetyState::Enabling => RunState::Idle,
+        SafetyState::Running => RunState::Running,
+        SafetyState::Holding(_) | SafetyState::Stopping(_) => RunState::Holding,
+        SafetyState::Fault(FaultReason::EStop) => RunState::EStop,
+        SafetyState::Fault(_) => RunState::Fault,
+    }
+}
+
+/// `true` if a datagram refused for `e` passed the MAC and the replay window.
+const fn is_fresh(e: DecodeError) -> bool {
+    matches!(
+        e,
+        DecodeError::FragmentMismatch
+            | DecodeError::Malformed
+            | DecodeError::WrongShape
+            | DecodeError::NonFinite
+            | DecodeError::OutOfLimits
+    )
+}
+
+fn sat32(x: u64) -> u32 {
+    u32::try_from(x).unwrap_or(u32::MAX)
+}
+
+fn bump(c: &mut u32) {
+    *c = c.saturating_add(1);
+}
+
+/// Encodes `msg` and hands its datagrams to `tx`.
+fn send(
+    sender: &mut Sender,
+    buf: &mut [u8],
+    msg: &Message,
+    tx: &mut dyn FnMut(&[u8]),
+) -> Result<(), EncodeError> {
+    let used = sender.encode(msg, buf)?;
+    for d in datagrams(buf.get(..used).unwrap_or(&[])) {
+        tx(d);
+    }
+    Ok(())
+}
+
+impl Uplink {
+    /// An uplink for `robot`, authenticating with `key`. Chunks are checked against the
+    /// robot's DoF, H and per-joint position limits (no margin: the scheduler's bounds).
+    ///
+    /// # Errors
+    /// [`SetupError`] if the robot does not fit the protocol.
+    pub fn new(key: Key, robot: &RobotConfig, config: UplinkConfig) -> Result<Self, SetupError> {
+        let dof = u8::try_from(robot.dof())
+            .map_err(|_| SetupError::Link(seam_link_protocol::ConfigError::BadShape))?;
+        let h = u8::try_from(robot.h)
+            .map_err(|_| SetupError::Link(seam_link_protocol::ConfigError::BadShape))?;
+        let s = u8::try_from(robot.s).map_err(|_| SetupError::Timing)?;
+        let mut lower = [0.0f32; MAX_DOF];
+        let mut upper = [0.0f32; MAX_DOF];
+        for (j, (lo, hi)) in robot.joints().zip(lower.iter_mut().zip(upper.iter_mut())) {
+            *lo = j.joint.limits.min as f32;
+            *hi = j.joint.limits.max as f32;
+        }
+        let n = usize::from(dof);
+        let link = LinkConfig::new(dof, h)
+            .and_then(|c| {
+                c.with_limits(
+                    lower.get(..n).unwrap_or(&[]),
+                    upper.get(..n).unwrap_or(&[]),
+                    0.0,
+                )
+            })
+            .map_err(SetupError::Link)?;
+        let frame_period_us =
+            u32::try_from(robot.frame_period_us()).map_err(|_| SetupError::Timing)?;
+        let servo_period_us =
+            u32::try_from(robot.servo_period_us()).map_err(|_| SetupError::Timing)?;
+        if frame_period_us == 0 || servo_period_us == 0 {
+            return Err(SetupError::Timing);
+        }
+        Ok(Uplink {
+            config,
+            sender: Sender::new(key.clone(), config.sender_id, config.first_counter),
+            receiver: Receiver::new(key, link),
+            hello: Hello {
+                protocol_version: VERSION,
+                dof,
+                h,
+                s,
+                frame_period_us,
+                servo_period_us,
+            },
+            peer_hello: None,
+            request: Message::InferenceRequest(InferenceRequest {
+                request_id: 0,
+                t_obs_us: 0,
+                d_est: 0,
+                s,
+                h,
+                method: seam_link_protocol::Method::Sync,
+                state: heapless::Vec::new(),
+                plan: heapless::Vec::new(),
+                weights: heapless::Vec::new(),
+            }),
+            tx_buf: [0; TX_BUFFER],
+            next_status: None,
+            last_reject: [None; REJECT_REASONS],
+            servo_overruns: 0,
+            counters: UplinkCounters::default(),
+        })
+    }
+
+    /// The controller's Hello.
+    #[must_use]
+    pub const fn hello(&self) -> Hello {
+        self.hello
+    }
+
+    /// The policy's Hello, once one was received.
+    #[must_use]
+    pub const fn peer_hello(&self) -> Option<Hello> {
+        self.peer_hello
+    }
+
+    /// The uplink's counters.
+    #[must_use]
+    pub const fn counters(&self) -> &UplinkCounters {
+        &self.counters
+    }
+
+    /// The link's counters (drops per reason, messages, reassembly).
+    #[must_use]
+    pub fn link_counters(&self) -> &LinkCounters {
+        self.receiver.counters()
+    }
+
+    /// The counter the next datagram sent will carry.
+    #[must_use]
+    pub const fn next_counter(&self) -> u64 {
+        self.sender.next_counter()
+    }
+
+    /// Sets the servo-overrun count carried by [`Status`] (the real-time loop measures it).
+    pub fn set_servo_overruns(&mut self, overruns: u32) {
+        self.servo_overruns = overruns;
+    }
+
+    /// Forgets the replay window of `sender` (operator-driven, after the peer restarted
+    /// with a smaller counter).
+    pub fn forget_sender(&mut self, sender: u8) {
+        self.receiver.forget_sender(sender);
+    }
+
+    /// Handles one datagram received at `now`. Replies go out through `tx`.
+    ///
+    /// # Errors
+    /// [`Dropped`] when the datagram or its message was refused; it was counted, and
+    /// answered with a [`Reject`] if its sender is authenticated.
+    pub fn on_datagram(
+        &mut self,
+        now: Instant,
+        datagram: &[u8],
+        ctl: &mut Controller,
+        tx: &mut dyn FnMut(&[u8]),
+    ) -> Result<Event, Dropped> {
+        match self.receiver.receive(now, datagram) {
+            Ok(None) => {
+                ctl.on_upstream_alive(now);
+                Ok(Event::Fragment)
+            }
+            Ok(Some(rx)) => {
+                ctl.on_upstream_alive(now);
+                let counter = rx.header.counter;
+                self.handle(now, counter, &rx.message, ctl, tx)
+            }
+            Err(e) => {
+                let fresh = is_fresh(e);
+                if fresh {
+                    ctl.on_upstream_alive(now);
+                }
+                if self.receiver.last_refused_kind() == Some(Kind::Chunk) {
+                    bump(&mut self.counters.chunks_invalid);
+                }
+                let answered = match self.receiver.last_reject() {
+                    Some(r) => self.send_reject(now, r, tx),
+                    None => false,
+                };
+                Err(Dropped {
+                    reason: e.reason(),
+                    fresh,
+                    answered,
+                })
+            }
+        }
+    }
+
+    fn handle(
+        &mut self,
+        now: Instant,
+        counter: u64,
+        msg: &Message,
+        ctl: &mut Controller,
+        tx: &mut dyn FnMut(&[u8]),
+    ) -> Result<Event, Dropped> {
+        match msg {
+            Message::Hello(h) => {
+                if h.frame_period_us != self.hello.frame_period_us {
+                    return Err(self.refuse(now, RejectReason::WrongShape, counter, 0, tx));
+                }
+                self.peer_hello = Some(*h);
+                bump(&mut self.counters.hellos);
+                self.emit(&Message::Hello(self.hello), tx);
+                Ok(Event::Hello(*h))
+            }
+            Message::TimeSyncRequest(r) => {
+                bump(&mut self.counters.time_syncs);
+                let t = now.as_micros();
+                let reply = Message::TimeSyncReply(TimeSyncReply {
+                    t1_us: r.t1_us,
+                    t2_us: t,
+                    t3_us: t,
+                });
+                self.emit(&reply, tx);
+                Ok(Event::TimeSync)
+            }
+            Message::Chunk(c) => {
+                bump(&mut self.counters.chunks);
+                match ctl.on_chunk(now, &chunk_in(c)) {
+                    Ok(a) => Ok(Event::Chunk(a)),
+                    Err(e) => Err(self.refuse(now, chunk_reason(&e), counter, c.request_id, tx)),
+                }
+            }
+            Message::Status(s) => {
+                bump(&mut self.counters.statuses_received);
+                Ok(Event::Status(*s))
+            }
+            Message::Reject(r) => {
+                bump(&mut self.counters.rejects_received);
+                Ok(Event::Reject(*r))
+            }
+            Message::InferenceRequest(_) | Message::TimeSyncReply(_) | Message::Telemetry(_) => {
+                bump(&mut self.counters.ignored);
+                Ok(Event::Ignored(msg.kind()))
+            }
+        }
+    }
+
+    /// Counts a refusal of an authenticated message and answers it.
+    fn refuse(
+        &mut self,
+        now: Instant,
+        reason: RejectReason,
+        counter: u64,
+        request_id: u32,
+        tx: &mut dyn FnMut(&[u8]),
+    ) -> Dropped {
+        if let Some(c) = self.counters.refused.get_mut(reason as usize) {
+            bump(c);
+        }
+        let reject = Reject {
+            reason,
+            counter,
+            request_id,
+        };
+        Dropped {
+            reason,
+            fresh: true,
+            answered: self.send_reject(now, reject, tx),
+        }
+    }
+
+    /// Sends `r` unless a Reject with the same reason went out less than the reject
+    /// interval ago.
+    fn send_reject(&mut self, now: Instant, r: Reject, tx: &mut dyn FnMut(&[u8])) -> bool {
+        let interval = self.config.reject_interval;
+        let Some(last) = self.last_reject.get_mut(r.reason as usize) else {
+            return false;
+        };
+        if last.is_some_and(|t| now - t < interval) {
+            bump(&mut self.counters.rejects_suppressed);
+            return false;
+        }
+        *last = Some(now);
+        if self.emit(&Message::Reject(r), tx) {
+            bump(&mut self.counters.rejects_sent);
+            true
+        } else {
+            false
+        }
+    }
+
+    fn emit(&mut self, msg: &Message, tx: &mut dyn FnMut(&[u8])) -> bool {
+        let ok = send(&mut self.sender, &mut self.tx_buf, msg, tx).is_ok();
+        if !ok {
+            bump(&mut self.counters.send_errors);
+        }
+        ok
+    }
+
+    /// Call after every [`Controller::tick`]: sends the request the tick prepared, if any,
+    /// and a [`Status`] when one is due (the first at the first call), and expires partly
+    /// reassembled messages.
+    pub fn poll(&mut self, now: Instant, ctl: &mut Controller, tx: &mut dyn FnMut(&[u8])) {
+        self.receiver.poll(now);
+        if let Some((view, state)) = ctl.take_request() {
+            let filled = match &mut self.request {
+                Message::InferenceRequest(r) => {
+                    r.request_id = view.id;
+                    r.t_obs_us = view.t_obs.as_micros();
+                    r.d_est = u8::try_from(view.d_est).unwrap_or(u8::MAX);
+                    r.s = u8::try_from(view.s).unwrap_or(u8::MAX);
+                    r.h = u8::try_from(view.h).unwrap_or(u8::MAX);
+                    r.method = wire_method(view.method);
+                    r.state.clear();
+                    r.plan.clear();
+                    r.weights.clear();
+                    r.state.extend_from_slice(state).is_ok()
+                        && r.plan.extend_from_slice(view.plan).is_ok()
+                        && r.weights.extend_from_slice(view.weights).is_ok()
+                }
+                _ => false,
+            };
+            let sent =
+                filled && send(&mut self.sender, &mut self.tx_buf, &self.request, tx).is_ok();
+            if sent {
+                bump(&mut self.counters.requests_sent);
+            } else {
+                bump(&mut self.counters.send_errors);
+            }
+        }
+        if self.next_status.is_none_or(|t| now >= t) {
+            let status = Message::Status(self.status(now, ctl));
+            if self.emit(&status, tx) {
+                bump(&mut self.counters.statuses_sent);
+            }
+            self.next_status = Some(now + self.config.status_period);
+        }
+    }
+
+    /// The [`Status`] describing the controller and the link at `now`.
+    #[must_use]
+    pub fn status(&self, now: Instant, ctl: &Controller) -> Status {
+        let sc = ctl.scheduler().counters();
+        let safety = ctl.supervisor().counters();
+        let link = self.receiver.counters();
+        let mut dropped = [0u32; REJECT_REASONS];
+        for (i, d) in dropped.iter_mut().enumerate() {
+            let from_link = link.dropped.get(i).copied().map_or(0, sat32);
+            let after = self.counters.refused.get(i).copied().unwrap_or(0);
+            *d = from_link.saturating_add(after);
+        }
+        Status {
+            state: run_state(ctl.state()),
+            t_us: now.as_micros(),
+            counters: StatusCounters {
+                requests_sent: self.counters.requests_sent,
+                chunks_received: sc.received,
+                chunks_executed: sc.executed,
+                chunks_stale: sc.stale,
+                chunks_skipped: sc.skipped,
+                chunks_rejected: sc.rejected,
+                requests_lost: sc.lost_requests,
+                underruns: safety.underruns,
+                timeouts: safety.timeouts,
+                faults: safety.faults,
+                estops: safety.estops,
+                servo_overruns: self.servo_overruns,
+                datagrams_accepted: sat32(link.datagrams_accepted),
+                messages: sat32(link.messages),
+                incomplete_dropped: sat32(link.incomplete_dropped),
+                rejects_sent: self.counters.rejects_sent,
+                rejects_suppressed: self.counters.rejects_suppressed,
+                rejects_received: self.counters.rejects_received,
+                dropped,
+            },
+        }
+    }
+}
+
+fn chunk_in(c: &Chunk) -> ChunkIn<'_> {
+    ChunkIn {
+        request_id: c.request_id,
+        t_obs: Instant::from_micros(c.t_obs_us),
+        h: usize::from(c.h),
+        dof: usize::from(c.dof),
+        frames: &c.frames,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::controller::TickInput;
+    use seam_can_protocol::{
+        Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, SdoResponse,
+        SdoResponseOp, Tpdo1,
+    };
+    use seam_hal::CanFrame;
+    use seam_link_protocol::{Received, TimeSyncRequest};
+    use std::vec::Vec;
+
+    const KEY: [u8; 32] = [0x5e; 32];
+
+    /// The controller and its uplink, fake drives that answer SDOs and report operation
+    /// enabled, and the policy's end of the link.
+    struct Rig {
+        ctl: Controller,
+        up: Uplink,
+        policy: Sender,
+        policy_rx: Receiver,
+        now: Instant,
+        nodes: Vec<(u8, u8)>,
+        can_out: Vec<(u8, CanFrame)>,
+        sent: Vec<Vec<u8>>,
+    }
+
+    impl Rig {
+        fn new(method: Method) -> Rig {
+            let cfg = RobotConfig::bimanual();
+            let now = Instant::from_millis(1_000);
+            let ctl = Controller::new(cfg, method, now).unwrap();
+            let up = Uplink::new(Key::new(KEY), &cfg, UplinkConfig::default()).unwrap();
+            let dof = cfg.dof() as u8;
+            Rig {
+                ctl,
+                up,
+                policy: Sender::new(Key::new(KEY), 1, 1),
+                policy_rx: Receiver::new(Key::new(KEY), LinkConfig::new(dof, cfg.h as u8).unwrap()),
+                now,
+                nodes: cfg.joints().map(|j| (j.group.bus, j.joint.node)).collect(),
+                can_out: Vec::new(),
+                sent: Vec::new(),
+            }
+        }
+
+        /// One servo tick: drive frames in, tick, uplink poll.
+        fn tick(&mut self) {
+            let mut replies = Vec::new();
+            for (bus, f) in self.can_out.drain(..) {
+                match Can::parse(&f, Direction::ToNodes) {
+                    Ok(Can::SdoRequest(r)) => replies.push((
+                        bus,
+                        Can::SdoResponse(SdoResponse {
+                            node: r.node,
+                            index: r.index,
+                            subindex: r.subindex,
+                            op: SdoResponseOp::Download,
+                        })
+                        .emit(),
+                    )),
+                    Ok(Can::Rpdo1(p)) => replies.push((
+                        bus,
+                        Tpdo1 {
+                            node: p.node,
+                            statusword: PowerState::OperationEnabled.statusword(),
+                            position_actual: p.target_position,
+                        }
+                        .emit(),
+                    )),
+                    _ => {}
+                }
+            }
+            for &(bus, node) in &self.nodes {
+                let node = NodeId::new(node).unwrap();
+                let hb = Heartbeat {
+                    node,
+                    state: NmtState::Operational,
+                };
+                replies.push((bus, hb.emit()));
+            }
+            for (bus, f) in replies {
+                self.ctl.on_can_frame(self.now, bus, &f);
+            }
+            let out = &mut self.can_out;
+            self.ctl
+                .tick(self.now, TickInput::default(), &mut |bus, f| {
+                    out.push((bus, f))
+                });
+            let sent = &mut self.sent;
+            self.up
+                .poll(self.now, &mut self.ctl, &mut |d| sent.push(d.to_vec()));
+            self.now += Duration::from_micros(self.ctl.config().servo_period_us() as i64);
+        }
+
+        fn deliver(&mut self, d: &[u8]) -> Result<Event, Dropped> {
+            let sent = &mut self.sent;
+            self.up
+                .on_datagram(self.now, d, &mut self.ctl, &mut |x| sent.push(x.to_vec()))
+        }
+
+        fn encode(&mut self, m: &Message) -> Vec<Vec<u8>> {
+            encode_with(&mut self.policy, m)
+        }
+
+        /// Decodes everything the controller sent since the last call.
+        fn replies(&mut self) -> Vec<Message> {
+            let mut out = Vec::new();
+            for d in core::mem::take(&mut self.sent) {
+                if let Ok(Some(Received { message, .. })) = self.policy_rx.receive(self.now, &d) {
+                    out.push(message);
+                }
+            }
+            out
+        }
+
+        /// Ticks until the controller has sent an inference request; returns it.
+        fn next_request(&mut self) -> InferenceRequest {
+            for _ in 0..2_000 {
+                self.tick();
+                for m in self.replies() {
+                    if let Message::InferenceRequest(r) = m {
+                        return r;
+                    }
+                }
+            }
+            panic!("no request after 2000 ticks");
+        }
+    }
+
+    fn encode_with(s: &mut Sender, m: &Message) -> Vec<Vec<u8>> {
+        let mut buf = [0u8; TX_BUFFER];
+        let n = s.encode(m, &mut buf).unwrap();
+        datagrams(&buf[..n]).map(<[u8]>::to_vec).collect()
+    }
+
+    fn chunk_for(r: &InferenceRequest, value: impl Fn(usize) -> f32) -> Message {
+        let dof = r.state.len();
+        let frames = (0..usize::from(r.h) * dof)
+            .map(|i| value(i % dof))
+            .collect();
+        Message::Chunk(Chunk {
+            request_id: r.request_id,
+            t_obs_us: r.t_obs_us,
+            dof: dof as u8,
+            h: r.h,
+            frames,
+        })
+    }
+
+    fn rejects(ms: &[Message]) -> Vec<Reject> {
+        ms.iter()
+            .filter_map(|m| match m {
+                Message::Reject(r) => Some(*r),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn hello_and_time_sync_are_answered() {
+        let mut rig = Rig::new(Method::Async);
+        let hello = rig.up.hello();
+        assert_eq!(hello.protocol_version, VERSION);
+        assert_eq!((hello.dof, hello.h, hello.s), (20, 24, 4));
+        assert_eq!(
+            (hello.frame_period_us, hello.servo_period_us),
+            (100_000, 4_000)
+        );
+        let d = rig.encode(&Message::Hello(hello));
+        assert_eq!(rig.deliver(&d[0]), Ok(Event::Hello(hello)));
+        assert_eq!(rig.up.peer_hello(), Some(hello));
+        assert_eq!(rig.replies(), [Message::Hello(hello)]);
+        let d = rig.encode(&Message::TimeSyncRequest(TimeSyncRequest { t1_us: 77 }));
+        assert_eq!(rig.deliver(&d[0]), Ok(Event::TimeSync));
+        let t = rig.now.as_micros();
+        assert_eq!(
+            rig.replies(),
+            [Message::TimeSyncReply(TimeSyncReply {
+                t1_us: 77,
+                t2_us: t,
+                t3_us: t
+            })]
+        );
+        assert_eq!(rig.up.counters().hellos, 1);
+        assert_eq!(rig.up.counters().time_syncs, 1);
+        // A Hello with another frame period is refused and answered.
+        let other = Hello {
+            frame_period_us: 200_000,
+            ..hello
+        };
+        let d = rig.encode(&Message::Hello(other));
+        let e = rig.deliver(&d[0]).unwrap_err();
+        assert_eq!(e.reason, RejectReason::WrongShape);
+        assert!(e.answered && e.fresh);
+        assert_eq!(rejects(&rig.replies())[0].reason, RejectReason::WrongShape);
+    }
+
+    #[test]
+    fn request_goes_out_fragmented_and_its_chunk_becomes_the_plan() {
+        let mut rig = Rig::new(Method::Train);
+        let status = rig
+            .replies()
+            .into_iter()
+            .find(|m| matches!(m, Message::Status(_)));
+        assert!(status.is_none(), "nothing sent before the first poll");
+        let r = rig.next_request();
+        assert_eq!(r.method, seam_link_protocol::Method::Train);
+        assert_eq!((r.h, r.s, r.d_est), (24, 4, 8));
+        assert_eq!(r.state.len(), 20);
+        assert_eq!(r.weights.len(), 24, "train sends its step weights");
+        assert_eq!(rig.up.counters().requests_sent, 1);
+        let c = chunk_for(&r, |d| r.state[d]);
+        let dgs = rig.encode(&c);
+        assert_eq!(dgs.len(), 2, "a 24 × 20 chunk takes two datagrams");
+        assert_eq!(rig.deliver(&dgs[1]), Ok(Event::Fragment));
+        assert!(matches!(rig.deliver(&dgs[0]), Ok(Event::Chunk(_))));
+        assert_eq!(rig.ctl.scheduler().counters().executed, 1);
+        assert!(rig.ctl.scheduler().plan().is_some());
+        // The periodic Status reflects it.
+        let st = rig.up.status(rig.now, &rig.ctl);
+        assert_eq!(st.counters.requests_sent, 1);
+        assert_eq!(st.counters.chunks_executed, 1);
+        assert_eq!(st.counters.messages, 1);
+        assert_eq!(st.counters.datagrams_accepted, 2);
+        assert_eq!(st.t_us, rig.now.as_micros());
+    }
+
+    #[test]
+    fn status_is_sent_at_start_and_every_period() {
+        let mut rig = Rig::new(Method::Async);
+        let mut statuses = Vec::new();
+        for _ in 0..(3 * 250 + 1) {
+            rig.tick();
+            for m in rig.replies() {
+                if let Message::Status(s) = m {
+                    statuses.push(s);
+                }
+            }
+        }
+        // Ticks at 0, 1, 2 and 3 s after start.
+        assert_eq!(statuses.len(), 4);
+        assert_eq!(statuses[0].t_us, 1_000_000);
+        assert_eq!(statuses[3].t_us, 4_000_000);
+        let last = statuses[3];
+        assert_eq!(last.state, RunState::Holding);
+        assert_eq!(last.counters.requests_sent, rig.up.counters().requests_sent);
+        assert!(last.counters.requests_sent > 0);
+        rig.up.set_servo_overruns(3);
+        assert_eq!(rig.up.status(rig.now, &rig.ctl).counters.servo_overruns, 3);
+    }
+
+    /// Every reason a datagram or message can be refused for: counted once, answered with
+    /// that reason when (and only when) the sender is authenticated, and nothing of it
+    /// becomes the plan.
+    #[test]
+    fn every_reject_reason_is_answered_and_counted() {
+        use RejectReason as R;
+        let mut rig = Rig::new(Method::Async);
+        let r = rig.next_request();
+        let key = Key::new(KEY);
+        // A hand-built authenticated datagram: header, body, MAC.
+        let signed = |sender: u8, counter: u64, kind: u8, body: &[u8]| {
+            let mut d = std::vec![0x53, VERSION, kind, sender];
+            d.extend_from_slice(&counter.to_le_bytes());
+            d.extend_from_slice(&[0, 1]);
+            d.extend_from_slice(&(body.len() as u16).to_le_bytes());
+            d.extend_from_slice(body);
+            let tag = key.tag(&d);
+            d.extend_from_slice(&tag);
+            d
+        };
+        // Set-up: counter 1 from the policy, three more senders fill the receiver's four
+        // replay windows, and fragment 0 of a chunk with base counter 500.
+        let good = rig.encode(&Message::TimeSyncRequest(TimeSyncRequest { t1_us: 1 }));
+        let good = good[0].clone();
+        assert_eq!(rig.deliver(&good), Ok(Event::TimeSync));
+        for sender in 2..=4u8 {
+            assert_eq!(
+                rig.deliver(&signed(sender, 1, 4, &[1])),
+                Ok(Event::TimeSync)
+            );
+        }
+        let answer = chunk_for(&r, |d| r.state[d]);
+        let long = encode_with(&mut Sender::new(Key::new(KEY), 1, 500), &answer);
+        let mut longer = r.clone();
+        longer.h = 30;
+        let other = encode_with(
+            &mut Sender::new(Key::new(KEY), 1, 500),
+            &chunk_for(&longer, |d| r.state[d]),
+        );
+        assert_eq!(rig.deliver(&long[0]), Ok(Event::Fragment));
+        let _ = rig.replies();
+
+        // (reason, fragments to deliver first, the refused datagram, authenticated)
+        type Case = (RejectReason, Vec<Vec<u8>>, Vec<u8>, bool);
+        let mut cases: Vec<Case> = Vec::new();
+        let mutated = |i: usize, v: u8| {
+            let mut d = good.clone();
+            d[i] = v;
+            d
+        };
+        cases.push((R::Truncated, std::vec![], good[..20].to_vec(), false));
+        cases.push((R::Oversized, std::vec![], std::vec![0x53; 1500], false));
+        cases.push((R::BadMagic, std::vec![], mutated(0, 0), false));
+        cases.push((R::BadVersion, std::vec![], mutated(1, VERSION + 1), false));
+        cases.push((R::UnknownKind, std::vec![], mutated(2, 99), false));
+        cases.push((R::BadFragment, std::vec![], mutated(13, 2), false));
+        let last = good.len() - 1;
+        cases.push((R::BadMac, std::vec![], mutated(last, good[last] ^ 1), false));
+        cases.push((R::Duplicate, std::vec![], long[0].clone(), true));
+        cases.push((R::TooOld, std::vec![], good.clone(), true));
+        cases.push((R::TooManySenders, std::vec![], signed(9, 1, 4, &[1]), true));
+        cases.push((R::FragmentMismatch, std::vec![], other[1].clone(), true));
+        cases.push((R::Malformed, std::vec![], signed(1, 600, 4, &[0x80]), true));
+        let mut s = Sender::new(Key::new(KEY), 1, 700);
+        let mut chunk_case = |reason, m: &Message| {
+            let d = encode_with(&mut s, m);
+            assert_eq!(d.len(), 2);
+            (reason, std::vec![d[0].clone()], d[1].clone(), true)
+        };
+        let mut wrong = answer.clone();
+        if let Message::Chunk(c) = &mut wrong {
+            c.dof = 19;
+            c.frames.truncate(19 * 24);
+        }
+        cases.push(chunk_case(R::WrongShape, &wrong));
+        cases.push(chunk_case(R::NonFinite, &chunk_for(&r, |_| f32::NAN)));
+        cases.push(chunk_case(R::OutOfLimits, &chunk_for(&r, |_| 100.0)));
+        let mut future = answer.clone();
+        if let Message::Chunk(c) = &mut future {
+            c.t_obs_us = rig.now.as_micros() + 10_000_000;
+        }
+        cases.push(chunk_case(R::FromFuture, &future));
+        let mut unknown = answer.clone();
+        if let Message::Chunk(c) = &mut unknown {
+            c.request_id = 999_999;
+        }
+        cases.push(chunk_case(R::UnknownRequest, &unknown));
+        // The genuine answer, last and 2.1 s after its observation (k = 21 ≥ H − s).
+        cases.push(chunk_case(R::Stale, &answer));
+        let t_stale = Instant::from_micros(r.t_obs_us) + Duration::from_millis(2_100);
+
+        let mut seen = [0u32; REJECT_REASONS];
+        for (reason, before, d, authenticated) in &cases {
+            if *reason == R::Stale {
+                rig.now = t_stale;
+            }
+            for f in before {
+                assert_eq!(rig.deliver(f), Ok(Event::Fragment), "{reason:?}");
+            }
+            let e = rig.deliver(d).unwrap_err();
+            assert_eq!(e.reason, *reason);
+            assert_eq!(e.answered, *authenticated, "{reason:?}");
+            seen[*reason as usize] += 1;
+            let got = rejects(&rig.replies());
+            if *authenticated {
+                assert_eq!(got.len(), 1, "{reason:?}");
+                assert_eq!(got[0].reason, *reason);
+            } else {
+                assert!(got.is_empty(), "{reason:?} answered");
+            }
+            if matches!(reason, R::Stale | R::FromFuture) {
+                assert_eq!(got[0].request_id, r.request_id);
+            }
+        }
+        assert_eq!(seen.iter().filter(|n| **n == 1).count(), REJECT_REASONS);
+        let st = rig.up.status(rig.now, &rig.ctl);
+        assert_eq!(st.counters.dropped, seen, "every refusal counted once");
+        assert_eq!(st.counters.rejects_sent, 11);
+        assert_eq!(st.counters.chunks_stale, 1);
+        assert_eq!(st.counters.chunks_rejected, 2, "future and unknown request");
+        assert_eq!(rig.up.counters().chunks, 3, "offered to the scheduler");
+        assert_eq!(
+            rig.up.counters().chunks_invalid,
+            3,
+            "shape, non-finite, limits"
+        );
+        assert_eq!(rig.ctl.scheduler().counters().executed, 0);
+        assert!(
+            rig.ctl.scheduler().plan().is_none(),
+            "nothing became the plan"
+        );
+    }
+
+    #[test]
+    fn rejects_are_rate_limited_per_reason() {
+        let mut rig = Rig::new(Method::Async);
+        let key = Key::new(KEY);
+        let malformed = |counter: u64| {
+            let mut d = std::vec![0x53, VERSION, 4, 1];
+            d.extend_from_slice(&counter.to_le_bytes());
+            d.extend_from_slice(&[0, 1, 1, 0, 0x80]);
+            let tag = key.tag(&d);
+            d.extend_from_slice(&tag);
+            d
+        };
+        assert!(rig.deliver(&malformed(1)).unwrap_err().answered);
+        rig.now += Duration::from_millis(50);
+        let e = rig.deliver(&malformed(2)).unwrap_err();
+        assert!(!e.answered && e.fresh);
+        rig.now += Duration::from_millis(60);
+        assert!(rig.deliver(&malformed(3)).unwrap_err().answered);
+        let c = rig.up.counters();
+        assert_eq!((c.rejects_sent, c.rejects_suppressed), (2, 1));
+        assert_eq!(
+            rig.up.link_counters().count(DecodeError::Malformed),
+            3,
+            "suppressed answers are still counted"
+        );
+    }
+}
