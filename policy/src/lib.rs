@@ -29,4 +29,5 @@ pub use mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
 pub use model::{ConfigError, DofGroup, ModeConfig, ModelConfig, ReferencePolicy, RespondError};
 pub use sampler::{guidance_weight, integrate, sample, Guidance, Prior, SampleError};
 pub use scripted::{ScriptConfig, ScriptConfigError, ScriptedSource};
+pub use task::{Body, TaskError, TaskKind, TaskOptions, TaskPolicy, TaskScore, TaskWorld};
 pub use weights::{weights, WeightSchedule};
