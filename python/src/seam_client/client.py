@@ -1,0 +1,463 @@
+"""The policy-side peer of the seam controller: Hello, clock sync, requests in, chunks out.
+
+Single-threaded and poll-driven: every call that waits (:meth:`Client.poll`,
+:meth:`Client.recv_request`, :meth:`Client.sync_clock`, :meth:`Client.status`) reads the
+transport and handles whatever arrived (requests are queued, time-sync replies fitted,
+Status/Telemetry kept, Rejects recorded). Each datagram is stamped with the local clock
+the moment it is read.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Deque, Optional, Sequence
+
+import numpy as np
+
+from .codec import Receiver, Sender
+from .constants import MAX_DOF, MAX_H, POLICY_SENDER_ID, VERSION
+from .errors import LinkError
+from .mac import KeySource, load_key
+from .messages import (
+    Chunk,
+    Hello,
+    InferenceRequest,
+    Message,
+    Method,
+    Reject,
+    RejectReason,
+    Status,
+    Telemetry,
+    TimeSyncReply,
+    TimeSyncRequest,
+)
+from .postcard import F32
+from .timesync import ClockSync, Sample, SyncError
+from .transport import Transport, UdpTransport, monotonic_us
+from .validate import LinkConfig
+
+REJECT_INTERVAL_US = 100_000
+"""At most one Reject per reason per this interval is sent back to the controller."""
+
+
+@dataclass(frozen=True)
+class RobotShape:
+    """What the Hello announces and received messages are checked against. The defaults
+    are the default robot (20 DoF, H 24, s 4, Δ 100 ms, δ 4 ms)."""
+
+    dof: int = 20
+    h: int = 24
+    s: int = 4
+    frame_period_us: int = 100_000
+    servo_period_us: int = 4_000
+
+    def hello(self) -> Hello:
+        """The Hello announcing this shape."""
+        return Hello(VERSION, self.dof, self.h, self.s, self.frame_period_us, self.servo_period_us)
+
+
+@dataclass
+class Request:
+    """An inference request, ready for a policy."""
+
+    request_id: int
+    t_obs_us: int
+    """Observation time, controller clock, µs: copy it into the chunk."""
+    d_est: int
+    s: int
+    h: int
+    method: Method
+    state: np.ndarray
+    """(DoF,) robot positions."""
+    plan: np.ndarray
+    """(p × DoF) committed plan over the new chunk's first p frames (p may be 0)."""
+    weights: np.ndarray
+    """(H,) weight per frame of the new chunk, or (0,) with an empty plan."""
+    received_local_us: int
+    """Local clock when the request's last datagram was read."""
+    received_controller_us: Optional[int]
+    """The same instant in controller time, if the clock is synced."""
+
+    @classmethod
+    def from_message(
+        cls, m: InferenceRequest, local_us: int, controller_us: Optional[int]
+    ) -> "Request":
+        """Wraps a validated :class:`InferenceRequest`."""
+        return cls(
+            m.request_id,
+            m.t_obs_us,
+            m.d_est,
+            m.s,
+            m.h,
+            m.method,
+            m.state.copy(),
+            m.plan_2d().copy(),
+            m.weights.copy(),
+            local_us,
+            controller_us,
+        )
+
+    @property
+    def age_us(self) -> Optional[int]:
+        """Controller time from the observation to the request's arrival here."""
+        if self.received_controller_us is None:
+            return None
+        return self.received_controller_us - self.t_obs_us
+
+    def hold_chunk(self) -> np.ndarray:
+        """An (H × DoF) chunk that holds the current state."""
+        return np.tile(self.state, (self.h, 1))
+
+
+@dataclass(frozen=True)
+class RejectNotice:
+    """A Reject received from the controller."""
+
+    reason: RejectReason
+    counter: int
+    """Counter of the datagram the controller refused."""
+    request_id: int
+    local_us: int
+    """When it arrived (local clock)."""
+    ours: Optional[int]
+    """Request id of the chunk this client sent with that counter, if any."""
+
+
+@dataclass
+class ClientStats:
+    """What this client sent and received."""
+
+    datagrams_sent: int = 0
+    hellos_sent: int = 0
+    chunks_sent: int = 0
+    sync_requests_sent: int = 0
+    sync_replies: int = 0
+    sync_unmatched: int = 0
+    """Replies whose t1 matched no outstanding request, or with inconsistent timestamps."""
+    requests_received: int = 0
+    requests_superseded: int = 0
+    """Requests discarded because a newer one was queued (``latest=True``)."""
+    hellos_received: int = 0
+    statuses_received: int = 0
+    telemetry_received: int = 0
+    rejects_received: dict[RejectReason, int] = field(default_factory=dict)
+    rejects_sent: int = 0
+    rejects_suppressed: int = 0
+    """Rejects not sent because of the rate limit."""
+
+
+class Client:
+    """A policy server's link to one seam controller.
+
+    ``addr`` is the daemon's ``--upstream`` address; ``key`` the 32-byte link key or the
+    path of a key file (64 hex digits). ``counter_start`` defaults to
+    ``unix_seconds << 32`` (section 5): restart a client with the same sender id at least
+    one second after the previous one's start. ``limits`` = (lower, upper, margin) makes
+    received requests' positions be checked as well.
+    """
+
+    def __init__(
+        self,
+        addr: tuple[str, int],
+        key: KeySource,
+        sender_id: int = POLICY_SENDER_ID,
+        *,
+        shape: RobotShape = RobotShape(),
+        limits: Optional[tuple[Sequence[float], Sequence[float], float]] = None,
+        counter_start: Optional[int] = None,
+        transport: Optional[Transport] = None,
+        bind: tuple[str, int] = ("0.0.0.0", 0),
+        clock: Callable[[], int] = monotonic_us,
+        answer_rejects: bool = True,
+        sync_window: int = 64,
+        sync_best: int = 8,
+    ) -> None:
+        if not (1 <= shape.dof <= MAX_DOF and 1 <= shape.h <= MAX_H):
+            raise ValueError(f"shape {shape} out of range")
+        self.shape = shape
+        self.key = load_key(key)
+        self.transport: Transport = transport if transport is not None else UdpTransport(addr, bind)
+        start = (int(time.time()) << 32) if counter_start is None else counter_start
+        self.sender = Sender(self.key, sender_id, start)
+        lower, upper, margin = limits if limits is not None else (None, None, 0.0)
+        self.receiver = Receiver(self.key, LinkConfig(shape.dof, shape.h, lower, upper, margin))
+        self.clock = clock
+        self.sync = ClockSync(sync_window, sync_best)
+        self.sync_log: Deque[Sample] = deque(maxlen=100_000)
+        """Every clock-sync sample so far (the fit keeps only the last ``sync_window``)."""
+        self.answer_rejects = answer_rejects
+        self.stats = ClientStats()
+        self.peer_hello: Optional[Hello] = None
+        """The controller's Hello, if it sent one."""
+        self.latest_status: Optional[Status] = None
+        self.latest_status_local_us: Optional[int] = None
+        self.latest_telemetry: Optional[Telemetry] = None
+        self.rejects: Deque[RejectNotice] = deque(maxlen=1024)
+        """The most recent Rejects received."""
+        self.last_drop: Optional[LinkError] = None
+        """Why the last dropped datagram from the controller was dropped."""
+        self.on_reject: Optional[Callable[[RejectNotice], None]] = None
+        self._requests: Deque[tuple[InferenceRequest, int]] = deque()
+        self._sync_outstanding: set[int] = set()
+        self._chunk_counters: Deque[tuple[int, int, int]] = deque(maxlen=256)  # first, last, request id
+        self._reject_sent_at: dict[RejectReason, int] = {}
+
+    # ----------------------------------------------------------------- sending
+
+    def _send(self, message: Message) -> list[int]:
+        first = self.sender.next_counter
+        datagrams = self.sender.encode(message)
+        for d in datagrams:
+            self.transport.send(d)
+        self.stats.datagrams_sent += len(datagrams)
+        return list(range(first, first + len(datagrams)))
+
+    def send_hello(self) -> list[int]:
+        """Announces this client's shape; returns the counter(s) used."""
+        counters = self._send(self.shape.hello())
+        self.stats.hellos_sent += 1
+        return counters
+
+    def send_sync_request(self) -> int:
+        """Starts one clock-sync exchange without waiting; returns its t1."""
+        t1 = self.clock()
+        while t1 in self._sync_outstanding:
+            t1 += 1
+        self._sync_outstanding.add(t1)
+        if len(self._sync_outstanding) > 64:
+            self._sync_outstanding.discard(min(self._sync_outstanding))
+        self._send(TimeSyncRequest(t1))
+        self.stats.sync_requests_sent += 1
+        return t1
+
+    def send_chunk(
+        self, request_id: int, t_obs_us: int, frames: np.ndarray, *, check: bool = True
+    ) -> list[int]:
+        """Sends an (H × DoF) chunk answering ``request_id``; returns the counters of its
+        datagrams. With ``check`` (the default) a wrong shape or a non-finite value raises
+        ``ValueError`` here instead of being rejected by the controller."""
+        arr = np.asarray(frames, dtype=F32)
+        if check:
+            if arr.shape != (self.shape.h, self.shape.dof):
+                raise ValueError(f"frames shape {arr.shape}, expected {(self.shape.h, self.shape.dof)}")
+            if not np.isfinite(arr).all():
+                raise ValueError("frames contain NaN or infinity")
+        if arr.ndim != 2:
+            raise ValueError(f"frames must be 2-D (H, DoF), got shape {arr.shape}")
+        counters = self._send(Chunk.from_frames(request_id, t_obs_us, arr))
+        self._chunk_counters.append((counters[0], counters[-1], request_id))
+        self.stats.chunks_sent += 1
+        return counters
+
+    # --------------------------------------------------------------- receiving
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Waits up to ``timeout`` s for a datagram, then handles every datagram already
+        waiting; returns how many were read."""
+        n = 0
+        data = self.transport.recv(timeout)
+        while data is not None:
+            self._handle(data, self.clock())
+            n += 1
+            data = self.transport.recv(0.0)
+        return n
+
+    def _handle(self, datagram: bytes, now: int) -> None:
+        try:
+            got = self.receiver.receive(now, datagram)
+        except LinkError as e:
+            self.last_drop = e
+            if e.authenticated and self.answer_rejects:
+                self._answer(e, now)
+            return
+        if got is None:
+            return
+        m = got.message
+        if isinstance(m, InferenceRequest):
+            self._requests.append((m, now))
+            self.stats.requests_received += 1
+        elif isinstance(m, TimeSyncReply):
+            self._on_sync_reply(m, now)
+        elif isinstance(m, Status):
+            self.latest_status, self.latest_status_local_us = m, now
+            self.stats.statuses_received += 1
+        elif isinstance(m, Telemetry):
+            self.latest_telemetry = m
+            self.stats.telemetry_received += 1
+        elif isinstance(m, Reject):
+            self._on_reject(m, now)
+        elif isinstance(m, Hello):
+            self.peer_hello = m
+            self.stats.hellos_received += 1
+        elif isinstance(m, TimeSyncRequest):
+            self._send(TimeSyncReply(m.t1_us, now, self.clock()))
+
+    def _answer(self, e: LinkError, now: int) -> None:
+        last = self._reject_sent_at.get(e.reason)
+        if last is not None and now - last < REJECT_INTERVAL_US:
+            self.stats.rejects_suppressed += 1
+            return
+        self._reject_sent_at[e.reason] = now
+        self._send(Reject(e.reason, e.counter, e.request_id))
+        self.stats.rejects_sent += 1
+
+    def _on_sync_reply(self, m: TimeSyncReply, t4: int) -> None:
+        if m.t1_us not in self._sync_outstanding:
+            self.stats.sync_unmatched += 1
+            return
+        self._sync_outstanding.discard(m.t1_us)
+        try:
+            self.sync_log.append(self.sync.add_exchange(m.t1_us, m.t2_us, m.t3_us, t4))
+        except SyncError:
+            self.stats.sync_unmatched += 1
+            return
+        self.stats.sync_replies += 1
+
+    def _on_reject(self, m: Reject, now: int) -> None:
+        ours = next((rid for first, last, rid in self._chunk_counters if first <= m.counter <= last), None)
+        notice = RejectNotice(m.reason, m.counter, m.request_id, now, ours)
+        self.rejects.append(notice)
+        self.stats.rejects_received[m.reason] = self.stats.rejects_received.get(m.reason, 0) + 1
+        if self.on_reject is not None:
+            self.on_reject(notice)
+
+    # -------------------------------------------------------------------- API
+
+    def connect(
+        self, sync_samples: int = 16, timeout: float = 0.25, hello_timeout: float = 0.3, hello_tries: int = 3
+    ) -> int:
+        """Sends a Hello, syncs the clock with ``sync_samples`` exchanges, then waits for
+        the controller's Hello (kept in :attr:`peer_hello`), sending ours again up to
+        ``hello_tries`` times in all, ``hello_timeout`` s apart (a Hello or its answer can
+        be lost like any datagram). Returns the number of exchanges that succeeded.
+        Raises ``TimeoutError`` if none did, ``ConnectionError`` if the controller refused
+        the Hello (its DoF, H or frame period differ from :attr:`shape`)."""
+        hello_counters = self.send_hello()
+        ok = self.sync_clock(sync_samples, timeout)
+        if ok == 0:
+            raise TimeoutError(f"no time-sync reply from the controller at {getattr(self.transport, 'peer', '?')}")
+        for attempt in range(max(1, hello_tries)):
+            if attempt > 0 and self.peer_hello is None:
+                hello_counters += self.send_hello()
+            deadline = time.monotonic() + hello_timeout
+            while self.peer_hello is None and time.monotonic() < deadline:
+                self.poll(deadline - time.monotonic())
+            refused = [r for r in self.rejects if r.counter in hello_counters]
+            if refused:
+                raise ConnectionError(f"controller refused the Hello {self.shape.hello()}: {refused[0].reason.name}")
+            if self.peer_hello is not None:
+                break
+        return ok
+
+    def wait_sync(self, t1: int, timeout: float = 0.25) -> Optional[Sample]:
+        """Waits up to ``timeout`` s for the reply to the exchange started at ``t1`` (by
+        :meth:`send_sync_request`); returns the sample, or ``None`` if no usable reply came
+        (the exchange is then abandoned). Other messages that arrive meanwhile are handled
+        as usual. Over UDP a reply also proves that the controller has read every datagram
+        this client sent before the request."""
+        deadline = time.monotonic() + timeout
+        while t1 in self._sync_outstanding:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self._sync_outstanding.discard(t1)
+                return None
+            self.poll(remaining)
+        for k, sample in enumerate(reversed(self.sync_log)):
+            if sample.t1_us == t1:
+                return sample
+            if k >= 64:
+                break
+        return None
+
+    def sync_once(self, timeout: float = 0.25) -> Optional[Sample]:
+        """One clock-sync exchange, waited for (see :meth:`wait_sync`)."""
+        return self.wait_sync(self.send_sync_request(), timeout)
+
+    def sync_clock(self, n: int = 16, timeout: float = 0.25, spacing: float = 0.0) -> int:
+        """Runs ``n`` exchanges one after the other (each waits up to ``timeout`` s for its
+        reply, then ``spacing`` s); returns how many succeeded."""
+        ok = 0
+        for _ in range(n):
+            if self.sync_once(timeout) is not None:
+                ok += 1
+            if spacing > 0:
+                self.poll(spacing)
+        return ok
+
+    def is_synced(self) -> bool:
+        """True once one clock-sync exchange succeeded."""
+        return self.sync.is_synced()
+
+    def controller_time_us(self, local_us: Optional[int] = None) -> int:
+        """The controller's clock now (or at local time ``local_us``). Raises
+        ``RuntimeError`` before the first successful sync."""
+        t = self.sync.to_remote(self.clock() if local_us is None else local_us)
+        if t is None:
+            raise RuntimeError("clock not synced: call connect() or sync_clock() first")
+        return t
+
+    def local_time_us(self, controller_us: int) -> int:
+        """The local time at which the controller's clock reads ``controller_us``."""
+        t = self.sync.to_local(controller_us)
+        if t is None:
+            raise RuntimeError("clock not synced: call connect() or sync_clock() first")
+        return t
+
+    def sync_samples(self) -> list[Sample]:
+        """The clock-sync samples kept."""
+        return self.sync.samples
+
+    def recv_request(self, timeout: Optional[float] = None, latest: bool = False) -> Optional[Request]:
+        """The next inference request, waiting up to ``timeout`` s (``None``: forever).
+        With ``latest``, older queued requests are discarded in favour of the newest."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if self._requests:
+                if latest:
+                    while len(self._requests) > 1:
+                        self._requests.popleft()
+                        self.stats.requests_superseded += 1
+                m, local = self._requests.popleft()
+                return Request.from_message(m, local, self.sync.to_remote(local))
+            remaining = 0.1 if deadline is None else deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self.poll(min(remaining, 0.1))
+
+    def pending_requests(self) -> int:
+        """Requests received and not yet returned by :meth:`recv_request`."""
+        return len(self._requests)
+
+    def status(self, timeout: float = 0.0) -> Optional[Status]:
+        """The latest Status from the controller after polling for up to ``timeout`` s."""
+        self.poll(timeout)
+        return self.latest_status
+
+    def wait_status(self, timeout: float) -> Optional[Status]:
+        """Waits up to ``timeout`` s for a Status newer than the current one."""
+        seen = self.stats.statuses_received
+        deadline = time.monotonic() + timeout
+        while self.stats.statuses_received == seen:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self.poll(remaining)
+        return self.latest_status
+
+    def take_rejects(self) -> list[RejectNotice]:
+        """The Rejects received since the last call."""
+        out = list(self.rejects)
+        self.rejects.clear()
+        return out
+
+    def close(self) -> None:
+        """Closes the transport."""
+        self.transport.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

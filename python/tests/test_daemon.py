@@ -1,0 +1,148 @@
+"""The client against the real daemon: `seam run --can sim --method async-blend` on
+loopback UDP, answered with smooth chunks for about 5 s; the RTT figures are printed."""
+
+from __future__ import annotations
+
+import math
+import unittest
+
+import numpy as np
+
+from seam_client import Client, Request, RobotShape, RunState, serve
+
+from .daemon_harness import Daemon, connect, quantile, robot_config, seam_bin
+
+SERVE_S = 5.0
+DURATION_S = 7.0
+
+
+def figures(name: str, values_us: list[float]) -> str:
+    """``name: median X µs, p99 Y µs (n N)``."""
+    return f"{name}: median {quantile(values_us, 0.5):.0f} µs, p99 {quantile(values_us, 0.99):.0f} µs, max {max(values_us):.0f} µs (n {len(values_us)})"
+
+
+class ClosedLoop(unittest.TestCase):
+    """Hello, clock sync, ~5 s of async-blend with a slow sine around the start position."""
+
+    @classmethod
+    def setUpClass(cls) -> None:
+        binary = seam_bin()
+        cls.robot = robot_config(binary)
+        r = cls.robot
+        cls.shape = RobotShape(r.dof, r.h, r.s, 1_000_000 // r.frame_hz, 1_000_000 // r.servo_hz)
+        cls.daemon = Daemon(binary, DURATION_S, extra=["--rt"])
+        try:
+            cls._run()
+        except BaseException:
+            cls.daemon.close()
+            raise
+
+    @classmethod
+    def _run(cls) -> None:
+        r, d = cls.robot, cls.daemon
+        client = Client(d.addr, d.key, shape=cls.shape, bind=("127.0.0.1", 0))
+        cls.client = client
+        cls.connect_ok = connect(client, d.port)
+        omega = 2 * math.pi * 0.5  # 0.5 Hz
+        frame_us = cls.shape.frame_period_us
+        state: dict[str, np.ndarray] = {}
+        cls.ages: list[int] = []
+        cls.chunks: list[np.ndarray] = []
+
+        def policy(req: Request) -> np.ndarray:
+            if "hold" not in state:
+                hold = req.state.astype(np.float64)
+                room = np.minimum(hold - r.lower, r.upper - hold).clip(min=0)
+                vmax = np.array([j.vmax for j in r.joints])
+                amax = np.array([j.amax for j in r.joints])
+                jmax = np.array([j.jmax for j in r.joints])
+                amp = np.minimum.reduce([
+                    0.02 * (r.upper - r.lower), 0.5 * room, 0.1 * vmax / omega,
+                    0.1 * amax / omega**2, 0.1 * jmax / omega**3,
+                ])
+                state.update(hold=hold, amp=amp, t0=req.t_obs_us)
+            if req.age_us is not None:
+                cls.ages.append(req.age_us)
+            t = (req.t_obs_us - state["t0"] + frame_us * np.arange(req.h)) * 1e-6
+            frames = state["hold"][None, :] + state["amp"][None, :] * np.sin(omega * t)[:, None]
+            cls.chunks.append(frames)
+            return frames
+
+        n_connect = len(client.sync_log)
+        cls.serve_stats = serve(client, policy, duration_s=SERVE_S, resync_interval_s=0.01)
+        cls.rtts_connect = [s.rtt_us for s in list(client.sync_log)[:n_connect]]
+        cls.rtts_serve = [s.rtt_us for s in list(client.sync_log)[n_connect:]]
+        cls.status = client.latest_status
+        cls.rejects = list(client.rejects)
+        cls.summary = d.wait(timeout=DURATION_S + 30)
+        # Status messages sent after the end of serving (the stop) are read now.
+        client.poll(0.2)
+        cls.final_status = client.latest_status
+        client.close()
+
+    @classmethod
+    def tearDownClass(cls) -> None:
+        cls.daemon.close()
+
+    def test_connect_and_sync(self) -> None:
+        self.assertGreaterEqual(self.connect_ok, 24)
+        self.assertEqual(self.client.peer_hello, self.shape.hello())
+        self.assertTrue(self.client.is_synced())
+
+    def test_chunks_executed_none_rejected(self) -> None:
+        st = self.status
+        self.assertIsNotNone(st)
+        # One request every s frames (0.4 s with the defaults).
+        self.assertGreaterEqual(self.serve_stats.chunks_sent, int(0.8 * SERVE_S * self.robot.frame_hz / self.robot.s))
+        self.assertEqual(self.serve_stats.policy_errors, 0)
+        self.assertGreater(st.counters.chunks_executed, 0)
+        self.assertEqual(self.rejects, [], [(r.reason.name, r.request_id) for r in self.rejects])
+        self.assertEqual(st.counters.chunks_rejected, 0)
+        self.assertEqual(sum(st.counters.dropped), 0, st.counters.dropped)
+        c = self.summary["controller"]
+        self.assertGreater(c["chunks_executed"], 0)
+        self.assertEqual(c["chunks_rejected"], 0)
+        # Every chunk sent was delivered by the link and offered to the scheduler.
+        self.assertEqual(self.summary["link"]["chunks"], self.serve_stats.chunks_sent)
+        self.assertEqual(c["chunks_received"], self.serve_stats.chunks_sent)
+        self.assertEqual(c["chunks_executed"] + c["chunks_stale"], c["chunks_received"])
+        self.assertEqual(sum(self.summary["link"]["refused"].values()), 0, self.summary["link"]["refused"])
+
+    def test_status_reports_running(self) -> None:
+        self.assertIn(self.status.state, (RunState.Running, RunState.Holding))
+        self.assertGreater(self.summary["controller"]["running_ticks"], 0)
+
+    def test_no_limit_violation(self) -> None:
+        lim = self.summary["limits"]
+        self.assertGreater(lim["samples"], 0)
+        self.assertEqual(lim["violations"], 0, lim)
+        self.assertTrue(self.summary["stop"]["at_rest"])
+
+    def test_report_round_trip_times(self) -> None:
+        rtts = [float(x) for x in self.rtts_serve]
+        self.assertGreater(len(rtts), 100)
+        # The first request arrives while connect() waits for the Hello and is queued until
+        # serve() starts: the client-side figures leave it out.
+        wait = [float(x) for x in self.serve_stats.wait_us[1:]]
+        policy = [float(x) for x in self.serve_stats.policy_us[1:]]
+        ages = [float(x) for x in self.ages[1:]]
+        t = self.summary["timing"]
+        lines = [
+            figures("time-sync RTT t4−t1 while serving (TimeSyncRequest sent → its reply read, loopback)", rtts),
+            figures("time-sync RTT t4−t1 of connect() (32 back to back, daemon starting)", [float(x) for x in self.rtts_connect]),
+            figures("request age at the client (controller t_obs → request read, controller clock via sync)", ages),
+            figures("client queueing (request read → handed to the policy)", wait),
+            figures("client policy + encode + send (handed to the policy → chunk sent)", policy),
+            "daemon rtt_us (request sent → chunk complete at the daemon, first request included): "
+            f"median {self.summary['rtt_us']['median']} µs, p99 {self.summary['rtt_us']['p99']} µs, n {self.summary['rtt_us']['count']}",
+            f"daemon loop (SCHED_FIFO {self.summary['rt']['sched_fifo_priority']}): {t['periods']} periods, overruns {t['overruns']}, wake latency p99 {t['wake_latency_us']['p99']} µs, "
+            f"period error p99 {t['period_error_us']['p99']} µs",
+            f"controller: {self.summary['controller']['chunks_executed']} executed, {self.summary['controller']['chunks_stale']} stale, "
+            f"delay median {self.summary['controller']['delay_median']} frames",
+        ]
+        print("\n" + "\n".join("  " + x for x in lines))
+        self.assertGreater(self.summary["rtt_us"]["count"], 0)
+
+
+if __name__ == "__main__":
+    unittest.main()

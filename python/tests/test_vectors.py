@@ -1,0 +1,135 @@
+"""Every golden vector decodes to its JSON fields and re-encodes byte for byte."""
+
+from __future__ import annotations
+
+import unittest
+
+import numpy as np
+
+from seam_client import (
+    Chunk,
+    Hello,
+    InferenceRequest,
+    Method,
+    Reject,
+    RejectReason,
+    RunState,
+    Status,
+    StatusCounters,
+    Telemetry,
+    TimeSyncReply,
+    TimeSyncRequest,
+    decode_body,
+    encode_datagrams,
+    Kind,
+)
+from seam_client.header import Header
+
+from .support import KEY, load_vectors, receiver
+
+
+def from_json(kind: str, m: dict):
+    """The message described by a vector's JSON fields, built independently of decoding."""
+    f32 = lambda xs: np.asarray(xs, np.float32)  # noqa: E731
+    if kind == "Hello":
+        return Hello(m["protocol_version"], m["dof"], m["h"], m["s"], m["frame_period_us"], m["servo_period_us"])
+    if kind == "InferenceRequest":
+        return InferenceRequest(
+            m["request_id"], m["t_obs_us"], m["d_est"], m["s"], m["h"], Method[m["method"]],
+            f32(m["state"]), f32(m["plan"]), f32(m["weights"]),
+        )
+    if kind == "Chunk":
+        return Chunk(m["request_id"], m["t_obs_us"], m["dof"], m["h"], f32(m["frames"]))
+    if kind == "TimeSyncRequest":
+        return TimeSyncRequest(m["t1_us"])
+    if kind == "TimeSyncReply":
+        return TimeSyncReply(m["t1_us"], m["t2_us"], m["t3_us"])
+    if kind == "Status":
+        return Status(RunState[m["state"]], m["t_us"], StatusCounters(**m["counters"]))
+    if kind == "Telemetry":
+        return Telemetry(m["t_us"], m["d_est"], m["d_median"], m["d_p95"], m["tracking_error_max"], m["servo_overruns"])
+    if kind == "Reject":
+        return Reject(RejectReason[m["reason"]], m["counter"], m["request_id"])
+    raise AssertionError(f"unknown kind {kind}")
+
+
+class GoldenVectors(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls) -> None:
+        cls.doc = load_vectors()
+        cls.key = bytes.fromhex(cls.doc["key_hex"])
+
+    def test_key_and_version(self) -> None:
+        self.assertEqual(self.key, KEY)
+        self.assertEqual(self.doc["version"], 2)
+        self.assertEqual(self.doc["max_datagram"], 1472)
+
+    def test_every_kind_is_covered(self) -> None:
+        kinds = {v["kind_byte"] for v in self.doc["vectors"]}
+        self.assertEqual(kinds, {k.value for k in Kind})
+        self.assertTrue(any(len(v["datagrams_hex"]) > 1 for v in self.doc["vectors"]))
+
+    def test_decode_then_reencode_byte_identical(self) -> None:
+        for v in self.doc["vectors"]:
+            with self.subTest(v["name"]):
+                cfg = v["config"]
+                r = receiver(cfg["dof"], cfg["h"])
+                got = None
+                datagrams = [bytes.fromhex(d) for d in v["datagrams_hex"]]
+                for i, d in enumerate(datagrams):
+                    got = r.receive(1_000 + i, d)
+                    if i < len(datagrams) - 1:
+                        self.assertIsNone(got)
+                self.assertIsNotNone(got)
+                assert got is not None
+                self.assertEqual(got.header.kind, v["kind_byte"])
+                self.assertEqual(got.header.sender, v["sender"])
+                self.assertEqual(got.message, from_json(v["kind"], v["message"]))
+                self.assertEqual(got.message.encode().hex(), v["body_hex"])
+                again = encode_datagrams(self.key, got.message, v["sender"], v["counter"])
+                self.assertEqual([d.hex() for d in again], v["datagrams_hex"])
+                self.assertEqual(r.counters.messages, 1)
+                self.assertEqual(r.counters.total_dropped(), 0)
+
+    def test_encode_from_fields(self) -> None:
+        for v in self.doc["vectors"]:
+            with self.subTest(v["name"]):
+                msg = from_json(v["kind"], v["message"])
+                self.assertEqual(msg.encode().hex(), v["body_hex"])
+                self.assertEqual(decode_body(Kind(v["kind_byte"]), bytes.fromhex(v["body_hex"])), msg)
+                out = encode_datagrams(self.key, msg, v["sender"], v["counter"])
+                self.assertEqual([d.hex() for d in out], v["datagrams_hex"])
+
+    def test_headers_of_vectors(self) -> None:
+        for v in self.doc["vectors"]:
+            with self.subTest(v["name"]):
+                body_len = len(v["body_hex"]) // 2
+                for i, d in enumerate(v["datagrams_hex"]):
+                    h = Header.parse(bytes.fromhex(d))
+                    self.assertEqual((h.counter, h.fragment_index, h.body_len), (v["counter"] + i, i, body_len))
+                    self.assertEqual(h.emit().hex(), d[:32])
+
+    def test_fragmented_vector_in_reverse_order(self) -> None:
+        v = next(v for v in self.doc["vectors"] if len(v["datagrams_hex"]) > 1)
+        r = receiver(v["config"]["dof"], v["config"]["h"])
+        datagrams = [bytes.fromhex(d) for d in reversed(v["datagrams_hex"])]
+        self.assertIsNone(r.receive(0, datagrams[0]))
+        got = r.receive(10, datagrams[1])
+        assert got is not None
+        self.assertEqual(got.message.encode().hex(), v["body_hex"])
+        self.assertEqual([len(d) for d in reversed(datagrams)], [1472, 521])
+        frames = got.message.frames_2d()
+        j, i = np.meshgrid(np.arange(24), np.arange(20), indexing="ij")
+        np.testing.assert_array_equal(frames, ((j - i) / 16).astype(np.float32))
+
+    def test_annotated_hello_bytes(self) -> None:
+        v = next(v for v in self.doc["vectors"] if v["name"] == "hello")
+        d = bytes.fromhex(v["datagrams_hex"][0])
+        # docs/protocol.md section 12, the annotated Hello.
+        self.assertEqual(d[:4], bytes([0x53, 2, 1, 1]))
+        self.assertEqual(d[16:25], bytes.fromhex("02020401a08d06a01f"))
+        self.assertEqual(d[25:].hex(), "5f2e9c1cfa806177d72caf9ccf8a0a92")
+
+
+if __name__ == "__main__":
+    unittest.main()
