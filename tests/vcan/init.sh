@@ -1,7 +1,10 @@
 #!/bin/busybox sh
 # /init of the vcan test VM (a template: run.sh replaces @TESTS@ with the test binaries'
 # names in /tests). Brings up vcan0 and vcan1, logs both with candump, runs the #[ignore]d
-# vcan tests, prints the logs between markers and a result line, and powers off.
+# vcan tests, prints the logs between markers. Then the motion run (motion.sh, settings in
+# /motion.env): the host's root read-only over 9p, `seam drives` and `seam run` on one vcan
+# per configured bus, the Python policy client over loopback, candump recording; its logs
+# go to the host through a writable 9p share. Prints a result line and powers off.
 /bin/busybox --install -s /bin
 export PATH=/bin
 export LD_LIBRARY_PATH=/lib/x86_64-linux-gnu:/usr/lib/x86_64-linux-gnu
@@ -52,9 +55,12 @@ cansend vcan1 7FF#5EA3 || fail "cansend failed"
 echo "(0000000000.000000) vcan1 7FF#5EA3" >/log/sent-cansend.log
 
 export SEAM_VCAN_LOG_DIR=/log
+# The tests run on the first CPU only, as they did on a one-CPU VM (spread over two CPUs,
+# vcan_csp's drive thread was seen to move on after its quick stop); the motion run below
+# gets every CPU.
 for t in @TESTS@; do
 	echo "VCAN: running $t"
-	if /tests/$t --ignored --test-threads=1 --nocapture; then
+	if taskset 0x1 /tests/$t --ignored --test-threads=1 --nocapture; then
 		echo "VCAN: $t passed"
 	else
 		fail "$t failed"
@@ -76,4 +82,9 @@ for f in /log/sent-*.log; do
 	echo "=== VCAN SENT END ==="
 done
 [ -s /log/candump.log ] || fail "candump logged nothing"
+
+if [ -f /motion.env ]; then
+	. /bin/motion.sh
+	motion || fail "motion run failed"
+fi
 finish

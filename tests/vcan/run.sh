@@ -9,12 +9,29 @@
 # checks that candump saw exactly the frames the tests sent, in the order each sender sent
 # them, and prints a summary.
 #
+# Then, in the same VM, the motion run: one vcan per configured bus, `seam drives` (simulated
+# CiA 402 drives) and `seam run` (the daemon) on them, the Python policy client
+# (tests/vcan/policy.py on seam_client) feeding the daemon over loopback UDP, candump
+# recording every bus. The VM reaches the host's root read-only over 9p (the seam binary,
+# a Python virtualenv with numpy and seam_client, built here) and writes its logs to
+# tests/vcan/build/motion/ through a second, writable 9p share. On the host,
+# tools/can_limits.py decodes that candump log with the DBC (cantools) and checks every
+# commanded target against the joint limits, and motion_check.py checks the daemon's,
+# the drives' and the client's summaries.
+#
 # Usage (from anywhere):   bash tests/vcan/run.sh
 # Environment:
-#   SEAM_VCAN_PROFILE   cargo profile for the test binaries: dev (default) or release
-#   SEAM_VCAN_TIMEOUT   seconds before the VM is killed (default 300)
+#   SEAM_VCAN_PROFILE   cargo profile for the test binaries and seam: dev (default) or release
+#   SEAM_VCAN_TIMEOUT   seconds before the VM is killed (default 600)
+#   SEAM_VCAN_CONFIG    robot configuration for the motion run (default configs/single-arm.toml: one bus, 8 DoF,
+#                       100 Hz, light enough for an emulated CPU)
+#   SEAM_VCAN_METHOD    method for the motion run (default async-blend)
+#   SEAM_VCAN_SECONDS   --duration of `seam run` in the motion run (default 8)
+#   SEAM_VCAN_HEARTBEAT_MS  if set, the motion run uses a copy of the configuration with this
+#                       heartbeat_timeout_ms (unset: the configuration as it is)
+#   SEAM_VCAN_SMP       virtual CPUs (default 2; the six tests run pinned to the first)
 #   CARGO_TARGET_DIR    honoured as usual
-# Downloads and unpacked packages are cached in tests/vcan/build/ (gitignored).
+# Downloads, unpacked packages and the virtualenv are cached in tests/vcan/build/ (gitignored).
 # Exit status: 0 only if every vcan test passed inside the VM and the host-side checks hold.
 set -euo pipefail
 shopt -s inherit_errexit
@@ -25,9 +42,18 @@ ROOT="$(cd "$HERE/../.." && pwd)"
 BUILD="$HERE/build"
 DEBS="$BUILD/debs"
 PROFILE="${SEAM_VCAN_PROFILE:-dev}"
-TIMEOUT="${SEAM_VCAN_TIMEOUT:-300}"
+TIMEOUT="${SEAM_VCAN_TIMEOUT:-600}"
+MOTION_CONFIG="${SEAM_VCAN_CONFIG:-$ROOT/configs/single-arm.toml}"
+MOTION_METHOD="${SEAM_VCAN_METHOD:-async-blend}"
+MOTION_SECONDS="${SEAM_VCAN_SECONDS:-8}"
+MOTION_PORT=7400
+SMP="${SEAM_VCAN_SMP:-2}"
+OUT="$BUILD/motion"
+VENV="$BUILD/venv"
 # Modules in insmod order: each one's dependencies come before it.
 MODULES=(can can-raw can-dev vcan)
+# For the 9p shares of the motion run (virtio over PCI), also in insmod order.
+NINEP_MODULES=(netfs fscache 9pnet virtio virtio_ring virtio_pci_legacy_dev virtio_pci_modern_dev virtio_pci 9pnet_virtio 9p)
 
 say() { printf '[vcan] %s\n' "$*"; }
 die() {
@@ -191,6 +217,90 @@ for bin in "${TEST_BINS[@]}"; do say "test binary $(basename "$bin")"; done
 say "test binaries built ($(elapsed) s so far)"
 
 # ---------------------------------------------------------------------------------------
+# 3b. The motion run's programs: seam (with SocketCAN), the robot's resolved configuration,
+#     a link key, and a virtualenv with numpy and seam_client.
+# ---------------------------------------------------------------------------------------
+[ -f "$MOTION_CONFIG" ] || die "robot configuration $MOTION_CONFIG not found"
+MOTION_CONFIG="$(cd "$(dirname "$MOTION_CONFIG")" && pwd)/$(basename "$MOTION_CONFIG")"
+SEAM_FEATURES=()
+if (cd "$ROOT" && cargo metadata --no-deps --format-version 1) | python3 -c 'import json,sys
+m = json.load(sys.stdin)
+sys.exit(0 if any(p["name"] == "seam-cli" and "socketcan" in p["features"] for p in m["packages"]) else 1)'; then
+	SEAM_FEATURES=(--features socketcan)
+fi
+say "cargo build -p seam-cli --bin seam ${SEAM_FEATURES[*]} (profile $PROFILE)"
+SEAM_JSON="$BUILD/cargo-seam.json"
+if ! (cd "$ROOT" && cargo build -p seam-cli --bin seam "${SEAM_FEATURES[@]}" --profile "$PROFILE" --message-format=json >"$SEAM_JSON"); then
+	python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    try: m = json.loads(l)
+    except ValueError: continue
+    r = (m.get("message") or {}).get("rendered")
+    if m.get("reason") == "compiler-message" and r: sys.stderr.write(r)' "$SEAM_JSON" || true
+	die "cargo build -p seam-cli --bin seam failed"
+fi
+SEAM_BIN=$(python3 -c 'import json,sys
+exe = ""
+for l in open(sys.argv[1]):
+    try: m = json.loads(l)
+    except ValueError: continue
+    if m.get("reason") == "compiler-artifact" and m.get("target", {}).get("name") == "seam" and m.get("executable"):
+        exe = m["executable"]
+print(exe)' "$SEAM_JSON")
+[ -n "$SEAM_BIN" ] && [ -x "$SEAM_BIN" ] || die "no seam executable in cargo's output"
+say "seam binary $SEAM_BIN"
+
+rm -rf "$OUT"
+mkdir -p "$OUT"
+if [ -n "${SEAM_VCAN_HEARTBEAT_MS:-}" ]; then
+	# Emulated CPUs on a busy host can starve the drives' heartbeat past the configured
+	# consumer timeout: an explicit, opt-in relaxation for such hosts.
+	sed -E "s/^heartbeat_timeout_ms *=.*/heartbeat_timeout_ms = ${SEAM_VCAN_HEARTBEAT_MS}/" "$MOTION_CONFIG" >"$OUT/robot.toml"
+	MOTION_CONFIG="$OUT/robot.toml"
+fi
+"$SEAM_BIN" config show --config "$MOTION_CONFIG" --json >"$OUT/config.json" ||
+	die "seam config show --config $MOTION_CONFIG failed"
+mapfile -t MOTION_BUSES < <(python3 -c 'import json,sys
+print("\n".join(b["name"] for b in json.load(open(sys.argv[1]))["buses"]))' "$OUT/config.json")
+[ ${#MOTION_BUSES[@]} -gt 0 ] && [ -n "${MOTION_BUSES[0]}" ] || die "the configuration names no bus"
+MOTION_IFACES=()
+BUS_MAP=()
+for i in "${!MOTION_BUSES[@]}"; do
+	MOTION_IFACES+=("vcan$i")
+	BUS_MAP+=("vcan$i=${MOTION_BUSES[$i]}")
+done
+MOTION_CAN="socketcan:$(IFS=,; echo "${MOTION_IFACES[*]}")"
+say "motion run: $(basename "$MOTION_CONFIG"), buses ${BUS_MAP[*]}, $MOTION_METHOD for $MOTION_SECONDS s"
+python3 -c 'import secrets; print(secrets.token_hex(32))' >"$OUT/link.key"
+
+VENV_NS=$(date +%s%N)
+if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c 'import numpy' 2>/dev/null; then
+	rm -rf "$VENV"
+	say "python3 -m venv $VENV; pip install numpy"
+	python3 -m venv "$VENV" || die "python3 -m venv failed (install python3-venv)"
+	"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check numpy ||
+		die "pip install numpy into $VENV failed"
+fi
+# Install the client from a copy, so that building it leaves nothing in python/; again
+# whenever its sources differ from the copy installed last.
+rm -rf "$BUILD/python-src"
+mkdir -p "$BUILD/python-src"
+(cd "$ROOT/python" && tar --exclude=./build --exclude='*.egg-info' --exclude=__pycache__ -cf - .) |
+	(cd "$BUILD/python-src" && tar -xf -) || die "copying python/ failed"
+PY_HASH=$(cd "$BUILD/python-src" && find . -type f -print0 | sort -z | xargs -0 sha256sum | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$VENV/.seam_client" 2>/dev/null)" != "$PY_HASH" ]; then
+	say "pip install python/ (seam_client) into $VENV"
+	"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps --force-reinstall "$BUILD/python-src" ||
+		die "pip install python/ (seam_client) into $VENV failed"
+	echo "$PY_HASH" >"$VENV/.seam_client"
+fi
+PY_INFO=$("$VENV/bin/python" -c 'import os, sys, numpy, seam_client
+assert seam_client.__file__.startswith(sys.prefix), seam_client.__file__
+print(f"python {sys.version.split()[0]} at {os.path.realpath(sys.executable)}, numpy {numpy.__version__}, seam_client {seam_client.__version__}")') ||
+	die "the virtualenv cannot import numpy and the installed seam_client"
+say "virtualenv: $PY_INFO ($(elapsed "$VENV_NS") s)"
+
+# ---------------------------------------------------------------------------------------
 # 4. The initramfs.
 # ---------------------------------------------------------------------------------------
 RD="$BUILD/initramfs"
@@ -224,6 +334,29 @@ for m in "${MODULES[@]}"; do
 done
 say "modules: $mod_summary"
 
+# The 9p modules for the motion run, checked the same way (their own load order).
+prev_mods=" "
+for m in "${NINEP_MODULES[@]}"; do
+	src=$(find "$MODDIR/kernel" \( -name "$m.ko" -o -name "$m.ko.xz" -o -name "$m.ko.zst" -o -name "$m.ko.gz" \) -print -quit)
+	[ -n "$src" ] || die "module $m not found under $MODDIR/kernel"
+	dst="$RD/lib/modules/$m.ko"
+	case "$src" in
+	*.ko) cp "$src" "$dst" ;;
+	*.ko.xz) xz -dc "$src" >"$dst" || die "xz -d $src failed" ;;
+	*.ko.zst) zstd -qdc "$src" >"$dst" || die "zstd -d $src failed" ;;
+	*.ko.gz) gzip -dc "$src" >"$dst" || die "gzip -d $src failed" ;;
+	esac
+	deps=$(grep -a -o -m 1 'depends=[a-z0-9_,-]*' "$dst" | sed 's/^depends=//; s/,/ /g' || true)
+	for d in $deps; do
+		case "$prev_mods" in
+		*" ${d//-/_} "*) ;;
+		*) die "module $m depends on $d, which is not loaded before it" ;;
+		esac
+	done
+	prev_mods="$prev_mods${m//-/_} "
+done
+say "9p modules: ${NINEP_MODULES[*]}"
+
 # Shared libraries, at the paths ldd names (the loader's default search path).
 copy_libs() {
 	local lib
@@ -247,6 +380,23 @@ done
 
 sed -e "s|@TESTS@|${TEST_NAMES[*]}|" "$HERE/init.sh" >"$RD/init"
 chmod +x "$RD/init"
+cp "$HERE/motion.sh" "$RD/bin/motion.sh"
+{
+	printf 'MOTION_MODULES=%q\n' "${NINEP_MODULES[*]}"
+	printf 'MOTION_IFACES=%q\n' "${MOTION_IFACES[*]}"
+	printf 'MOTION_CAN=%q\n' "$MOTION_CAN"
+	printf 'MOTION_OUT=%q\n' "$OUT"
+	printf 'MOTION_SEAM=%q\n' "$SEAM_BIN"
+	printf 'MOTION_PY=%q\n' "$VENV/bin/python"
+	printf 'MOTION_POLICY=%q\n' "$HERE/policy.py"
+	printf 'MOTION_CONFIG=%q\n' "$MOTION_CONFIG"
+	printf 'MOTION_CONFIG_JSON=%q\n' "$OUT/config.json"
+	printf 'MOTION_KEY=%q\n' "$OUT/link.key"
+	printf 'MOTION_PORT=%q\n' "$MOTION_PORT"
+	printf 'MOTION_METHOD=%q\n' "$MOTION_METHOD"
+	printf 'MOTION_SECONDS=%q\n' "$MOTION_SECONDS"
+	printf 'MOTION_READY_TIMEOUT=%q\n' 240
+} >"$RD/motion.env"
 INITRD="$BUILD/initrd.gz"
 (cd "$RD" && find . -print0 | sort -z | cpio --null -o -H newc --quiet | gzip -1 >"$INITRD") ||
 	die "building the initramfs failed"
@@ -259,8 +409,13 @@ CONSOLE="$BUILD/console.log"
 say "booting $KVER under qemu (tcg, timeout ${TIMEOUT}s)"
 BOOT_NS=$(date +%s%N)
 set +e
-timeout -k 5 "$TIMEOUT" qemu-system-x86_64 -accel tcg -m 512 -nographic -no-reboot \
+# -cpu max: the host's Python and numpy need x86-64-v2 instructions that qemu64 lacks.
+timeout -k 5 "$TIMEOUT" qemu-system-x86_64 -accel tcg -cpu max -smp "$SMP" -m 1024 -nographic -no-reboot \
 	-nic none -kernel "$VMLINUZ" -initrd "$INITRD" \
+	-fsdev local,id=hostroot,path=/,security_model=none,readonly=on,multidevs=remap \
+	-device virtio-9p-pci,fsdev=hostroot,mount_tag=hostroot \
+	-fsdev local,id=out,path="$OUT",security_model=none,multidevs=remap \
+	-device virtio-9p-pci,fsdev=out,mount_tag=out \
 	-append "console=ttyS0 quiet panic=-1" </dev/null 2>&1 | tr -d '\r' | tee "$CONSOLE"
 QEMU_RC=${PIPESTATUS[0]}
 set -e
@@ -274,7 +429,23 @@ say "qemu exited with status $QEMU_RC after $VM_S s"
 # ---------------------------------------------------------------------------------------
 python3 "$HERE/check.py" --self-test || die "the host-side checker failed its self-test"
 if ! python3 "$HERE/check.py" "$CONSOLE" "$BUILD"; then
+	for f in run.log drives.log policy.log; do
+		[ -s "$OUT/$f" ] && { say "last lines of $OUT/$f:"; tail -n 15 "$OUT/$f" | sed 's/^/    /'; }
+	done
 	die "host-side checks failed (console: $CONSOLE)"
 fi
+
+# The motion run: the commanded targets on the bus against the joint limits (the DBC via
+# cantools, after the checker's self-test), then the summaries.
+DBC="$ROOT/can-protocol/cia402_csp.dbc"
+python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --self-test || die "tools/can_limits.py failed its self-test"
+LIMITS_RC=0
+python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --config "$OUT/config.json" \
+	--bus "$(IFS=,; echo "${BUS_MAP[*]}")" --json "$OUT/limits.json" "$OUT/motion-candump.log" ||
+	LIMITS_RC=$?
+MOTION_RC=0
+python3 "$HERE/motion_check.py" --self-test && python3 "$HERE/motion_check.py" "$OUT" || MOTION_RC=$?
+[ "$LIMITS_RC" -eq 0 ] || die "the commanded targets on the bus broke a check (tools/can_limits.py, log $OUT/motion-candump.log)"
+[ "$MOTION_RC" -eq 0 ] || die "the motion run's summaries broke a check (tests/vcan/motion_check.py, $OUT)"
 say "elapsed $(elapsed) s (VM $VM_S s)"
 echo "VCAN HOST RESULT: PASS"
