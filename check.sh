@@ -7,6 +7,7 @@
 #   ./check.sh test      the workspace tests (cargo-nextest), DBC cross-check included
 #   ./check.sh nostd     the no_std crates for thumbv7em-none-eabihf
 #   ./check.sh fuzz      builds every fuzz target and runs each briefly (nightly)
+#   ./check.sh python    the Python client: golden vectors, and against the daemon over UDP
 #   ./check.sh vcan      the real-SocketCAN tests in a qemu-booted Linux kernel
 #
 # A missing tool is an error, never a skip.
@@ -64,6 +65,12 @@ run_fuzz() {
     )
 }
 
+run_python() {
+    step "python client (python/)"
+    need python3 "apt-get install python3 python3-venv"
+    bash python/run_tests.sh
+}
+
 run_vcan() {
     step "vcan (qemu)"
     bash tests/vcan/run.sh
@@ -75,13 +82,15 @@ case "${1:-all}" in
     test) run_test ;;
     nostd) run_nostd ;;
     fuzz) run_fuzz ;;
+    python) run_python ;;
     vcan) run_vcan ;;
     all)
         run_fmt
         run_clippy
         run_nostd
         run_test
+        run_python
         run_vcan
         ;;
-    *) echo "usage: $0 [all|fmt|clippy|test|nostd|fuzz|vcan]" >&2; exit 2 ;;
+    *) echo "usage: $0 [all|fmt|clippy|test|nostd|python|fuzz|vcan]" >&2; exit 2 ;;
 esac

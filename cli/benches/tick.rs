@@ -4,8 +4,11 @@
 //! Run with `cargo bench -p seam-cli --bench tick`. Prints mean, p99, p99.99 and max of
 //! `Controller::tick` (plan lookup, spline interpolation, the jerk limiter of every group,
 //! RPDO1 + SYNC encoding for every node) over all six methods, the same for chunk arrival
-//! (`on_chunk`: validate, align, blend, weights, spline), and a bare rsruckig update of the
-//! six groups (7, 7, 2, 2, 1, 1 DoF) re-targeted every tick.
+//! through the link (`Uplink::on_datagram` of the datagram that completes a chunk: MAC,
+//! replay window, reassembly, decode, validation, then `on_chunk`: align, blend, weights,
+//! spline), for every other datagram (fragments, time sync, Hello), for `Uplink::poll`
+//! (request and Status encoding), and a bare rsruckig update of the six groups
+//! (7, 7, 2, 2, 1, 1 DoF) re-targeted every tick.
 
 use rsruckig::prelude::*;
 use seam_cli::sim::{run, Call, SimOptions};
@@ -22,6 +25,8 @@ thread_local! {
     static START: RefCell<Option<Instant>> = const { RefCell::new(None) };
     static TICK: RefCell<Vec<u64>> = RefCell::new(Vec::with_capacity(200_000));
     static CHUNK: RefCell<Vec<u64>> = RefCell::new(Vec::with_capacity(10_000));
+    static DATAGRAM: RefCell<Vec<u64>> = RefCell::new(Vec::with_capacity(20_000));
+    static POLL: RefCell<Vec<u64>> = RefCell::new(Vec::with_capacity(200_000));
 }
 
 fn hook(call: Call, inside: bool) {
@@ -34,7 +39,9 @@ fn hook(call: Call, inside: bool) {
     match call {
         Call::Tick => TICK.with(|v| v.borrow_mut().push(ns)),
         Call::Chunk => CHUNK.with(|v| v.borrow_mut().push(ns)),
-        Call::Frame | Call::Request => {}
+        Call::Datagram => DATAGRAM.with(|v| v.borrow_mut().push(ns)),
+        Call::Poll => POLL.with(|v| v.borrow_mut().push(ns)),
+        Call::Frame => {}
     }
 }
 
@@ -107,6 +114,8 @@ fn main() {
     }
     let mut tick = TICK.with(|v| v.borrow().clone());
     let mut chunk = CHUNK.with(|v| v.borrow().clone());
+    let mut datagram = DATAGRAM.with(|v| v.borrow().clone());
+    let mut poll = POLL.with(|v| v.borrow().clone());
     let ticks = tick.len();
     let dt = 1.0 / f64::from(c.servo_hz);
     // Same groups as the robot: 7, 7, 2, 2, 1, 1 DoF, one update each per tick.
@@ -122,7 +131,12 @@ fn main() {
     let a = stats(&mut chunk);
     print("Controller::tick (20 DoF, 6 groups, 3 buses)", &t);
     print("bare rsruckig update, same 6 groups", &b);
-    print("Controller::on_chunk (chunk arrival)", &a);
+    print("Uplink::on_datagram completing a chunk", &a);
+    print(
+        "Uplink::on_datagram, other datagrams",
+        &stats(&mut datagram),
+    );
+    print("Uplink::poll (request, Status)", &stats(&mut poll));
     println!(
         "ratio tick/bare: mean {:.3}  p99 {:.3}  p99.99 {:.3}",
         t.mean / b.mean,

@@ -1,13 +1,997 @@
 //! Offline inter-chunk error analysis: `seam analyze`.
+//!
+//! Without `--input`, pairs of consecutive chunks are drawn from the reference model
+//! ([`seam_policy::analysis::reference_pairs`]) for `async`, `simple`, `infer` and `train`;
+//! with `--input FILE.jsonl`, recorded pairs are read (format below). The command prints a
+//! table of `Δ_delay` / `Δ_rem` per method and component and writes into `--out`:
+//!
+//! - `errors.csv`: `method,component,step,region,mae,max,worst`, one row per overlap step
+//!   (`region` is `delay` for steps `1..=d_est`, else `rem`);
+//! - `summary.csv`: `method,component,dof,pairs,delay_mae,rem_mae,delay_max,rem_max,delay_worst`;
+//! - `inter_chunk_error.svg`: error vs overlap step per component (MAE on the top row, max on
+//!   the bottom row), one line per method, the delay region shaded;
+//! - `analysis.json`: everything above (also printed with `--json`).
+//!
+//! Recorded pairs, one JSON object per line (blank lines and `#` lines skipped):
+//! `{"method":"train","h":24,"dof":20,"s":4,"d_est":8,"groups":[["arm",0,14],["torso",14,2],
+//! ["head",16,2],["gripper",18,2]],"a":[[..dof..],..h..],"b":[[..],..]}`; `method` and
+//! `groups` are optional, `a`/`b` may also be flat `h·dof` arrays. See
+//! [`seam_policy::analysis`] for the full description.
+
+use seam_policy::analysis::{
+    analyze_pairs, analyze_reference, reference_pairs, Analysis, ChunkPair, GroupSpan, PairLayout,
+    ReferenceOptions,
+};
+use seam_policy::{ModelConfig, ReferencePolicy};
+use serde_json::{json, Value};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::figure::{Figure, Panel};
+
+const INPUT_HELP: &str = "Recorded chunk pairs instead of the reference model: JSON lines, \
+one pair per line, {\"method\":\"train\",\"h\":24,\"dof\":20,\"s\":4,\"d_est\":8,\
+\"groups\":[[\"arm\",0,14],[\"torso\",14,2],[\"head\",16,2],[\"gripper\",18,2]],\
+\"a\":[[...dof values...],...h frames...],\"b\":[[...],...]}. `a` is chunk n, `b` chunk n+1 \
+observed s frames later; `a`/`b` may be flat h*dof arrays; `method` (default \"recorded\") \
+and `groups` (default one component \"all\") are optional; blank and # lines are skipped; \
+all lines share h, dof, s, d_est and groups.";
 
 /// Arguments of `seam analyze`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Chunk pairs per method drawn from the reference model.
+    #[arg(long, default_value_t = 200)]
+    pub pairs: usize,
+    /// Seed of the trajectory and the sampling noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Recorded chunk pairs (JSON lines) instead of the reference model; see --help.
+    #[arg(long, long_help = INPUT_HELP)]
+    pub input: Option<PathBuf>,
+    /// Output directory for the CSV files, the figure and analysis.json.
+    #[arg(long, default_value = "seam-analysis")]
+    pub out: PathBuf,
+    /// Print the analysis as JSON instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Euler denoising steps of the reference model.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Execution horizon s, frames (default: the default robot's).
+    #[arg(long)]
+    pub s: Option<usize>,
+    /// Planned delay d_est, frames (default: the default robot's).
+    #[arg(long)]
+    pub d_est: Option<usize>,
+    /// Also write the reference pairs drawn, in the --input format, to this file.
+    #[arg(long)]
+    pub write_pairs: Option<PathBuf>,
+    /// Multiply the reference model's data spread (every group's kernel amplitude) by this
+    /// factor; 1 is the default robot. Shows how the methods behave when the action spread
+    /// is comparable to the unit noise scale, as with normalised actions.
+    #[arg(long, default_value_t = 1.0)]
+    pub spread_scale: f64,
+}
+
+/// What `seam analyze` draws from the reference model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReferenceSpec {
+    /// Pairs per method.
+    pub pairs: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Euler steps.
+    pub steps: usize,
+    /// Execution horizon, frames.
+    pub s: usize,
+    /// Planned delay, frames.
+    pub d_est: usize,
+    /// Factor on every group's kernel amplitude.
+    pub spread_scale: f64,
+}
+
+impl ReferenceSpec {
+    /// `pairs` pairs, seed `seed`, 10 Euler steps, s = 4, d_est = 8, spread scale 1.
+    #[must_use]
+    pub fn new(pairs: usize, seed: u64) -> Self {
+        ReferenceSpec {
+            pairs,
+            seed,
+            steps: 10,
+            s: 4,
+            d_est: 8,
+            spread_scale: 1.0,
+        }
+    }
+
+    fn policy(&self) -> Result<ReferencePolicy, String> {
+        if self.steps == 0 {
+            return Err("--steps must be at least 1".into());
+        }
+        if !(self.spread_scale.is_finite() && self.spread_scale > 0.0) {
+            return Err("--spread-scale must be positive".into());
+        }
+        let mut config = ModelConfig::default_robot();
+        for g in &mut config.groups {
+            g.amplitude *= self.spread_scale;
+        }
+        ReferencePolicy::new(config, self.steps).map_err(|e| e.to_string())
+    }
+
+    fn options(&self) -> ReferenceOptions {
+        ReferenceOptions::new(self.pairs, self.seed, self.s, self.d_est)
+    }
+}
+
+/// Where the analysis came from, for headers.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Source {
+    /// The reference model.
+    Reference(ReferenceSpec),
+    /// A file of recorded pairs.
+    File(PathBuf),
+}
 
 /// Runs `seam analyze`.
 ///
 /// # Errors
 /// A message for the user.
-pub fn main(_args: Args) -> Result<(), String> {
-    Err("seam analyze: not built yet".to_string())
+pub fn main(args: Args) -> Result<(), String> {
+    let started = Instant::now();
+    let (analysis, source) = if let Some(path) = &args.input {
+        if args.write_pairs.is_some() {
+            return Err(
+                "--write-pairs writes reference pairs; it cannot be used with --input".into(),
+            );
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let pairs = parse_pairs(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        let a = analyze_pairs(&pairs).map_err(|(i, e)| match i {
+            Some(i) => format!("{}: pair {}: {e}", path.display(), i + 1),
+            None => format!("{}: no pairs", path.display()),
+        })?;
+        (a, Source::File(path.clone()))
+    } else {
+        let robot = crate::config_file::load(None).map_err(|e| e.to_string())?;
+        let s = args.s.unwrap_or(robot.s);
+        let d_est = args.d_est.unwrap_or(robot.d_est);
+        if args.pairs == 0 {
+            return Err("--pairs must be at least 1".into());
+        }
+        let spec = ReferenceSpec {
+            pairs: args.pairs,
+            seed: args.seed,
+            steps: args.steps,
+            s,
+            d_est,
+            spread_scale: args.spread_scale,
+        };
+        let analysis = run_reference(&spec)?;
+        if let Some(p) = &args.write_pairs {
+            let text = reference_jsonl(&spec)?;
+            std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+        }
+        (analysis, Source::Reference(spec))
+    };
+    let written = write_outputs(&analysis, &source, &args.out)?;
+    if args.json {
+        let v = to_json(&analysis, &source);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?
+        );
+    } else {
+        print!("{}", table(&analysis, &source));
+        for w in &written {
+            println!("wrote {}", w.display());
+        }
+    }
+    eprintln!("seam analyze: {:.2} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The reference model's analysis.
+///
+/// # Errors
+/// A message for the user (bad `s`/`d_est`, zero steps, bad spread scale).
+pub fn run_reference(spec: &ReferenceSpec) -> Result<Analysis, String> {
+    analyze_reference(&spec.policy()?, &spec.options()).map_err(|e| e.to_string())
+}
+
+/// The reference pairs of [`run_reference`] in the JSON-lines format, one line per pair.
+///
+/// # Errors
+/// As [`run_reference`].
+pub fn reference_jsonl(spec: &ReferenceSpec) -> Result<String, String> {
+    let p = spec.policy()?;
+    let mut out = String::new();
+    reference_pairs(&p, &spec.options(), |pair| {
+        out.push_str(&pair_to_json(&pair));
+        out.push('\n');
+    })
+    .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// One pair as a single JSON line (no trailing newline), frames as nested arrays.
+#[must_use]
+pub fn pair_to_json(pair: &ChunkPair) -> String {
+    let l = &pair.layout;
+    let frames = |v: &[f64]| -> Value {
+        Value::Array(
+            v.chunks(l.dof.max(1))
+                .map(|f| Value::Array(f.iter().map(|x| json!(x)).collect()))
+                .collect(),
+        )
+    };
+    let groups: Vec<Value> = l
+        .groups
+        .iter()
+        .map(|g| json!([g.name, g.start, g.len]))
+        .collect();
+    json!({
+        "method": pair.method,
+        "h": l.h,
+        "dof": l.dof,
+        "s": l.s,
+        "d_est": l.d_est,
+        "groups": groups,
+        "a": frames(&pair.a),
+        "b": frames(&pair.b),
+    })
+    .to_string()
+}
+
+/// A JSON value as read from a pairs file. Numbers are parsed with Rust's correctly
+/// rounded `f64` parser, so every `f64` written by [`pair_to_json`] reads back bit for bit.
+#[derive(Clone, Debug, PartialEq)]
+enum Json {
+    Null,
+    Bool(bool),
+    Num(f64),
+    Str(String),
+    Arr(Vec<Json>),
+    Obj(Vec<(String, Json)>),
+}
+
+impl Json {
+    fn kind(&self) -> &'static str {
+        match self {
+            Json::Null => "null",
+            Json::Bool(_) => "a boolean",
+            Json::Num(_) => "a number",
+            Json::Str(_) => "a string",
+            Json::Arr(_) => "an array",
+            Json::Obj(_) => "an object",
+        }
+    }
+
+    fn get(&self, key: &str) -> Option<&Json> {
+        match self {
+            Json::Obj(fields) => fields.iter().find(|(k, _)| k == key).map(|(_, v)| v),
+            _ => None,
+        }
+    }
+
+    /// A non-negative integer that fits `usize`.
+    fn as_index(&self) -> Option<usize> {
+        match *self {
+            Json::Num(x) if x >= 0.0 && x.fract() == 0.0 && x <= 9.007_199_254_740_992e15 => {
+                Some(x as usize)
+            }
+            _ => None,
+        }
+    }
+}
+
+/// Nesting deeper than this is refused (a pairs file needs 3 levels).
+const MAX_DEPTH: usize = 32;
+
+struct Reader<'a> {
+    text: &'a str,
+    pos: usize,
+}
+
+impl Reader<'_> {
+    fn err<T>(&self, what: &str) -> Result<T, String> {
+        Err(format!("not JSON: {what} at column {}", self.pos + 1))
+    }
+
+    fn peek(&self) -> Option<u8> {
+        self.text.as_bytes().get(self.pos).copied()
+    }
+
+    fn skip_ws(&mut self) {
+        while matches!(self.peek(), Some(b' ' | b'\t' | b'\r' | b'\n')) {
+            self.pos += 1;
+        }
+    }
+
+    fn eat(&mut self, c: u8) -> Result<(), String> {
+        self.skip_ws();
+        if self.peek() == Some(c) {
+            self.pos += 1;
+            Ok(())
+        } else {
+            self.err(&format!("expected '{}'", c as char))
+        }
+    }
+
+    fn literal(&mut self, word: &str, v: Json) -> Result<Json, String> {
+        if self.text[self.pos..].starts_with(word) {
+            self.pos += word.len();
+            Ok(v)
+        } else {
+            self.err("unexpected character")
+        }
+    }
+
+    fn value(&mut self, depth: usize) -> Result<Json, String> {
+        if depth > MAX_DEPTH {
+            return self.err("nesting too deep");
+        }
+        self.skip_ws();
+        match self.peek() {
+            None => self.err("unexpected end"),
+            Some(b'{') => {
+                self.pos += 1;
+                let mut fields = Vec::new();
+                self.skip_ws();
+                if self.peek() == Some(b'}') {
+                    self.pos += 1;
+                    return Ok(Json::Obj(fields));
+                }
+                loop {
+                    self.skip_ws();
+                    let key = self.string()?;
+                    self.eat(b':')?;
+                    let v = self.value(depth + 1)?;
+                    fields.push((key, v));
+                    self.skip_ws();
+                    match self.peek() {
+                        Some(b',') => self.pos += 1,
+                        Some(b'}') => {
+                            self.pos += 1;
+                            return Ok(Json::Obj(fields));
+                        }
+                        _ => return self.err("expected ',' or '}'"),
+                    }
+                }
+            }
+            Some(b'[') => {
+                self.pos += 1;
+                let mut items = Vec::new();
+                self.skip_ws();
+                if self.peek() == Some(b']') {
+                    self.pos += 1;
+                    return Ok(Json::Arr(items));
+                }
+                loop {
+                    items.push(self.value(depth + 1)?);
+                    self.skip_ws();
+                    match self.peek() {
+                        Some(b',') => self.pos += 1,
+                        Some(b']') => {
+                            self.pos += 1;
+                            return Ok(Json::Arr(items));
+                        }
+                        _ => return self.err("expected ',' or ']'"),
+                    }
+                }
+            }
+            Some(b'"') => self.string().map(Json::Str),
+            Some(b't') => self.literal("true", Json::Bool(true)),
+            Some(b'f') => self.literal("false", Json::Bool(false)),
+            Some(b'n') => self.literal("null", Json::Null),
+            Some(b'-' | b'0'..=b'9') => self.number(),
+            Some(_) => self.err("unexpected character"),
+        }
+    }
+
+    fn digits(&mut self) -> usize {
+        let start = self.pos;
+        while matches!(self.peek(), Some(b'0'..=b'9')) {
+            self.pos += 1;
+        }
+        self.pos - start
+    }
+
+    fn number(&mut self) -> Result<Json, String> {
+        let start = self.pos;
+        if self.peek() == Some(b'-') {
+            self.pos += 1;
+        }
+        let int_start = self.pos;
+        let n = self.digits();
+        if n == 0 || (n > 1 && self.text.as_bytes().get(int_start) == Some(&b'0')) {
+            return self.err("malformed number");
+        }
+        if self.peek() == Some(b'.') {
+            self.pos += 1;
+            if self.digits() == 0 {
+                return self.err("malformed number");
+            }
+        }
+        if matches!(self.peek(), Some(b'e' | b'E')) {
+            self.pos += 1;
+            if matches!(self.peek(), Some(b'+' | b'-')) {
+                self.pos += 1;
+            }
+            if self.digits() == 0 {
+                return self.err("malformed number");
+            }
+        }
+        let token = &self.text[start..self.pos];
+        match token.parse::<f64>() {
+            Ok(x) if x.is_finite() => Ok(Json::Num(x)),
+            _ => Err(format!(
+                "number {token} at column {} is out of range",
+                start + 1
+            )),
+        }
+    }
+
+    fn hex4(&mut self) -> Result<u32, String> {
+        let Some(h) = self.text.get(self.pos..self.pos + 4) else {
+            return self.err("bad \\u escape");
+        };
+        let v = u32::from_str_radix(h, 16).or_else(|_| self.err("bad \\u escape"))?;
+        self.pos += 4;
+        Ok(v)
+    }
+
+    fn string(&mut self) -> Result<String, String> {
+        if self.peek() != Some(b'"') {
+            return self.err("expected a string");
+        }
+        self.pos += 1;
+        let mut out = String::new();
+        loop {
+            let Some(c) = self.text[self.pos..].chars().next() else {
+                return self.err("unterminated string");
+            };
+            self.pos += c.len_utf8();
+            match c {
+                '"' => return Ok(out),
+                '\\' => {
+                    let Some(e) = self.peek() else {
+                        return self.err("unterminated string");
+                    };
+                    self.pos += 1;
+                    match e {
+                        b'"' => out.push('"'),
+                        b'\\' => out.push('\\'),
+                        b'/' => out.push('/'),
+                        b'b' => out.push('\u{8}'),
+                        b'f' => out.push('\u{c}'),
+                        b'n' => out.push('\n'),
+                        b'r' => out.push('\r'),
+                        b't' => out.push('\t'),
+                        b'u' => {
+                            let hi = self.hex4()?;
+                            let code = if (0xD800..0xDC00).contains(&hi) {
+                                if !self.text[self.pos..].starts_with("\\u") {
+                                    return self.err("lone surrogate");
+                                }
+                                self.pos += 2;
+                                let lo = self.hex4()?;
+                                if !(0xDC00..0xE000).contains(&lo) {
+                                    return self.err("lone surrogate");
+                                }
+                                0x10000 + ((hi - 0xD800) << 10) + (lo - 0xDC00)
+                            } else {
+                                hi
+                            };
+                            match char::from_u32(code) {
+                                Some(ch) => out.push(ch),
+                                None => return self.err("bad \\u escape"),
+                            }
+                        }
+                        _ => return self.err("bad escape"),
+                    }
+                }
+                c if (c as u32) < 0x20 => return self.err("control character in string"),
+                c => out.push(c),
+            }
+        }
+    }
+}
+
+/// Parses one JSON document (the whole of `text`).
+fn parse_json(text: &str) -> Result<Json, String> {
+    let mut r = Reader { text, pos: 0 };
+    let v = r.value(0)?;
+    r.skip_ws();
+    if r.pos != text.len() {
+        return r.err("trailing characters");
+    }
+    Ok(v)
+}
+
+fn field_usize(o: &Json, key: &str) -> Result<usize, String> {
+    let v = o.get(key).ok_or(format!("missing \"{key}\""))?;
+    v.as_index().ok_or(format!(
+        "\"{key}\" must be a non-negative integer, found {}",
+        describe(v)
+    ))
+}
+
+fn describe(v: &Json) -> String {
+    match v {
+        Json::Num(x) => format!("{x}"),
+        Json::Str(s) => format!("{s:?}"),
+        other => other.kind().to_owned(),
+    }
+}
+
+fn chunk_values(v: Option<&Json>, key: &str, h: usize, dof: usize) -> Result<Vec<f64>, String> {
+    let Some(Json::Arr(arr)) = v else {
+        return Err(match v {
+            None => format!("missing \"{key}\""),
+            Some(other) => format!("\"{key}\" must be an array, found {}", other.kind()),
+        });
+    };
+    let number = |x: &Json, at: &str| -> Result<f64, String> {
+        match x {
+            Json::Num(n) => Ok(*n),
+            other => Err(format!(
+                "\"{key}\"{at} must be a number, found {}",
+                describe(other)
+            )),
+        }
+    };
+    let want = h.saturating_mul(dof);
+    if !arr.is_empty() && arr.iter().all(|f| matches!(f, Json::Arr(_))) {
+        if arr.len() != h {
+            return Err(format!(
+                "\"{key}\" has {} frames, expected h = {h}",
+                arr.len()
+            ));
+        }
+        let mut out = Vec::with_capacity(want);
+        for (j, f) in arr.iter().enumerate() {
+            let Json::Arr(f) = f else {
+                return Err(format!("\"{key}\"[{j}] must be an array"));
+            };
+            if f.len() != dof {
+                return Err(format!(
+                    "\"{key}\"[{j}] has {} values, expected dof = {dof}",
+                    f.len()
+                ));
+            }
+            for (d, x) in f.iter().enumerate() {
+                out.push(number(x, &format!("[{j}][{d}]"))?);
+            }
+        }
+        Ok(out)
+    } else {
+        if arr.len() != want {
+            return Err(format!(
+                "\"{key}\" has {} values, expected h*dof = {want} (or h arrays of dof)",
+                arr.len()
+            ));
+        }
+        arr.iter()
+            .enumerate()
+            .map(|(i, x)| number(x, &format!("[{i}]")))
+            .collect()
+    }
+}
+
+fn parse_group(i: usize, g: &Json) -> Result<GroupSpan, String> {
+    let bad = || {
+        format!(
+            "groups[{i}] must be [name, start, length], found {}",
+            describe(g)
+        )
+    };
+    let Json::Arr(items) = g else {
+        return Err(bad());
+    };
+    match items.as_slice() {
+        [Json::Str(name), start, len] => match (start.as_index(), len.as_index()) {
+            (Some(start), Some(len)) => Ok(GroupSpan {
+                name: name.clone(),
+                start,
+                len,
+            }),
+            _ => Err(format!(
+                "groups[{i}]: start and length must be non-negative integers"
+            )),
+        },
+        _ => Err(bad()),
+    }
+}
+
+fn parse_line(line: &str) -> Result<ChunkPair, String> {
+    let v = parse_json(line)?;
+    if !matches!(v, Json::Obj(_)) {
+        return Err(format!("not a JSON object but {}", v.kind()));
+    }
+    let h = field_usize(&v, "h")?;
+    let dof = field_usize(&v, "dof")?;
+    let s = field_usize(&v, "s")?;
+    let d_est = field_usize(&v, "d_est")?;
+    let method = match v.get("method") {
+        None | Some(Json::Null) => "recorded".to_owned(),
+        Some(Json::Str(m)) if !m.is_empty() => m.clone(),
+        Some(m) => {
+            return Err(format!(
+                "\"method\" must be a non-empty string, found {}",
+                describe(m)
+            ))
+        }
+    };
+    let groups = match v.get("groups") {
+        None | Some(Json::Null) => Vec::new(),
+        Some(Json::Arr(gs)) => gs
+            .iter()
+            .enumerate()
+            .map(|(i, g)| parse_group(i, g))
+            .collect::<Result<Vec<_>, _>>()?,
+        Some(g) => return Err(format!("\"groups\" must be an array, found {}", g.kind())),
+    };
+    let layout = PairLayout {
+        h,
+        dof,
+        s,
+        d_est,
+        groups,
+    };
+    layout.validate().map_err(|e| e.to_string())?;
+    let a = chunk_values(v.get("a"), "a", h, dof)?;
+    let b = chunk_values(v.get("b"), "b", h, dof)?;
+    let pair = ChunkPair {
+        method,
+        layout,
+        a,
+        b,
+    };
+    pair.validate().map_err(|e| e.to_string())?;
+    Ok(pair)
+}
+
+/// Parses a JSON-lines file of chunk pairs.
+///
+/// # Errors
+/// `line N: what is wrong`, for the first bad line (malformed JSON, missing or mistyped
+/// fields, wrong lengths, non-finite values, a layout differing from the first line's), or
+/// a message when there is no pair at all.
+pub fn parse_pairs(text: &str) -> Result<Vec<ChunkPair>, String> {
+    let mut out: Vec<ChunkPair> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let t = line.trim();
+        if t.is_empty() || t.starts_with('#') {
+            continue;
+        }
+        let pair = parse_line(t).map_err(|e| format!("line {}: {e}", i + 1))?;
+        if let Some(first) = out.first() {
+            if first.layout != pair.layout {
+                return Err(format!(
+                    "line {}: h, dof, s, d_est or groups differ from the first pair's",
+                    i + 1
+                ));
+            }
+        }
+        out.push(pair);
+    }
+    if out.is_empty() {
+        return Err("no chunk pairs in the file".into());
+    }
+    Ok(out)
+}
+
+fn header(a: &Analysis, source: &Source) -> String {
+    let src = match source {
+        Source::Reference(r) => {
+            let spread = if r.spread_scale == 1.0 {
+                String::new()
+            } else {
+                format!(", spread x{}", r.spread_scale)
+            };
+            format!(
+                "reference model, {} pairs per method, seed {}, {} Euler steps{spread}",
+                r.pairs, r.seed, r.steps
+            )
+        }
+        Source::File(p) => format!("{}", p.display()),
+    };
+    format!(
+        "seam analyze: {src}; H {}, s {}, d_est {}: delay region = overlap steps 1..{}, remaining = {}..{}",
+        a.h,
+        a.s,
+        a.d_est,
+        a.d_est,
+        a.d_est + 1,
+        a.overlap()
+    )
+}
+
+/// The table printed by `seam analyze`: Δ_delay and Δ_rem (MAE, then max) per method and
+/// component.
+#[must_use]
+pub fn table(a: &Analysis, source: &Source) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "{}", header(a, source));
+    for (title, pick) in [
+        (
+            "mean absolute difference (joint units), mean over pairs",
+            0usize,
+        ),
+        (
+            "max absolute difference over the component's DoFs, mean over pairs",
+            1,
+        ),
+    ] {
+        let _ = writeln!(s, "\n{title}");
+        let _ = write!(s, "{:<8} {:>6}", "method", "pairs");
+        for c in &a.components {
+            let _ = write!(s, " {:>21}", c);
+        }
+        let _ = writeln!(s);
+        let _ = write!(s, "{:<8} {:>6}", "", "");
+        for _ in &a.components {
+            let _ = write!(s, " {:>10} {:>10}", "Δ_delay", "Δ_rem");
+        }
+        let _ = writeln!(s);
+        for m in &a.methods {
+            let _ = write!(s, "{:<8} {:>6}", m.method, m.pairs);
+            for c in &m.components {
+                let (d, r) = if pick == 0 {
+                    (c.delay_mae, c.rem_mae)
+                } else {
+                    (c.delay_max, c.rem_max)
+                };
+                let _ = write!(s, " {:>10.6} {:>10.6}", d, r);
+            }
+            let _ = writeln!(s);
+        }
+    }
+    s
+}
+
+fn finite(v: f64) -> Value {
+    if v.is_finite() {
+        json!(v)
+    } else {
+        Value::Null
+    }
+}
+
+/// The analysis as JSON.
+#[must_use]
+pub fn to_json(a: &Analysis, source: &Source) -> Value {
+    let src = match source {
+        Source::Reference(r) => json!({
+            "kind": "reference",
+            "pairs": r.pairs,
+            "seed": r.seed,
+            "steps": r.steps,
+            "spread_scale": r.spread_scale,
+        }),
+        Source::File(p) => json!({"kind": "file", "path": p.display().to_string()}),
+    };
+    let arr = |v: &[f64]| Value::Array(v.iter().map(|x| finite(*x)).collect());
+    let methods: Vec<Value> = a
+        .methods
+        .iter()
+        .map(|m| {
+            let comps: Vec<Value> = m
+                .components
+                .iter()
+                .map(|c| {
+                    json!({
+                        "component": c.component,
+                        "dof": c.dof,
+                        "delta_delay": finite(c.delay_mae),
+                        "delta_rem": finite(c.rem_mae),
+                        "delay_max": finite(c.delay_max),
+                        "rem_max": finite(c.rem_max),
+                        "delay_worst": finite(c.delay_worst),
+                        "mae": arr(&c.mae),
+                        "max": arr(&c.max),
+                        "worst": arr(&c.worst),
+                    })
+                })
+                .collect();
+            json!({"method": m.method, "pairs": m.pairs, "components": comps})
+        })
+        .collect();
+    json!({
+        "source": src,
+        "h": a.h,
+        "s": a.s,
+        "d_est": a.d_est,
+        "overlap_steps": a.overlap(),
+        "components": a.components,
+        "methods": methods,
+    })
+}
+
+/// `errors.csv`: one row per method, component and overlap step.
+#[must_use]
+pub fn errors_csv(a: &Analysis) -> String {
+    let mut s = String::from("method,component,step,region,mae,max,worst\n");
+    for m in &a.methods {
+        for c in &m.components {
+            for (i, ((mae, max), worst)) in c.mae.iter().zip(&c.max).zip(&c.worst).enumerate() {
+                let step = i + 1;
+                let region = if step <= a.d_est { "delay" } else { "rem" };
+                let _ = writeln!(
+                    s,
+                    "{},{},{step},{region},{mae:e},{max:e},{worst:e}",
+                    m.method, c.component
+                );
+            }
+        }
+    }
+    s
+}
+
+/// `summary.csv`: Δ_delay / Δ_rem per method and component.
+#[must_use]
+pub fn summary_csv(a: &Analysis) -> String {
+    let mut s = String::from(
+        "method,component,dof,pairs,delay_mae,rem_mae,delay_max,rem_max,delay_worst\n",
+    );
+    for m in &a.methods {
+        for c in &m.components {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{:e},{:e},{:e},{:e},{:e}",
+                m.method,
+                c.component,
+                c.dof,
+                m.pairs,
+                c.delay_mae,
+                c.rem_mae,
+                c.delay_max,
+                c.rem_max,
+                c.delay_worst
+            );
+        }
+    }
+    s
+}
+
+/// The figure: error vs overlap step per component, one line per method, the delay region
+/// shaded; MAE on the first row, max on the second.
+#[must_use]
+pub fn figure(a: &Analysis, source: &Source) -> Figure {
+    let title = match source {
+        Source::Reference(r) => format!(
+            "Inter-chunk error, reference model ({} pairs, H {}, s {}, d_est {}{})",
+            r.pairs,
+            a.h,
+            a.s,
+            a.d_est,
+            if r.spread_scale == 1.0 {
+                String::new()
+            } else {
+                format!(", spread x{}", r.spread_scale)
+            }
+        ),
+        Source::File(p) => format!(
+            "Inter-chunk error, {} (H {}, s {}, d_est {})",
+            p.file_name().and_then(|n| n.to_str()).unwrap_or("recorded"),
+            a.h,
+            a.s,
+            a.d_est
+        ),
+    };
+    let mut fig = Figure::new(&title)
+        .columns(a.components.len().clamp(1, 4))
+        .panel_size(330.0, 250.0)
+        .shared_legend(true);
+    let x_max = a.overlap() as f64 + 0.5;
+    for (row, label) in [(0usize, "mean |Δ|"), (1, "max |Δ|")] {
+        for (ci, comp) in a.components.iter().enumerate() {
+            let mut p = Panel::lines(&format!("{comp}: {}", if row == 0 { "MAE" } else { "max" }))
+                .x_label("overlap step")
+                .y_label(label)
+                .span(0.5, a.d_est as f64 + 0.5, "delay region")
+                .x_range(Some(0.5), Some(x_max))
+                .y_range(Some(0.0), None);
+            for m in &a.methods {
+                if let Some(c) = m.components.get(ci) {
+                    let ys = if row == 0 { &c.mae } else { &c.max };
+                    let pts: Vec<(f64, f64)> = ys
+                        .iter()
+                        .enumerate()
+                        .map(|(i, y)| ((i + 1) as f64, *y))
+                        .collect();
+                    p = p.line(&m.method, &pts);
+                }
+            }
+            fig = fig.panel(p);
+        }
+    }
+    fig
+}
+
+/// Writes `errors.csv`, `summary.csv`, `inter_chunk_error.svg` and `analysis.json` into
+/// `dir` (created if needed) and returns their paths.
+///
+/// # Errors
+/// The I/O error with the path.
+pub fn write_outputs(a: &Analysis, source: &Source, dir: &Path) -> Result<Vec<PathBuf>, String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let json = serde_json::to_string_pretty(&to_json(a, source)).map_err(|e| e.to_string())?;
+    let files = [
+        ("errors.csv", errors_csv(a)),
+        ("summary.csv", summary_csv(a)),
+        ("inter_chunk_error.svg", figure(a, source).render()),
+        ("analysis.json", json + "\n"),
+    ];
+    let mut out = Vec::new();
+    for (name, text) in files {
+        let p = dir.join(name);
+        std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+        out.push(p);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reader_parses_json_exactly() {
+        let v = parse_json(r#" {"a": [1, -0.5, 2e3, 0.30000000000000004, 5e-324], "s": "x\"\\\u00e9\ud83d\ude00", "t": true, "n": null} "#)
+            .unwrap();
+        assert_eq!(
+            v.get("a"),
+            Some(&Json::Arr(vec![
+                Json::Num(1.0),
+                Json::Num(-0.5),
+                Json::Num(2000.0),
+                Json::Num(0.1 + 0.2),
+                Json::Num(5e-324),
+            ]))
+        );
+        assert_eq!(v.get("s"), Some(&Json::Str("x\"\\é😀".into())));
+        assert_eq!(v.get("t"), Some(&Json::Bool(true)));
+        assert_eq!(v.get("n"), Some(&Json::Null));
+        assert_eq!(Json::Num(3.0).as_index(), Some(3));
+        assert_eq!(Json::Num(3.5).as_index(), None);
+        assert_eq!(Json::Num(-1.0).as_index(), None);
+        for bad in [
+            "",
+            "[1,]",
+            "[1 2]",
+            "\"\\x\"",
+            "\"\\ud800\"",
+            "-",
+            "1.",
+            "1e",
+            "tru",
+            "{1:2}",
+        ] {
+            assert!(parse_json(bad).is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn every_f64_reads_back_bit_for_bit() {
+        let xs = [
+            0.1,
+            1.0 / 3.0,
+            f64::MAX,
+            f64::MIN_POSITIVE,
+            -2.225_073_858_507_201e-308,
+            0.607_016_444_206_237_8,
+            f64::from(0.123_456_79_f32),
+        ];
+        for x in xs {
+            let text = json!([x]).to_string();
+            assert_eq!(
+                parse_json(&text).unwrap(),
+                Json::Arr(vec![Json::Num(x)]),
+                "{text}"
+            );
+        }
+    }
 }

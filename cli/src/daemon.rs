@@ -1,13 +1,657 @@
-//! The daemon: `seam run`, the controller in a real-time loop on SocketCAN or the in-process simulated drives, fed over UDP or serial.
+//! The daemon: `seam run`, the controller in a real-time loop on SocketCAN or the in-process
+//! simulated drives, fed over UDP or serial.
+//!
+//! One thread runs a periodic loop at the servo period on absolute deadlines of
+//! `CLOCK_MONOTONIC`. Each period:
+//!
+//! 1. sleep to the deadline, read the clock (the controller's `now`), record the wake-up
+//!    latency;
+//! 2. CAN: advance the simulated buses to `now` (sim), read every waiting frame into the
+//!    controller;
+//! 3. upstream: read every waiting datagram into the uplink (chunks reach the scheduler,
+//!    Hello and time-sync are answered);
+//! 4. `Controller::tick`, its frames straight onto the buses; `Uplink::poll` (requests,
+//!    Status with the overrun count);
+//! 5. limit checks, status line, stop logic; then the next deadline, counting an overrun if
+//!    the work ran past it;
+//! 6. until shortly before that deadline, wait on the upstream transport and serve each
+//!    datagram as it arrives (a chunk reaches the scheduler at its arrival time, a
+//!    time-sync request is answered at once), then sleep to the deadline itself.
+//!
+//! SIGINT, SIGTERM or the end of `--duration` requests the stop: the e-stop input of the
+//! controller is asserted from then on (every drive in its quick stop, the targets in a
+//! jerk-limited stop), and the loop keeps ticking until the robot is at rest (every limiter
+//! holding, every drive's reported speed below 0.5 % of its limit) or `--stop-timeout`
+//! passes. Then the summary is printed (text, or JSON with `--json`) on stdout; logs go to
+//! stderr (`RUST_LOG`, default `info`).
+
+mod can;
+mod canlog;
+mod limits;
+mod logwriter;
+mod rt;
+mod rtt;
+pub mod sim_drives;
+mod stats;
+mod summary;
+mod upstream;
+
+pub use can::{BusCounters, CanSpec, NO_SOCKETCAN};
+pub use rt::{wait_any_readable, MonoClock, Pacer, RtOutcome};
+pub use stats::{Histogram, Quantiles};
+pub use summary::quantiles_text;
+pub use summary::Summary;
+pub use upstream::UpstreamSpec;
+
+use can::CanBackend;
+use canlog::CanLog;
+use limits::LimitCheck;
+use rtt::RttTracker;
+use seam_controller::config::RobotConfig;
+use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
+use seam_controller::{Controller, Method, SafetyState, TickInput};
+use seam_hal::{CanFrame, Clock, Duration, Instant};
+use seam_link_protocol::{Key, RejectReason, MAX_DATAGRAM};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use summary::{ControllerSummary, LinkSummary, RtSummary, StopSummary, TimingSummary};
+use tracing::{debug, info, warn};
+use upstream::Upstream;
 
 /// Arguments of `seam run`.
-#[derive(Debug, clap::Args)]
-pub struct Args {}
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// Robot configuration (TOML); the default robot when omitted.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// sync, async, async-blend, simple, infer or train.
+    #[arg(long)]
+    pub method: String,
+    /// `sim` (simulated drives in process) or `socketcan:IFACE[,IFACE...]` (one interface
+    /// per configured bus, in configuration order).
+    #[arg(long, default_value = "sim")]
+    pub can: String,
+    /// `udp:ADDR:PORT` (bind there) or `serial:DEV:BAUD` (COBS frames).
+    #[arg(long)]
+    pub upstream: String,
+    /// The link key: 64 hex digits on one line.
+    #[arg(long)]
+    pub key: PathBuf,
+    /// Send to this address instead of the source of the latest authenticated datagram
+    /// (UDP only).
+    #[arg(long)]
+    pub peer: Option<SocketAddr>,
+    /// Stop after this many seconds (then as on SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Write every CAN frame sent and received in candump format.
+    #[arg(long)]
+    pub can_log: Option<PathBuf>,
+    /// Try SCHED_FIFO and mlockall (a refusal is a warning).
+    #[arg(long)]
+    pub rt: bool,
+    /// SCHED_FIFO priority with `--rt`.
+    #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub rt_priority: i32,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Seconds allowed from the stop request to rest.
+    #[arg(long, default_value_t = 5.0)]
+    pub stop_timeout: f64,
+    /// Seconds between status lines in the log.
+    #[arg(long, default_value_t = 1.0)]
+    pub status_interval: f64,
+    /// Seed of the simulated buses' fault injector (`--can sim`).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Datagrams read per period at most.
+const MAX_DATAGRAMS_PER_PERIOD: usize = 256;
+/// A drive moving slower than this fraction of its velocity limit counts as at rest.
+const REST_SPEED: f64 = 0.005;
+/// The idle wait for datagrams ends this long before the next deadline; the loop then
+/// sleeps to the deadline itself.
+const IDLE_GUARD: Duration = Duration::from_micros(200);
+/// Histogram ceiling, µs.
+const HIST_CEILING_US: usize = 100_000;
+
+/// Reads a key file: 64 hex digits on one line, surrounding whitespace ignored.
+///
+/// # Errors
+/// The file cannot be read or does not hold exactly 64 hex digits.
+pub fn read_key(path: &Path) -> Result<Key, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    parse_key(&text).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn parse_key(hex: &str) -> Result<Key, String> {
+    Key::from_hex(hex).map_err(|e| e.to_string())
+}
+
+/// Installs the log subscriber unless one is set: stderr through a writer thread (the
+/// loop never waits for it), `RUST_LOG` filter, default `info`.
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(logwriter::NonBlockingStderr)
+        .try_init();
+}
+
+/// Writes out the log lines still queued (before the process exits).
+pub fn flush_logging() {
+    logwriter::drain();
+}
+
+/// Counter of the first datagram: seconds of the wall clock, shifted 32 bits (counters
+/// grow across restarts without storage, as `docs/protocol.md` asks).
+fn first_counter() -> u64 {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_secs().max(1));
+    secs << 32
+}
+
+/// The SIGINT/SIGTERM flag.
+fn stop_flag() -> Result<Arc<AtomicBool>, String> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&flag))
+            .map_err(|e| format!("cannot install the signal handler: {e}"))?;
+    }
+    Ok(flag)
+}
+
+fn at_rest(ctl: &Controller, vmax: &[f64]) -> bool {
+    ctl.limiter_modes()
+        .all(|m| matches!(m, seam_limiter::Mode::Holding))
+        && ctl
+            .drives()
+            .zip(vmax)
+            .all(|(d, vm)| d.velocity().is_none_or(|v| v.abs() <= REST_SPEED * vm))
+}
+
+fn link_summary(up: &Uplink, transport: &Upstream) -> LinkSummary {
+    let c = up.counters();
+    let l = up.link_counters();
+    let mut refused = std::collections::BTreeMap::new();
+    for (i, r) in RejectReason::ALL.iter().enumerate() {
+        let from_link = l.dropped.get(i).copied().unwrap_or(0);
+        let after = u64::from(c.refused.get(i).copied().unwrap_or(0));
+        refused.insert(format!("{r:?}"), from_link + after);
+    }
+    LinkSummary {
+        peer: transport.peer().map(|p| p.to_string()),
+        hellos: c.hellos,
+        time_syncs: c.time_syncs,
+        chunks: c.chunks,
+        requests_sent: c.requests_sent,
+        statuses_sent: c.statuses_sent,
+        statuses_received: c.statuses_received,
+        rejects_sent: c.rejects_sent,
+        rejects_suppressed: c.rejects_suppressed,
+        rejects_received: c.rejects_received,
+        ignored: c.ignored,
+        send_errors: c.send_errors,
+        datagrams_accepted: l.datagrams_accepted,
+        messages: l.messages,
+        incomplete_dropped: l.incomplete_dropped,
+        refused,
+        transport: transport.counters,
+    }
+}
+
+fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary {
+    let sc = ctl.scheduler().counters();
+    let sv = ctl.supervisor().counters();
+    let d = ctl.scheduler().delay();
+    let cc = ctl.can_counters();
+    ControllerSummary {
+        ticks: cc.ticks,
+        running_ticks,
+        requests: sc.requests,
+        chunks_received: sc.received,
+        chunks_executed: sc.executed,
+        chunks_stale: sc.stale,
+        chunks_rejected: sc.rejected,
+        requests_lost: sc.lost_requests,
+        delay_median: d.median(),
+        delay_p95: d.p95(),
+        delay_max: d.max(),
+        underruns: sv.underruns,
+        timeouts: sv.timeouts,
+        faults: sv.faults,
+        estops: sv.estops,
+        can_rx: cc.rx,
+        can_unrouted: cc.unrouted,
+        can_tx: cc.tx,
+    }
+}
+
+/// Reads every waiting datagram (at most [`MAX_DATAGRAMS_PER_PERIOD`]) into the uplink,
+/// each at the time it is read. Returns how many were read.
+fn serve_upstream(
+    clock: &MonoClock,
+    upstream: &mut Upstream,
+    uplink: &mut Uplink,
+    ctl: &mut Controller,
+    rtt: &mut RttTracker,
+    rx_buf: &mut [u8],
+) -> usize {
+    let mut count = 0;
+    while count < MAX_DATAGRAMS_PER_PERIOD {
+        let Some(n) = upstream.receive(rx_buf) else {
+            break;
+        };
+        count += 1;
+        let t = clock.now();
+        let d = &rx_buf[..n];
+        let r = uplink.on_datagram(t, d, ctl, &mut |out| {
+            upstream.send(out);
+            rtt.on_sent(t, out);
+        });
+        let fresh = match &r {
+            Ok(_) => true,
+            Err(Dropped { fresh, .. }) => *fresh,
+        };
+        if fresh {
+            rtt.on_authenticated(d);
+            if let Some(p) = upstream.accept_source() {
+                info!(peer = %p, "upstream peer");
+            }
+        }
+        match r {
+            Ok(Event::Chunk(a)) => {
+                rtt.on_chunk_complete(t, d);
+                debug!(k = a.k, delay_frames = a.delay_frames, "chunk accepted");
+            }
+            Ok(Event::Hello(h)) => info!(?h, "hello from the policy"),
+            Ok(Event::Reject(r)) => debug!(?r, "reject from the policy"),
+            Ok(_) => {}
+            Err(e) => {
+                if matches!(
+                    e.reason,
+                    RejectReason::Stale | RejectReason::FromFuture | RejectReason::UnknownRequest
+                ) {
+                    rtt.on_chunk_complete(t, d);
+                }
+                debug!(reason = ?e.reason, fresh = e.fresh, answered = e.answered, "datagram dropped");
+            }
+        }
+    }
+    count
+}
+
+/// Why the loop was asked to stop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum StopReason {
+    Duration,
+    Signal,
+}
+
+/// Runs the daemon until it stops; returns the summary and whether the robot came to rest.
+///
+/// # Errors
+/// A message for the user: bad arguments, a device that cannot be opened, a failed sleep.
+pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
+    let config: RobotConfig =
+        crate::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let method = Method::from_name(&args.method).ok_or_else(|| {
+        format!(
+            "unknown method {:?}: sync, async, async-blend, simple, infer or train",
+            args.method
+        )
+    })?;
+    if let Some(d) = args.duration {
+        if !(d > 0.0 && d.is_finite()) {
+            return Err("--duration must be positive".into());
+        }
+    }
+    if !(args.stop_timeout > 0.0 && args.stop_timeout.is_finite()) {
+        return Err("--stop-timeout must be positive".into());
+    }
+    if !(args.status_interval > 0.0 && args.status_interval.is_finite()) {
+        return Err("--status-interval must be positive".into());
+    }
+    let can_spec = CanSpec::parse(&args.can)?;
+    let up_spec = UpstreamSpec::parse(&args.upstream)?;
+    let key = read_key(&args.key)?;
+
+    let clock = MonoClock::new();
+    let (mut bus, mut bus_counters) = CanBackend::open(&can_spec, &config, args.seed)?;
+    let mut upstream = Upstream::open(&up_spec, args.peer)?;
+    let uplink_config = UplinkConfig {
+        first_counter: first_counter(),
+        ..UplinkConfig::default()
+    };
+    let mut uplink = Uplink::new(key, &config, uplink_config).map_err(|e| e.to_string())?;
+    let mut can_log = match &args.can_log {
+        Some(p) => {
+            let names = bus_counters.iter().map(|b| b.name.clone()).collect();
+            Some(CanLog::create(p, names, &clock).map_err(|e| format!("{}: {e}", p.display()))?)
+        }
+        None => None,
+    };
+    let period = Duration::from_micros(config.servo_period_us() as i64);
+    let vmax: Vec<f64> = config.joints().map(|j| j.joint.limits.vmax).collect();
+    let mut limits = LimitCheck::new(&config);
+    let mut wake_hist = Histogram::new(HIST_CEILING_US);
+    let mut period_hist = Histogram::new(HIST_CEILING_US);
+    let mut work_hist = Histogram::new(HIST_CEILING_US);
+    let mut rtt = RttTracker::new(Duration::from_secs(60));
+    let mut rx_buf = vec![0u8; 2 * MAX_DATAGRAM];
+
+    info!(
+        dof = config.dof(),
+        servo_hz = config.servo_hz,
+        method = method.as_str(),
+        can = %args.can,
+        upstream = %upstream.describe(),
+        peer = ?args.peer,
+        "seam run starting"
+    );
+
+    let rt = if args.rt {
+        let o = rt::enter_realtime(args.rt_priority);
+        match &o.sched_fifo {
+            Ok(p) => info!(priority = p, "SCHED_FIFO granted"),
+            Err(e) => {
+                let lim = rt::rtprio_limit();
+                warn!(error = %e, rtprio_limit = ?lim, "SCHED_FIFO refused: running under the default scheduler");
+            }
+        }
+        match &o.mlockall {
+            Ok(()) => info!("mlockall granted: memory locked"),
+            Err(e) => warn!(error = %e, "mlockall refused: memory may page"),
+        }
+        RtSummary {
+            requested: true,
+            sched_fifo_priority: o.sched_fifo.as_ref().ok().copied(),
+            sched_fifo_error: o.sched_fifo.err(),
+            mlockall: o.mlockall.is_ok(),
+            mlockall_error: o.mlockall.err(),
+        }
+    } else {
+        RtSummary {
+            requested: false,
+            sched_fifo_priority: None,
+            sched_fifo_error: None,
+            mlockall: false,
+            mlockall_error: None,
+        }
+    };
+
+    let start = clock.now();
+    let mut ctl = Controller::new(config, method, start).map_err(|e| e.to_string())?;
+    let mut pacer = Pacer::new(start + period, period);
+    let end = args
+        .duration
+        .map(|d| start + Duration::from_micros((d * 1e6) as i64));
+    let stop_timeout = Duration::from_micros((args.stop_timeout * 1e6) as i64);
+    let status_every = Duration::from_micros((args.status_interval * 1e6) as i64);
+    let mut next_status = start + status_every;
+    let mut stop_at: Option<(Instant, StopReason)> = None;
+    let mut rest_at: Option<Instant> = None;
+    let mut last_wake: Option<Instant> = None;
+    let mut last_state = ctl.state();
+    let mut running_ticks = 0u64;
+    let mut now;
+
+    loop {
+        let wake = pacer
+            .wait(&clock)
+            .map_err(|e| format!("clock_nanosleep: {e}"))?;
+        now = wake.now;
+        wake_hist.record(wake.latency_us());
+        if let Some(prev) = last_wake {
+            let err = ((now - prev) - period).as_micros().unsigned_abs();
+            period_hist.record(err);
+        }
+        last_wake = Some(now);
+
+        // CAN in.
+        bus.advance(now);
+        bus.receive(now, &mut bus_counters, &mut |b, t, f| {
+            ctl.on_can_frame(t, b, f);
+            if let Some(log) = can_log.as_mut() {
+                log.record(t, b, f);
+            }
+        });
+
+        // Upstream in (what came since the idle wait ended).
+        serve_upstream(
+            &clock,
+            &mut upstream,
+            &mut uplink,
+            &mut ctl,
+            &mut rtt,
+            &mut rx_buf,
+        );
+
+        // Stop requests.
+        if stop_at.is_none() {
+            let reason = if stop.load(Ordering::Relaxed) {
+                Some(StopReason::Signal)
+            } else if end.is_some_and(|e| now >= e) {
+                Some(StopReason::Duration)
+            } else {
+                None
+            };
+            if let Some(r) = reason {
+                info!(reason = ?r, state = %ctl.state(), "stop requested: e-stop asserted, stopping under jerk limits");
+                stop_at = Some((now, r));
+            }
+        }
+
+        // Tick, frames out.
+        let input = TickInput {
+            estop: stop_at.is_some(),
+        };
+        ctl.tick(now, input, &mut |b, f: CanFrame| {
+            if bus.transmit(b, &f, &mut bus_counters) {
+                if let Some(log) = can_log.as_mut() {
+                    log.record(now, b, &f);
+                }
+            }
+        });
+        uplink.set_servo_overruns(u32::try_from(pacer.overruns).unwrap_or(u32::MAX));
+        uplink.poll(now, &mut ctl, &mut |out| {
+            upstream.send(out);
+            rtt.on_sent(now, out);
+        });
+        upstream.flush();
+
+        let state = ctl.state();
+        if state == SafetyState::Running {
+            running_ticks += 1;
+        }
+        limits.push(ctl.command(), state);
+        if state != last_state {
+            info!(from = %last_state, to = %state, "controller state");
+            last_state = state;
+        }
+        if now >= next_status {
+            next_status += status_every;
+            let sc = ctl.scheduler().counters();
+            let w = wake_hist.summary();
+            info!(
+                state = %state,
+                t = %now,
+                requests = sc.requests,
+                received = sc.received,
+                executed = sc.executed,
+                stale = sc.stale,
+                rejected = sc.rejected,
+                wake_p99_us = w.p99,
+                wake_max_us = w.max,
+                overruns = pacer.overruns,
+                rtt_median_us = rtt.summary().median,
+                peer = ?upstream.peer(),
+                "status"
+            );
+        }
+
+        if let Some((t0, _)) = stop_at {
+            if at_rest(&ctl, &vmax) {
+                rest_at = Some(now);
+                break;
+            }
+            if now - t0 > stop_timeout {
+                warn!(
+                    timeout_s = args.stop_timeout,
+                    "not at rest at the stop timeout"
+                );
+                break;
+            }
+        }
+        let done = clock.now();
+        work_hist.record((done - now).as_micros().max(0).unsigned_abs());
+        pacer.finish(done);
+
+        // Idle until shortly before the next deadline, serving datagrams as they arrive:
+        // chunks are taken at their arrival time and time-sync requests answered at once.
+        loop {
+            let left = pacer.next_deadline() - clock.now() - IDLE_GUARD;
+            if left <= Duration::ZERO {
+                break;
+            }
+            let left = std::time::Duration::from_micros(left.as_micros().unsigned_abs());
+            if !upstream.wait(left) {
+                break;
+            }
+            if serve_upstream(
+                &clock,
+                &mut upstream,
+                &mut uplink,
+                &mut ctl,
+                &mut rtt,
+                &mut rx_buf,
+            ) == 0
+            {
+                // Woken by something the transport did not deliver (a foreign or broken
+                // datagram): do not spin on it.
+                break;
+            }
+        }
+    }
+
+    let (t_stop, reason) = stop_at.unwrap_or((now, StopReason::Duration));
+    let can_log = match can_log {
+        Some(l) => Some(l.finish().map_err(|e| format!("CAN log: {e}"))?),
+        None => None,
+    };
+    let sim = bus.sim();
+    let summary = Summary {
+        method: method.as_str().to_string(),
+        can: args.can.clone(),
+        upstream: upstream.describe(),
+        dof: config.dof(),
+        servo_hz: config.servo_hz,
+        seconds: (now - start).as_secs_f64(),
+        rt,
+        timing: TimingSummary {
+            period_us: period.as_micros().unsigned_abs(),
+            periods: pacer.periods,
+            wake_latency_us: wake_hist.summary(),
+            period_error_us: period_hist.summary(),
+            work_us: work_hist.summary(),
+            overruns: pacer.overruns,
+            skipped: pacer.skipped,
+        },
+        stop: StopSummary {
+            reason: match reason {
+                StopReason::Duration => "duration",
+                StopReason::Signal => "signal",
+            }
+            .to_string(),
+            requested_at_s: (t_stop - start).as_secs_f64(),
+            at_rest: rest_at.is_some(),
+            stop_ms: (rest_at.unwrap_or(now) - t_stop).as_secs_f64() * 1e3,
+            final_state: ctl.state().to_string(),
+            final_command_speed_ratio: limits.last_speed_ratio,
+            final_drive_speed_ratio: sim.map(can::SimBackend::speed_ratio),
+        },
+        controller: controller_summary(&ctl, running_ticks),
+        limits: limits.stats,
+        link: link_summary(&uplink, &upstream),
+        rtt_us: rtt.summary(),
+        can_buses: bus_counters,
+        sim_bus_utilisation_max: sim.map(can::SimBackend::utilisation_max),
+        can_log,
+    };
+    info!(
+        at_rest = summary.stop.at_rest,
+        stop_ms = summary.stop.stop_ms,
+        overruns = summary.timing.overruns,
+        log_lines_dropped = logwriter::dropped(),
+        "seam run stopped"
+    );
+    Ok(summary)
+}
 
 /// Runs `seam run`.
 ///
 /// # Errors
-/// A message for the user.
-pub fn main(_args: Args) -> Result<(), String> {
-    Err("seam run: not built yet".to_string())
+/// A message for the user; also when the robot did not come to rest in time (after the
+/// summary is printed).
+pub fn main(args: Args) -> Result<(), String> {
+    init_logging();
+    let stop = stop_flag()?;
+    let summary = run(&args, &stop);
+    flush_logging();
+    let summary = summary?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?
+        );
+    } else {
+        print!("{}", summary.text());
+    }
+    if summary.stop.at_rest {
+        Ok(())
+    } else {
+        Err(format!(
+            "the robot did not come to rest within {} s of the stop request",
+            args.stop_timeout
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn key_files() {
+        let hex = "00112233445566778899aabbccddeeff00112233445566778899AABBCCDDEEFF";
+        assert!(parse_key(hex).is_ok());
+        assert!(parse_key(&hex[..62]).is_err());
+        assert!(parse_key(&format!("{}zz", &hex[..62])).is_err());
+        assert!(parse_key(&format!("{hex}00")).is_err());
+        let dir = std::env::temp_dir().join(format!("seam-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("key");
+        std::fs::write(&p, format!("  {hex}\n\n")).unwrap();
+        let k = read_key(&p).unwrap();
+        assert_eq!(
+            k.tag(b"x"),
+            parse_key(hex).unwrap().tag(b"x"),
+            "whitespace around the digits is ignored"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn first_counter_grows_with_the_wall_clock() {
+        let c = first_counter();
+        assert_eq!(c & 0xFFFF_FFFF, 0);
+        assert!(c >> 32 > 1_600_000_000);
+    }
 }

@@ -1,13 +1,281 @@
 //! Closed-loop evaluation of the six methods on simulated tasks: `seam eval`.
+//!
+//! Every trial runs the whole stack in virtual time: the task's reference world action
+//! model (`seam_policy::task`) answers each inference request with a chunk sampled for the
+//! method (plain, `simple`, `infer` or `train` guidance), the chunk reaches the controller
+//! after a seeded end-to-end delay (`seam_policy::DelayModel`: log-normal inference time
+//! around 7.6 frames with 3 % stalls of 0.3–1.2 s, two network legs with exponential
+//! jitter; the server is warm, so no cold start) and the simulated link, the controller
+//! schedules, limits and encodes CAN frames for the simulated CiA 402 drives, and the
+//! task's scorer watches the drives' actual positions every tick. Trial `i` of a task has
+//! the same seed for every method (same scene, same delays), so methods are compared
+//! pairwise on equal terms. Results are a pure function of the seed: trials run in
+//! parallel threads but each is independent, and the output is in a fixed order.
+
+pub mod plots;
+pub mod summary;
+pub mod trial;
+
+use crate::config_file;
+use indicatif::{ProgressBar, ProgressStyle};
+use seam_controller::config::RobotConfig;
+use seam_controller::Method;
+use seam_policy::{Body, TaskKind};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+pub use summary::{summarise, table, Summary, TrialRecord};
+pub use trial::{body_from_config, run_trial, trial_seed, PrefixSource, Trace, Trial, TrialSpec};
 
 /// Arguments of `seam eval`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// conveyor, placement, sequence, or all.
+    #[arg(long, default_value = "all")]
+    pub task: String,
+    /// sync, async, async-blend, simple, infer, train, or all.
+    #[arg(long, default_value = "all")]
+    pub method: String,
+    /// Trials per (task, method).
+    #[arg(long, default_value_t = 5)]
+    pub trials: u32,
+    /// Run seed; trial seeds derive from it.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Virtual seconds per trial (default: the task's own length).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Denoising (Euler) steps per chunk.
+    #[arg(long, default_value_t = 8)]
+    pub steps: usize,
+    /// Robot configuration (TOML); the default robot when omitted.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print JSON (summaries and every trial) instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Write results.json and eval.svg into this folder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Worker threads (default: the machine's parallelism).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Committed plan for simple/infer/train: `controller` (sent with the request) or
+    /// `latest` (the policy's own previous chunk; an idealisation, see the docs).
+    #[arg(long, default_value = "controller")]
+    pub prefix: String,
+}
+
+/// Parses `--task`.
+///
+/// # Errors
+/// A message naming the accepted values.
+pub fn tasks(name: &str) -> Result<Vec<TaskKind>, String> {
+    if name == "all" {
+        return Ok(TaskKind::ALL.to_vec());
+    }
+    TaskKind::from_name(name)
+        .map(|t| vec![t])
+        .ok_or_else(|| format!("unknown task {name:?}: conveyor, placement, sequence or all"))
+}
+
+/// Parses `--method`.
+///
+/// # Errors
+/// A message naming the accepted values.
+pub fn methods(name: &str) -> Result<Vec<Method>, String> {
+    if name == "all" {
+        return Ok(Method::ALL.to_vec());
+    }
+    Method::from_name(name).map(|m| vec![m]).ok_or_else(|| {
+        format!("unknown method {name:?}: sync, async, async-blend, simple, infer, train or all")
+    })
+}
+
+/// Every (task, method, trial) spec, tasks outermost, then methods, then trials.
+#[must_use]
+pub fn specs(
+    tasks: &[TaskKind],
+    methods: &[Method],
+    trials: u32,
+    seed: u64,
+    seconds: Option<f64>,
+    steps: usize,
+    prefix: PrefixSource,
+) -> Vec<TrialSpec> {
+    let mut out = Vec::new();
+    for &task in tasks {
+        for &method in methods {
+            for i in 0..trials {
+                let mut s = TrialSpec::new(task, method, trial_seed(seed, task, i));
+                if let Some(sec) = seconds {
+                    s.seconds = sec;
+                }
+                s.steps = steps;
+                s.prefix = prefix;
+                out.push(s);
+            }
+        }
+    }
+    out
+}
+
+/// Runs `specs` on `jobs` threads (at least one), ticking `progress` once per trial, and
+/// returns the trials in the order of `specs`.
+///
+/// # Errors
+/// The first trial's error.
+pub fn run_all(
+    config: &RobotConfig,
+    body: &Body,
+    specs: &[TrialSpec],
+    jobs: usize,
+    progress: Option<&ProgressBar>,
+) -> Result<Vec<Trial>, String> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<Trial, String>>>> =
+        Mutex::new((0..specs.len()).map(|_| None).collect());
+    let workers = jobs.clamp(1, specs.len().max(1));
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(spec) = specs.get(i) else { break };
+                let r = run_trial(config, body, spec);
+                if let Ok(mut v) = results.lock() {
+                    if let Some(slot) = v.get_mut(i) {
+                        *slot = Some(r);
+                    }
+                }
+                if let Some(p) = progress {
+                    p.inc(1);
+                }
+            });
+        }
+    });
+    let results = results
+        .into_inner()
+        .map_err(|_| "a trial thread panicked".to_string())?;
+    results
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err("a trial did not run".into())))
+        .collect()
+}
+
+/// A progress bar on stderr for `n` trials (hidden when stderr is not a terminal).
+#[must_use]
+pub fn progress_bar(n: usize, what: &str) -> ProgressBar {
+    let p = ProgressBar::new(n as u64);
+    if let Ok(style) = ProgressStyle::with_template(
+        "{prefix} [{bar:40}] {pos}/{len} trials, {elapsed} (eta {eta})",
+    ) {
+        p.set_style(style.progress_chars("=> "));
+    }
+    p.set_prefix(what.to_string());
+    p
+}
+
+/// Default worker count: the machine's parallelism.
+#[must_use]
+pub fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+}
+
+/// The JSON document of `seam eval --json` and `results.json`.
+#[derive(Debug, Serialize)]
+pub struct Results {
+    /// Run seed.
+    pub seed: u64,
+    /// Trials per (task, method).
+    pub trials: u32,
+    /// Denoising steps.
+    pub steps: usize,
+    /// Where simple/infer/train took the committed plan from.
+    pub prefix: String,
+    /// Per (task, method).
+    pub summaries: Vec<Summary>,
+    /// Every trial.
+    pub runs: Vec<TrialRecord>,
+}
 
 /// Runs `seam eval`.
 ///
 /// # Errors
 /// A message for the user.
-pub fn main(_args: Args) -> Result<(), String> {
-    Err("seam eval: not built yet".to_string())
+pub fn main(args: Args) -> Result<(), String> {
+    let config = config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let body = body_from_config(&config)?;
+    let ts = tasks(&args.task)?;
+    let ms = methods(&args.method)?;
+    if args.trials == 0 {
+        return Err("--trials must be at least 1".into());
+    }
+    if let Some(s) = args.seconds {
+        if !(s > 0.0 && s.is_finite()) {
+            return Err("--seconds must be positive".into());
+        }
+    }
+    if args.steps == 0 {
+        return Err("--steps must be at least 1".into());
+    }
+    let prefix = PrefixSource::from_name(&args.prefix)
+        .ok_or_else(|| format!("unknown --prefix {:?}: controller or latest", args.prefix))?;
+    let all = specs(
+        &ts,
+        &ms,
+        args.trials,
+        args.seed,
+        args.seconds,
+        args.steps,
+        prefix,
+    );
+    let started = std::time::Instant::now();
+    let bar = progress_bar(all.len(), "seam eval");
+    let trials = run_all(
+        &config,
+        &body,
+        &all,
+        args.jobs.unwrap_or_else(default_jobs),
+        Some(&bar),
+    )?;
+    bar.finish_and_clear();
+    let runs: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
+    let results = Results {
+        seed: args.seed,
+        trials: args.trials,
+        steps: args.steps,
+        prefix: prefix.as_str().into(),
+        summaries: summarise(&runs),
+        runs,
+    };
+    let json = serde_json::to_string_pretty(&results).map_err(|e| e.to_string())?;
+    if args.json {
+        println!("{json}");
+    } else {
+        println!(
+            "seam eval: {} trial(s) per task and method, seed {}, {} denoising steps, H {}, s {}, d_est {}, plan from {}",
+            args.trials, args.seed, args.steps, config.h, config.s, config.d_est, prefix.as_str()
+        );
+        print!("{}", table(&results.summaries));
+    }
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let p = dir.join("results.json");
+        std::fs::write(&p, &json).map_err(|e| format!("{}: {e}", p.display()))?;
+        let fig = plots::summary_figure("seam eval: closed-loop tasks", &results.summaries);
+        fig.write(&dir.join("eval.svg"))?;
+        eprintln!(
+            "wrote {} and {}",
+            p.display(),
+            dir.join("eval.svg").display()
+        );
+    }
+    eprintln!(
+        "seam eval: {} trials in {:.1} s",
+        all.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
 }

@@ -7,6 +7,7 @@ pub mod daemon;
 pub mod demo;
 pub mod drives_host;
 pub mod eval;
+pub mod figure;
 pub mod linked;
 pub mod report;
 pub mod serve;

@@ -27,7 +27,8 @@ enum Command {
         #[command(subcommand)]
         action: ConfigAction,
     },
-    /// Run the controller in virtual time against simulated drives and a scripted source.
+    /// Run the closed loop in virtual time: a chunk source behind the authenticated link
+    /// (over a simulated network), the controller, simulated CAN buses and drives.
     Sim {
         /// sync, async, async-blend, simple, infer, train, or all.
         #[arg(long, default_value = "all")]
@@ -48,6 +49,12 @@ enum Command {
         /// method name is inserted before the extension).
         #[arg(long)]
         can_log: Option<PathBuf>,
+        /// Chunk source: `reference` (the reference world action model) or `scripted`.
+        #[arg(long, default_value = "reference")]
+        source: String,
+        /// Probability that the simulated network loses a datagram, each direction.
+        #[arg(long, default_value_t = 0.0)]
+        loss: f64,
     },
     /// The daemon: the controller in a real-time loop (SocketCAN or simulated drives).
     Run(seam_cli::daemon::Args),
@@ -119,18 +126,31 @@ fn main() -> ExitCode {
             config,
             json,
             can_log,
+            source,
+            loss,
         } => (|| {
             let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
             let ms = methods(&method)?;
+            let kind = seam_cli::source::SourceKind::from_name(&source)
+                .ok_or_else(|| format!("unknown source {source:?}: reference or scripted"))?;
             if !(seconds > 0.0 && seconds.is_finite()) {
                 return Err("--seconds must be positive".to_string());
+            }
+            if !(0.0..=1.0).contains(&loss) {
+                return Err("--loss must be within [0, 1]".to_string());
             }
             let mut reports = Vec::new();
             for m in &ms {
                 let mut opts = SimOptions::new(*m, seconds, seed);
                 opts.can_log = can_log.is_some();
-                let mut source = ScriptedChunks::new(&c, seed);
-                let out = run(&c, &opts, &mut source);
+                opts.net.loss = loss;
+                let mut source: Box<dyn seam_cli::sim::ChunkSource> = match kind {
+                    seam_cli::source::SourceKind::Scripted => {
+                        Box::new(ScriptedChunks::new(&c, seed))
+                    }
+                    seam_cli::source::SourceKind::Reference => kind.build(&c, seed)?,
+                };
+                let out = run(&c, &opts, source.as_mut());
                 if let (Some(base), Some(text)) = (&can_log, &out.can_log) {
                     let p = log_path(base, *m, ms.len() > 1);
                     std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -150,8 +170,8 @@ fn main() -> ExitCode {
                 );
             } else {
                 println!(
-                    "seam sim: {} DoF, {} s per method, seed {seed}, servo {} Hz, frames {} Hz, H {}, s {}, d_est {}",
-                    c.dof(), seconds, c.servo_hz, c.frame_hz, c.h, c.s, c.d_est
+                    "seam sim: {} DoF, {} s per method, seed {seed}, servo {} Hz, frames {} Hz, H {}, s {}, d_est {}, source {}, link in the loop",
+                    c.dof(), seconds, c.servo_hz, c.frame_hz, c.h, c.s, c.d_est, kind.as_str()
                 );
                 print!("{}", sim_table(&reports));
             }

@@ -1,8 +1,15 @@
-//! The closed loop in virtual time: a chunk source → the controller → sim-bus CAN buses →
-//! simulated CiA 402 drives, and back.
+//! The closed loop in virtual time: a chunk source → the upstream link → the controller →
+//! sim-bus CAN buses → simulated CiA 402 drives, and back.
 //!
-//! Everything runs on one virtual clock that advances one servo period per step, so a run
-//! is a pure function of (configuration, method, source, seed): two runs with the same
+//! ```text
+//! ChunkSource ⇄ PolicyHost/PolicyEndpoint ══ Network ══ Uplink ⇄ Controller ⇄ SimWorld (CAN, drives)
+//! ```
+//!
+//! Every request and chunk crosses the real link codec (postcard, fragmentation, HMAC,
+//! replay window, validation against the robot's limits) over a seeded simulated network
+//! ([`crate::linked`]); the policy host keeps its own clock and synchronises it over the
+//! link. Everything runs on one virtual clock that advances one servo period per step, so a
+//! run is a pure function of (configuration, method, source, seed): two runs with the same
 //! inputs produce the same CAN log byte for byte.
 //!
 //! # Measurement
@@ -16,7 +23,8 @@
 use seam_can_protocol::{Direction, Message};
 use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
 use seam_controller::schedule::{Method, RequestView};
-use seam_controller::{ChunkIn, Controller, SafetyState, TickInput};
+use seam_controller::uplink::{Event, Uplink, UplinkConfig};
+use seam_controller::{Controller, SafetyState, TickInput};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
 use seam_sim_bus::plant::PlantConfig;
@@ -24,17 +32,24 @@ use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
 use serde::Serialize;
 
+use crate::linked::{sim_key, HostStats, NetConfig, NetStats, Network, PolicyHost, Toward};
+
 /// Which controller call a [`SimOptions::control_scope`] hook brackets.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Call {
-    /// `on_can_frame`.
+    /// `Controller::on_can_frame`.
     Frame,
-    /// `on_chunk`: validate, align, blend, spline.
+    /// `Uplink::on_datagram` (length, header, MAC, replay window, reassembly, decode,
+    /// validation, the reply) of a datagram that did not complete a chunk.
+    Datagram,
+    /// `Uplink::on_datagram` of the datagram that completed a chunk: the link's checks
+    /// and `Controller::on_chunk` (validate, align, blend, spline). Only the closing call
+    /// says `Chunk`: the opening one, made before the datagram is read, says `Datagram`.
     Chunk,
-    /// `tick`: supervise, reference, limiter, CAN encode.
+    /// `Controller::tick`: supervise, reference, limiter, CAN encode.
     Tick,
-    /// `take_request`.
-    Request,
+    /// `Uplink::poll`: take the request, encode it (and the periodic Status).
+    Poll,
 }
 
 /// A request as a chunk source sees it (owned copy of the controller's view).
@@ -76,6 +91,23 @@ impl Request {
             weights: v.weights.iter().map(|x| f64::from(*x)).collect(),
         }
     }
+
+    /// The request a policy decoded from the wire.
+    #[must_use]
+    pub fn from_wire(r: &seam_link_protocol::InferenceRequest) -> Self {
+        let wide = |v: &[f32]| v.iter().map(|x| f64::from(*x)).collect();
+        Request {
+            id: r.request_id,
+            t_obs_us: r.t_obs_us,
+            state: wide(&r.state),
+            method: crate::linked::method_of(r.method),
+            d_est: usize::from(r.d_est),
+            s: usize::from(r.s),
+            h: usize::from(r.h),
+            plan: wide(&r.plan),
+            weights: wide(&r.weights),
+        }
+    }
 }
 
 /// A response: the chunk and when it reaches the controller.
@@ -92,6 +124,10 @@ pub struct Response {
 }
 
 /// Anything that answers requests with chunks: the scripted source, the reference policy.
+///
+/// It sits on the policy side of the link: requests reach it decoded from the wire, and its
+/// response is encoded and sent back. `delay_us` is the end-to-end delay it intends (from
+/// `t_obs` to the chunk's arrival); the simulated network scatters the arrival around it.
 pub trait ChunkSource {
     /// Answers `req`, or `None` to drop it (a lost request).
     fn respond(&mut self, req: &Request) -> Option<Response>;
@@ -104,7 +140,8 @@ pub struct SimOptions {
     pub method: Method,
     /// Virtual seconds to run.
     pub seconds: f64,
-    /// Seed of the bus's fault injector (the source has its own).
+    /// Seed of the buses' fault injector, the simulated network and the link key (the
+    /// source has its own).
     pub seed: u64,
     /// Record every CAN frame of every bus.
     pub can_log: bool,
@@ -113,8 +150,13 @@ pub struct SimOptions {
     /// Inject a fault into the drive of one DoF at a time (virtual seconds from start).
     pub drive_fault: Option<(f64, usize, InjectedFault)>,
     /// Called with `true` right before and `false` right after every call into the
-    /// controller (for the allocation-counting test and the tick benchmark).
+    /// controller and its uplink (for the allocation-counting test and the tick benchmark).
     pub control_scope: Option<fn(Call, bool)>,
+    /// The simulated network between the controller and the policy host.
+    pub net: NetConfig,
+    /// Lose every datagram in this window (virtual seconds from start): the policy host
+    /// goes silent.
+    pub link_down: Option<(f64, f64)>,
 }
 
 impl SimOptions {
@@ -129,6 +171,8 @@ impl SimOptions {
             estop: None,
             drive_fault: None,
             control_scope: None,
+            net: NetConfig::default(),
+            link_down: None,
         }
     }
 }
@@ -174,6 +218,9 @@ pub struct SimReport {
     pub chunks_executed: u32,
     /// Stale chunks.
     pub chunks_stale: u32,
+    /// Chunks the scheduler skipped (answers to requests committed to a plan no longer in
+    /// force while a chunk committed to the plan in force was on its way).
+    pub chunks_skipped: u32,
     /// Rejected chunks.
     pub chunks_rejected: u32,
     /// Median measured delay, frames.
@@ -221,6 +268,29 @@ pub struct SimReport {
     pub running_ticks: u64,
     /// Ticks.
     pub ticks: u64,
+    /// The upstream link.
+    pub link: LinkReport,
+}
+
+/// What happened on the upstream link.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct LinkReport {
+    /// Datagrams on the simulated network.
+    pub network: NetStats,
+    /// Datagrams the controller's link refused, any reason.
+    pub controller_dropped: u64,
+    /// Of those, per reason (only reasons that occurred).
+    pub controller_dropped_by_reason: Vec<(String, u64)>,
+    /// Fragmented messages the controller dropped incomplete (a fragment was lost).
+    pub incomplete: u64,
+    /// Rejects the controller sent.
+    pub rejects_sent: u32,
+    /// Status messages the controller sent.
+    pub statuses_sent: u32,
+    /// The policy host.
+    pub host: HostStats,
+    /// Error of the host's estimate of the controller's clock at the end, µs.
+    pub clock_error_us: Option<i64>,
 }
 
 /// The result of a run.
@@ -256,11 +326,71 @@ impl Diff {
     }
 }
 
+/// Datagrams the uplink sends during one call, held in memory reserved up front so that
+/// the call allocates nothing, and handed to the network after it.
+struct Outbox {
+    bytes: Vec<u8>,
+    ends: Vec<usize>,
+}
+
+impl Outbox {
+    fn new() -> Self {
+        // A call sends at most one message of four fragments and a Status: 16 datagrams
+        // leave room to spare (the allocation-counting test would see a reallocation).
+        Outbox {
+            bytes: Vec::with_capacity(16 * seam_link_protocol::MAX_DATAGRAM),
+            ends: Vec::with_capacity(16),
+        }
+    }
+
+    fn push(&mut self, d: &[u8]) {
+        self.bytes.extend_from_slice(d);
+        self.ends.push(self.bytes.len());
+    }
+
+    fn drain(&mut self, mut to: impl FnMut(&[u8])) {
+        let mut start = 0;
+        for end in self.ends.drain(..) {
+            if let Some(d) = self.bytes.get(start..end) {
+                to(d);
+            }
+            start = end;
+        }
+        self.bytes.clear();
+    }
+}
+
 /// Relative tolerance for float rounding in the strict limit check.
 const REL_TOL: f64 = 1e-6;
 
+/// What the loop looks like after one servo tick, for observers (task evaluation, plots).
+#[derive(Clone, Copy, Debug)]
+pub struct TickView<'a> {
+    /// Virtual time of the tick (controller clock).
+    pub t: Instant,
+    /// The drives' true positions, joint units, one per DoF (after the previous tick's
+    /// commands took effect on the plant).
+    pub actual: &'a [f64],
+    /// The commanded positions (limiter output), joint units.
+    pub command: &'a [f64],
+    /// The reference before the limiter, joint units.
+    pub reference: &'a [f64],
+    /// The supervisor state after the tick.
+    pub state: SafetyState,
+}
+
 /// Runs one closed loop.
 pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource) -> SimOutcome {
+    run_observed(config, opts, source, &mut |_| {})
+}
+
+/// Runs one closed loop, calling `observer` once per servo tick, after the controller's tick.
+pub fn run_observed(
+    config: &RobotConfig,
+    opts: &SimOptions,
+    source: &mut dyn ChunkSource,
+    observer: &mut dyn FnMut(&TickView<'_>),
+) -> SimOutcome {
     let dt_us = config.servo_period_us();
     let dt = dt_us as f64 * 1e-6;
     let start = Instant::from_millis(1_000);
@@ -294,18 +424,38 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
             world.attach(buses[usize::from(*bus)], Cia402Drive::new(cfg))
         })
         .collect();
-    let mut ctl = match Controller::new(*config, opts.method, start) {
-        Ok(c) => c,
-        Err(e) => {
-            // validate() already ran in the caller; report an empty run rather than panic.
-            let mut report = empty_report(config, opts);
-            report.final_state = format!("init error: {e}");
-            return SimOutcome {
-                report,
-                can_log: None,
-            };
+    let fail = |why: String| {
+        // validate() already ran in the caller; report an empty run rather than panic.
+        let mut report = empty_report(config, opts);
+        report.final_state = format!("init error: {why}");
+        SimOutcome {
+            report,
+            can_log: None,
         }
     };
+    let mut ctl = match Controller::new(*config, opts.method, start) {
+        Ok(c) => c,
+        Err(e) => return fail(e.to_string()),
+    };
+    // The link: one key per run, counters starting at "boot epoch" 1 on both sides.
+    let key = sim_key(opts.seed);
+    let uplink_cfg = UplinkConfig {
+        first_counter: 1 << 32,
+        ..UplinkConfig::default()
+    };
+    let mut uplink = match Uplink::new(key.clone(), config, uplink_cfg) {
+        Ok(u) => u,
+        Err(e) => return fail(e.to_string()),
+    };
+    let mut host = match PolicyHost::new(config, key, &opts.net, start, 1 << 32) {
+        Ok(h) => h,
+        Err(e) => return fail(e),
+    };
+    let mut net = Network::new(opts.net, opts.seed);
+    if let Some((a, b)) = opts.link_down {
+        let at = |x: f64| start + Duration::from_micros((x * 1e6) as i64);
+        net.set_down(at(a), at(b));
+    }
     let dof = config.dof();
     let revolute: Vec<bool> = joints.iter().map(|(_, j)| j.unit == Unit::Rad).collect();
     let node_to_dof =
@@ -317,7 +467,6 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
         .flat_map(|(g, grp)| std::iter::repeat_n(g, grp.dof()))
         .collect();
 
-    let mut pending: Vec<(Instant, Response)> = Vec::new();
     let mut diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
     let mut can_diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
     let mut can_pos = vec![f64::NAN; dof];
@@ -339,9 +488,11 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
     };
     let mut fault_done = false;
     let mut tx_buf: Vec<(u8, CanFrame)> = Vec::with_capacity(4 * MAX_DOF + 16);
+    let mut outbox = Outbox::new();
     let mut last_speed = 0.0f64;
     let mut before = [0.0f64; MAX_DOF];
     let mut after = [0.0f64; MAX_DOF];
+    let mut actual = vec![0.0f64; dof];
     while now < end {
         world.run_until(now);
         for (bus, port) in ports.iter().enumerate() {
@@ -351,25 +502,26 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
                 scope(Call::Frame, false);
             }
         }
-        // Deliver the chunks that have arrived, in arrival order.
-        pending.sort_by_key(|(t, r)| (*t, r.request_id));
-        while pending.first().is_some_and(|(t, _)| *t <= now) {
-            let (t_arr, r) = pending.remove(0);
-            let chunk = ChunkIn {
-                request_id: r.request_id,
-                t_obs: Instant::from_micros(r.t_obs_us),
-                h: config.h,
-                dof,
-                frames: &r.frames,
-            };
+        // Deliver the datagrams that have arrived, in arrival order, each at its arrival
+        // time; replies go back onto the network.
+        while let Some((t_arr, d)) = net.receive(Toward::Controller, now) {
             let running = ctl.state() == SafetyState::Running;
             let hold: Vec<f64> = ctl.command().to_vec();
             let had_plan = ctl.scheduler().plan().is_some();
             let _ = ctl.scheduler().reference(now, &hold, &mut before);
-            scope(Call::Chunk, true);
-            let accepted = ctl.on_chunk(t_arr, &chunk).is_ok();
-            scope(Call::Chunk, false);
-            if accepted && had_plan && running {
+            let chunks_before = uplink.counters().chunks + uplink.counters().chunks_invalid;
+            scope(Call::Datagram, true);
+            let r = uplink.on_datagram(t_arr, &d, &mut ctl, &mut |x| outbox.push(x));
+            let chunk = uplink.counters().chunks + uplink.counters().chunks_invalid;
+            scope(
+                if chunk == chunks_before {
+                    Call::Datagram
+                } else {
+                    Call::Chunk
+                },
+                false,
+            );
+            if matches!(r, Ok(Event::Chunk(_))) && had_plan && running {
                 let _ = ctl.scheduler().reference(now, &hold, &mut after);
                 let jump = (0..dof)
                     .filter(|d| revolute[*d])
@@ -379,6 +531,7 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
                 jump_max = jump_max.max(jump);
                 switches += 1;
             }
+            outbox.drain(|x| net.send(Toward::Policy, t_arr, x));
         }
         let estop = opts.estop.is_some_and(|(a, b)| {
             let t = (now - start).as_secs_f64();
@@ -476,17 +629,23 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
                 }
             }
         }
-        scope(Call::Request, true);
-        let taken = ctl.take_request();
-        scope(Call::Request, false);
-        if let Some((view, state)) = taken {
-            let req = Request::from_view(&view, state);
-            if let Some(resp) = source.respond(&req) {
-                let t_arr = Instant::from_micros(resp.t_obs_us)
-                    + Duration::from_micros(resp.delay_us as i64);
-                pending.push((t_arr, resp));
+        for (a, h) in actual.iter_mut().zip(&handles) {
+            if let Some(drive) = world.node::<Cia402Drive>(*h) {
+                *a = drive.position();
             }
         }
+        observer(&TickView {
+            t: now,
+            actual: &actual,
+            command: cmd,
+            reference,
+            state,
+        });
+        scope(Call::Poll, true);
+        uplink.poll(now, &mut ctl, &mut |x| outbox.push(x));
+        scope(Call::Poll, false);
+        outbox.drain(|x| net.send(Toward::Policy, now, x));
+        host.advance(now, &mut net, source);
         now += Duration::from_micros(dt_us as i64);
     }
     world.run_until(now);
@@ -501,10 +660,11 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
         seconds: opts.seconds,
         seed: opts.seed,
         requests: sc.requests,
-        chunks_received: sc.received,
+        chunks_received: sc.received + uplink.counters().chunks_invalid,
         chunks_executed: sc.executed,
         chunks_stale: sc.stale,
-        chunks_rejected: sc.rejected,
+        chunks_skipped: sc.skipped,
+        chunks_rejected: sc.rejected + uplink.counters().chunks_invalid,
         delay_median: delay.median(),
         delay_p95: delay.p95(),
         delay_max: delay.max(),
@@ -545,10 +705,30 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
         final_state: ctl.state().to_string(),
         running_ticks,
         ticks,
+        link: link_report(&uplink, &host, &net, now),
     };
     SimOutcome {
         report,
         can_log: opts.can_log.then(|| world.log_text()),
+    }
+}
+
+fn link_report(uplink: &Uplink, host: &PolicyHost, net: &Network, end: Instant) -> LinkReport {
+    let lc = uplink.link_counters();
+    let by_reason = seam_link_protocol::DecodeError::ALL
+        .iter()
+        .map(|e| (e.reason().as_str().to_string(), lc.count(*e)))
+        .filter(|(_, n)| *n > 0)
+        .collect();
+    LinkReport {
+        network: net.stats(),
+        controller_dropped: lc.total_dropped(),
+        controller_dropped_by_reason: by_reason,
+        incomplete: lc.incomplete_dropped,
+        rejects_sent: uplink.counters().rejects_sent,
+        statuses_sent: uplink.counters().statuses_sent,
+        host: host.stats(),
+        clock_error_us: host.clock_error_us(end),
     }
 }
 
@@ -561,6 +741,7 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         chunks_received: 0,
         chunks_executed: 0,
         chunks_stale: 0,
+        chunks_skipped: 0,
         chunks_rejected: 0,
         delay_median: None,
         delay_p95: None,
@@ -592,5 +773,6 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         final_state: String::new(),
         running_ticks: 0,
         ticks: 0,
+        link: LinkReport::default(),
     }
 }

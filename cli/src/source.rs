@@ -1,4 +1,9 @@
-//! A scripted chunk source for closed-loop simulation without a model.
+//! Chunk sources for the closed-loop simulation: [`ScriptedChunks`], a scripted source
+//! without a model, and [`ReferenceChunks`], the reference world action model
+//! ([`seam_policy::ReferencePolicy`]) configured for the robot, with the policy's delay
+//! model. Both sit behind the simulated link ([`crate::linked`]).
+//!
+//! # The scripted source
 //!
 //! Chunks sample a smooth reference trajectory (a sum of sines per DoF, well inside every
 //! joint's limits) at t_obs + j·Δ, plus a seeded per-chunk disagreement that grows along the
@@ -15,6 +20,11 @@ use crate::sim::{ChunkSource, Request, Response};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
+use seam_controller::Method;
+use seam_policy::{
+    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, DofGroup, ModeConfig, ModelConfig,
+    ReferencePolicy, RespondError,
+};
 
 #[derive(Clone, Debug)]
 struct Wave {
@@ -147,6 +157,215 @@ impl ChunkSource for ScriptedChunks {
             t_obs_us: req.t_obs_us,
             frames,
             delay_us,
+        })
+    }
+}
+
+/// Euler steps of the reference policy unless told otherwise.
+pub const DEFAULT_STEPS: usize = 10;
+
+/// The reference model for `robot`: one DoF group per joint, with the joint's position range
+/// (so the model's goals and samples lie within its limits), a kernel amplitude of 1.5 % of
+/// the range, the frames and frame period of the robot, and the three modes and motion
+/// parameters of [`ModelConfig::default_robot`].
+#[must_use]
+pub fn model_config(robot: &RobotConfig) -> ModelConfig {
+    let base = ModelConfig::default_robot();
+    let groups: Vec<DofGroup> = robot
+        .joints()
+        .map(|j| {
+            let l = j.joint.limits;
+            DofGroup {
+                name: j.joint.name.as_str().to_string(),
+                dof: 1,
+                lower: l.min,
+                upper: l.max,
+                amplitude: 0.015 * (l.max - l.min),
+            }
+        })
+        .collect();
+    let dof = groups.len();
+    let modes = [0.5, 0.3, 0.2]
+        .iter()
+        .enumerate()
+        .map(|(k, &weight)| ModeConfig {
+            weight,
+            goal_offset: (0..dof)
+                .map(|d| 0.04 * (1.7 * d as f64 + 2.1 * k as f64 + 0.4).sin())
+                .collect(),
+        })
+        .collect();
+    ModelConfig {
+        frames: robot.h,
+        frame_period_us: robot.frame_period_us(),
+        groups,
+        modes,
+        ..base
+    }
+}
+
+/// The policy's delay model for `robot`: [`DelayConfig::default`] with the median
+/// inference time set so that the median end-to-end delay is d_est frames.
+#[must_use]
+pub fn delay_config(robot: &RobotConfig) -> DelayConfig {
+    let d = DelayConfig::default();
+    let legs = 2 * (d.network_latency_us + d.network_jitter_mean_us);
+    let target = robot.d_est as u64 * robot.frame_period_us();
+    DelayConfig {
+        inference_median_us: target.saturating_sub(legs).max(1_000),
+        ..d
+    }
+}
+
+/// The denoising method a controller method asks of the policy.
+#[must_use]
+pub const fn denoise_method(m: Method) -> DenoiseMethod {
+    match m {
+        Method::Sync | Method::Async | Method::AsyncBlend => DenoiseMethod::None,
+        Method::Simple => DenoiseMethod::Simple,
+        Method::Infer => DenoiseMethod::INFER,
+        Method::Train => DenoiseMethod::Train,
+    }
+}
+
+/// The reference world action model as a chunk source.
+///
+/// Every request is answered by [`ReferencePolicy::respond`] with a noise seed drawn from
+/// (seed, request id), so a request's chunk does not depend on the order of requests; the
+/// arrival delay comes from [`DelayModel`]. Positions are clamped to the joint limits (a
+/// sample of the mixture can reach past them near the end of the range); clamps are
+/// counted.
+#[derive(Debug)]
+pub struct ReferenceChunks {
+    policy: ReferencePolicy,
+    delay: DelayModel,
+    seed: u64,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+    /// Positions clamped to the limits so far.
+    pub clamped: u64,
+    /// Requests the model refused (malformed for it).
+    pub refused: u64,
+}
+
+impl ReferenceChunks {
+    /// The reference model for `robot` with `steps` Euler steps, seeded.
+    ///
+    /// # Errors
+    /// A message if the model or the delay model refuses the configuration.
+    pub fn new(robot: &RobotConfig, seed: u64, steps: usize) -> Result<Self, String> {
+        let policy = ReferencePolicy::new(model_config(robot), steps)
+            .map_err(|e| format!("reference model: {e}"))?;
+        let delay =
+            DelayModel::new(delay_config(robot), seed).map_err(|e| format!("delay model: {e}"))?;
+        let (lower, upper) = robot
+            .joints()
+            .map(|j| (j.joint.limits.min, j.joint.limits.max))
+            .unzip();
+        Ok(ReferenceChunks {
+            policy,
+            delay,
+            seed,
+            lower,
+            upper,
+            clamped: 0,
+            refused: 0,
+        })
+    }
+
+    /// The model.
+    #[must_use]
+    pub fn policy(&self) -> &ReferencePolicy {
+        &self.policy
+    }
+
+    /// The chunk answering `req` (no delay drawn), clamped to the limits.
+    ///
+    /// # Errors
+    /// [`RespondError`] if the model cannot answer `req`.
+    pub fn chunk(&mut self, req: &ChunkRequest) -> Result<seam_policy::Chunk, RespondError> {
+        let noise = self.seed.rotate_left(32) ^ u64::from(req.request_id);
+        let mut c = self.policy.respond(req, noise)?;
+        let dof = c.dof.max(1);
+        for (i, x) in c.frames.iter_mut().enumerate() {
+            let (lo, hi) = (self.lower[i % dof], self.upper[i % dof]);
+            if *x < lo || *x > hi {
+                self.clamped += 1;
+                *x = x.clamp(lo, hi);
+            }
+        }
+        Ok(c)
+    }
+}
+
+/// The policy's request for a simulation request.
+#[must_use]
+pub fn chunk_request(req: &Request) -> ChunkRequest {
+    ChunkRequest {
+        request_id: req.id,
+        t_obs_us: req.t_obs_us,
+        state: req.state.clone(),
+        d_est: req.d_est,
+        s: req.s,
+        h: req.h,
+        prefix: req.plan.clone(),
+        weights: req.weights.clone(),
+        method: denoise_method(req.method),
+    }
+}
+
+impl ChunkSource for ReferenceChunks {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        let Ok(c) = self.chunk(&chunk_request(req)) else {
+            self.refused += 1;
+            return None;
+        };
+        Some(Response {
+            request_id: req.id,
+            t_obs_us: c.t_obs_us,
+            frames: c.frames.iter().map(|x| *x as f32).collect(),
+            delay_us: self.delay.delay_us(req.id),
+        })
+    }
+}
+
+/// Which source `seam sim` uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SourceKind {
+    /// [`ScriptedChunks`].
+    Scripted,
+    /// [`ReferenceChunks`].
+    Reference,
+}
+
+impl SourceKind {
+    /// Parses a command-line name (`scripted`, `reference`).
+    #[must_use]
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "scripted" => Some(SourceKind::Scripted),
+            "reference" => Some(SourceKind::Reference),
+            _ => None,
+        }
+    }
+
+    /// The name on the command line.
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            SourceKind::Scripted => "scripted",
+            SourceKind::Reference => "reference",
+        }
+    }
+
+    /// A fresh source of this kind for `robot`, seeded.
+    ///
+    /// # Errors
+    /// A message if the reference model refuses the robot.
+    pub fn build(self, robot: &RobotConfig, seed: u64) -> Result<Box<dyn ChunkSource>, String> {
+        Ok(match self {
+            SourceKind::Scripted => Box::new(ScriptedChunks::new(robot, seed)),
+            SourceKind::Reference => Box::new(ReferenceChunks::new(robot, seed, DEFAULT_STEPS)?),
         })
     }
 }

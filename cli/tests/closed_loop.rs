@@ -1,10 +1,12 @@
-//! Closed-loop contracts of the controller on simulated drives: limits hold on the CAN
-//! output for every method and for adversarial chunks, every stop path ends at rest within
-//! limits, and runs are deterministic.
+//! Closed-loop contracts of the whole pipeline (chunk source → authenticated link over a
+//! simulated network → controller → CAN → simulated drives): limits hold on the CAN output
+//! for every method, for both sources, for adversarial chunks and over a lossy link; every
+//! stop path ends at rest within limits; runs are deterministic byte for byte.
 
 use proptest::prelude::*;
+use seam_cli::linked::NetConfig;
 use seam_cli::sim::{run, ChunkSource, Request, Response, SimOptions, SimReport};
-use seam_cli::source::ScriptedChunks;
+use seam_cli::source::{ReferenceChunks, ScriptedChunks, DEFAULT_STEPS};
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
 use seam_sim_bus::InjectedFault;
@@ -37,14 +39,49 @@ fn assert_within_limits(r: &SimReport) {
     assert!(r.limits.max_j_ratio <= 1.0 + 1e-6);
 }
 
+/// Every request and chunk went over the link, and the link refused nothing.
+fn assert_link_carried_everything(r: &SimReport) {
+    let l = &r.link;
+    assert!(l.host.hello, "{}: no Hello exchange: {l:#?}", r.method);
+    // Requests are one datagram each: the policy saw all but those the network lost.
+    let seen = l.host.requests as u32;
+    assert!(seen <= r.requests, "{}: {l:#?}", r.method);
+    assert!(
+        r.requests - seen <= l.network.lost as u32,
+        "{}: {l:#?}",
+        r.method
+    );
+    assert_eq!(
+        l.host.chunks_sent + l.host.in_progress,
+        l.host.requests - l.host.unanswered - l.host.unencodable,
+        "{}",
+        r.method
+    );
+    assert_eq!(l.host.refused, 0, "{}: {l:#?}", r.method);
+    assert_eq!(l.controller_dropped, 0, "{}: {l:#?}", r.method);
+    assert!(
+        l.host.syncs > 0 && l.host.statuses > 0,
+        "{}: {l:#?}",
+        r.method
+    );
+    let e = l.clock_error_us.expect("clock synchronised");
+    assert!(e.abs() < 5_000, "{}: clock error {e} us", r.method);
+}
+
 #[test]
 fn every_method_runs_within_limits() {
     for m in Method::ALL {
         let r = scripted(m, 8.0, 3);
         assert_within_limits(&r);
+        assert_link_carried_everything(&r);
         assert!(r.chunks_executed >= 5, "{m}: {r:#?}");
         assert!(r.running_ticks > 1_000, "{m}: {r:#?}");
         assert_eq!(r.chunks_rejected, 0, "{m}");
+        assert_eq!(
+            r.chunks_received,
+            r.chunks_executed + r.chunks_stale + r.chunks_skipped + r.chunks_rejected,
+            "{m}: every chunk accounted for"
+        );
         assert!(
             r.final_state.starts_with("running")
                 || r.final_state.starts_with("stopping")
@@ -71,18 +108,26 @@ fn blending_shrinks_the_seam() {
 #[test]
 fn same_seed_same_can_log_byte_for_byte() {
     let c = cfg();
-    let log = |seed: u64, m: Method| {
-        let mut src = ScriptedChunks::new(&c, seed);
+    let log = |seed: u64, m: Method, reference: bool| {
+        let mut scripted = ScriptedChunks::new(&c, seed);
+        let mut model = ReferenceChunks::new(&c, seed, DEFAULT_STEPS).expect("model");
+        let src: &mut dyn ChunkSource = if reference { &mut model } else { &mut scripted };
         let mut o = SimOptions::new(m, 3.0, seed);
         o.can_log = true;
-        run(&c, &o, &mut src).can_log.expect("log")
+        o.net.loss = 0.02;
+        run(&c, &o, src).can_log.expect("log")
     };
-    for m in [Method::Sync, Method::AsyncBlend, Method::Train] {
-        let a = log(7, m);
-        let b = log(7, m);
+    for (m, reference) in [
+        (Method::Sync, false),
+        (Method::AsyncBlend, false),
+        (Method::Train, false),
+        (Method::Infer, true),
+    ] {
+        let a = log(7, m, reference);
+        let b = log(7, m, reference);
         assert!(a.lines().count() > 10_000, "{m}");
         assert_eq!(a, b, "{m}: runs differ");
-        assert_ne!(a, log(8, m), "{m}: seed has no effect");
+        assert_ne!(a, log(8, m, reference), "{m}: seed has no effect");
     }
 }
 
@@ -127,7 +172,8 @@ fn underrun_stops_and_holds_within_limits() {
 }
 
 #[test]
-fn upstream_timeout_stops_within_limits() {
+fn silent_source_is_an_underrun_not_a_timeout() {
+    // The policy host keeps syncing its clock, so the link stays alive: the plan runs out.
     let mut c = cfg();
     c.upstream_timeout_ms = 600;
     let mut src = Silent {
@@ -135,6 +181,19 @@ fn upstream_timeout_stops_within_limits() {
         until_us: 4_000_000,
     };
     let r = run(&c, &SimOptions::new(Method::AsyncBlend, 9.0, 6), &mut src).report;
+    assert_eq!((r.underruns, r.timeouts), (1, 0), "{r:#?}");
+    ends_at_rest(&r);
+}
+
+#[test]
+fn upstream_timeout_stops_within_limits() {
+    // The link goes down at 3 s (the policy host falls silent) and stays down.
+    let mut c = cfg();
+    c.upstream_timeout_ms = 600;
+    let mut src = ScriptedChunks::new(&c, 6);
+    let mut o = SimOptions::new(Method::AsyncBlend, 9.0, 6);
+    o.link_down = Some((3.0, 100.0));
+    let r = run(&c, &o, &mut src).report;
     assert_eq!(r.timeouts, 1, "{r:#?}");
     assert!(
         r.final_state.starts_with("holding (UpstreamTimeout)"),
@@ -235,4 +294,98 @@ proptest! {
         prop_assert_eq!(r.can_violations, 0, "{:#?}", r);
         prop_assert!(r.limits.max_j_ratio <= 1.0 + 1e-6);
     }
+}
+
+#[test]
+fn reference_policy_runs_within_limits_over_the_link() {
+    let c = cfg();
+    for m in [
+        Method::Async,
+        Method::AsyncBlend,
+        Method::Infer,
+        Method::Train,
+    ] {
+        let mut src = ReferenceChunks::new(&c, 12, DEFAULT_STEPS).expect("model");
+        let r = run(&c, &SimOptions::new(m, 8.0, 12), &mut src).report;
+        assert_within_limits(&r);
+        assert_link_carried_everything(&r);
+        assert!(r.chunks_executed >= 5, "{m}: {r:#?}");
+        assert_eq!(r.chunks_rejected, 0, "{m}: {r:#?}");
+        assert_eq!(src.refused, 0, "{m}");
+    }
+}
+
+#[test]
+fn lossy_link_loses_chunks_not_limits() {
+    let c = cfg();
+    let mut src = ScriptedChunks::new(&c, 13);
+    let mut o = SimOptions::new(Method::AsyncBlend, 12.0, 13);
+    o.net = NetConfig {
+        loss: 0.08,
+        jitter_mean_us: 15_000,
+        ..NetConfig::default()
+    };
+    let r = run(&c, &o, &mut src).report;
+    assert_within_limits(&r);
+    let l = &r.link;
+    assert!(l.network.lost > 10, "{l:#?}");
+    assert!(l.incomplete > 0, "a lost fragment drops its chunk: {l:#?}");
+    assert!(l.host.chunks_sent as u32 > r.chunks_received, "{r:#?}");
+    assert!(r.chunks_executed >= 10, "{r:#?}");
+    assert_eq!(l.controller_dropped, 0, "loss is not a refusal: {l:#?}");
+}
+
+/// A source whose chunks are broken in every way the link checks: wrong length, NaN, out of
+/// limits. None of them reaches the scheduler, and every one is answered with a Reject.
+struct Broken {
+    inner: ScriptedChunks,
+    n: usize,
+}
+
+impl ChunkSource for Broken {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        let mut r = self.inner.respond(req)?;
+        self.n += 1;
+        match self.n % 4 {
+            1 => {
+                r.frames.pop();
+            }
+            2 => r.frames[7] = f32::NAN,
+            3 => r.frames[3] = 50.0,
+            _ => {}
+        }
+        Some(r)
+    }
+}
+
+#[test]
+fn broken_chunks_are_refused_at_the_link() {
+    let c = cfg();
+    let mut src = Broken {
+        inner: ScriptedChunks::new(&c, 14),
+        n: 0,
+    };
+    let r = run(&c, &SimOptions::new(Method::Async, 10.0, 14), &mut src).report;
+    assert_within_limits(&r);
+    let l = &r.link;
+    let by = |name: &str| {
+        l.controller_dropped_by_reason
+            .iter()
+            .find(|(n, _)| n == name)
+            .map_or(0, |(_, k)| *k)
+    };
+    assert!(
+        by("WrongShape") >= 5 && by("NonFinite") >= 5 && by("OutOfLimits") >= 5,
+        "{l:#?}"
+    );
+    assert_eq!(
+        u64::from(r.chunks_rejected),
+        by("WrongShape") + by("NonFinite") + by("OutOfLimits"),
+        "{r:#?}"
+    );
+    assert!(l.host.rejects >= 15, "every refusal answered: {l:#?}");
+    assert!(
+        r.chunks_executed >= 5,
+        "the good quarter still runs: {r:#?}"
+    );
 }

@@ -1,8 +1,12 @@
 //! The control path allocates nothing: a counting global allocator sees zero allocations
-//! inside every call into the controller (frame intake, chunk intake, tick, request) over
-//! more than 10^5 ticks covering all six methods, underruns, timeouts, drive faults and the
-//! e-stop. Construction (which sizes the jerk limiters' buffers) is outside the count.
+//! inside every call into the controller and its uplink (CAN frame intake,
+//! `Uplink::on_datagram` — MAC, replay window, reassembly, decode, validation, chunk intake,
+//! Hello / time-sync / Reject replies — `Controller::tick`, `Uplink::poll` — request and
+//! Status encoding) over more than 10^5 ticks covering all six methods, underruns, upstream
+//! timeouts, drive faults, the e-stop, a lossy link and chunks the link refuses.
+//! Construction (which sizes the jerk limiters' buffers) is outside the count.
 
+use seam_cli::linked::NetConfig;
 use seam_cli::sim::{run, Call, ChunkSource, Request, Response, SimOptions};
 use seam_cli::source::ScriptedChunks;
 use seam_controller::config::RobotConfig;
@@ -16,6 +20,8 @@ struct Counting;
 thread_local! {
     static INSIDE: Cell<bool> = const { Cell::new(false) };
     static INSIDE_ALLOCS: Cell<u64> = const { Cell::new(0) };
+    /// Completed calls per kind: Frame, Datagram, Chunk, Tick, Poll.
+    static CALLS: Cell<[u64; 5]> = const { Cell::new([0; 5]) };
 }
 
 fn note() {
@@ -52,8 +58,44 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn scope(_call: Call, inside: bool) {
+fn scope(call: Call, inside: bool) {
     INSIDE.with(|c| c.set(inside));
+    if !inside {
+        let i = match call {
+            Call::Frame => 0,
+            Call::Datagram => 1,
+            Call::Chunk => 2,
+            Call::Tick => 3,
+            Call::Poll => 4,
+        };
+        CALLS.with(|c| {
+            let mut v = c.get();
+            v[i] += 1;
+            c.set(v);
+        });
+    }
+}
+
+/// Every fifth chunk broken in one of the ways the link refuses.
+struct Broken {
+    inner: ScriptedChunks,
+    n: usize,
+}
+
+impl ChunkSource for Broken {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        let mut r = self.inner.respond(req)?;
+        self.n += 1;
+        match self.n % 15 {
+            1 => {
+                r.frames.pop();
+            }
+            6 => r.frames[5] = f32::NAN,
+            11 => r.frames[2] = 99.0,
+            _ => {}
+        }
+        Some(r)
+    }
 }
 
 struct Silent {
@@ -73,12 +115,15 @@ impl ChunkSource for Silent {
 fn control_path_allocates_nothing() {
     let mut ticks = 0u64;
     let mut paths = 0;
+    let (mut incomplete, mut rejects, mut timeouts) = (0u64, 0u64, 0u64);
     for m in Method::ALL {
         let mut c = RobotConfig::bimanual();
         c.upstream_timeout_ms = 600;
-        // Normal running, then silence: underrun or timeout, stop, hold.
+        // Normal running, then no chunks (an underrun; `sync` waits instead), then the
+        // link goes down (an upstream timeout where still running).
         let mut o = SimOptions::new(m, 40.0, 21);
         o.control_scope = Some(scope);
+        o.link_down = Some((30.0, 40.0));
         let mut src = Silent {
             inner: ScriptedChunks::new(&c, 21),
             until_us: 20_000_000,
@@ -104,10 +149,44 @@ fn control_path_allocates_nothing() {
         let r = run(&c, &o, &mut ScriptedChunks::new(&c, 23)).report;
         assert_eq!(r.estops, 1, "{m}: {r:#?}");
         ticks += r.ticks;
-        paths += 3;
+        // A lossy link (incomplete reassemblies), refused chunks (Rejects), then the link
+        // goes down: upstream timeout.
+        let mut c = RobotConfig::bimanual();
+        c.upstream_timeout_ms = 600;
+        let mut o = SimOptions::new(m, 12.0, 24);
+        o.control_scope = Some(scope);
+        o.net = NetConfig {
+            loss: 0.05,
+            ..NetConfig::default()
+        };
+        o.link_down = Some((8.0, 20.0));
+        let mut src = Broken {
+            inner: ScriptedChunks::new(&c, 24),
+            n: 0,
+        };
+        let r = run(&c, &o, &mut src).report;
+        incomplete += r.link.incomplete;
+        rejects += u64::from(r.link.rejects_sent);
+        timeouts += u64::from(r.timeouts);
+        ticks += r.ticks;
+        paths += 4;
     }
     assert!(ticks >= 100_000, "only {ticks} ticks");
-    assert_eq!(paths, 18);
+    assert_eq!(paths, 24);
+    // The lossy, refusing runs took the paths they are there for. (`sync` waits for its one
+    // request in flight, so a lost chunk ends its run early: counted over all methods.)
+    assert!(
+        incomplete >= 1 && rejects >= 6 && timeouts >= 1,
+        "{incomplete} incomplete, {rejects} rejects, {timeouts} timeouts"
+    );
+    let [frames, datagrams, chunks, tick_calls, polls] = CALLS.with(Cell::get);
+    assert_eq!(tick_calls, ticks);
+    assert_eq!(polls, ticks);
+    assert!(frames > 1_000_000, "{frames} CAN frames");
+    assert!(
+        datagrams > 1_000 && chunks > 400,
+        "{datagrams} datagrams, {chunks} chunks"
+    );
     assert_eq!(
         allocs(),
         0,

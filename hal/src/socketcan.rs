@@ -71,6 +71,32 @@ impl SocketCanBus {
         }
     }
 
+    /// [`receive`](embedded_can::nb::Can::receive) as a plain `Result`: `Ok(None)` when no
+    /// frame is waiting.
+    ///
+    /// # Errors
+    /// As `receive`.
+    pub fn try_receive(&mut self) -> Result<Option<CanFrame>, BusError> {
+        match embedded_can::nb::Can::receive(self) {
+            Ok(f) => Ok(Some(f)),
+            Err(nb::Error::WouldBlock) => Ok(None),
+            Err(nb::Error::Other(e)) => Err(e),
+        }
+    }
+
+    /// [`transmit`](embedded_can::nb::Can::transmit) as a plain `Result`: `Ok(false)` when
+    /// the transmit queue is full and the frame was not sent.
+    ///
+    /// # Errors
+    /// As `transmit`.
+    pub fn try_transmit(&mut self, frame: &CanFrame) -> Result<bool, BusError> {
+        match embedded_can::nb::Can::transmit(self, frame) {
+            Ok(_) => Ok(true),
+            Err(nb::Error::WouldBlock) => Ok(false),
+            Err(nb::Error::Other(e)) => Err(e),
+        }
+    }
+
     /// The underlying socket, for settings this adapter does not wrap (filters, timeouts).
     #[must_use]
     pub fn socket(&self) -> &CanSocket {

@@ -1,0 +1,167 @@
+//! The figures of `seam eval` and `seam demo`.
+
+use super::summary::Summary;
+use super::trial::Trial;
+use crate::figure::{Figure, Panel, Series};
+
+/// Fixed colours per method, the same in every figure.
+pub const METHOD_COLORS: [(&str, &str); 6] = [
+    ("sync", "#7f7f7f"),
+    ("async", "#d62728"),
+    ("async-blend", "#ff7f0e"),
+    ("simple", "#1f77b4"),
+    ("infer", "#9467bd"),
+    ("train", "#2ca02c"),
+];
+
+fn with_colors(mut f: Figure) -> Figure {
+    for (m, c) in METHOD_COLORS {
+        f = f.color(m, c);
+    }
+    f
+}
+
+/// One figure of a summary.
+type Metric = fn(&Summary) -> f64;
+
+/// Score, completion time, arm RMS jerk and seam jump per task (groups) and method (bars).
+#[must_use]
+pub fn summary_figure(title: &str, summaries: &[Summary]) -> Figure {
+    let mut tasks: Vec<&str> = Vec::new();
+    let mut methods: Vec<&str> = Vec::new();
+    for s in summaries {
+        if !tasks.contains(&s.task.as_str()) {
+            tasks.push(&s.task);
+        }
+        if !methods.contains(&s.method.as_str()) {
+            methods.push(&s.method);
+        }
+    }
+    let value = |t: &str, m: &str, f: Metric| {
+        summaries
+            .iter()
+            .find(|s| s.task == t && s.method == m)
+            .map_or(f64::NAN, f)
+    };
+    let metrics: [(&str, &str, Metric); 4] = [
+        ("completion score", "fraction of milestones", |s| {
+            s.score_mean
+        }),
+        ("completion time (completed trials)", "s", |s| {
+            s.completion_s_mean.unwrap_or(f64::NAN)
+        }),
+        ("RMS jerk, arms", "rad/s³", |s| s.rms_jerk_arm),
+        ("seam jump, mean", "rad", |s| s.seam_jump_mean),
+    ];
+    let mut fig = with_colors(Figure::new(title))
+        .columns(2)
+        .shared_legend(true);
+    for (name, unit, f) in metrics {
+        let mut p = Panel::bars(name, &tasks).y_label(unit);
+        for m in &methods {
+            let vals: Vec<f64> = tasks
+                .iter()
+                .map(|t| {
+                    let v = value(t, m, f);
+                    if v.is_finite() {
+                        v
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            p = p.bar_series(m, &vals);
+        }
+        fig = fig.panel(p);
+    }
+    fig
+}
+
+/// The first chunk arrival at or after `after_s` in `trial`'s trace.
+#[must_use]
+pub fn switch_time(trial: &Trial, after_s: f64) -> Option<f64> {
+    let tr = trial.trace.as_ref()?;
+    tr.arrivals.iter().copied().find(|t| *t >= after_s)
+}
+
+fn window(trial: &Trial, t0: f64, before: f64, after: f64) -> [Vec<(f64, f64)>; 3] {
+    let mut out: [Vec<(f64, f64)>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    if let Some(tr) = &trial.trace {
+        for (i, t) in tr.t.iter().enumerate() {
+            let x = t - t0;
+            if x < -before || x > after {
+                continue;
+            }
+            let get = |v: &Vec<f64>| v.get(i).copied().unwrap_or(f64::NAN);
+            out[0].push((x, get(&tr.reference)));
+            out[1].push((x, get(&tr.command)));
+            out[2].push((x, get(&tr.actual)));
+        }
+    }
+    out
+}
+
+/// One panel per trial: the traced joint's reference, command and actual position around
+/// the first chunk switch after `after_s` (x = time from the switch).
+#[must_use]
+pub fn switch_figure(title: &str, trials: &[&Trial], joint: &str, after_s: f64) -> Figure {
+    let mut fig = Figure::new(title)
+        .columns(3)
+        .panel_size(360.0, 260.0)
+        .shared_legend(true)
+        .color("reference", "#7f7f7f")
+        .color("command", "#1f77b4")
+        .color("actual", "#d62728");
+    for t in trials {
+        let method = t.spec.method.as_str();
+        let Some(t0) = switch_time(t, after_s) else {
+            fig = fig.panel(Panel::lines(&format!("{method}: no switch")));
+            continue;
+        };
+        let [r, c, a] = window(t, t0, 0.6, 1.2);
+        fig = fig.panel(
+            Panel::lines(&format!("{method} (switch at {t0:.2} s)"))
+                .x_label("time from chunk arrival (s)")
+                .y_label(&format!("{joint} (rad)"))
+                .span(-0.004, 0.004, "")
+                .series(Series::new("reference", &r).dashed())
+                .series(Series::new("command", &c).width(2.0))
+                .series(Series::new("actual", &a)),
+        );
+    }
+    fig
+}
+
+/// The traced joint's commanded position over whole trials, one line per method.
+#[must_use]
+pub fn trajectory_figure(title: &str, trials: &[&Trial], joint: &str) -> Figure {
+    let mut p = Panel::lines(&format!("{joint}: commanded position"))
+        .x_label("task time (s)")
+        .y_label("rad");
+    let mut v = Panel::lines(&format!("{joint}: commanded velocity"))
+        .x_label("task time (s)")
+        .y_label("rad/s");
+    for t in trials {
+        let Some(tr) = &t.trace else { continue };
+        // Every 5th tick (20 ms) keeps the file small; velocity over the same 20 ms.
+        let pts: Vec<(f64, f64)> =
+            tr.t.iter()
+                .zip(&tr.command)
+                .step_by(5)
+                .map(|(t, x)| (*t, *x))
+                .collect();
+        let vel: Vec<(f64, f64)> = pts
+            .windows(2)
+            .map(|w| (w[1].0, (w[1].1 - w[0].1) / (w[1].0 - w[0].0)))
+            .collect();
+        let m = t.spec.method.as_str();
+        p = p.line(m, &pts);
+        v = v.line(m, &vel);
+    }
+    with_colors(Figure::new(title))
+        .columns(1)
+        .panel_size(900.0, 260.0)
+        .shared_legend(true)
+        .panel(p)
+        .panel(v)
+}

@@ -1,0 +1,370 @@
+//! One trial: a task world, the reference world action model answering the controller's
+//! requests through a seeded delay, and the closed loop against simulated drives.
+
+use crate::sim::{run_observed, ChunkSource, Request, Response, SimOptions, SimReport, TickView};
+use seam_controller::config::RobotConfig;
+use seam_controller::config::{Component, GroupConfig};
+use seam_controller::{Method, SafetyState};
+use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
+use seam_policy::{
+    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, TaskKind, TaskOptions, TaskPolicy,
+    TaskScore, TaskWorld,
+};
+use std::cell::RefCell;
+use std::rc::Rc;
+
+/// The tasks' view of a robot configuration: the first two arm groups (at least 7 joints
+/// each) are the left and right arm, the first two gripper groups their grippers, the first
+/// head group with two joints the head (pan, tilt).
+///
+/// # Errors
+/// A message naming what is missing.
+pub fn body_from_config(config: &RobotConfig) -> Result<Body, String> {
+    let mut start = 0usize;
+    let mut arms: Vec<[usize; 7]> = Vec::new();
+    let mut grippers: Vec<usize> = Vec::new();
+    let mut head = None;
+    let groups: &[GroupConfig] = config.groups();
+    for g in groups {
+        match g.component {
+            Component::Arm if g.dof() >= 7 && arms.len() < 2 => {
+                arms.push(std::array::from_fn(|i| start + i));
+            }
+            Component::Gripper if grippers.len() < 2 => grippers.push(start),
+            Component::Head if g.dof() >= 2 && head.is_none() => head = Some([start, start + 1]),
+            _ => {}
+        }
+        start += g.dof();
+    }
+    let (Some(&l), Some(&r)) = (arms.first(), arms.get(1)) else {
+        return Err("the tasks need two arm groups of at least 7 joints".into());
+    };
+    let (Some(&gl), Some(&gr)) = (grippers.first(), grippers.get(1)) else {
+        return Err("the tasks need two gripper groups".into());
+    };
+    let ranges = config
+        .joints()
+        .map(|j| (j.joint.limits.min, j.joint.limits.max))
+        .collect();
+    Body::new(
+        ranges,
+        ArmLayout {
+            joints: l,
+            gripper: gl,
+            shoulder: SHOULDER_LEFT,
+        },
+        ArmLayout {
+            joints: r,
+            gripper: gr,
+            shoulder: SHOULDER_RIGHT,
+        },
+        head,
+    )
+    .map_err(|e| format!("task body: {e}"))
+}
+
+/// The denoising method the policy applies for a controller method.
+#[must_use]
+pub fn denoise_method(m: Method) -> DenoiseMethod {
+    match m {
+        Method::Sync | Method::Async | Method::AsyncBlend => DenoiseMethod::None,
+        Method::Simple => DenoiseMethod::Simple,
+        Method::Infer => DenoiseMethod::INFER,
+        Method::Train => DenoiseMethod::Train,
+    }
+}
+
+/// The seed of trial `trial` of `task` under the run seed `seed`; the same for every
+/// method, so methods are compared on the same scenes and the same delays.
+#[must_use]
+pub fn trial_seed(seed: u64, task: TaskKind, trial: u32) -> u64 {
+    let k = match task {
+        TaskKind::Conveyor => 1u64,
+        TaskKind::Placement => 2,
+        TaskKind::Sequence => 3,
+    };
+    // SplitMix64 of the three.
+    let mut z = seed
+        .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        .wrapping_add(k << 32)
+        .wrapping_add(u64::from(trial));
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Where the policy-side methods (`simple`, `infer`, `train`) take the committed plan from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum PrefixSource {
+    /// The plan the controller sends with the request (the contract): the plan in force
+    /// at the request's observation, which with two requests in flight is the chunk before
+    /// the one that will run during the delay.
+    #[default]
+    Controller,
+    /// The policy's own latest chunk, shifted to the request's observation time: what a
+    /// policy server that finishes each chunk before starting the next inference would
+    /// use. An idealisation with this delay model (inference takes longer than s frames),
+    /// kept to measure what the two-in-flight plan costs.
+    Latest,
+}
+
+impl PrefixSource {
+    /// The name on the command line.
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            PrefixSource::Controller => "controller",
+            PrefixSource::Latest => "latest",
+        }
+    }
+
+    /// Parses a command-line name.
+    #[must_use]
+    pub fn from_name(s: &str) -> Option<Self> {
+        [PrefixSource::Controller, PrefixSource::Latest]
+            .into_iter()
+            .find(|p| p.as_str() == s)
+    }
+}
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct TrialSpec {
+    /// The task.
+    pub task: TaskKind,
+    /// The method.
+    pub method: Method,
+    /// Trial seed (scene, noise, delays, bus).
+    pub seed: u64,
+    /// Virtual seconds.
+    pub seconds: f64,
+    /// Euler steps per chunk.
+    pub steps: usize,
+    /// The hopeless policy of [`TaskOptions::misdirected`].
+    pub misdirected: bool,
+    /// Record this DoF's reference, command and actual position every tick.
+    pub trace_dof: Option<usize>,
+    /// Where `simple`, `infer` and `train` take the committed plan from.
+    pub prefix: PrefixSource,
+}
+
+impl TrialSpec {
+    /// A trial of the task's full length with 8 denoising steps.
+    #[must_use]
+    pub fn new(task: TaskKind, method: Method, seed: u64) -> Self {
+        TrialSpec {
+            task,
+            method,
+            seed,
+            seconds: task.duration_s(),
+            steps: 8,
+            misdirected: false,
+            trace_dof: None,
+            prefix: PrefixSource::Controller,
+        }
+    }
+}
+
+/// One DoF over a trial, sampled every servo tick, with the chunk arrivals.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Trace {
+    /// The DoF.
+    pub dof: usize,
+    /// Task time, s.
+    pub t: Vec<f64>,
+    /// Reference before the limiter.
+    pub reference: Vec<f64>,
+    /// Commanded position.
+    pub command: Vec<f64>,
+    /// The drive's position.
+    pub actual: Vec<f64>,
+    /// Task times at which chunks reached the controller, s.
+    pub arrivals: Vec<f64>,
+}
+
+/// The result of one trial.
+#[derive(Clone, Debug)]
+pub struct Trial {
+    /// What ran.
+    pub spec: TrialSpec,
+    /// The task's score.
+    pub score: TaskScore,
+    /// The closed loop's summary (limits on command and CAN, seams, jerk).
+    pub report: SimReport,
+    /// Requests the policy could not answer (always 0 unless the model failed).
+    pub policy_errors: u32,
+    /// Largest |command − reference| over the arm joints while running, rad.
+    pub tracking_max: f64,
+    /// The trace, if asked for.
+    pub trace: Option<Trace>,
+}
+
+struct TaskSource {
+    world: Rc<RefCell<TaskWorld>>,
+    policy: TaskPolicy,
+    delay: DelayModel,
+    arrivals_us: Vec<u64>,
+    errors: u32,
+    prefix: PrefixSource,
+    frame_us: u64,
+    /// The latest chunk produced: observation time and frames.
+    last: Option<(u64, Vec<f64>)>,
+}
+
+impl TaskSource {
+    /// The latest chunk's frames at `t_obs_us + i·Δ` for `i < frames`, linearly
+    /// interpolated, as far as the chunk reaches.
+    fn latest_prefix(&self, t_obs_us: u64, frames: usize, dof: usize) -> Vec<f64> {
+        let Some((t0, last)) = &self.last else {
+            return Vec::new();
+        };
+        let h = last.len() / dof.max(1);
+        let x0 = (t_obs_us as f64 - *t0 as f64) / self.frame_us.max(1) as f64;
+        let mut out = Vec::with_capacity(frames * dof);
+        for i in 0..frames {
+            let x = x0 + i as f64;
+            if x < 0.0 || x > (h.saturating_sub(1)) as f64 {
+                break;
+            }
+            let j = (x.floor() as usize).min(h.saturating_sub(2));
+            let f = x - j as f64;
+            for d in 0..dof {
+                let a = last.get(j * dof + d).copied().unwrap_or(0.0);
+                let b = last.get((j + 1) * dof + d).copied().unwrap_or(a);
+                out.push(a + f * (b - a));
+            }
+        }
+        out
+    }
+}
+
+impl ChunkSource for TaskSource {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        let method = denoise_method(req.method);
+        let policy_side = method != DenoiseMethod::None;
+        let creq = ChunkRequest {
+            request_id: req.id,
+            t_obs_us: req.t_obs_us,
+            state: req.state.clone(),
+            d_est: req.d_est,
+            s: req.s,
+            h: req.h,
+            prefix: match (policy_side, self.prefix) {
+                (false, _) => Vec::new(),
+                (true, PrefixSource::Controller) => req.plan.clone(),
+                (true, PrefixSource::Latest) => {
+                    let dof = req.state.len();
+                    self.latest_prefix(req.t_obs_us, req.h.saturating_sub(req.s), dof)
+                }
+            },
+            weights: if policy_side {
+                req.weights.clone()
+            } else {
+                Vec::new()
+            },
+            method,
+        };
+        let chunk = match self.policy.respond(&self.world.borrow(), &creq) {
+            Ok(c) => c,
+            Err(_) => {
+                self.errors += 1;
+                return None;
+            }
+        };
+        self.last = Some((chunk.t_obs_us, chunk.frames.clone()));
+        let delay_us = self.delay.delay_us(req.id);
+        self.arrivals_us.push(req.t_obs_us.saturating_add(delay_us));
+        Some(Response {
+            request_id: req.id,
+            t_obs_us: req.t_obs_us,
+            frames: chunk.frames.iter().map(|x| *x as f32).collect(),
+            delay_us,
+        })
+    }
+}
+
+/// Runs one trial through the whole stack: task model → delay → controller → simulated
+/// CAN buses and drives → the task's scorer.
+///
+/// # Errors
+/// A message if the delay model cannot be built.
+pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<Trial, String> {
+    let options = TaskOptions {
+        frame_period_us: 1_000_000 / u64::from(config.frame_hz.max(1)),
+        misdirected: spec.misdirected,
+        ..TaskOptions::default()
+    };
+    let world = Rc::new(RefCell::new(TaskWorld::new(
+        spec.task,
+        body.clone(),
+        options,
+        spec.seed,
+    )));
+    // The policy server is warm when a trial starts: no cold-start requests. Stalls and
+    // network jitter stay.
+    let delay_config = DelayConfig {
+        cold_start_requests: 0,
+        ..DelayConfig::default()
+    };
+    let delay =
+        DelayModel::new(delay_config, spec.seed).map_err(|e| format!("delay model: {e}"))?;
+    let mut source = TaskSource {
+        world: Rc::clone(&world),
+        policy: TaskPolicy {
+            steps: spec.steps.max(1),
+            seed: spec.seed,
+        },
+        delay,
+        arrivals_us: Vec::new(),
+        errors: 0,
+        prefix: spec.prefix,
+        frame_us: options.frame_period_us,
+        last: None,
+    };
+    let mut trace = spec.trace_dof.map(|dof| Trace {
+        dof,
+        ..Trace::default()
+    });
+    let opts = SimOptions::new(spec.method, spec.seconds, spec.seed);
+    let observer_world = Rc::clone(&world);
+    let arm_joints: Vec<usize> = body.arms().iter().flat_map(|a| a.joints).collect();
+    let mut tracking_max = 0.0f64;
+    let mut observer = |v: &TickView<'_>| {
+        let mut w = observer_world.borrow_mut();
+        w.observe(v.t.as_micros(), v.actual);
+        if v.state == SafetyState::Running {
+            for &d in &arm_joints {
+                if let (Some(c), Some(r)) = (v.command.get(d), v.reference.get(d)) {
+                    tracking_max = tracking_max.max((c - r).abs());
+                }
+            }
+        }
+        if let Some(tr) = trace.as_mut() {
+            let d = tr.dof;
+            tr.t.push(w.time_s());
+            tr.reference
+                .push(v.reference.get(d).copied().unwrap_or(f64::NAN));
+            tr.command
+                .push(v.command.get(d).copied().unwrap_or(f64::NAN));
+            tr.actual.push(v.actual.get(d).copied().unwrap_or(f64::NAN));
+        }
+    };
+    let outcome = run_observed(config, &opts, &mut source, &mut observer);
+    let w = world.borrow();
+    if let (Some(tr), Some(t0)) = (trace.as_mut(), w.start_us()) {
+        tr.arrivals = source
+            .arrivals_us
+            .iter()
+            .map(|t| (*t as f64 - t0 as f64) * 1e-6)
+            .filter(|t| *t <= spec.seconds)
+            .collect();
+    }
+    Ok(Trial {
+        spec: spec.clone(),
+        score: w.score(),
+        report: outcome.report,
+        policy_errors: source.errors,
+        tracking_max,
+        trace,
+    })
+}

@@ -1,0 +1,502 @@
+//! `seam run` as a process: the real-time loop on the in-process simulated drives, its stop
+//! on `--duration` and on SIGTERM, and a small policy over UDP speaking
+//! `seam-link-protocol` directly.
+
+use seam_controller::RobotConfig;
+use seam_hal::Instant;
+use seam_link_protocol::serial::{encode_frame, Feed, FrameDecoder, MAX_ENCODED, MAX_FRAME};
+use seam_link_protocol::{
+    datagrams, Chunk, Hello, Key, LinkConfig, Message, Receiver, Sender, TimeSyncRequest,
+    MAX_DATAGRAM, VERSION,
+};
+use serde_json::Value;
+use std::io::{Read, Write};
+use std::net::UdpSocket;
+use std::path::PathBuf;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Duration;
+
+const KEY_HEX: &str = "5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e5e";
+
+/// A scratch directory with a key file, removed on drop.
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(name: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("seam-daemon-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("key"), format!("{KEY_HEX}\n")).unwrap();
+        Scratch(dir)
+    }
+    fn key(&self) -> PathBuf {
+        self.0.join("key")
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn seam_run(scratch: &Scratch, upstream: &str, extra: &[&str]) -> Child {
+    seam_run_logging(scratch, upstream, extra, "warn")
+}
+
+fn seam_run_logging(scratch: &Scratch, upstream: &str, extra: &[&str], log: &str) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_seam"))
+        .args([
+            "run",
+            "--method",
+            "async",
+            "--can",
+            "sim",
+            "--upstream",
+            upstream,
+        ])
+        .arg("--key")
+        .arg(scratch.key())
+        .args(["--json", "--rt"])
+        .args(extra)
+        .env("RUST_LOG", log)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn summary(out: &Output) -> Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "status {}\n{stdout}\n{stderr}",
+        out.status
+    );
+    serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}: {stdout}\n{stderr}"))
+}
+
+fn u(v: &Value, path: &str) -> u64 {
+    v.pointer(path)
+        .and_then(Value::as_u64)
+        .unwrap_or_else(|| panic!("{path} missing in {v}"))
+}
+
+fn f(v: &Value, path: &str) -> f64 {
+    v.pointer(path)
+        .and_then(Value::as_f64)
+        .unwrap_or_else(|| panic!("{path} missing in {v}"))
+}
+
+/// What every run must show: the period kept, the stop completed at rest, nothing over a
+/// limit.
+fn check_loop_and_stop(s: &Value, seconds: Option<f64>, reason: &str) {
+    let hz = u(s, "/servo_hz") as f64;
+    let periods = u(s, "/timing/periods") as f64;
+    let elapsed = f(s, "/seconds");
+    if let Some(seconds) = seconds {
+        // The run's length is counted from the loop's start.
+        assert!(
+            (elapsed - seconds).abs() < 0.5,
+            "ran {elapsed} s, expected about {seconds} s"
+        );
+    }
+    // Absolute deadlines: every deadline of the grid from the start to the last wake-up
+    // was either run or skipped (and counted), and every period ticked once. The run's
+    // length exceeds the last deadline by that wake-up's latency, at most the largest.
+    let skipped = u(s, "/timing/skipped") as f64;
+    let period_s = 1.0 / hz;
+    let behind = elapsed - (periods + skipped) * period_s;
+    let max_latency_s = u(s, "/timing/wake_latency_us/max") as f64 * 1e-6;
+    assert!(
+        behind > -1e-4 && behind < max_latency_s + 1e-4,
+        "{periods} periods + {skipped} skipped in {elapsed} s at {hz} Hz\n{}",
+        s["timing"]
+    );
+    assert_eq!(u(s, "/controller/ticks"), u(s, "/timing/periods"));
+    assert_eq!(u(s, "/timing/wake_latency_us/count") as f64, periods);
+    // Overruns depend on the machine: other processes (and, in a VM, the host taking the
+    // CPU away) delay wake-ups by milliseconds even under SCHED_FIFO. Only a loop that
+    // cannot keep up at all is caught here; the median wake-up shows that it sleeps to its
+    // deadlines.
+    let overruns = u(s, "/timing/overruns") as f64;
+    assert!(overruns <= 0.5 * periods, "{}", s["timing"]);
+    let median = u(s, "/timing/wake_latency_us/median");
+    let bound = if s["rt"]["sched_fifo_priority"].is_u64() {
+        200
+    } else {
+        1_000
+    };
+    assert!(median < bound, "{}", s["timing"]);
+    assert_eq!(s["stop"]["reason"], reason);
+    assert_eq!(s["stop"]["at_rest"], true, "{}", s["stop"]);
+    assert!(
+        f(s, "/stop/final_drive_speed_ratio") < 0.01,
+        "{}",
+        s["stop"]
+    );
+    assert!(
+        f(s, "/stop/final_command_speed_ratio") < 1e-9,
+        "{}",
+        s["stop"]
+    );
+    assert_eq!(u(s, "/controller/estops"), 1);
+    assert_eq!(u(s, "/limits/violations"), 0, "{}", s["limits"]);
+    assert!(u(s, "/limits/samples") > 0);
+    // The drives came up: the controller heard them on every bus and they heard it.
+    for b in s["can_buses"].as_array().unwrap() {
+        assert!(
+            b["rx"].as_u64().unwrap() > 0 && b["tx"].as_u64().unwrap() > 0,
+            "{b}"
+        );
+        assert_eq!(b["tx_errors"], 0, "{b}");
+    }
+    assert_eq!(u(s, "/controller/can_unrouted"), 0);
+}
+
+#[test]
+fn sim_run_keeps_its_period_and_stops_at_rest_after_its_duration() {
+    let scratch = Scratch::new("duration");
+    let log = scratch.0.join("can.log");
+    let child = seam_run(
+        &scratch,
+        "udp:127.0.0.1:0",
+        &["--duration", "3", "--can-log", log.to_str().unwrap()],
+    );
+    let s = summary(&child.wait_with_output().unwrap());
+    check_loop_and_stop(&s, Some(3.0), "duration");
+    // No policy: the robot held after enabling; statuses had nowhere to go.
+    assert_eq!(u(&s, "/controller/chunks_received"), 0);
+    assert!(u(&s, "/link/statuses_sent") >= 3);
+    assert_eq!(u(&s, "/link/transport/tx"), 0);
+    assert!(u(&s, "/link/transport/tx_failed") >= 3);
+    // The CAN log holds every frame sent and received, in candump format.
+    let text = std::fs::read_to_string(&log).unwrap();
+    let entries = seam_sim_bus::candump::parse_log(&text).unwrap();
+    let frames: u64 = s["can_buses"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["rx"].as_u64().unwrap() + b["tx"].as_u64().unwrap())
+        .sum();
+    assert_eq!(entries.len() as u64, frames);
+    assert_eq!(u(&s, "/can_log/lines"), frames);
+    assert_eq!(u(&s, "/can_log/dropped"), 0);
+    let config = RobotConfig::bimanual();
+    for b in config.buses() {
+        assert!(entries
+            .iter()
+            .any(|e| e.iface == b.name.as_str() && e.frame.raw_id() == 0x080));
+    }
+}
+
+#[test]
+fn sigterm_stops_the_robot_and_exits_zero() {
+    let scratch = Scratch::new("sigterm");
+    let mut child = seam_run_logging(&scratch, "udp:127.0.0.1:0", &["--duration", "60"], "info");
+    // Wait for the drives to be enabled (the log says so), let it hold for a second, then
+    // send SIGTERM.
+    let stderr = child.stderr.take().unwrap();
+    let (seen_tx, seen_rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut log = String::new();
+        for line in std::io::BufReader::new(stderr).lines() {
+            let line = line.unwrap();
+            if line.contains("controller state") && line.contains("to=holding") {
+                let _ = seen_tx.send(());
+            }
+            log.push_str(&line);
+            log.push('\n');
+        }
+        log
+    });
+    seen_rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the drives never came up");
+    std::thread::sleep(Duration::from_secs(1));
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let s = summary(&child.wait_with_output().unwrap());
+    let log = reader.join().unwrap();
+    check_loop_and_stop(&s, None, "signal");
+    let at = f(&s, "/stop/requested_at_s");
+    assert!(at > 1.0 && at < 3.0, "stop requested at {at} s\n{log}");
+    assert!(log.contains("stop requested"), "{log}");
+    assert!(
+        log.contains("SCHED_FIFO"),
+        "the --rt outcome is logged either way\n{log}"
+    );
+}
+
+/// The reference trajectory of the little policy: every joint sways by ±10 % of its range
+/// around where it started, at 0.5 Hz, a function of time alone, so consecutive chunks
+/// agree.
+fn sway<'a>(mid: &'a [f32], amp: &'a [f32], t_s: f64) -> impl Iterator<Item = f32> + 'a {
+    let s = (2.0 * std::f64::consts::PI * 0.5 * t_s).sin() as f32;
+    mid.iter().zip(amp).map(move |(m, a)| m + a * s)
+}
+
+/// The policy's end of the upstream: a UDP socket or the master side of a pty.
+enum PolicyEnd {
+    Udp {
+        sock: UdpSocket,
+        daemon: String,
+    },
+    Pty {
+        master: serialport::TTYPort,
+        decoder: Box<FrameDecoder<MAX_ENCODED>>,
+        frames: std::collections::VecDeque<Vec<u8>>,
+    },
+}
+
+impl PolicyEnd {
+    fn send(&mut self, datagram: &[u8]) {
+        match self {
+            PolicyEnd::Udp { sock, daemon } => {
+                let _ = sock.send_to(datagram, daemon.as_str());
+            }
+            PolicyEnd::Pty { master, .. } => {
+                let mut f = [0u8; MAX_FRAME];
+                let n = encode_frame(datagram, &mut f).unwrap();
+                master.write_all(&f[..n]).unwrap();
+            }
+        }
+    }
+
+    /// The next datagram, waiting up to about 2 ms.
+    fn recv(&mut self) -> Option<Vec<u8>> {
+        match self {
+            PolicyEnd::Udp { sock, .. } => {
+                let mut buf = [0u8; 2048];
+                let n = sock.recv(&mut buf).ok()?;
+                Some(buf[..n].to_vec())
+            }
+            PolicyEnd::Pty {
+                master,
+                decoder,
+                frames,
+            } => {
+                if frames.is_empty() {
+                    let mut buf = [0u8; 4096];
+                    let n = master.read(&mut buf).ok()?;
+                    let mut rest = &buf[..n];
+                    loop {
+                        match decoder.feed(rest) {
+                            Feed::Consumed => break,
+                            Feed::Frame {
+                                datagram,
+                                remaining,
+                            } => {
+                                frames.push_back(datagram.to_vec());
+                                rest = remaining;
+                            }
+                            Feed::Error { remaining, .. } => rest = remaining,
+                        }
+                    }
+                }
+                frames.pop_front()
+            }
+        }
+    }
+}
+
+/// What the policy saw.
+#[derive(Debug, Default)]
+struct PolicyRun {
+    hello_back: bool,
+    syncs_back: u64,
+    statuses: u64,
+    requests: u64,
+    chunks_sent: u64,
+}
+
+/// A small policy: Hello until answered, a time-sync request every 0.5 s, and a chunk of the
+/// sway for every request, stamped with the request's t_obs; until the daemon exits.
+fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> PolicyRun {
+    let (dof, h) = (config.dof(), config.h);
+    let frame_s = config.frame_period_us() as f64 * 1e-6;
+    let amp: Vec<f32> = config
+        .joints()
+        .map(|j| (0.1 * (j.joint.limits.max - j.joint.limits.min)) as f32)
+        .collect();
+    let key = Key::new([0x5e; 32]);
+    let mut tx = Sender::new(key.clone(), 1, 1);
+    let mut rx = Receiver::new(key, LinkConfig::new(dof as u8, h as u8).unwrap());
+    let clock = std::time::Instant::now();
+    let now = || Instant::from_micros(clock.elapsed().as_micros() as u64);
+    let mut out = vec![0u8; 8 * MAX_DATAGRAM];
+    let mut send = |msg: &Message, tx: &mut Sender, end: &mut PolicyEnd| {
+        let n = tx.encode(msg, &mut out).unwrap();
+        for d in datagrams(&out[..n]) {
+            end.send(d);
+        }
+    };
+    let hello = Message::Hello(Hello {
+        protocol_version: VERSION,
+        dof: dof as u8,
+        h: h as u8,
+        s: config.s as u8,
+        frame_period_us: config.frame_period_us() as u32,
+        servo_period_us: config.servo_period_us() as u32,
+    });
+    let mut run = PolicyRun::default();
+    let mut mid: Option<Vec<f32>> = None;
+    let mut last_sync = std::time::Instant::now() - Duration::from_secs(1);
+    let mut last_hello = last_sync;
+    while child.try_wait().unwrap().is_none() {
+        if !run.hello_back && last_hello.elapsed() > Duration::from_millis(200) {
+            send(&hello, &mut tx, end);
+            last_hello = std::time::Instant::now();
+        }
+        if last_sync.elapsed() > Duration::from_millis(500) {
+            let t1_us = now().as_micros();
+            send(
+                &Message::TimeSyncRequest(TimeSyncRequest { t1_us }),
+                &mut tx,
+                end,
+            );
+            last_sync = std::time::Instant::now();
+        }
+        let Some(d) = end.recv() else { continue };
+        let Ok(Some(got)) = rx.receive(now(), &d) else {
+            continue;
+        };
+        match got.message {
+            Message::Hello(hb) => {
+                assert_eq!((usize::from(hb.dof), usize::from(hb.h)), (dof, h));
+                run.hello_back = true;
+            }
+            Message::TimeSyncReply(_) => run.syncs_back += 1,
+            Message::Status(_) => run.statuses += 1,
+            Message::InferenceRequest(r) => {
+                run.requests += 1;
+                let mid = mid.get_or_insert_with(|| r.state.to_vec());
+                let t0 = r.t_obs_us as f64 * 1e-6;
+                let mut frames = seam_link_protocol::heapless::Vec::new();
+                for j in 0..h {
+                    frames.extend(sway(mid, &amp, t0 + j as f64 * frame_s));
+                }
+                let chunk = Message::Chunk(Chunk {
+                    request_id: r.request_id,
+                    t_obs_us: r.t_obs_us,
+                    dof: dof as u8,
+                    h: h as u8,
+                    frames,
+                });
+                send(&chunk, &mut tx, end);
+                run.chunks_sent += 1;
+            }
+            _ => {}
+        }
+    }
+    run
+}
+
+/// What a run with the policy must show, whatever the transport.
+fn check_policy_run(s: &Value, run: &PolicyRun) {
+    check_loop_and_stop(s, Some(5.0), "duration");
+    assert!(
+        run.hello_back && run.syncs_back >= 3 && run.statuses >= 3,
+        "{run:?}"
+    );
+    // A request every s = 4 frames (0.4 s) from the first hold on: about 12 in 5 s.
+    assert!(run.requests >= 8, "{run:?}");
+    // The first Hello may go out before the daemon reads its input: answered once each.
+    assert!(u(s, "/link/hellos") >= 1);
+    let answered = u(s, "/link/time_syncs");
+    assert!(answered == run.syncs_back || answered == run.syncs_back + 1);
+    assert_eq!(u(s, "/link/requests_sent"), run.requests);
+    assert_eq!(u(s, "/controller/chunks_received"), run.chunks_sent);
+    let executed = u(s, "/controller/chunks_executed");
+    assert!(
+        executed + 1 >= run.chunks_sent && executed >= 8,
+        "{executed} chunks executed\n{}",
+        s["controller"]
+    );
+    assert!(
+        u(s, "/controller/running_ticks") > 250,
+        "{}",
+        s["controller"]
+    );
+    // At most one chunk (answering the last request) can arrive after the stop cleared the
+    // requests in flight; nothing else is refused.
+    let refused = &s["link"]["refused"];
+    let late = u(s, "/link/refused/UnknownRequest");
+    assert!(late <= 1, "{refused}");
+    assert_eq!(u(s, "/controller/chunks_rejected"), late, "{refused}");
+    let total: u64 = refused
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(total, late, "{refused}");
+    assert_eq!(u(s, "/limits/violations"), 0);
+    // The joints really moved (the sway), within their limits.
+    assert!(f(s, "/limits/max_v_ratio") > 0.01, "{}", s["limits"]);
+    // Every chunk's round trip was measured.
+    assert_eq!(u(s, "/rtt_us/count"), run.chunks_sent);
+    assert!(u(s, "/rtt_us/median") < 20_000, "{}", s["rtt_us"]);
+    // Everything the policy heard was sent.
+    let heard = 1 + run.syncs_back + run.statuses + run.requests;
+    assert!(
+        u(s, "/link/transport/tx") >= heard,
+        "{}",
+        s["link"]["transport"]
+    );
+}
+
+#[test]
+fn a_policy_over_udp_gets_its_chunks_executed_within_limits() {
+    let config = RobotConfig::bimanual();
+    let scratch = Scratch::new("policy-udp");
+    // A free port for the daemon.
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let daemon = format!("127.0.0.1:{port}");
+    let mut child = seam_run(&scratch, &format!("udp:{daemon}"), &["--duration", "5"]);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(2)))
+        .unwrap();
+    let local = sock.local_addr().unwrap();
+    let mut end = PolicyEnd::Udp { sock, daemon };
+    let run = run_policy(&mut child, &mut end, &config);
+    let s = summary(&child.wait_with_output().unwrap());
+    check_policy_run(&s, &run);
+    // Replies went to the policy's address, learnt from its datagrams.
+    assert_eq!(s["link"]["peer"].as_str(), Some(local.to_string().as_str()));
+    assert_eq!(u(&s, "/link/transport/peer_changes"), 1);
+}
+
+#[test]
+fn a_policy_over_serial_gets_its_chunks_executed_within_limits() {
+    use serialport::{SerialPort, TTYPort};
+    let config = RobotConfig::bimanual();
+    let scratch = Scratch::new("policy-serial");
+    let (mut master, slave) = TTYPort::pair().unwrap();
+    master.set_timeout(Duration::from_millis(2)).unwrap();
+    let device = slave.name().unwrap();
+    let mut child = seam_run(
+        &scratch,
+        &format!("serial:{device}:921600"),
+        &["--duration", "5"],
+    );
+    let mut end = PolicyEnd::Pty {
+        master,
+        decoder: Box::new(FrameDecoder::new()),
+        frames: std::collections::VecDeque::new(),
+    };
+    let run = run_policy(&mut child, &mut end, &config);
+    let s = summary(&child.wait_with_output().unwrap());
+    drop(slave);
+    check_policy_run(&s, &run);
+    assert!(s["link"]["peer"].is_null());
+    assert_eq!(u(&s, "/link/transport/rx_errors"), 0);
+}
