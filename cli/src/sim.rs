@@ -26,12 +26,12 @@ use seam_controller::schedule::{Method, RequestView};
 use seam_controller::uplink::{Event, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState, TickInput};
 use seam_hal::{CanFrame, Duration, Instant};
-use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
-use seam_sim_bus::plant::PlantConfig;
+use seam_sim_bus::drive::{Cia402Drive, InjectedFault};
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
 use serde::Serialize;
 
+use crate::daemon::sim_drives::drive_config;
 use crate::linked::{sim_key, HostStats, NetConfig, NetStats, Network, PolicyHost, Toward};
 
 /// Which controller call a [`SimOptions::control_scope`] hook brackets.
@@ -408,19 +408,7 @@ pub fn run_observed(
     let handles: Vec<NodeHandle> = joints
         .iter()
         .map(|(bus, j)| {
-            let range = j.limits.max - j.limits.min;
-            let mut cfg = DriveConfig::new(j.node);
-            cfg.counts_per_unit = j.counts_per_unit;
-            cfg.initial_position = (j.limits.min + j.limits.max) / 2.0;
-            let inertia = 0.01;
-            cfg.plant = PlantConfig {
-                inertia,
-                damping: 0.1,
-                torque_limit: inertia * j.limits.amax * 4.0 + 0.1 * j.limits.vmax * 2.0,
-                velocity_limit: j.limits.vmax * 2.0,
-            };
-            cfg.following_error_window = (0.05 * range).max(0.1);
-            cfg.quick_stop_deceleration = j.limits.amax;
+            let cfg = drive_config(j, Instant::from_micros(0));
             world.attach(buses[usize::from(*bus)], Cia402Drive::new(cfg))
         })
         .collect();

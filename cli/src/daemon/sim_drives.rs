@@ -9,8 +9,13 @@ use seam_sim_bus::plant::PlantConfig;
 
 /// The drive of one joint: its node id and counts, at mid-range, with a plant that can
 /// follow the joint's limits with margin (twice the velocity limit, four times the
-/// acceleration), a following-error window of 5 % of the range (at least 0.1 unit) and a
-/// quick stop at the joint's acceleration limit. It powers up at `boot_time`.
+/// acceleration), a following-error window and a quick stop at the joint's acceleration
+/// limit. It powers up at `boot_time`.
+///
+/// The window is the larger of 5 % of the range and 100 ms of travel at the velocity limit
+/// (at least 0.1 unit): a drive's position loop lags its reference by a few milliseconds,
+/// and a late SYNC holds the interpolated reference until the next target arrives, so a
+/// fast joint with a short range (a gripper) needs the time-based bound.
 #[must_use]
 pub fn drive_config(
     joint: &seam_controller::config::JointConfig,
@@ -27,7 +32,7 @@ pub fn drive_config(
         torque_limit: inertia * lim.amax * 4.0 + 0.1 * lim.vmax * 2.0,
         velocity_limit: lim.vmax * 2.0,
     };
-    cfg.following_error_window = (0.05 * (lim.max - lim.min)).max(0.1);
+    cfg.following_error_window = following_error_window(lim.max - lim.min, lim.vmax);
     cfg.quick_stop_deceleration = lim.amax;
     cfg.boot_time = boot_time;
     cfg
@@ -68,4 +73,11 @@ mod tests {
             assert_eq!(d.config().boot_time, Instant::from_millis(5));
         }
     }
+}
+
+/// Following-error window of a joint with this range and velocity limit, in its units: see
+/// [`drive_config`].
+#[must_use]
+pub fn following_error_window(range: f64, vmax: f64) -> f64 {
+    (0.05 * range).max(0.1 * vmax).max(0.1)
 }
