@@ -7,18 +7,19 @@
 //!   acceleration and jerk within the limits, inside `[min, max]`, and viable: the limiter
 //!   can still brake within the velocity and position limits from it). It is emitted
 //!   unchanged, so the output carries the reference's own jerk.
-//! - **Rejoin**: the sample is not admissible (a seam jump, a wild chunk). The limiter plans,
-//!   once, a time-optimal Ruckig trajectory of the *error* `e = output − reference` from its
+//! - **Rejoin**: the sample is not admissible (a seam jump, a wild chunk). The limiter plans
+//!   a time-optimal Ruckig trajectory of the *error* `e = output − reference` from its
 //!   current value to zero, per DoF, in the frame moving with the reference: the error's
 //!   velocity and acceleration windows are the joint limits shifted by the reference's
-//!   velocity and acceleration (with a margin for the reference's drift over the rejoin),
-//!   and its jerk limit is the joint's minus the reference's jerk and a margin. It then emits
-//!   `reference + e(t)` every tick. Because the plan is relative to the actual reference,
-//!   the output meets the reference exactly when the plan ends, and `e ≡ 0` afterwards: the
-//!   hand-back to pass-through needs no re-targeting and cannot chatter. The plan is
-//!   recomputed only when the reference jumps again or a sample had to be clamped. For a
-//!   reference at rest (e.g. one clamped at a position limit) the plan also carries the
-//!   joint's position range, shifted into error space, so it approaches a limit at rest.
+//!   velocity and acceleration, its jerk limit the joint's less the reference's jerk (each
+//!   window keeps a floor, see `ErrorWindow`). It then emits `reference + e(t)` every tick.
+//!   Because the plan is relative to the actual reference, the output meets the reference
+//!   exactly when the plan ends, and `e ≡ 0` afterwards: the hand-back to pass-through
+//!   needs no re-targeting. The plan is recomputed when the reference jumps again, when a
+//!   sample had to be clamped, and every 25 ticks (`REPLAN_TICKS`) from the state reached,
+//!   so that it follows the reference's velocity and acceleration as they change. For a reference at rest (e.g. one clamped at
+//!   a position limit) the plan also carries the joint's position range, shifted into error
+//!   space, so it approaches a limit at rest.
 //! - **Stopping / Holding**: a jerk-limited Ruckig stop (velocity interface, target v = 0,
 //!   a = 0) from the current state, then holding the reached position.
 //!
@@ -134,6 +135,15 @@ fn put_opt<const N: usize>(d: &mut Option<DataArrayOrVec<f64, N>>, i: usize, x: 
     }
 }
 
+/// Smallest fraction of the joint's acceleration and jerk limits a rejoin plans with,
+/// however hard the reference accelerates: the output carries the reference's acceleration
+/// and jerk on top of the plan's.
+const ERROR_FLOOR: f64 = 0.5;
+
+/// A rejoin is replanned at least this often (ticks) from the state it reached, so that it
+/// follows the reference's velocity and acceleration as they change.
+const REPLAN_TICKS: u64 = 25;
+
 /// Error state and reference figures of one DoF at the start of a rejoin.
 #[derive(Clone, Copy, Debug, Default)]
 struct ErrorStart {
@@ -148,13 +158,15 @@ struct ErrorStart {
     jr: f64,
 }
 
-/// Limits of the error `output − reference` during a rejoin of `horizon` seconds: the
-/// joint limits minus the range the reference is predicted to sweep (its velocity and
-/// acceleration extrapolated with its current acceleration and jerk), minus 2 % of the limit.
-/// The jerk window keeps the reference's jerk twice (its value and a change of the same
-/// size). Each window keeps at least 5 % of the limit on both sides of zero. A reference
-/// that drifts beyond these predictions (e.g. its jerk changes sign during the rejoin) can
-/// make a sample inadmissible: the clamp then replaces it and the rejoin is replanned.
+/// Limits of the error `output − reference` during a rejoin: the joint's limits less 2 %,
+/// shifted by the reference's current velocity and acceleration (the jerk window less the
+/// reference's jerk). The velocity windows keep at least 5 % of the limit on both sides of
+/// zero; the acceleration and jerk windows at least [`ERROR_FLOOR`] of it. The reference's
+/// acceleration and jerk are momentary figures (a spline through noisy frames swings both
+/// at every knot, often beyond the limits), and a window squeezed to nothing by one extreme
+/// sample would plan a rejoin of minutes for a reference that is gone a few ticks later.
+/// When the reference's own acceleration or jerk adds to the plan's beyond a limit, the
+/// sample is inadmissible: the clamp replaces it and the rejoin is replanned from there.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct ErrorWindow {
     vmin: f64,
@@ -184,19 +196,7 @@ impl ErrorStart {
 }
 
 impl ErrorWindow {
-    fn new(l: &JointLimits, e: &ErrorStart, horizon: f64) -> Self {
-        let t = horizon.max(0.0);
-        let v_at = |t: f64| e.vr + t * (e.ar + 0.5 * e.jr * t);
-        let (mut v_lo, mut v_hi) = (e.vr.min(v_at(t)), e.vr.max(v_at(t)));
-        if e.jr != 0.0 {
-            let t_ext = -e.ar / e.jr;
-            if t_ext > 0.0 && t_ext < t {
-                v_lo = v_lo.min(v_at(t_ext));
-                v_hi = v_hi.max(v_at(t_ext));
-            }
-        }
-        let a_end = e.ar + e.jr * t;
-        let (a_lo, a_hi) = (e.ar.min(a_end), e.ar.max(a_end));
+    fn new(l: &JointLimits, e: &ErrorStart) -> Self {
         // The windows contain the current error state as long as it keeps 0.5 % off the
         // joint limits at the reference's current state, so that Ruckig does not brake a
         // state that is fine (e.g. a hard deceleration toward a position limit).
@@ -204,11 +204,11 @@ impl ErrorWindow {
         let ev = e.v.clamp(-v_in - e.vr, v_in - e.vr);
         let ea = e.a.clamp(-a_in - e.ar, a_in - e.ar);
         Self {
-            vmin: (-l.vmax - v_lo + 0.02 * l.vmax).min(-0.05 * l.vmax).min(ev),
-            vmax: (l.vmax - v_hi - 0.02 * l.vmax).max(0.05 * l.vmax).max(ev),
-            amin: (-l.amax - a_lo + 0.02 * l.amax).min(-0.05 * l.amax).min(ea),
-            amax: (l.amax - a_hi - 0.02 * l.amax).max(0.05 * l.amax).max(ea),
-            jmax: (0.98 * l.jmax - 2.0 * libm::fabs(e.jr)).max(0.05 * l.jmax),
+            vmin: (-0.98 * l.vmax - e.vr).min(-0.05 * l.vmax).min(ev),
+            vmax: (0.98 * l.vmax - e.vr).max(0.05 * l.vmax).max(ev),
+            amin: (-0.98 * l.amax - e.ar).min(-ERROR_FLOOR * l.amax).min(ea),
+            amax: (0.98 * l.amax - e.ar).max(ERROR_FLOOR * l.amax).max(ea),
+            jmax: (0.98 * l.jmax - libm::fabs(e.jr)).max(ERROR_FLOOR * l.jmax),
         }
     }
 }
@@ -272,14 +272,6 @@ impl<const N: usize> Planner<N> {
             &mut None,
             &mut section,
         );
-    }
-
-    fn independent_duration(&self, i: usize) -> f64 {
-        self.traj
-            .get_independent_min_durations()
-            .get(i)
-            .copied()
-            .unwrap_or(0.0)
     }
 }
 
@@ -478,7 +470,7 @@ impl<const N: usize> Limiter<N> {
         {
             *t = b.lim.clamp_position(*x);
             let jtol = b.lim.jmax * (1.0 + 1e-9);
-            match r.observe(*t, jtol, dt) {
+            match r.observe(*t, jtol, b.lim.amax * dt * dt, dt) {
                 RefEvent::Consistent => {}
                 RefEvent::Jump => {
                     event = true;
@@ -498,7 +490,7 @@ impl<const N: usize> Limiter<N> {
                 }
             }
             Mode::Rejoin => {
-                if event || self.replan || !self.plan_valid {
+                if event || self.replan || !self.plan_valid || self.plan_tick >= REPLAN_TICKS {
                     self.plan_rejoin(false);
                 }
                 self.rejoin_tick();
@@ -629,55 +621,36 @@ impl<const N: usize> Limiter<N> {
         }
         let pl = &mut *self.planner;
         pl.input.control_interface = ControlInterface::Position;
-        let mut ok = true;
-        let passes = if starts.iter().any(|e| e.on && (e.ar != 0.0 || e.jr != 0.0)) {
-            2
-        } else {
-            1
-        };
-        for pass in 0..passes {
-            for (i, (e, b)) in starts.iter().zip(&self.bounds).enumerate() {
-                let on = i < self.dof && e.on;
-                pl.set_enabled(i, on);
-                if let Some(f) = self.in_plan.get_mut(i) {
-                    *f = on;
-                }
-                if !on {
-                    continue;
-                }
-                // The second pass plans with the reference's sweep over the first
-                // pass's duration.
-                let horizon = if pass == 0 {
-                    0.0
-                } else {
-                    pl.independent_duration(i)
-                };
-                let w = ErrorWindow::new(&b.lim, e, horizon);
-                let inp = &mut pl.input;
-                put(&mut inp.current_position, i, e.p);
-                put(&mut inp.current_velocity, i, e.v);
-                put(&mut inp.current_acceleration, i, e.a);
-                put(&mut inp.target_position, i, 0.0);
-                put(&mut inp.target_velocity, i, 0.0);
-                put(&mut inp.target_acceleration, i, 0.0);
-                put(&mut inp.max_jerk, i, w.jmax);
-                put(&mut inp.max_acceleration, i, w.amax);
-                put_opt(&mut inp.min_acceleration, i, w.amin);
-                put(&mut inp.max_velocity, i, w.vmax);
-                put_opt(&mut inp.min_velocity, i, w.vmin);
-                let (lo, hi) = e.position_window(&b.lim, &w);
-                put_opt(&mut inp.min_position, i, lo);
-                put_opt(&mut inp.max_position, i, hi);
+        for (i, (e, b)) in starts.iter().zip(&self.bounds).enumerate() {
+            let on = i < self.dof && e.on;
+            pl.set_enabled(i, on);
+            if let Some(f) = self.in_plan.get_mut(i) {
+                *f = on;
             }
-            if !pl.calculate() {
-                ok = false;
-                break;
+            if !on {
+                continue;
             }
+            let w = ErrorWindow::new(&b.lim, e);
+            let inp = &mut pl.input;
+            put(&mut inp.current_position, i, e.p);
+            put(&mut inp.current_velocity, i, e.v);
+            put(&mut inp.current_acceleration, i, e.a);
+            put(&mut inp.target_position, i, 0.0);
+            put(&mut inp.target_velocity, i, 0.0);
+            put(&mut inp.target_acceleration, i, 0.0);
+            put(&mut inp.max_jerk, i, w.jmax);
+            put(&mut inp.max_acceleration, i, w.amax);
+            put_opt(&mut inp.min_acceleration, i, w.amin);
+            put(&mut inp.max_velocity, i, w.vmax);
+            put_opt(&mut inp.min_velocity, i, w.vmin);
+            let (lo, hi) = e.position_window(&b.lim, &w);
+            put_opt(&mut inp.min_position, i, lo);
+            put_opt(&mut inp.max_position, i, hi);
         }
-        if !ok {
+        self.plan_valid = pl.calculate();
+        if !self.plan_valid {
             self.stats.ruckig_errors += 1;
         }
-        self.plan_valid = ok;
     }
 
     /// One tick of a rejoin: `reference + e(t)`, or the hand-back once the plan is over.
@@ -929,27 +902,38 @@ mod tests {
     }
 
     #[test]
-    fn error_window_shifts_by_the_reference_state() {
+    fn error_window_shifts_by_the_reference_state_down_to_a_floor() {
         let e = ErrorStart {
             on: true,
             vr: 1.0,
             ar: 2.0,
             ..ErrorStart::default()
         };
-        let w = ErrorWindow::new(&J, &e, 0.0);
-        assert!((w.vmax - (2.0 - 1.0 - 0.04)).abs() < 1e-12);
-        assert!((w.vmin - (-2.0 - 1.0 + 0.04)).abs() < 1e-12);
-        assert!((w.amax - (10.0 - 2.0 - 0.2)).abs() < 1e-12);
-        assert!((w.amin - (-10.0 - 2.0 + 0.2)).abs() < 1e-12);
+        let w = ErrorWindow::new(&J, &e);
+        assert!((w.vmax - (1.96 - 1.0)).abs() < 1e-12);
+        assert!((w.vmin - (-1.96 - 1.0)).abs() < 1e-12);
+        assert!((w.amax - (9.8 - 2.0)).abs() < 1e-12);
+        assert!((w.amin - (-9.8 - 2.0)).abs() < 1e-12);
+        // A reference at the acceleration limit leaves the plan half of it.
+        let hard = ErrorStart { ar: 10.0, ..e };
+        assert!((ErrorWindow::new(&J, &hard).amax - 5.0).abs() < 1e-12);
         assert!((w.jmax - 98.0).abs() < 1e-12);
+        // A jerky reference leaves the plan less jerk, down to half the limit.
+        let jerky = ErrorStart { jr: 30.0, ..e };
+        assert!((ErrorWindow::new(&J, &jerky).jmax - 68.0).abs() < 1e-12);
+        let wild = ErrorStart { jr: 300.0, ..e };
+        assert!((ErrorWindow::new(&J, &wild).jmax - 50.0).abs() < 1e-12);
+        // The current error state stays inside (up to 0.5 % off the joint's limit).
+        let braking = ErrorStart { a: -11.9, ..e };
+        assert!((ErrorWindow::new(&J, &braking).amin + 11.9).abs() < 1e-12);
         // A reference beyond the limits keeps 5 % of each window.
         let fast = ErrorStart { vr: 5.0, ..e };
-        assert!((ErrorWindow::new(&J, &fast, 0.0).vmax - 0.1).abs() < 1e-12);
+        assert!((ErrorWindow::new(&J, &fast).vmax - 0.1).abs() < 1e-12);
     }
 
     #[test]
     fn position_window_only_for_a_reference_at_rest() {
-        let w = ErrorWindow::new(&J, &ErrorStart::default(), 0.0);
+        let w = ErrorWindow::new(&J, &ErrorStart::default());
         let at_rest = ErrorStart {
             rp: 0.5,
             p: -0.1,

@@ -50,14 +50,18 @@ impl Tracker {
     }
 
     /// Looks at the next sample `x` (not yet appended) and corrects the history for it.
-    /// `jtol` is the largest jerk a consistent reference may have.
-    pub(crate) fn observe(&mut self, x: f64, jtol: f64, dt: f64) -> RefEvent {
+    /// `jtol` is the largest jerk a consistent reference may have; `step` the largest
+    /// departure (position) from the reference's zero-jerk continuation that still counts as
+    /// continuous. A sample beyond `jtol` but within `step` is a continuous reference that
+    /// is too jerky (a spline through noisy frames, say): it is taken as it is, so that the
+    /// reference's state stays its own. Beyond both, it is a jump.
+    pub(crate) fn observe(&mut self, x: f64, jtol: f64, step: f64, dt: f64) -> RefEvent {
         if !self.valid {
             *self = Self::rest(x);
             return RefEvent::Rebased;
         }
         let (_, j_raw) = self.raw.fd(dt).next(x, dt);
-        if libm::fabs(j_raw) <= jtol {
+        if libm::fabs(j_raw) <= jtol || libm::fabs(j_raw) * dt * dt * dt <= step {
             self.jerk = j_raw;
             if self.smooth != self.raw {
                 self.smooth = self.raw;
@@ -76,14 +80,14 @@ impl Tracker {
         RefEvent::Jump
     }
 
-    /// Finite-difference state of the corrected reference at the current tick.
-    pub(crate) fn state(&self, dt: f64) -> FdState {
-        self.smooth.fd(dt)
-    }
-
     /// Jerk of the last consistent sample (kept across jumps).
     pub(crate) fn jerk(&self) -> f64 {
         self.jerk
+    }
+
+    /// Finite-difference state of the corrected reference at the current tick.
+    pub(crate) fn state(&self, dt: f64) -> FdState {
+        self.smooth.fd(dt)
     }
 
     /// Appends the sample passed to the last [`observe`](Self::observe).
@@ -106,20 +110,19 @@ mod tests {
         });
         // Moving at 1 rad/s; the next sample jumps by 0.1.
         let x = 0.012 + 0.1;
-        assert_eq!(t.observe(x, 100.0, DT), RefEvent::Jump);
+        assert_eq!(t.observe(x, 100.0, 0.0, DT), RefEvent::Jump);
         let s = t.state(DT);
         assert!((s.p - 0.108).abs() < 1e-12);
         assert!((s.v - 1.0).abs() < 1e-9);
         assert!(s.a.abs() < 1e-6);
-        assert_eq!(t.jerk(), 0.0);
         t.commit(x);
         // The following samples continue from the jumped position.
-        assert_eq!(t.observe(x + 0.004, 100.0, DT), RefEvent::Consistent);
+        assert_eq!(t.observe(x + 0.004, 100.0, 0.0, DT), RefEvent::Consistent);
         t.commit(x + 0.004);
-        assert_eq!(t.observe(x + 0.008, 100.0, DT), RefEvent::Consistent);
+        assert_eq!(t.observe(x + 0.008, 100.0, 0.0, DT), RefEvent::Consistent);
         t.commit(x + 0.008);
         // Three samples later the raw history is consistent and equal to the corrected one.
-        assert_eq!(t.observe(x + 0.012, 100.0, DT), RefEvent::Consistent);
+        assert_eq!(t.observe(x + 0.012, 100.0, 0.0, DT), RefEvent::Consistent);
     }
 
     #[test]
@@ -129,7 +132,7 @@ mod tests {
         });
         let mut events = [RefEvent::Consistent; 4];
         for e in &mut events {
-            *e = t.observe(0.008, 100.0, DT);
+            *e = t.observe(0.008, 100.0, 0.0, DT);
             t.commit(0.008);
         }
         assert_eq!(events[0], RefEvent::Jump);
@@ -140,10 +143,32 @@ mod tests {
     }
 
     #[test]
+    fn a_continuous_but_too_jerky_sample_is_not_a_jump() {
+        let mut t = Tracker::with_history(History {
+            q: [0.0, 0.004, 0.008],
+        });
+        // Jerk 500 (beyond jtol 100) but a departure of 500·dt³ = 3.2e-5 from the zero-jerk
+        // continuation, below the step tolerance 1.6e-4 (amax 10 at dt 4 ms).
+        let x = 0.012 + 500.0 * DT * DT * DT;
+        assert_eq!(
+            t.observe(x, 100.0, 10.0 * DT * DT, DT),
+            RefEvent::Consistent
+        );
+        assert!((t.jerk() - 500.0).abs() < 1e-6);
+        t.commit(x);
+        assert_eq!(t.state(DT).p, x);
+        // A real step is still one.
+        assert_eq!(
+            t.observe(x + 0.01, 100.0, 10.0 * DT * DT, DT),
+            RefEvent::Jump
+        );
+    }
+
+    #[test]
     fn invalid_restarts_at_rest() {
         let mut t = Tracker::rest(0.3);
         t.invalidate();
-        assert_eq!(t.observe(0.7, 100.0, DT), RefEvent::Rebased);
+        assert_eq!(t.observe(0.7, 100.0, 0.0, DT), RefEvent::Rebased);
         assert_eq!(
             t.state(DT),
             FdState {

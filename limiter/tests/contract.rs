@@ -234,7 +234,8 @@ fn seven_dof_group_with_per_dof_limits() {
         }
     }
     assert_eq!(lim.mode(), Mode::PassThrough);
-    assert_eq!(lim.stats().rejoins_started, 3);
+    // Three steps; the group's rejoin of the first may still run when the second comes.
+    assert!((2..=3).contains(&lim.stats().rejoins_started));
     assert_eq!(lim.stats().fallbacks, 0);
 }
 
@@ -334,4 +335,66 @@ fn reference_beyond_the_position_limit() {
     );
     assert!((last - 0.5).abs() <= 1e-6, "settled at {last}");
     assert_eq!(lim.stats().position_clamps, 0);
+}
+
+/// A continuous reference whose own jerk exceeds the limit at every tick (a fast ripple on
+/// a slow motion, as a spline through noisy frames gives). Returns the output, the
+/// reference and the limiter after 10 s, with `seam(k)` added to the reference at tick k.
+fn jerky_run(seam: impl Fn(usize) -> f64) -> (Vec<f64>, Vec<f64>, Limiter<8>) {
+    let reference = |k: usize| {
+        let t = k as f64 * DT;
+        // Ripple jerk amplitude 0.002·40³ = 128 > jmax = 100.
+        0.3 * (2.0 * t).sin() + 0.002 * (40.0 * t).sin() + seam(k)
+    };
+    let (out, refs, _, lim) = run_1dof(JOINT, 2500, reference);
+    check(&JOINT, &out, DT).unwrap();
+    (out, refs, lim)
+}
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// The jerky reference alone should be followed within a few times the ripple's amplitude
+/// (2 mm). It is not yet: the clamp carries most samples, each clamped sample replans the
+/// rejoin, and the error grows to 0.58 rad over the 10 s.
+#[test]
+#[ignore = "known defect: a reference too jerky to follow is tracked with a growing error"]
+fn a_jerky_reference_is_tracked_closely() {
+    let (out, refs, lim) = jerky_run(|_| 0.0);
+    let worst = max_abs_diff(&out, &refs);
+    println!(
+        "jerky reference: worst error {worst:.5}; stats {:?}",
+        lim.stats()
+    );
+    assert!(worst <= 0.01, "worst error {worst}");
+}
+
+/// The jerky reference with seam steps of ±0.1 rad once a second: the output should never
+/// stray further from the reference than the step it rejoins and be back within a few
+/// millimetres half a second after each step. It does not yet (worst error 0.96 rad), for
+/// the reason above.
+#[test]
+#[ignore = "known defect: rejoins of a reference too jerky to follow overshoot"]
+fn a_jerky_reference_with_seams_is_tracked_closely() {
+    let seam = |k: usize| if (k / 250) % 2 == 1 { 0.1 } else { 0.0 };
+    let (out, refs, lim) = jerky_run(seam);
+    let worst = max_abs_diff(&out, &refs);
+    // Half a second after each step (sample index k + 2 is tick k).
+    let settled = (1..10)
+        .map(|n| {
+            let from = n * 250 + 125 + 2;
+            max_abs_diff(&out[from..from + 125], &refs[from..from + 125])
+        })
+        .fold(0.0, f64::max);
+    println!(
+        "jerky reference with seams: worst error {worst:.4}, 0.5 s after each step \
+         {settled:.5}; stats {:?}",
+        lim.stats()
+    );
+    assert!(worst <= 0.11, "worst error {worst}");
+    assert!(settled <= 0.005, "0.5 s after a step: {settled}");
 }

@@ -51,6 +51,13 @@ pub fn drives_per_bus(config: &RobotConfig, boot_time: Instant) -> Vec<Vec<Cia40
     buses
 }
 
+/// Following-error window of a joint with this range and velocity limit, in its units: see
+/// [`drive_config`].
+#[must_use]
+pub fn following_error_window(range: f64, vmax: f64) -> f64 {
+    (0.05 * range).max(0.1 * vmax).max(0.1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -73,11 +80,4 @@ mod tests {
             assert_eq!(d.config().boot_time, Instant::from_millis(5));
         }
     }
-}
-
-/// Following-error window of a joint with this range and velocity limit, in its units: see
-/// [`drive_config`].
-#[must_use]
-pub fn following_error_window(range: f64, vmax: f64) -> f64 {
-    (0.05 * range).max(0.1 * vmax).max(0.1)
 }
