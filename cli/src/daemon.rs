@@ -18,12 +18,17 @@
 //!    datagram as it arrives (a chunk reaches the scheduler at its arrival time, a
 //!    time-sync request is answered at once), then sleep to the deadline itself.
 //!
-//! SIGINT, SIGTERM or the end of `--duration` requests the stop: the e-stop input of the
-//! controller is asserted from then on (every drive in its quick stop, the targets in a
-//! jerk-limited stop), and the loop keeps ticking until the robot is at rest (every limiter
+//! SIGINT, SIGTERM or the end of `--duration` requests the stop ([`Controller::request_stop`]):
+//! the commanded targets come to rest under the jerk limiter while the drives stay in
+//! operation enabled and follow them, the requests in flight are given up and chunks that
+//! arrive afterwards are refused (counted as unknown requests). The loop keeps ticking until
+//! the robot is at rest (the controller no longer running or stopping, every limiter
 //! holding, every drive's reported speed below 0.5 % of its limit) or `--stop-timeout`
-//! passes. Then the summary is printed (text, or JSON with `--json`) on stdout; logs go to
-//! stderr (`RUST_LOG`, default `info`).
+//! passes; the controller then holds in `holding (Requested)`, nothing latched. The drives
+//! are left enabled, holding the last target: the loop sends no disable command before it
+//! exits. The e-stop input of the controller is not asserted by the daemon. Then the summary
+//! is printed (text, or JSON with `--json`) on stdout; logs go to stderr (`RUST_LOG`, default
+//! `info`).
 
 mod can;
 mod canlog;
@@ -169,8 +174,10 @@ fn stop_flag() -> Result<Arc<AtomicBool>, String> {
 }
 
 fn at_rest(ctl: &Controller, vmax: &[f64]) -> bool {
-    ctl.limiter_modes()
-        .all(|m| matches!(m, seam_limiter::Mode::Holding))
+    !matches!(ctl.state(), SafetyState::Running | SafetyState::Stopping(_))
+        && ctl
+            .limiter_modes()
+            .all(|m| matches!(m, seam_limiter::Mode::Holding))
         && ctl
             .drives()
             .zip(vmax)
@@ -228,6 +235,7 @@ fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary
         timeouts: sv.timeouts,
         faults: sv.faults,
         estops: sv.estops,
+        stops_requested: sv.stops_requested,
         can_rx: cc.rx,
         can_unrouted: cc.unrouted,
         can_tx: cc.tx,
@@ -444,16 +452,14 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
                 None
             };
             if let Some(r) = reason {
-                info!(reason = ?r, state = %ctl.state(), "stop requested: e-stop asserted, stopping under jerk limits");
+                ctl.request_stop(now);
+                info!(reason = ?r, state = %ctl.state(), "stop requested: stopping under jerk limits, drives held enabled");
                 stop_at = Some((now, r));
             }
         }
 
         // Tick, frames out.
-        let input = TickInput {
-            estop: stop_at.is_some(),
-        };
-        ctl.tick(now, input, &mut |b, f: CanFrame| {
+        ctl.tick(now, TickInput::default(), &mut |b, f: CanFrame| {
             if bus.transmit(b, &f, &mut bus_counters) {
                 if let Some(log) = can_log.as_mut() {
                     log.record(now, b, &f);

@@ -140,7 +140,15 @@ fn check_loop_and_stop(s: &Value, seconds: Option<f64>, reason: &str) {
         "{}",
         s["stop"]
     );
-    assert_eq!(u(s, "/controller/estops"), 1);
+    // The stop was the requested one: held, drives enabled, nothing latched.
+    assert_eq!(
+        s["stop"]["final_state"], "holding (Requested)",
+        "{}",
+        s["stop"]
+    );
+    assert_eq!(u(s, "/controller/stops_requested"), 1);
+    assert_eq!(u(s, "/controller/estops"), 0);
+    assert_eq!(u(s, "/controller/faults"), 0);
     assert_eq!(u(s, "/limits/violations"), 0, "{}", s["limits"]);
     assert!(u(s, "/limits/samples") > 0);
     // The drives came up: the controller heard them on every bus and they heard it.

@@ -9,6 +9,11 @@
 //! [`Controller::tick`] takes the time and the inputs and emits CAN frames through a
 //! callback; it allocates nothing and never panics. All memory is taken in
 //! [`Controller::new`] (the jerk limiters' buffers).
+//!
+//! Two ways to stop: [`Controller::request_stop`], the orderly stop an operator asks for
+//! (targets come to rest under the jerk limiter, the drives stay enabled and hold, the state
+//! ends in `Holding(Requested)`, chunks are refused until [`Controller::resume`]), and the
+//! e-stop input of [`TickInput`] (a latched fault; every drive in its own quick stop).
 
 use crate::config::{ConfigError, RobotConfig, MAX_DOF, MAX_GROUPS, MAX_GROUP_DOF};
 use crate::drives::{DriveMaster, Stage};
@@ -243,6 +248,37 @@ impl Controller {
         }
     }
 
+    /// Requests an orderly stop at `now`: the commanded targets come to rest under the jerk
+    /// limiter (`Stopping(Requested)`, then `Holding(Requested)`), the drives stay enabled and
+    /// hold position, and nothing latches. Every request in flight is given up and no new one
+    /// is made, so a chunk that arrives from now on is refused by the scheduler (counted as
+    /// rejected, an unknown request) until [`Controller::resume`]. A latched fault stays as it
+    /// is. Returns `true` if the request is new.
+    pub fn request_stop(&mut self, now: Instant) -> bool {
+        if !self.supervisor.request_stop() {
+            return false;
+        }
+        self.scheduler.reset(now);
+        true
+    }
+
+    /// `true` while a requested stop stands.
+    #[must_use]
+    pub const fn stop_requested(&self) -> bool {
+        self.supervisor.stop_requested()
+    }
+
+    /// Clears a requested stop at `now`: requests start again, and the first chunk executed
+    /// runs the robot. Returns `true` if a request stood.
+    pub fn resume(&mut self, now: Instant) -> bool {
+        if !self.supervisor.resume() {
+            return false;
+        }
+        self.scheduler.reset(now);
+        self.last_upstream = now;
+        true
+    }
+
     /// Clears latched faults (refused while the e-stop is asserted); the drives are walked
     /// to operation enabled again.
     pub fn reset_faults(&mut self, now: Instant, estop: bool) -> bool {
@@ -292,7 +328,7 @@ impl Controller {
         }
         self.compute_targets(now, state);
         self.emit(now, state, tx);
-        self.scheduler.poll(now, state.may_request());
+        self.scheduler.poll(now, self.supervisor.may_request());
     }
 
     fn observe(&mut self, now: Instant, input: TickInput) -> Observations {

@@ -10,6 +10,12 @@
 //!
 //! A drive fault, EMCY or lost heartbeat is a `Fault` from any state. The e-stop input is a
 //! `Fault` too, and additionally puts every drive into its own quick stop at once.
+//!
+//! A requested stop ([`Supervisor::request_stop`]) is the operator's orderly stop: `Running`
+//! and `Stopping` go to `Stopping(Requested)`, `Holding` to `Holding(Requested)`, and
+//! `Stopping(Requested)` ends in `Holding(Requested)` at rest. The drives stay enabled and
+//! hold position; nothing latches. While the request stands no chunk becomes the plan and no
+//! request goes upstream; [`Supervisor::resume`] clears it, and the next chunk runs again.
 
 use core::fmt;
 
@@ -24,6 +30,8 @@ pub enum StopReason {
     UpstreamTimeout,
     /// Start-up: no chunk yet.
     Startup,
+    /// A stop was requested ([`Supervisor::request_stop`]).
+    Requested,
 }
 
 /// Why the controller is in `Fault`.
@@ -129,6 +137,8 @@ pub struct SafetyCounters {
     pub faults: u32,
     /// E-stops.
     pub estops: u32,
+    /// Stops requested.
+    pub stops_requested: u32,
 }
 
 /// The supervisor.
@@ -136,6 +146,7 @@ pub struct SafetyCounters {
 pub struct Supervisor {
     state: SafetyState,
     counters: SafetyCounters,
+    stop_requested: bool,
 }
 
 impl Default for Supervisor {
@@ -155,7 +166,9 @@ impl Supervisor {
                 timeouts: 0,
                 faults: 0,
                 estops: 0,
+                stops_requested: 0,
             },
+            stop_requested: false,
         }
     }
 
@@ -169,6 +182,45 @@ impl Supervisor {
     #[must_use]
     pub const fn counters(&self) -> &SafetyCounters {
         &self.counters
+    }
+
+    /// `true` while a requested stop stands (from [`Supervisor::request_stop`] until
+    /// [`Supervisor::resume`]).
+    #[must_use]
+    pub const fn stop_requested(&self) -> bool {
+        self.stop_requested
+    }
+
+    /// `true` if requests may be sent upstream: the state allows it and no requested stop
+    /// stands.
+    #[must_use]
+    pub const fn may_request(&self) -> bool {
+        self.state.may_request() && !self.stop_requested
+    }
+
+    /// Requests an orderly stop: from the next [`Supervisor::update`] on, a moving robot
+    /// stops under jerk limits and holds, and no chunk becomes the plan until
+    /// [`Supervisor::resume`]. A fault stays latched. Returns `true` if the request is new.
+    pub fn request_stop(&mut self) -> bool {
+        if self.stop_requested {
+            return false;
+        }
+        self.stop_requested = true;
+        self.counters.stops_requested = self.counters.stops_requested.saturating_add(1);
+        self.state = match self.state {
+            SafetyState::Running | SafetyState::Stopping(_) => {
+                SafetyState::Stopping(StopReason::Requested)
+            }
+            SafetyState::Holding(_) => SafetyState::Holding(StopReason::Requested),
+            s => s,
+        };
+        true
+    }
+
+    /// Clears a requested stop: the state stays as it is (holding, or finishing the stop)
+    /// until a new chunk becomes the plan. Returns `true` if a request stood.
+    pub fn resume(&mut self) -> bool {
+        core::mem::take(&mut self.stop_requested)
     }
 
     /// Leaves a latched fault (the caller resets the drives); refused while the e-stop is
@@ -195,6 +247,16 @@ impl Supervisor {
         if let Some((dof, fault)) = o.drive_fault {
             self.counters.faults = self.counters.faults.saturating_add(1);
             self.state = S::Fault(FaultReason::Drive { dof, fault });
+            return self.state;
+        }
+        if self.stop_requested {
+            self.state = match self.state {
+                S::Enabling if o.drives_enabled => S::Holding(StopReason::Requested),
+                S::Running | S::Stopping(_) if o.at_rest => S::Holding(StopReason::Requested),
+                S::Running | S::Stopping(_) => S::Stopping(StopReason::Requested),
+                S::Holding(_) => S::Holding(StopReason::Requested),
+                s => s,
+            };
             return self.state;
         }
         self.state = match self.state {
@@ -304,5 +366,121 @@ mod tests {
         assert_eq!(s.update(&e), SafetyState::Fault(FaultReason::EStop));
         assert!(!s.reset(true));
         assert!(s.reset(false));
+    }
+
+    #[test]
+    fn requested_stop_holds_until_resumed() {
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        let run = Observations {
+            new_plan: true,
+            ..obs()
+        };
+        let moving = Observations {
+            at_rest: false,
+            ..obs()
+        };
+        assert_eq!(s.update(&run), SafetyState::Running);
+        assert!(s.may_request());
+        assert!(s.request_stop());
+        assert!(!s.request_stop(), "a second request is not new");
+        assert_eq!(s.state(), SafetyState::Stopping(StopReason::Requested));
+        assert!(!s.may_request());
+        assert_eq!(
+            s.update(&moving),
+            SafetyState::Stopping(StopReason::Requested)
+        );
+        // A new plan does not restart the robot, and an underrun does not rename the stop.
+        let replan = Observations {
+            new_plan: true,
+            plan_exhausted: true,
+            at_rest: false,
+            ..obs()
+        };
+        assert_eq!(
+            s.update(&replan),
+            SafetyState::Stopping(StopReason::Requested)
+        );
+        assert_eq!(
+            s.update(&obs()),
+            SafetyState::Holding(StopReason::Requested)
+        );
+        assert_eq!(s.update(&run), SafetyState::Holding(StopReason::Requested));
+        assert!(!s.may_request());
+        assert_eq!(s.counters().stops_requested, 1);
+        assert_eq!(s.counters().faults + s.counters().estops, 0);
+        assert!(s.resume());
+        assert!(!s.resume(), "nothing left to resume");
+        assert!(s.may_request());
+        assert_eq!(
+            s.update(&obs()),
+            SafetyState::Holding(StopReason::Requested)
+        );
+        assert_eq!(s.update(&run), SafetyState::Running);
+    }
+
+    #[test]
+    fn requested_stop_from_holding_enabling_and_fault() {
+        let mut s = Supervisor::new();
+        assert!(s.request_stop());
+        assert_eq!(s.update(&Observations::default()), SafetyState::Enabling);
+        assert_eq!(
+            s.update(&obs()),
+            SafetyState::Holding(StopReason::Requested)
+        );
+
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        assert!(s.request_stop());
+        assert_eq!(s.state(), SafetyState::Holding(StopReason::Requested));
+
+        // Faults and the e-stop still win, and latch.
+        let f = Observations {
+            drive_fault: Some((1, DriveFault::HeartbeatLost)),
+            ..obs()
+        };
+        let want = SafetyState::Fault(FaultReason::Drive {
+            dof: 1,
+            fault: DriveFault::HeartbeatLost,
+        });
+        assert_eq!(s.update(&f), want);
+        assert!(s.stop_requested());
+        assert_eq!(s.update(&obs()), want, "the fault latches");
+        assert!(s.reset(false));
+        assert_eq!(
+            s.update(&obs()),
+            SafetyState::Holding(StopReason::Requested),
+            "the request outlives the fault"
+        );
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        s.update(&Observations {
+            new_plan: true,
+            ..obs()
+        });
+        assert!(s.request_stop());
+        let e = Observations {
+            estop: true,
+            at_rest: false,
+            ..obs()
+        };
+        assert_eq!(s.update(&e), SafetyState::Fault(FaultReason::EStop));
+        assert_eq!(s.counters().estops, 1);
+    }
+
+    #[test]
+    fn names() {
+        assert_eq!(
+            SafetyState::Holding(StopReason::Requested).to_string(),
+            "holding (Requested)"
+        );
+        assert_eq!(
+            SafetyState::Stopping(StopReason::Requested).to_string(),
+            "stopping (Requested)"
+        );
+        assert_eq!(
+            SafetyState::Holding(StopReason::Requested).as_str(),
+            "holding"
+        );
     }
 }

@@ -118,6 +118,17 @@ class ClosedLoop(unittest.TestCase):
         self.assertEqual(lim["violations"], 0, lim)
         self.assertTrue(self.summary["stop"]["at_rest"])
 
+    def test_stop_is_the_requested_one(self) -> None:
+        # The end of --duration asks for an orderly stop: at rest, holding with the drives
+        # enabled, nothing latched, the e-stop never asserted.
+        st, c = self.summary["stop"], self.summary["controller"]
+        self.assertEqual(st["reason"], "duration")
+        self.assertTrue(st["at_rest"], st)
+        self.assertEqual(st["final_state"], "holding (Requested)", st)
+        self.assertEqual((c["stops_requested"], c["estops"], c["faults"]), (1, 0, 0), c)
+        self.assertIsNotNone(self.final_status)
+        self.assertNotIn(self.final_status.state, (RunState.EStop, RunState.Fault))
+
     def test_report_round_trip_times(self) -> None:
         rtts = [float(x) for x in self.rtts_serve]
         self.assertGreater(len(rtts), 100)

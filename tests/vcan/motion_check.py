@@ -8,8 +8,9 @@ OUT_DIR holds what the VM wrote: run.json (`seam run --json`), drives.json (`sea
 --json`), policy.json (tests/vcan/policy.py) and, from the host, limits.json
 (tools/can_limits.py). Checks that the daemon ran chunks from the client (at least
 MIN_EXECUTED executed, at least MIN_RUNNING_S seconds in the running state), saw no fault,
-no upstream timeout and no limit violation on its commands, and came to rest after the stop;
-that no simulated drive latched a fault; that the client connected and sent chunks. Prints
+no upstream timeout and no limit violation on its commands, and came to rest after the stop
+in a state that is not a fault (the requested stop ends holding, drives enabled); that no
+simulated drive latched a fault; that the client connected and sent chunks. Prints
 the figures and "VCAN MOTION CHECK: PASS" or "VCAN MOTION CHECK: FAIL"; exits 0 on PASS.
 """
 
@@ -65,6 +66,11 @@ def check(run, drives, policy, limits):
             fail.append(f"seam run counted {lim.get('violations')} limit violations on its commands")
         if not st.get("at_rest"):
             fail.append("the robot did not come to rest after the stop")
+        final = st.get("final_state")
+        if not isinstance(final, str) or not final:
+            fail.append("seam run reported no final state")
+        elif final.startswith("fault"):
+            fail.append(f"seam run ended in a fault: {final}")
     if drives is None:
         fail.append("no summary from seam drives")
     else:
@@ -125,7 +131,7 @@ def self_test():
         "servo_hz": 250, "seconds": 8.4,
         "controller": {"ticks": 2100, "running_ticks": 1500, "chunks_executed": 15, "faults": 0, "timeouts": 0},
         "limits": {"violations": 0, "samples": 40000},
-        "timing": {}, "stop": {"at_rest": True},
+        "timing": {}, "stop": {"at_rest": True, "final_state": "holding (Requested)"},
     }
     drives = {"buses": [{"iface": "vcan0", "drives": [{"node": 1, "fault_code": None}]}]}
     policy = {"connected": True, "chunks_sent": 15}
@@ -137,7 +143,10 @@ def self_test():
         ({**run, "controller": {**run["controller"], "chunks_executed": 1}}, drives, policy, limits),
         ({**run, "controller": {**run["controller"], "running_ticks": 100}}, drives, policy, limits),
         ({**run, "limits": {"violations": 2}}, drives, policy, limits),
-        ({**run, "stop": {"at_rest": False}}, drives, policy, limits),
+        ({**run, "stop": {**run["stop"], "at_rest": False}}, drives, policy, limits),
+        ({**run, "stop": {**run["stop"], "final_state": "fault (e-stop)"}}, drives, policy, limits),
+        ({**run, "stop": {**run["stop"], "final_state": "fault (dof 3: heartbeat lost)"}}, drives, policy, limits),
+        ({**run, "stop": {"at_rest": True}}, drives, policy, limits),
         (run, {"buses": [{"iface": "vcan0", "drives": [{"node": 1, "fault_code": 0x8611}]}]}, policy, limits),
         (run, {"buses": []}, policy, limits),
         (run, drives, {"connected": False, "chunks_sent": 0}, limits),

@@ -133,6 +133,8 @@ pub struct ControllerSummary {
     pub faults: u32,
     /// E-stops.
     pub estops: u32,
+    /// Stops requested (SIGINT, SIGTERM, end of `--duration`).
+    pub stops_requested: u32,
     /// CAN frames routed to a drive.
     pub can_rx: u32,
     /// CAN frames no drive sent.
@@ -258,8 +260,14 @@ impl Summary {
         );
         let _ = writeln!(
             s,
-            "supervisor:    ticks {} running {} underruns {} timeouts {} faults {} estops {}",
-            c.ticks, c.running_ticks, c.underruns, c.timeouts, c.faults, c.estops
+            "supervisor:    ticks {} running {} underruns {} timeouts {} faults {} estops {} stops requested {}",
+            c.ticks,
+            c.running_ticks,
+            c.underruns,
+            c.timeouts,
+            c.faults,
+            c.estops,
+            c.stops_requested
         );
         let l = &self.limits;
         let _ = writeln!(

@@ -1,0 +1,500 @@
+//! The requested stop on the whole controller, with fake CiA 402 drives on the bus side and
+//! a chunk source answering every request: a running robot asked to stop comes to rest
+//! under the jerk limits, holds with its drives still in operation enabled, latches no
+//! fault, refuses chunks until resumed, and runs again afterwards.
+//!
+//! `cargo test -p seam-controller --test requested_stop -- --nocapture` prints the stop.
+
+use seam_can_protocol::{
+    Controlword, Direction, Heartbeat, Message, NmtState, NodeId, PowerState, SdoResponse,
+    SdoResponseOp, Tpdo1,
+};
+use seam_controller::config::RobotConfig;
+use seam_controller::safety::{SafetyState, StopReason};
+use seam_controller::schedule::{ChunkError, ChunkIn};
+use seam_controller::{Controller, Method, TickInput};
+use seam_hal::{CanFrame, Duration, Instant};
+use seam_limiter::JointLimits;
+
+/// A drive that answers SDOs, walks the CiA 402 power state machine on the controlword,
+/// follows the target exactly while operation is enabled and reports every cycle.
+struct FakeDrive {
+    bus: u8,
+    node: NodeId,
+    power: PowerState,
+    position: i32,
+}
+
+impl FakeDrive {
+    /// The CiA 402 transitions a controlword causes (the subset a master uses).
+    fn apply(&mut self, cw: Controlword) {
+        use PowerState as P;
+        self.power = match (self.power, cw) {
+            (_, Controlword::DISABLE_VOLTAGE) => P::SwitchOnDisabled,
+            (P::SwitchOnDisabled | P::SwitchedOn | P::OperationEnabled, Controlword::SHUTDOWN) => {
+                P::ReadyToSwitchOn
+            }
+            (P::ReadyToSwitchOn | P::OperationEnabled, Controlword::SWITCH_ON) => P::SwitchedOn,
+            (P::SwitchedOn | P::OperationEnabled, Controlword::ENABLE_OPERATION) => {
+                P::OperationEnabled
+            }
+            (P::OperationEnabled, Controlword::QUICK_STOP) => P::QuickStopActive,
+            (s, _) => s,
+        };
+    }
+}
+
+/// A chunk on its way: arrives at `at`.
+struct InFlight {
+    at: Instant,
+    id: u32,
+    t_obs: Instant,
+    frames: Vec<f32>,
+}
+
+/// One sine per DoF, well inside every limit: peak speed 60 % of the velocity limit.
+struct Wave {
+    center: f64,
+    amp: f64,
+    w: f64,
+    phase: f64,
+}
+
+impl Wave {
+    fn at(&self, t: f64) -> f64 {
+        self.center + self.amp * (self.w * t + self.phase).sin()
+    }
+}
+
+struct Rig {
+    ctl: Controller,
+    cfg: RobotConfig,
+    drives: Vec<FakeDrive>,
+    waves: Vec<Wave>,
+    now: Instant,
+    dt: Duration,
+    can_out: Vec<(u8, CanFrame)>,
+    in_flight: Vec<InFlight>,
+    /// Controlwords of every RPDO1, per tick.
+    controlwords: Vec<Vec<Controlword>>,
+    /// Commanded positions, per tick.
+    commands: Vec<Vec<f64>>,
+    states: Vec<SafetyState>,
+    /// What the controller made of every chunk delivered.
+    results: Vec<Result<(), ChunkError>>,
+    /// Answer requests (off: they stay unanswered).
+    answer: bool,
+}
+
+/// Chunk latency: two frames.
+const DELAY: Duration = Duration::from_millis(200);
+
+impl Rig {
+    fn new() -> Rig {
+        let cfg = RobotConfig::bimanual();
+        let now = Instant::from_millis(1_000);
+        let ctl = Controller::new(cfg, Method::Async, now).unwrap();
+        let drives = cfg
+            .joints()
+            .map(|j| FakeDrive {
+                bus: j.group.bus,
+                node: NodeId::new(j.joint.node).unwrap(),
+                power: PowerState::SwitchOnDisabled,
+                position: 0,
+            })
+            .collect();
+        let waves = cfg
+            .joints()
+            .map(|j| {
+                let l = j.joint.limits;
+                let w = 1.5 + 0.1 * j.index as f64;
+                let amp = (0.3 * (l.max - l.min))
+                    .min(0.6 * l.vmax / w)
+                    .min(0.6 * l.amax / (w * w))
+                    .min(0.6 * l.jmax / (w * w * w));
+                Wave {
+                    center: (l.min + l.max) / 2.0,
+                    amp,
+                    w,
+                    phase: 0.7 * j.index as f64,
+                }
+            })
+            .collect();
+        Rig {
+            ctl,
+            cfg,
+            drives,
+            waves,
+            now,
+            dt: Duration::from_micros(cfg.servo_period_us() as i64),
+            can_out: Vec::new(),
+            in_flight: Vec::new(),
+            controlwords: Vec::new(),
+            commands: Vec::new(),
+            states: Vec::new(),
+            results: Vec::new(),
+            answer: true,
+        }
+    }
+
+    fn secs(t: Instant) -> f64 {
+        t.as_micros() as f64 * 1e-6
+    }
+
+    /// Delivers the chunks due by now; returns what the controller made of each.
+    fn deliver_due(&mut self) -> Vec<Result<(), ChunkError>> {
+        let mut out = Vec::new();
+        let dof = self.cfg.dof();
+        while let Some(i) = self.in_flight.iter().position(|c| c.at <= self.now) {
+            let c = self.in_flight.remove(i);
+            let chunk = ChunkIn {
+                request_id: c.id,
+                t_obs: c.t_obs,
+                h: self.cfg.h,
+                dof,
+                frames: &c.frames,
+            };
+            out.push(self.ctl.on_chunk(self.now, &chunk).map(|_| ()));
+        }
+        out
+    }
+
+    /// One servo tick: drive replies in, chunks in, tick, request out.
+    fn tick(&mut self) -> Vec<Result<(), ChunkError>> {
+        let mut replies = Vec::new();
+        let mut cws = Vec::new();
+        for (bus, f) in self.can_out.drain(..) {
+            match Message::parse(&f, Direction::ToNodes) {
+                Ok(Message::SdoRequest(r)) => replies.push((
+                    bus,
+                    Message::SdoResponse(SdoResponse {
+                        node: r.node,
+                        index: r.index,
+                        subindex: r.subindex,
+                        op: SdoResponseOp::Download,
+                    })
+                    .emit(),
+                )),
+                Ok(Message::Rpdo1(p)) => {
+                    cws.push(p.controlword);
+                    if let Some(d) = self
+                        .drives
+                        .iter_mut()
+                        .find(|d| d.bus == bus && d.node == p.node)
+                    {
+                        d.apply(p.controlword);
+                        if d.power == PowerState::OperationEnabled {
+                            d.position = p.target_position;
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        for d in &self.drives {
+            replies.push((
+                d.bus,
+                Tpdo1 {
+                    node: d.node,
+                    statusword: d.power.statusword(),
+                    position_actual: d.position,
+                }
+                .emit(),
+            ));
+            let hb = Heartbeat {
+                node: d.node,
+                state: NmtState::Operational,
+            };
+            replies.push((d.bus, hb.emit()));
+        }
+        for (bus, f) in replies {
+            self.ctl.on_can_frame(self.now, bus, &f);
+        }
+        let results = self.deliver_due();
+        self.results.extend_from_slice(&results);
+        let out = &mut self.can_out;
+        self.ctl
+            .tick(self.now, TickInput::default(), &mut |bus, f| {
+                out.push((bus, f))
+            });
+        if let Some((r, _)) = self.ctl.take_request() {
+            if self.answer {
+                let (id, t_obs) = (r.id, r.t_obs);
+                let frame_s = 1.0 / f64::from(self.cfg.frame_hz);
+                let t0 = Rig::secs(t_obs);
+                let frames = (0..self.cfg.h)
+                    .flat_map(|j| {
+                        let t = t0 + j as f64 * frame_s;
+                        self.waves.iter().map(move |w| w.at(t) as f32)
+                    })
+                    .collect();
+                self.in_flight.push(InFlight {
+                    at: t_obs + DELAY,
+                    id,
+                    t_obs,
+                    frames,
+                });
+            }
+        }
+        self.controlwords.push(cws);
+        self.commands.push(self.ctl.command().to_vec());
+        self.states.push(self.ctl.state());
+        self.now += self.dt;
+        results
+    }
+
+    /// Ticks until `f` holds; the number of ticks it took.
+    fn until(&mut self, max_ticks: usize, f: impl Fn(&Rig) -> bool) -> usize {
+        for n in 1..=max_ticks {
+            self.tick();
+            if f(self) {
+                return n;
+            }
+        }
+        panic!(
+            "condition not met in {max_ticks} ticks; state {}",
+            self.ctl.state()
+        );
+    }
+
+    fn column(&self, dof: usize, from: usize) -> Vec<f64> {
+        self.commands[from..].iter().map(|c| c[dof]).collect()
+    }
+}
+
+/// Finite differences of one DoF's positions: (v, a, j) for every sample from index 3.
+fn differences(p: &[f64], dt: f64) -> Vec<(f64, f64, f64)> {
+    (3..p.len())
+        .map(|k| {
+            let v = |i: usize| (p[i] - p[i - 1]) / dt;
+            let a = |i: usize| (v(i) - v(i - 1)) / dt;
+            (v(k), a(k), (a(k) - a(k - 1)) / dt)
+        })
+        .collect()
+}
+
+/// Rounding tolerance of the k-th difference at position magnitude `p` (the limiter's
+/// tests use the same).
+fn tol(limit: f64, p: f64, dt: f64, k: i32) -> f64 {
+    1e-9 * limit + 16.0 * f64::EPSILON * (p.abs() + 1.0) / dt.powi(k)
+}
+
+/// Checks position, velocity, acceleration and jerk of `p`; the first violation.
+fn check(l: &JointLimits, p: &[f64], dt: f64) -> Result<(), String> {
+    if let Some((k, x)) = p
+        .iter()
+        .enumerate()
+        .find(|(_, x)| **x < l.min || **x > l.max)
+    {
+        return Err(format!(
+            "sample {k}: position {x} outside [{}, {}]",
+            l.min, l.max
+        ));
+    }
+    let pm = p.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    for (i, (v, a, j)) in differences(p, dt).into_iter().enumerate() {
+        let k = i + 3;
+        if v.abs() > l.vmax + tol(l.vmax, pm, dt, 1) {
+            return Err(format!("sample {k}: |v| = {v} > {}", l.vmax));
+        }
+        if a.abs() > l.amax + tol(l.amax, pm, dt, 2) {
+            return Err(format!("sample {k}: |a| = {a} > {}", l.amax));
+        }
+        if j.abs() > l.jmax + tol(l.jmax, pm, dt, 3) {
+            return Err(format!("sample {k}: |j| = {j} > {}", l.jmax));
+        }
+    }
+    Ok(())
+}
+
+/// A rig running the wave: enabled, holding, then `secs` of execution.
+fn running(secs: f64) -> Rig {
+    let mut rig = Rig::new();
+    rig.until(1_000, |r| {
+        r.ctl.state() == SafetyState::Holding(StopReason::Startup)
+    });
+    rig.until(1_000, |r| r.ctl.state() == SafetyState::Running);
+    let ticks = (secs * f64::from(rig.cfg.servo_hz)) as usize;
+    for _ in 0..ticks {
+        rig.tick();
+        assert_eq!(
+            rig.ctl.state(),
+            SafetyState::Running,
+            "the run must not stop"
+        );
+    }
+    rig
+}
+
+#[test]
+fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
+    let mut rig = running(3.0);
+    let dt = rig.dt.as_micros() as f64 * 1e-6;
+    let limits: Vec<JointLimits> = rig.cfg.joints().map(|j| j.joint.limits).collect();
+    let dof = limits.len();
+    let at = rig.commands.len();
+    // The robot is moving when the stop is asked for.
+    let speed_ratio = (0..dof)
+        .map(|d| (rig.commands[at - 1][d] - rig.commands[at - 2][d]).abs() / dt / limits[d].vmax)
+        .fold(0.0, f64::max);
+    assert!(
+        speed_ratio > 0.3,
+        "largest |v|/vmax at the request {speed_ratio}"
+    );
+    let in_flight_before = rig.in_flight.len();
+    let results_before = rig.results.len();
+    let requests_before = rig.ctl.scheduler().counters().requests;
+    let executed_before = rig.ctl.scheduler().counters().executed;
+    let rejected_before = rig.ctl.scheduler().counters().rejected;
+
+    assert!(rig.ctl.request_stop(rig.now));
+    assert!(!rig.ctl.request_stop(rig.now), "asked twice, counted once");
+    assert!(rig.ctl.stop_requested());
+    assert_eq!(
+        rig.ctl.state(),
+        SafetyState::Stopping(StopReason::Requested)
+    );
+    let ticks = rig.until(2_500, |r| {
+        r.ctl.state() == SafetyState::Holding(StopReason::Requested)
+    });
+    let stop_ms = ticks as f64 * dt * 1e3;
+    println!(
+        "requested stop at |v|/vmax {speed_ratio:.3}: Holding(Requested) after {ticks} ticks ({stop_ms:.0} ms)"
+    );
+    // Time-optimal stop from 60 % of vmax is a few hundred ms for these limits.
+    assert!(stop_ms < 1_000.0, "{stop_ms} ms");
+    assert!(rig.states[at..].iter().all(|s| matches!(
+        s,
+        SafetyState::Stopping(StopReason::Requested) | SafetyState::Holding(StopReason::Requested)
+    )));
+
+    // Within every limit from three samples before the request to rest, and at rest.
+    for (d, l) in limits.iter().enumerate() {
+        let p = rig.column(d, at - 3);
+        check(l, &p, dt).unwrap_or_else(|e| panic!("dof {d}: {e}"));
+        let n = p.len();
+        let v = (p[n - 1] - p[n - 2]) / dt;
+        assert!(v.abs() <= 1e-9, "dof {d}: commanded |v| {v} at rest");
+    }
+    assert!(rig
+        .ctl
+        .limiter_modes()
+        .all(|m| m == seam_limiter::Mode::Holding));
+
+    // The drives stayed enabled: every controlword since the request is enable operation.
+    for (k, cws) in rig.controlwords[at..].iter().enumerate() {
+        assert_eq!(cws.len(), dof, "tick {k}: one RPDO1 per drive");
+        assert!(
+            cws.iter().all(|c| *c == Controlword::ENABLE_OPERATION),
+            "tick {k}: {cws:?}"
+        );
+    }
+    assert!(rig
+        .ctl
+        .drives()
+        .all(|d| d.is_enabled() && d.fault().is_none()));
+    assert!(rig
+        .drives
+        .iter()
+        .all(|d| d.power == PowerState::OperationEnabled));
+    let sv = rig.ctl.supervisor().counters();
+    assert_eq!((sv.faults, sv.estops, sv.stops_requested), (0, 0, 1));
+
+    // Holding: nothing moves, no request goes out, the chunks still on their way are
+    // refused and counted.
+    assert!(in_flight_before > 0, "no chunk in flight at the stop");
+    let rest = rig.commands.last().unwrap().clone();
+    for _ in 0..500 {
+        rig.tick();
+        assert_eq!(rig.ctl.state(), SafetyState::Holding(StopReason::Requested));
+        assert_eq!(rig.commands.last().unwrap(), &rest);
+    }
+    let after = &rig.results[results_before..];
+    assert!(
+        after.iter().all(|r| *r == Err(ChunkError::UnknownRequest)),
+        "{after:?}"
+    );
+    let refused = after.len();
+    println!("{refused} chunks refused after the stop");
+    assert_eq!(refused, in_flight_before);
+    let c = rig.ctl.scheduler().counters();
+    assert_eq!(
+        c.requests, requests_before,
+        "a request went out while stopped"
+    );
+    assert_eq!(
+        c.executed, executed_before,
+        "a chunk was executed while stopped"
+    );
+    assert_eq!(c.rejected, rejected_before + refused as u32);
+    assert!(rig.ctl.drives().all(|d| d.is_enabled()));
+
+    // Resumed: requests again, the next chunk runs the robot.
+    assert!(rig.ctl.resume(rig.now));
+    assert!(!rig.ctl.resume(rig.now));
+    let ticks = rig.until(500, |r| r.ctl.state() == SafetyState::Running);
+    println!("running again {ticks} ticks after resume");
+    let c = rig.ctl.scheduler().counters();
+    assert!(c.requests > requests_before && c.executed > executed_before);
+}
+
+#[test]
+fn chunks_are_refused_from_the_request_on_even_before_rest() {
+    let mut rig = running(2.0);
+    rig.until(250, |r| !r.in_flight.is_empty());
+    let executed = rig.ctl.scheduler().counters().executed;
+    // A chunk answers a request in flight; the stop comes before it arrives.
+    let pending = rig.in_flight.len();
+    assert!(rig.ctl.request_stop(rig.now));
+    for c in &mut rig.in_flight {
+        c.at = rig.now;
+    }
+    let results = rig.tick();
+    assert_eq!(results.len(), pending);
+    assert!(results
+        .iter()
+        .all(|r| *r == Err(ChunkError::UnknownRequest)));
+    assert_eq!(rig.ctl.scheduler().counters().executed, executed);
+    assert_eq!(
+        rig.ctl.state(),
+        SafetyState::Stopping(StopReason::Requested)
+    );
+}
+
+#[test]
+fn a_stop_requested_while_enabling_holds_once_enabled() {
+    let mut rig = Rig::new();
+    assert!(rig.ctl.request_stop(rig.now));
+    assert_eq!(rig.ctl.state(), SafetyState::Enabling);
+    rig.until(1_000, |r| r.ctl.state() != SafetyState::Enabling);
+    assert_eq!(rig.ctl.state(), SafetyState::Holding(StopReason::Requested));
+    for _ in 0..250 {
+        rig.tick();
+    }
+    assert_eq!(rig.ctl.scheduler().counters().requests, 0);
+    assert_eq!(rig.ctl.state(), SafetyState::Holding(StopReason::Requested));
+    assert!(rig.ctl.resume(rig.now));
+    rig.until(500, |r| r.ctl.state() == SafetyState::Running);
+}
+
+#[test]
+fn the_estop_still_faults_and_quick_stops() {
+    let mut rig = running(1.0);
+    rig.answer = false;
+    rig.can_out.clear();
+    let out = &mut rig.can_out;
+    rig.ctl
+        .tick(rig.now, TickInput { estop: true }, &mut |b, f| {
+            out.push((b, f))
+        });
+    assert!(matches!(rig.ctl.state(), SafetyState::Fault(_)));
+    let quick: Vec<Controlword> = rig
+        .can_out
+        .iter()
+        .filter_map(|(_, f)| match Message::parse(f, Direction::ToNodes) {
+            Ok(Message::Rpdo1(p)) => Some(p.controlword),
+            _ => None,
+        })
+        .collect();
+    assert!(!quick.is_empty() && quick.iter().all(|c| *c == Controlword::QUICK_STOP));
+}
