@@ -28,8 +28,12 @@ motion() {
 	mkdir -p /host
 	mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=512000,cache=loose hostroot /host ||
 		{ echo "VCAN MOTION: mounting the host's root over 9p failed"; return 1; }
+	# A writable scratch directory inside the read-only host root: /tmp, unless the checkout
+	# lives there (a tmpfs over /tmp would hide it), then /var/tmp.
+	local scratch=/tmp
+	case "$MOTION_OUT" in /tmp/*) scratch=/var/tmp ;; esac
 	mount -t proc proc /host/proc && mount -t sysfs sysfs /host/sys &&
-		mount -t devtmpfs devtmpfs /host/dev && mount -t tmpfs tmpfs /host/tmp ||
+		mount -t devtmpfs devtmpfs /host/dev && mount -t tmpfs tmpfs "/host$scratch" ||
 		{ echo "VCAN MOTION: mounts inside /host failed"; return 1; }
 	mount -t 9p -o trans=virtio,version=9p2000.L,rw,msize=512000 out "/host$MOTION_OUT" ||
 		{ echo "VCAN MOTION: mounting the output share failed"; return 1; }
@@ -40,7 +44,7 @@ motion() {
 		ip link set "$i" up || { echo "VCAN MOTION: ip link set $i up failed"; return 1; }
 	done
 
-	local H="/usr/bin/env -i PATH=/usr/local/bin:/usr/bin:/bin HOME=/tmp RUST_LOG=info OPENBLAS_NUM_THREADS=1"
+	local H="/usr/bin/env -i PATH=/usr/local/bin:/usr/bin:/bin HOME=$scratch TMPDIR=$scratch RUST_LOG=info OPENBLAS_NUM_THREADS=1"
 	local O="$MOTION_OUT"
 	rm -f "/host$O/policy.ready" "/host$O/policy.stop"
 
