@@ -73,6 +73,11 @@ pub struct Args {
     /// is comparable to the unit noise scale, as with normalised actions.
     #[arg(long, default_value_t = 1.0)]
     pub spread_scale: f64,
+    /// Denoise in raw joint units instead of the normalised action space (per DoF,
+    /// `(x − centre)/spread`), to see how weak guidance is when the action spread is far
+    /// below the unit noise scale.
+    #[arg(long)]
+    pub raw_units: bool,
 }
 
 /// What `seam analyze` draws from the reference model.
@@ -90,6 +95,8 @@ pub struct ReferenceSpec {
     pub d_est: usize,
     /// Factor on every group's kernel amplitude.
     pub spread_scale: f64,
+    /// Denoise in raw joint units (no action normalisation).
+    pub raw_units: bool,
 }
 
 impl ReferenceSpec {
@@ -103,6 +110,7 @@ impl ReferenceSpec {
             s: 4,
             d_est: 8,
             spread_scale: 1.0,
+            raw_units: false,
         }
     }
 
@@ -117,6 +125,7 @@ impl ReferenceSpec {
         for g in &mut config.groups {
             g.amplitude *= self.spread_scale;
         }
+        config.normalise = !self.raw_units;
         ReferencePolicy::new(config, self.steps).map_err(|e| e.to_string())
     }
 
@@ -167,6 +176,7 @@ pub fn main(args: Args) -> Result<(), String> {
             s,
             d_est,
             spread_scale: args.spread_scale,
+            raw_units: args.raw_units,
         };
         let analysis = run_reference(&spec)?;
         if let Some(p) = &args.write_pairs {
@@ -683,14 +693,22 @@ pub fn parse_pairs(text: &str) -> Result<Vec<ChunkPair>, String> {
     Ok(out)
 }
 
+/// What sets a reference run apart from the default, for headers and titles.
+fn variant(r: &ReferenceSpec) -> String {
+    let mut v = String::new();
+    if r.spread_scale != 1.0 {
+        v.push_str(&format!(", spread x{}", r.spread_scale));
+    }
+    if r.raw_units {
+        v.push_str(", raw joint units");
+    }
+    v
+}
+
 fn header(a: &Analysis, source: &Source) -> String {
     let src = match source {
         Source::Reference(r) => {
-            let spread = if r.spread_scale == 1.0 {
-                String::new()
-            } else {
-                format!(", spread x{}", r.spread_scale)
-            };
+            let spread = variant(r);
             format!(
                 "reference model, {} pairs per method, seed {}, {} Euler steps{spread}",
                 r.pairs, r.seed, r.steps
@@ -770,6 +788,7 @@ pub fn to_json(a: &Analysis, source: &Source) -> Value {
             "seed": r.seed,
             "steps": r.steps,
             "spread_scale": r.spread_scale,
+            "raw_units": r.raw_units,
         }),
         Source::File(p) => json!({"kind": "file", "path": p.display().to_string()}),
     };
@@ -867,11 +886,7 @@ pub fn figure(a: &Analysis, source: &Source) -> Figure {
             a.h,
             a.s,
             a.d_est,
-            if r.spread_scale == 1.0 {
-                String::new()
-            } else {
-                format!(", spread x{}", r.spread_scale)
-            }
+            variant(r)
         ),
         Source::File(p) => format!(
             "Inter-chunk error, {} (H {}, s {}, d_est {})",

@@ -288,18 +288,31 @@ fn the_command_writes_its_files_and_is_deterministic() {
 
 #[test]
 fn infer_pulls_hard_once_the_spread_matches_the_noise_scale() {
-    // Default robot: σ ≤ 0.05 units against unit noise, infer's guidance is weak.
-    let base = run_reference(&ReferenceSpec::new(6, 4)).unwrap();
     let ratio = |an: &seam_policy::analysis::Analysis| {
         an.get("infer", "arm").unwrap().delay_mae / an.get("async", "arm").unwrap().delay_mae
     };
-    let wide = run_reference(&ReferenceSpec {
-        spread_scale: 20.0,
+    // The default model denoises normalised actions: guidance pulls hard.
+    let base = run_reference(&ReferenceSpec::new(6, 4)).unwrap();
+    assert!(ratio(&base) < 0.3, "default (normalised): {}", ratio(&base));
+    // In raw joint units σ ≤ 0.05 against unit noise: infer's guidance is weak ...
+    let raw = run_reference(&ReferenceSpec {
+        raw_units: true,
         ..ReferenceSpec::new(6, 4)
     })
     .unwrap();
-    assert!(ratio(&base) > 0.5, "default: {}", ratio(&base));
-    assert!(ratio(&wide) < 0.3, "spread x20: {}", ratio(&wide));
+    assert!(ratio(&raw) > 0.5, "raw units: {}", ratio(&raw));
+    // ... unless the spread is brought near the noise scale.
+    let wide = run_reference(&ReferenceSpec {
+        spread_scale: 20.0,
+        raw_units: true,
+        ..ReferenceSpec::new(6, 4)
+    })
+    .unwrap();
+    assert!(
+        ratio(&wide) < 0.3,
+        "raw units, spread x20: {}",
+        ratio(&wide)
+    );
     assert_eq!(wide.get("train", "arm").unwrap().delay_worst, 0.0);
     let err = run_reference(&ReferenceSpec {
         spread_scale: 0.0,

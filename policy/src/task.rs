@@ -70,11 +70,14 @@ use core::fmt;
 use nalgebra::DMatrix;
 use rand::Rng;
 
-use crate::chunk::{Chunk, ChunkRequest, DenoiseMethod};
+use crate::chunk::{Chunk, ChunkRequest};
 use crate::mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
-use crate::model::RespondError;
+use crate::model::{sample_method, ActionNormaliser, RespondError};
 use crate::noise::rng_for;
-use crate::sampler::{sample, Guidance, Prior};
+
+/// Scale of the normalised action space of the tasks as a fraction of each DoF's range
+/// ([`TaskWorld::normaliser`]).
+pub const TASK_SCALE: f64 = 0.01;
 
 /// Upper-arm length of the kinematic proxy, m.
 pub const UPPER_ARM_M: f64 = 0.35;
@@ -611,6 +614,9 @@ pub struct TaskOptions {
     /// Point every Cartesian goal to the mirror image through the shoulder (behind the
     /// robot): a hopeless policy, to check that the scorer fails it.
     pub misdirected: bool,
+    /// Denoise in the normalised action space of [`TaskWorld::normaliser`] instead of joint
+    /// units (the default).
+    pub normalise: bool,
 }
 
 impl Default for TaskOptions {
@@ -619,6 +625,7 @@ impl Default for TaskOptions {
             frame_period_us: 100_000,
             arm_amplitude: 0.04,
             misdirected: false,
+            normalise: true,
         }
     }
 }
@@ -984,8 +991,36 @@ impl TaskWorld {
     // -----------------------------------------------------------------------------------
     // The world action model.
 
+    /// The normalised action space the task's model denoises in when
+    /// [`TaskOptions::normalise`] is set (the identity otherwise): per DoF,
+    /// `c_d` the centre of its range and `s_d = TASK_SCALE·(max − min)`.
+    ///
+    /// A task's modes are its alternatives (which hand, which approach, which sub-task
+    /// first), so the model's spread over modes and frames is the spread of the task's
+    /// goals: scene-dependent, while the map must not depend on the observation. A fixed
+    /// fraction of the range is the observation-free measure: over a trial of each task, the
+    /// model's per-DoF standard deviation over modes and frames ranges from 0.2 % to 6.5 %
+    /// of the range (the kernel alone: 0.7 % for the torso and head), root mean square
+    /// 0.9 % over the arm joints and 1.4 % over all DoFs, so [`TASK_SCALE`] = 1 % puts the
+    /// model at about one unit, the scale of the noise, where RTC guidance acts.
+    #[must_use]
+    pub fn normaliser(&self) -> ActionNormaliser {
+        let dof = self.body.dof();
+        if !self.options.normalise {
+            return ActionNormaliser::identity(dof);
+        }
+        let (centre, scale) = self
+            .body
+            .ranges()
+            .iter()
+            .map(|&(lo, hi)| (0.5 * (lo + hi), TASK_SCALE * (hi - lo)))
+            .unzip();
+        // Body::new checks the ranges are finite and non-empty: the map exists.
+        ActionNormaliser::new(centre, scale).unwrap_or_else(|| ActionNormaliser::identity(dof))
+    }
+
     /// The reference world action model's distribution over the chunk observed at
-    /// `t_obs_us` with the robot at `state`: `frames` frames of `Δ`.
+    /// `t_obs_us` with the robot at `state`: `frames` frames of `Δ`, joint units.
     ///
     /// # Errors
     /// [`MixtureError`] if the state has the wrong length or is not finite.
@@ -995,6 +1030,40 @@ impl TaskWorld {
         state: &[f64],
         frames: usize,
     ) -> Result<TrajectoryMixture, MixtureError> {
+        let components = self.components(t_obs_us, state, frames)?;
+        TrajectoryMixture::new(frames, self.body.dof(), &components)
+    }
+
+    /// The same distribution in the normalised units of [`TaskWorld::normaliser`]: the
+    /// model the sampler integrates.
+    ///
+    /// # Errors
+    /// As [`TaskWorld::mixture`].
+    pub fn normalised_mixture(
+        &self,
+        t_obs_us: u64,
+        state: &[f64],
+        frames: usize,
+    ) -> Result<TrajectoryMixture, MixtureError> {
+        let norm = self.normaliser();
+        let components: Vec<GaussianComponent> = self
+            .components(t_obs_us, state, frames)?
+            .into_iter()
+            .map(|c| GaussianComponent {
+                weight: c.weight,
+                mean: norm.to_normalised(&c.mean),
+                cov: norm.covariances(&c.cov),
+            })
+            .collect();
+        TrajectoryMixture::new(frames, self.body.dof(), &components)
+    }
+
+    fn components(
+        &self,
+        t_obs_us: u64,
+        state: &[f64],
+        frames: usize,
+    ) -> Result<Vec<GaussianComponent>, MixtureError> {
         if state.len() != self.body.dof() {
             return Err(MixtureError::Shape);
         }
@@ -1011,11 +1080,10 @@ impl TaskWorld {
             Scene::Placement(p) => self.placement_modes(p, hands),
             Scene::Sequence(s) => self.sequence_modes(s, hands),
         };
-        let components = modes
+        Ok(modes
             .iter()
             .map(|m| self.component(m, t, state, hands, frames))
-            .collect::<Vec<_>>();
-        TrajectoryMixture::new(frames, self.body.dof(), &components)
+            .collect())
     }
 
     fn component(
@@ -1456,33 +1524,12 @@ impl TaskPolicy {
         let dof = world.body().dof();
         let h = req.h;
         req.validate(h, dof)?;
-        let model = world.mixture(req.t_obs_us, &req.state, h)?;
+        let model = world.normalised_mixture(req.t_obs_us, &req.state, h)?;
         let seed = self
             .seed
             .wrapping_mul(0x9e37_79b9_7f4a_7c15)
             .wrapping_add(u64::from(req.request_id));
-        let prior = Prior {
-            plan: &req.prefix,
-            weights: &req.weights,
-            dof,
-        };
-        let mut frames = match req.method {
-            DenoiseMethod::None => sample(&model, self.steps, &Guidance::None, seed)?,
-            DenoiseMethod::Simple => sample(&model, self.steps, &Guidance::Simple(prior), seed)?,
-            DenoiseMethod::Infer { beta } => {
-                sample(&model, self.steps, &Guidance::Infer { prior, beta }, seed)?
-            }
-            DenoiseMethod::Train => {
-                let p = req.d_est.min(req.prefix_frames()).min(h);
-                let fixed = req.prefix.get(..p * dof).unwrap_or(&[]);
-                let mut out = fixed.to_vec();
-                if p < h {
-                    let cond = model.condition_on_prefix(fixed, p)?;
-                    out.extend(sample(&cond, self.steps, &Guidance::None, seed)?);
-                }
-                out
-            }
-        };
+        let mut frames = sample_method(&model, &world.normaliser(), req, self.steps, seed)?;
         for (i, x) in frames.iter_mut().enumerate() {
             *x = world.body().clamp(i % dof, *x);
         }
@@ -1498,6 +1545,8 @@ impl TaskPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::chunk::DenoiseMethod;
+    use crate::weights::WeightSchedule;
 
     fn world(kind: TaskKind, misdirected: bool, seed: u64) -> TaskWorld {
         let options = TaskOptions {
@@ -1723,5 +1772,105 @@ mod tests {
             let b = ideal(world(kind, false, 9), DenoiseMethod::INFER, 4.0);
             assert_eq!(a, b);
         }
+    }
+
+    #[test]
+    fn the_normalised_model_spreads_about_one_unit() {
+        // Over a trial of each task (ideal robot, train), the model's standard deviation over
+        // modes and frames per DoF, in normalised units: root mean square over the DoFs and
+        // requests of each task within a factor 3 of one unit (measured: 0.8 conveyor, 0.45
+        // placement, 2.2 sequence).
+        for kind in TaskKind::ALL {
+            let mut w = world(kind, false, 1);
+            let policy = TaskPolicy { steps: 6, seed: 3 };
+            let dof = w.body().dof();
+            let mut q = start(w.body());
+            let (h, s) = (24usize, 4usize);
+            let mut t_us = 1_000_000u64;
+            let mut prev: Option<Chunk> = None;
+            let mut var_u = 0.0;
+            let mut n = 0u32;
+            while (t_us - 1_000_000) as f64 * 1e-6 < kind.duration_s() {
+                w.observe(t_us, &q);
+                let cu = w.normalised_mixture(t_us, &q, h).unwrap().covariance();
+                let diag = |c: &DMatrix<f64>| (0..h * dof).map(|i| c[(i, i)]).sum::<f64>();
+                var_u += diag(&cu) / (h * dof) as f64;
+                n += 1;
+                let prefix = prev
+                    .as_ref()
+                    .map(|c| c.frames[s * dof..].to_vec())
+                    .unwrap_or_default();
+                let req = ChunkRequest {
+                    request_id: n,
+                    t_obs_us: t_us,
+                    state: q.clone(),
+                    d_est: 1,
+                    s,
+                    h,
+                    weights: if prefix.is_empty() {
+                        Vec::new()
+                    } else {
+                        WeightSchedule::Step.weights(h, s, 1)
+                    },
+                    prefix,
+                    method: DenoiseMethod::Train,
+                };
+                let chunk = policy.respond(&w, &req).unwrap();
+                for j in 0..s {
+                    let (a, b) = (chunk.frame(j).unwrap(), chunk.frame(j + 1).unwrap());
+                    for k in 0..25 {
+                        let f = f64::from(k) / 25.0;
+                        for d in 0..dof {
+                            q[d] = a[d] + f * (b[d] - a[d]);
+                        }
+                        t_us += 4_000;
+                        w.observe(t_us, &q);
+                    }
+                }
+                prev = Some(chunk);
+            }
+            let rms_u = (var_u / f64::from(n)).sqrt();
+            assert!((0.3..3.0).contains(&rms_u), "{kind}: {rms_u}");
+        }
+    }
+
+    #[test]
+    fn normalised_model_is_the_joint_model_mapped() {
+        let mut w = world(TaskKind::Sequence, false, 6);
+        let q = start(w.body());
+        w.observe(1_000_000, &q);
+        let n = w.normaliser();
+        assert!(!n.is_identity());
+        for (d, &(lo, hi)) in w.body().ranges().iter().enumerate() {
+            assert_eq!(n.centre()[d], 0.5 * (lo + hi));
+            assert!((n.scale()[d] - TASK_SCALE * (hi - lo)).abs() < 1e-15);
+        }
+        let x = w.mixture(1_500_000, &q, 24).unwrap();
+        let u = w.normalised_mixture(1_500_000, &q, 24).unwrap();
+        assert_eq!(x.weights(), u.weights());
+        for k in 0..x.len() {
+            let back = n.to_joint(&u.component_mean(k).unwrap());
+            for (a, b) in back.iter().zip(x.component_mean(k).unwrap()) {
+                assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+            }
+        }
+        let (cx, cu) = (x.covariance(), u.covariance());
+        for i in (0..480).step_by(41) {
+            for j in (0..480).step_by(23) {
+                let s = n.scale()[i % 20] * n.scale()[j % 20];
+                assert!((cu[(i, j)] * s - cx[(i, j)]).abs() < 1e-9 * s);
+            }
+        }
+        // Off: the identity.
+        let off = TaskWorld::new(
+            TaskKind::Sequence,
+            Body::default_robot(),
+            TaskOptions {
+                normalise: false,
+                ..TaskOptions::default()
+            },
+            6,
+        );
+        assert!(off.normaliser().is_identity());
     }
 }
