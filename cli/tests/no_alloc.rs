@@ -156,7 +156,7 @@ fn control_path_allocates_nothing() {
         let mut o = SimOptions::new(m, 12.0, 24);
         o.control_scope = Some(scope);
         o.net = NetConfig {
-            loss: 0.05,
+            loss: 0.1,
             ..NetConfig::default()
         };
         o.link_down = Some((8.0, 20.0));

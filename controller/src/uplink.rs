@@ -25,7 +25,7 @@ use seam_link_protocol::header::Kind;
 use seam_link_protocol::{
     datagrams, Chunk, DecodeError, EncodeError, Hello, InferenceRequest, Key, LinkConfig,
     LinkCounters, Message, Receiver, Reject, RejectReason, RunState, Sender, Status,
-    StatusCounters, TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, REJECT_REASONS, VERSION,
+    StatusCounters, Telemetry, TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, REJECT_REASONS, VERSION,
 };
 
 use crate::align::AlignError;
@@ -47,6 +47,8 @@ pub struct UplinkConfig {
     pub first_counter: u64,
     /// Period of the [`Status`] messages.
     pub status_period: Duration,
+    /// Period of the [`Telemetry`] messages (one frame at 10 Hz by default).
+    pub telemetry_period: Duration,
     /// Smallest interval between two Rejects with the same reason.
     pub reject_interval: Duration,
 }
@@ -57,6 +59,7 @@ impl Default for UplinkConfig {
             sender_id: 0,
             first_counter: 1,
             status_period: Duration::from_secs(1),
+            telemetry_period: Duration::from_millis(100),
             reject_interval: Duration::from_millis(100),
         }
     }
@@ -147,6 +150,8 @@ pub struct UplinkCounters {
     pub requests_sent: u32,
     /// Status messages sent.
     pub statuses_sent: u32,
+    /// Telemetry messages sent.
+    pub telemetry_sent: u32,
     /// Reject messages sent.
     pub rejects_sent: u32,
     /// Rejects not sent because of the rate limit.
@@ -168,6 +173,9 @@ pub struct Uplink {
     request: Message,
     tx_buf: [u8; TX_BUFFER],
     next_status: Option<Instant>,
+    next_telemetry: Option<Instant>,
+    /// Largest |command − actual| over every DoF since the last Telemetry.
+    tracking_max: f64,
     last_reject: [Option<Instant>; REJECT_REASONS],
     servo_overruns: u32,
     counters: UplinkCounters,
@@ -317,6 +325,8 @@ impl Uplink {
             }),
             tx_buf: [0; TX_BUFFER],
             next_status: None,
+            next_telemetry: None,
+            tracking_max: 0.0,
             last_reject: [None; REJECT_REASONS],
             servo_overruns: 0,
             counters: UplinkCounters::default(),
@@ -548,6 +558,36 @@ impl Uplink {
             }
             self.next_status = Some(now + self.config.status_period);
         }
+        let tracking = tracking_error(ctl);
+        if tracking > self.tracking_max {
+            self.tracking_max = tracking;
+        }
+        if self.next_telemetry.is_none_or(|t| now >= t) {
+            let telemetry = Message::Telemetry(self.telemetry(now, ctl));
+            if self.emit(&telemetry, tx) {
+                bump(&mut self.counters.telemetry_sent);
+            }
+            self.tracking_max = 0.0;
+            self.next_telemetry = Some(now + self.config.telemetry_period);
+        }
+    }
+
+    /// The [`Telemetry`] at `now`: the delay in force and measured (0 before the first
+    /// measurement), the largest |command − actual position| over every DoF since the last
+    /// Telemetry (drives that have not reported a position count as 0), and the servo
+    /// overruns.
+    #[must_use]
+    pub fn telemetry(&self, now: Instant, ctl: &Controller) -> Telemetry {
+        let delay = ctl.scheduler().delay();
+        Telemetry {
+            t_us: now.as_micros(),
+            d_est: u8::try_from(delay.d_est()).unwrap_or(u8::MAX),
+            d_median: delay.median().filter(|x| x.is_finite()).unwrap_or(0.0),
+            d_p95: delay.p95().filter(|x| x.is_finite()).unwrap_or(0.0),
+            #[allow(clippy::cast_possible_truncation)]
+            tracking_error_max: self.tracking_max.max(tracking_error(ctl)) as f32,
+            servo_overruns: self.servo_overruns,
+        }
     }
 
     /// The [`Status`] describing the controller and the link at `now`.
@@ -588,6 +628,17 @@ impl Uplink {
             },
         }
     }
+}
+
+/// Largest |command − actual position| over the DoFs whose drive has reported a position
+/// (0 if none has, or if a value is not finite).
+fn tracking_error(ctl: &Controller) -> f64 {
+    ctl.command()
+        .iter()
+        .zip(ctl.drives())
+        .filter_map(|(c, d)| d.position().map(|p| libm::fabs(c - p)))
+        .filter(|e| e.is_finite())
+        .fold(0.0, f64::max)
 }
 
 fn chunk_in(c: &Chunk) -> ChunkIn<'_> {
@@ -850,6 +901,29 @@ mod tests {
         assert!(last.counters.requests_sent > 0);
         rig.up.set_servo_overruns(3);
         assert_eq!(rig.up.status(rig.now, &rig.ctl).counters.servo_overruns, 3);
+    }
+
+    #[test]
+    fn telemetry_is_sent_every_frame_with_the_delay_and_tracking_error() {
+        let mut rig = Rig::new(Method::Async);
+        let mut seen = Vec::new();
+        for _ in 0..250 {
+            rig.tick();
+            for m in rig.replies() {
+                if let Message::Telemetry(t) = m {
+                    seen.push(t);
+                }
+            }
+        }
+        // Ticks at 0, 0.1, ..., 0.9 s after start (250 ticks = 1 s at 250 Hz).
+        assert_eq!(seen.len(), 10);
+        assert_eq!(seen[1].t_us - seen[0].t_us, 100_000);
+        assert_eq!(rig.up.counters().telemetry_sent, 10);
+        let last = seen[9];
+        assert_eq!(usize::from(last.d_est), rig.ctl.scheduler().delay().d_est());
+        assert!(last.tracking_error_max.is_finite() && last.tracking_error_max >= 0.0);
+        rig.up.set_servo_overruns(7);
+        assert_eq!(rig.up.telemetry(rig.now, &rig.ctl).servo_overruns, 7);
     }
 
     /// Every reason a datagram or message can be refused for: counted once, answered with

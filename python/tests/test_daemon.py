@@ -73,6 +73,8 @@ class ClosedLoop(unittest.TestCase):
         cls.rtts_connect = [s.rtt_us for s in list(client.sync_log)[:n_connect]]
         cls.rtts_serve = [s.rtt_us for s in list(client.sync_log)[n_connect:]]
         cls.status = client.latest_status
+        cls.telemetry = client.latest_telemetry
+        cls.telemetry_received = client.stats.telemetry_received
         cls.rejects = list(client.rejects)
         cls.summary = d.wait(timeout=DURATION_S + 30)
         # Status messages sent after the end of serving (the stop) are read now.
@@ -107,6 +109,20 @@ class ClosedLoop(unittest.TestCase):
         self.assertEqual(c["chunks_received"], self.serve_stats.chunks_sent)
         self.assertEqual(c["chunks_executed"] + c["chunks_stale"], c["chunks_received"])
         self.assertEqual(sum(self.summary["link"]["refused"].values()), 0, self.summary["link"]["refused"])
+
+    def test_telemetry_every_frame(self) -> None:
+        # One Telemetry per frame period (100 ms) while serving.
+        self.assertGreaterEqual(self.telemetry_received, int(0.8 * SERVE_S * 10))
+        t = self.telemetry
+        self.assertIsNotNone(t)
+        self.assertGreater(t.d_est, 0)
+        self.assertTrue(np.isfinite([t.d_median, t.d_p95, t.tracking_error_max]).all())
+        self.assertGreater(t.d_median, 0.0)
+        # The drives lag the moving command a little (a few servo periods of travel), in
+        # each DoF's own unit: more than nothing, well under 5 % of the widest range.
+        span = float(np.max(self.robot.upper - self.robot.lower))
+        self.assertGreater(t.tracking_error_max, 0.0)
+        self.assertLess(t.tracking_error_max, 0.05 * span)
 
     def test_status_reports_running(self) -> None:
         self.assertIn(self.status.state, (RunState.Running, RunState.Holding))
