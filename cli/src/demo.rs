@@ -10,8 +10,8 @@
 
 use crate::config_file;
 use crate::eval::{
-    body_from_config, default_jobs, plots, progress_bar, run_all, specs, summarise, table, Results,
-    Trial, TrialRecord,
+    body_from_config, default_jobs, plots, run_with_results, specs, table, PrefixSource, RunSpec,
+    Trial,
 };
 use seam_controller::Method;
 use seam_policy::TaskKind;
@@ -112,24 +112,14 @@ pub fn main(args: Args) -> Result<(), String> {
         config.s,
         config.d_est
     );
-    let bar = progress_bar(all.len(), "seam demo");
-    let trials = run_all(
-        &config,
-        &body,
-        &all,
-        args.jobs.unwrap_or_else(default_jobs),
-        Some(&bar),
-    )?;
-    bar.finish_and_clear();
-    let runs: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
-    let results = Results {
+    let run = RunSpec {
         seed: args.seed,
         trials: args.trials,
         steps,
-        prefix: crate::eval::PrefixSource::Controller.as_str().into(),
-        summaries: summarise(&runs),
-        runs,
+        prefix: PrefixSource::Controller,
+        jobs: args.jobs.unwrap_or_else(default_jobs),
     };
+    let (trials, results) = run_with_results(&config, &body, &all, &run, "seam demo")?;
     println!(
         "seam demo: task {task}, {} trial(s) of {seconds} s per method, seed {}",
         args.trials, args.seed

@@ -183,6 +183,49 @@ pub fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
+/// What a batch of trials was run with, as [`Results`] records it.
+#[derive(Clone, Copy, Debug)]
+pub struct RunSpec {
+    /// Run seed.
+    pub seed: u64,
+    /// Trials per (task, method).
+    pub trials: u32,
+    /// Denoising steps.
+    pub steps: usize,
+    /// Where simple/infer/train take the committed plan from.
+    pub prefix: PrefixSource,
+    /// Worker threads.
+    pub jobs: usize,
+}
+
+/// Runs `specs` on `run.jobs` threads behind a progress bar labelled `what`, and gathers
+/// their records and per-(task, method) summaries; the trials come back too (their traces
+/// feed the figures).
+///
+/// # Errors
+/// The first trial's error.
+pub fn run_with_results(
+    config: &RobotConfig,
+    body: &Body,
+    specs: &[TrialSpec],
+    run: &RunSpec,
+    what: &str,
+) -> Result<(Vec<Trial>, Results), String> {
+    let bar = progress_bar(specs.len(), what);
+    let trials = run_all(config, body, specs, run.jobs, Some(&bar))?;
+    bar.finish_and_clear();
+    let runs: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
+    let results = Results {
+        seed: run.seed,
+        trials: run.trials,
+        steps: run.steps,
+        prefix: run.prefix.as_str().into(),
+        summaries: summarise(&runs),
+        runs,
+    };
+    Ok((trials, results))
+}
+
 /// The JSON document of `seam eval --json` and `results.json`.
 #[derive(Debug, Serialize)]
 pub struct Results {
@@ -232,24 +275,14 @@ pub fn main(args: Args) -> Result<(), String> {
         prefix,
     );
     let started = std::time::Instant::now();
-    let bar = progress_bar(all.len(), "seam eval");
-    let trials = run_all(
-        &config,
-        &body,
-        &all,
-        args.jobs.unwrap_or_else(default_jobs),
-        Some(&bar),
-    )?;
-    bar.finish_and_clear();
-    let runs: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
-    let results = Results {
+    let run = RunSpec {
         seed: args.seed,
         trials: args.trials,
         steps: args.steps,
-        prefix: prefix.as_str().into(),
-        summaries: summarise(&runs),
-        runs,
+        prefix,
+        jobs: args.jobs.unwrap_or_else(default_jobs),
     };
+    let (_, results) = run_with_results(&config, &body, &all, &run, "seam eval")?;
     let json = serde_json::to_string_pretty(&results).map_err(|e| e.to_string())?;
     if args.json {
         println!("{json}");
