@@ -185,16 +185,7 @@ pub fn model_config(robot: &RobotConfig) -> ModelConfig {
         })
         .collect();
     let dof = groups.len();
-    let modes = [0.5, 0.3, 0.2]
-        .iter()
-        .enumerate()
-        .map(|(k, &weight)| ModeConfig {
-            weight,
-            goal_offset: (0..dof)
-                .map(|d| 0.04 * (1.7 * d as f64 + 2.1 * k as f64 + 0.4).sin())
-                .collect(),
-        })
-        .collect();
+    let modes = ModeConfig::default_modes(dof);
     ModelConfig {
         frames: robot.h,
         frame_period_us: robot.frame_period_us(),

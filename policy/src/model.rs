@@ -55,6 +55,24 @@ pub struct ModeConfig {
     pub goal_offset: Vec<f64>,
 }
 
+impl ModeConfig {
+    /// The three modes of the default robot for `dof` DoFs: weights 0.5, 0.3 and 0.2, goal
+    /// offsets of up to 4 % of each range, spread over DoFs and modes by a fixed sine.
+    #[must_use]
+    pub fn default_modes(dof: usize) -> Vec<ModeConfig> {
+        [0.5, 0.3, 0.2]
+            .iter()
+            .enumerate()
+            .map(|(k, &weight)| ModeConfig {
+                weight,
+                goal_offset: (0..dof)
+                    .map(|d| 0.04 * (1.7 * d as f64 + 2.1 * k as f64 + 0.4).sin())
+                    .collect(),
+            })
+            .collect()
+    }
+}
+
 /// Configuration of the reference model.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelConfig {
@@ -236,16 +254,7 @@ impl ModelConfig {
             group("gripper_right", 1, 0.0, 1.0, 0.05),
         ];
         let dof: usize = groups.iter().map(|g| g.dof).sum();
-        let modes = [0.5, 0.3, 0.2]
-            .iter()
-            .enumerate()
-            .map(|(k, &weight)| ModeConfig {
-                weight,
-                goal_offset: (0..dof)
-                    .map(|d| 0.04 * (1.7 * d as f64 + 2.1 * k as f64 + 0.4).sin())
-                    .collect(),
-            })
-            .collect();
+        let modes = ModeConfig::default_modes(dof);
         ModelConfig {
             frames: 24,
             frame_period_us: 100_000,
