@@ -4,7 +4,8 @@
 #   ./check.sh all       everything below, in order (what CI runs)
 #   ./check.sh fmt       cargo fmt --check
 #   ./check.sh clippy    clippy on every target, warnings are errors
-#   ./check.sh test      the workspace tests (cargo-nextest), DBC cross-check included
+#   ./check.sh test      the workspace tests (cargo-nextest), DBC cross-check included,
+#                        and the vcan harness's module-order tests (unittest)
 #   ./check.sh nostd     the no_std crates for thumbv7em-none-eabihf
 #   ./check.sh fuzz      builds every fuzz target and runs each briefly (nightly)
 #   ./check.sh python    the Python client: golden vectors, and against the daemon over UDP
@@ -38,6 +39,8 @@ run_test() {
     need cargo-nextest "cargo install cargo-nextest --locked"
     python3 -c 'import cantools' 2>/dev/null \
         || { echo "check.sh: python3 module cantools missing (pip install cantools)" >&2; exit 2; }
+    # The vcan harness's kernel-module ordering (tests/vcan/modorder.py), on fake modules.
+    python3 -m unittest -v tests/vcan/test_modorder.py
     SEAM_DBC_CHECK=1 cargo nextest run --workspace --no-fail-fast
     cargo test --workspace --doc
 }

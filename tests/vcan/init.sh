@@ -1,6 +1,7 @@
 #!/bin/busybox sh
 # /init of the vcan test VM (a template: run.sh replaces @TESTS@ with the test binaries'
-# names in /tests). Brings up vcan0 and vcan1, logs both with candump, runs the #[ignore]d
+# names in /tests and @MODULES@ with the CAN modules in /lib/modules, in the insmod order
+# that modorder.py computed from their depends=). Loads them, brings up vcan0 and vcan1, logs both with candump, runs the #[ignore]d
 # vcan tests, prints the logs between markers. Then the motion run (motion.sh, settings in
 # /motion.env): the host's root read-only over 9p, `seam drives` and `seam run` on one vcan
 # per configured bus, the Python policy client over loopback, candump recording; its logs
@@ -26,7 +27,8 @@ finish() {
 }
 
 echo "VCAN: kernel $(uname -r), $(grep -c ^processor /proc/cpuinfo) cpu(s)"
-for m in can can-raw can-dev vcan; do
+echo "VCAN: insmod @MODULES@"
+for m in @MODULES@; do
 	insmod /lib/modules/$m.ko || fail "insmod $m failed"
 done
 [ "$RESULT" = PASS ] || finish

@@ -1,6 +1,6 @@
 # The motion run inside the vcan test VM, sourced by /init (busybox sh) with the settings
 # run.sh wrote to /motion.env:
-#   MOTION_MODULES   9p and virtio modules, in insmod order
+#   MOTION_MODULES   the 9p and virtio modules, in the insmod order modorder.py computed
 #   MOTION_IFACES    one vcan per configured bus, in configuration order
 #   MOTION_CAN       the same as a --can argument (socketcan:vcan0,vcan1,...)
 #   MOTION_OUT       host directory shared read-write (tag "out"): logs and summaries
@@ -22,7 +22,10 @@ motion() {
 	local m t0 ok=0
 	t0=$(up)
 	echo "VCAN MOTION: start at ${t0} s"
+	echo "VCAN MOTION: insmod $MOTION_MODULES"
 	for m in $MOTION_MODULES; do
+		# Already loaded (also needed by the CAN tests): /sys/module names use '_' for '-'.
+		[ -d "/sys/module/$(echo "$m" | tr - _)" ] && continue
 		insmod /lib/modules/$m.ko || { echo "VCAN MOTION: insmod $m failed"; return 1; }
 	done
 	mkdir -p /host

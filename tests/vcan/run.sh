@@ -2,12 +2,13 @@
 # Real SocketCAN tests for seam.
 #
 # The host kernel may lack AF_CAN, so this boots a Debian kernel under qemu (tcg) with an
-# initramfs holding busybox, the CAN modules (can, can-raw, can-dev, vcan), can-utils'
-# candump, and the seam-tests vcan test binaries. Inside the VM the init script brings up
-# vcan0 and vcan1, logs both with candump, runs the #[ignore]d vcan tests, and prints the
-# candump log, the frames each test sent, and a result line. On the host this script then
-# checks that candump saw exactly the frames the tests sent, in the order each sender sent
-# them, and prints a summary.
+# initramfs holding busybox, the CAN modules (can, can-raw, vcan and what they depend on, in
+# an insmod order that modorder.py computes from the modules' depends=), can-utils' candump,
+# and the seam-tests vcan test binaries. Inside the VM the init script loads the modules in
+# that order, brings up vcan0 and vcan1, logs both with candump, runs the #[ignore]d vcan
+# tests, and prints the candump log, the frames each test sent, and a result line. On the
+# host this script then checks that candump saw exactly the frames the tests sent, in the
+# order each sender sent them, and prints a summary.
 #
 # Then, in the same VM, the motion run: one vcan per configured bus, `seam drives` (simulated
 # CiA 402 drives) and `seam run` (the daemon) on them, the Python policy client
@@ -50,10 +51,12 @@ MOTION_PORT=7400
 SMP="${SEAM_VCAN_SMP:-2}"
 OUT="$BUILD/motion"
 VENV="$BUILD/venv"
-# Modules in insmod order: each one's dependencies come before it.
-MODULES=(can can-raw can-dev vcan)
-# For the 9p shares of the motion run (virtio over PCI), also in insmod order.
-NINEP_MODULES=(netfs fscache 9pnet virtio virtio_ring virtio_pci_legacy_dev virtio_pci_modern_dev virtio_pci 9pnet_virtio 9p)
+# The kernel modules the tests need. Only these: modorder.py finds their dependencies in
+# the kernel's own modules (depends= in each one's modinfo) and computes the insmod order.
+# The CAN tests: PF_CAN, raw sockets, virtual CAN interfaces.
+CAN_MODULES=(can can-raw vcan)
+# The motion run's 9p shares: the 9p filesystem, its virtio transport, the virtio-pci bus.
+NINEP_MODULES=(9p 9pnet_virtio virtio_pci)
 
 say() { printf '[vcan] %s\n' "$*"; }
 die() {
@@ -107,13 +110,15 @@ if [ ${#need[@]} -gt 0 ]; then apt_install "${need[@]}"; fi
 for tool in qemu-system-x86_64 cpio gzip python3 cargo ldd timeout; do
 	command -v "$tool" >/dev/null 2>&1 || die "required tool '$tool' not found"
 done
+# tools/can_limits.py needs it at the end: say so now, not after the builds and the VM.
+python3 -c 'import cantools' 2>/dev/null || die "the python3 module cantools is missing (pip install cantools)"
 
 # ---------------------------------------------------------------------------------------
 # 2. Packages for the VM, downloaded once into tests/vcan/build/debs.
 # ---------------------------------------------------------------------------------------
 # Prints the newest cached .deb whose name matches the glob $1, or nothing.
 cached_deb() {
-	find "$DEBS" -maxdepth 1 -name "${1}_*.deb" -print | sort | tail -n 1
+	find "$DEBS" -maxdepth 1 -name "${1}_*.deb" -print | sort -V | tail -n 1
 }
 
 # Prints the cached .deb for package glob $1, downloading package $2 if there is none.
@@ -143,7 +148,7 @@ kernel_pkg() {
 	printf '%s\n' "$dep"
 }
 
-KERNEL_DEB=$(cached_deb 'linux-image-6.*-amd64')
+KERNEL_DEB=$(cached_deb 'linux-image-[0-9]*-amd64')
 if [ -z "$KERNEL_DEB" ]; then
 	KERNEL_PKG=$(kernel_pkg)
 	KERNEL_DEB=$(fetch_deb "$KERNEL_PKG" "$KERNEL_PKG")
@@ -177,7 +182,11 @@ BUSYBOX="$BUILD/busybox/bin/busybox"
 CANDUMP="$BUILD/can-utils/usr/bin/candump"
 CANSEND="$BUILD/can-utils/usr/bin/cansend"
 [ -x "$CANDUMP" ] && [ -x "$CANSEND" ] || die "no candump/cansend in $CANUTILS_DEB"
-say "kernel $KVER, $(basename "$CANUTILS_DEB"), $(basename "$BUSYBOX_DEB") ($(elapsed) s so far)"
+# shellcheck disable=SC2016 # dpkg-deb's format, not the shell's
+KERNEL_PKG_INFO=$(dpkg-deb --show --showformat='${Package} ${Version}' "$KERNEL_DEB") ||
+	die "dpkg-deb --show $KERNEL_DEB failed"
+say "kernel package $KERNEL_PKG_INFO ($(basename "$KERNEL_DEB")), kernel $KVER"
+say "$(basename "$CANUTILS_DEB"), $(basename "$BUSYBOX_DEB") ($(elapsed) s so far)"
 
 # ---------------------------------------------------------------------------------------
 # 3. Test binaries.
@@ -309,53 +318,18 @@ mkdir -p "$RD"/{bin,dev,proc,sys,tmp,log,lib/modules,tests}
 cp "$BUSYBOX" "$RD/bin/busybox"
 cp "$CANDUMP" "$CANSEND" "$RD/bin/"
 
-# Kernel modules, decompressed (busybox insmod takes plain ELF objects).
-prev_mods=" "
-for m in "${MODULES[@]}"; do
-	src=$(find "$MODDIR/kernel" \( -name "$m.ko" -o -name "$m.ko.xz" -o -name "$m.ko.zst" -o -name "$m.ko.gz" \) -print -quit)
-	[ -n "$src" ] || die "module $m not found under $MODDIR/kernel"
-	dst="$RD/lib/modules/$m.ko"
-	case "$src" in
-	*.ko) cp "$src" "$dst" ;;
-	*.ko.xz) xz -dc "$src" >"$dst" || die "xz -d $src failed" ;;
-	*.ko.zst) zstd -qdc "$src" >"$dst" || die "zstd -d $src failed" ;;
-	*.ko.gz) gzip -dc "$src" >"$dst" || die "gzip -d $src failed" ;;
-	esac
-	# modinfo's depends= line lists modules by name with '_' for '-'.
-	deps=$(grep -a -o -m 1 'depends=[a-z0-9_,-]*' "$dst" | sed 's/^depends=//; s/,/ /g' || true)
-	for d in $deps; do
-		case "$prev_mods" in
-		*" ${d//_/-} "*) ;;
-		*) die "module $m depends on $d, which is not loaded before it" ;;
-		esac
-	done
-	prev_mods="$prev_mods$m "
-	mod_summary="${mod_summary:-}${mod_summary:+, }$m.ko${src##*/$m.ko} (depends: ${deps:--})"
+# Kernel modules, decompressed (busybox insmod takes plain ELF objects), and their insmod
+# order, dependencies first, computed from the modules' own depends= (tests/vcan/modorder.py;
+# it prints each set's order with every module's dependencies to the log).
+CAN_ORDER=$(python3 "$HERE/modorder.py" --label "[vcan] CAN modules" --copy-to "$RD/lib/modules" "$MODDIR" "${CAN_MODULES[@]}") ||
+	die "cannot resolve the CAN modules (${CAN_MODULES[*]}) in $KERNEL_PKG_INFO"
+NINEP_ORDER=$(python3 "$HERE/modorder.py" --label "[vcan] 9p modules" --copy-to "$RD/lib/modules" "$MODDIR" "${NINEP_MODULES[@]}") ||
+	die "cannot resolve the 9p modules (${NINEP_MODULES[*]}) in $KERNEL_PKG_INFO"
+for order in "$CAN_ORDER" "$NINEP_ORDER"; do
+	case "$order" in *[!a-zA-Z0-9_\ -]*) die "unexpected module names in '$order'" ;; esac
 done
-say "modules: $mod_summary"
-
-# The 9p modules for the motion run, checked the same way (their own load order).
-prev_mods=" "
-for m in "${NINEP_MODULES[@]}"; do
-	src=$(find "$MODDIR/kernel" \( -name "$m.ko" -o -name "$m.ko.xz" -o -name "$m.ko.zst" -o -name "$m.ko.gz" \) -print -quit)
-	[ -n "$src" ] || die "module $m not found under $MODDIR/kernel"
-	dst="$RD/lib/modules/$m.ko"
-	case "$src" in
-	*.ko) cp "$src" "$dst" ;;
-	*.ko.xz) xz -dc "$src" >"$dst" || die "xz -d $src failed" ;;
-	*.ko.zst) zstd -qdc "$src" >"$dst" || die "zstd -d $src failed" ;;
-	*.ko.gz) gzip -dc "$src" >"$dst" || die "gzip -d $src failed" ;;
-	esac
-	deps=$(grep -a -o -m 1 'depends=[a-z0-9_,-]*' "$dst" | sed 's/^depends=//; s/,/ /g' || true)
-	for d in $deps; do
-		case "$prev_mods" in
-		*" ${d//-/_} "*) ;;
-		*) die "module $m depends on $d, which is not loaded before it" ;;
-		esac
-	done
-	prev_mods="$prev_mods${m//-/_} "
-done
-say "9p modules: ${NINEP_MODULES[*]}"
+say "insmod order (CAN, in /init): ${CAN_ORDER:-none}"
+say "insmod order (9p, in motion.sh): ${NINEP_ORDER:-none}"
 
 # Shared libraries, at the paths ldd names (the loader's default search path).
 copy_libs() {
@@ -378,11 +352,11 @@ for bin in "${TEST_BINS[@]}"; do
 done
 [ -e "$RD/lib64/ld-linux-x86-64.so.2" ] || die "ldd named no ld-linux-x86-64.so.2"
 
-sed -e "s|@TESTS@|${TEST_NAMES[*]}|" "$HERE/init.sh" >"$RD/init"
+sed -e "s|@TESTS@|${TEST_NAMES[*]}|" -e "s|@MODULES@|$CAN_ORDER|" "$HERE/init.sh" >"$RD/init"
 chmod +x "$RD/init"
 cp "$HERE/motion.sh" "$RD/bin/motion.sh"
 {
-	printf 'MOTION_MODULES=%q\n' "${NINEP_MODULES[*]}"
+	printf 'MOTION_MODULES=%q\n' "$NINEP_ORDER"
 	printf 'MOTION_IFACES=%q\n' "${MOTION_IFACES[*]}"
 	printf 'MOTION_CAN=%q\n' "$MOTION_CAN"
 	printf 'MOTION_OUT=%q\n' "$OUT"
