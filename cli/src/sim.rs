@@ -254,6 +254,16 @@ pub struct SimReport {
     pub switches: u32,
     /// RMS over revolute joints of (command − reference) while running, rad.
     pub tracking_rms: f64,
+    /// Largest |command − reference| over revolute joints while running, rad.
+    pub tracking_max: f64,
+    /// Largest |command − modified reference| (reference plus the limiter's seam offsets)
+    /// over revolute joints while running, rad: the follower's error, beyond the rejoins the
+    /// limiter planned.
+    pub follower_max: f64,
+    /// Largest |v|/vmax of the reference itself (the plan's analytic velocity) while
+    /// running: above 1 the reference asks for more than the joint can do, and the tracking
+    /// error is the reference's fault.
+    pub reference_v_ratio: f64,
     /// RMS over revolute joints of (drive position − command), rad.
     pub following_rms: f64,
     /// Per-group RMS jerk.
@@ -465,6 +475,8 @@ pub fn run_observed(
     let mut jerk_n = vec![0u64; config.groups().len()];
     let (mut jump_sum, mut jump_max, mut switches) = (0.0f64, 0.0f64, 0u32);
     let (mut track_sq, mut track_n, mut follow_sq, mut follow_n) = (0.0, 0u64, 0.0, 0u64);
+    let (mut track_max, mut follow_max, mut ref_v_ratio) = (0.0f64, 0.0f64, 0.0f64);
+    let mut modified = vec![0.0; dof];
     let (mut running_ticks, mut ticks, mut can_frames) = (0u64, 0u64, 0u64);
     let mut util_max = 0.0f64;
     let end = start + Duration::from_micros((opts.seconds * 1e6) as i64);
@@ -563,6 +575,7 @@ pub fn run_observed(
         }
         let cmd = ctl.command();
         let reference = ctl.reference();
+        ctl.modified_reference(&mut modified);
         if state == SafetyState::Enabling {
             // Targets follow the drives' feedback until they are enabled; the limiter takes
             // over from their positions, so measurement starts there.
@@ -606,10 +619,17 @@ pub fn run_observed(
                     }
                 }
             }
+            if state == SafetyState::Running {
+                if let Some(r) = ctl.reference_state().get(d) {
+                    ref_v_ratio = ref_v_ratio.max(r.v.abs() / lim.vmax);
+                }
+            }
             if revolute[d] {
                 if state == SafetyState::Running {
                     track_sq += (cmd[d] - reference[d]).powi(2);
                     track_n += 1;
+                    track_max = track_max.max((cmd[d] - reference[d]).abs());
+                    follow_max = follow_max.max((cmd[d] - modified[d]).abs());
                 }
                 if let Some(drive) = world.node::<Cia402Drive>(handles[d]) {
                     follow_sq += (drive.position() - cmd[d]).powi(2);
@@ -672,6 +692,9 @@ pub fn run_observed(
         seam_jump_max: jump_max,
         switches,
         tracking_rms: rms(track_sq, track_n),
+        tracking_max: track_max,
+        follower_max: follow_max,
+        reference_v_ratio: ref_v_ratio,
         following_rms: rms(follow_sq, follow_n),
         groups: config
             .groups()
@@ -746,6 +769,9 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         seam_jump_max: 0.0,
         switches: 0,
         tracking_rms: 0.0,
+        tracking_max: 0.0,
+        follower_max: 0.0,
+        reference_v_ratio: 0.0,
         following_rms: 0.0,
         groups: config
             .groups()

@@ -23,7 +23,7 @@ use core::fmt;
 use heapless::Vec;
 use seam_can_protocol::{JointScale, Nmt, NmtCommand, NodeId, SyncFrame};
 use seam_hal::{CanFrame, Duration, Instant};
-use seam_limiter::{Limiter, LimiterError, Mode};
+use seam_limiter::{Limiter, LimiterError, Mode, State};
 
 /// Why a controller could not be made.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -90,6 +90,10 @@ pub struct Controller {
     drives: Vec<Drive, MAX_DOF>,
     supervisor: Supervisor,
     reference: [f64; MAX_DOF],
+    /// The reference's state at the last running tick, and what it was sampled from (chunks
+    /// executed, plan status): a change of either is a seam.
+    ref_state: [State; MAX_DOF],
+    ref_source: Option<(u32, PlanStatus)>,
     command: [f64; MAX_DOF],
     state_buf: [f32; MAX_DOF],
     last_upstream: Instant,
@@ -151,6 +155,8 @@ impl Controller {
             drives,
             supervisor: Supervisor::new(),
             reference: [0.0; MAX_DOF],
+            ref_state: [State::default(); MAX_DOF],
+            ref_source: None,
             command: [0.0; MAX_DOF],
             state_buf: [0.0; MAX_DOF],
             last_upstream: now,
@@ -205,6 +211,23 @@ impl Controller {
     #[must_use]
     pub fn reference(&self) -> &[f64] {
         self.reference.get(..self.drives.len()).unwrap_or(&[])
+    }
+
+    /// The reference's continuous state (analytic velocity and acceleration of the plan's
+    /// spline) at the last running tick, per DoF.
+    pub fn reference_state(&self) -> &[State] {
+        self.ref_state.get(..self.drives.len()).unwrap_or(&[])
+    }
+
+    /// The limiters' modified reference (reference plus seam offsets) per DoF into `out`.
+    pub fn modified_reference(&self, out: &mut [f64]) {
+        for g in &self.groups {
+            if let Some(o) = out.get_mut(g.first..g.first + g.dof) {
+                for (o, x) in o.iter_mut().zip(g.limiter.modified_reference()) {
+                    *o = x;
+                }
+            }
+        }
     }
 
     /// Limiter mode of each group.
@@ -382,21 +405,37 @@ impl Controller {
                     }
                 }
                 self.reference = self.command;
+                self.ref_source = None;
             }
             SafetyState::Running => {
                 let hold = self.command;
-                let _ = self.scheduler.reference(now, &hold, &mut self.reference);
+                let mut state = [State::default(); MAX_DOF];
+                let status = self.scheduler.reference_state(now, &hold, &mut state);
+                // A seam: the reference's source changed since the last tick (a chunk was
+                // switched in, or the plan began or ended holding).
+                let source = (self.scheduler.counters().executed, status);
+                let seam = self.ref_source.is_some_and(|s| s != source);
+                for ((r, s), old) in self
+                    .reference
+                    .iter_mut()
+                    .zip(&state)
+                    .zip(self.ref_state.iter_mut())
+                {
+                    *r = s.p;
+                    *old = *s;
+                }
+                self.ref_source = Some(source);
                 for g in self.groups.iter_mut() {
                     let range = g.first..g.first + g.dof;
-                    if let (Some(r), Some(c)) = (
-                        self.reference.get(range.clone()),
-                        self.command.get_mut(range),
-                    ) {
-                        c.copy_from_slice(g.limiter.step(r));
+                    if let (Some(r), Some(c)) =
+                        (state.get(range.clone()), self.command.get_mut(range))
+                    {
+                        c.copy_from_slice(g.limiter.track(r, seam));
                     }
                 }
             }
             SafetyState::Holding(_) | SafetyState::Stopping(_) | SafetyState::Fault(_) => {
+                self.ref_source = None;
                 for g in self.groups.iter_mut() {
                     let range = g.first..g.first + g.dof;
                     if let Some(c) = self.command.get_mut(range.clone()) {

@@ -177,6 +177,30 @@ impl Chunk {
         m0 * u * u * u / 6.0 + m1 * t * t * t / 6.0 + (y0 - m0 / 6.0) * u + (y1 - m1 / 6.0) * t
     }
 
+    /// DoF `d` at fractional frame index `x` with the spline's first and second derivatives
+    /// in frames (per frame, per frame²), clamped to [0, H − 1]; beyond either end the plan
+    /// holds, so both derivatives are zero there.
+    #[must_use]
+    pub fn sample_derivatives(&self, d: usize, x: f64) -> (f64, f64, f64) {
+        let inside = !x.is_nan() && x >= 0.0 && x <= self.last_index();
+        if self.h < 2 || !inside {
+            return (self.sample(d, x), 0.0, 0.0);
+        }
+        let i = (x as usize).min(self.h.saturating_sub(2));
+        let t = x - i as f64;
+        let get = |a: &[[f32; MAX_DOF]; MAX_H], i: usize| -> f64 {
+            f64::from(a.get(i).and_then(|r| r.get(d)).copied().unwrap_or(0.0))
+        };
+        let (y0, y1) = (get(&self.frames, i), get(&self.frames, i + 1));
+        let (m0, m1) = (get(&self.curv, i), get(&self.curv, i + 1));
+        let u = 1.0 - t;
+        let p =
+            m0 * u * u * u / 6.0 + m1 * t * t * t / 6.0 + (y0 - m0 / 6.0) * u + (y1 - m1 / 6.0) * t;
+        let v = -m0 * u * u / 2.0 + m1 * t * t / 2.0 - (y0 - m0 / 6.0) + (y1 - m1 / 6.0);
+        let a = m0 * u + m1 * t;
+        (p, v, a)
+    }
+
     /// Samples every DoF at `x` into `out` (its length bounds the DoF written).
     pub fn sample_all(&self, x: f64, out: &mut [f64]) {
         for (d, o) in out.iter_mut().enumerate().take(self.dof) {
@@ -303,6 +327,24 @@ mod tests {
             let right = acc(x + 2.0 * e);
             assert!((left - right).abs() < 2e-2, "knot {i}: {left} vs {right}");
         }
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences() {
+        let c = chunk(12, |i| ((i * i) as f32 * 0.05).cos());
+        let e = 1e-5;
+        for k in 0..=110 {
+            let x = 0.05 + f64::from(k) * 0.1;
+            let (p, v, a) = c.sample_derivatives(0, x);
+            assert!((p - c.sample(0, x)).abs() < 1e-12);
+            let fv = (c.sample(0, x + e) - c.sample(0, x - e)) / (2.0 * e);
+            let fa = (c.sample(0, x + e) - 2.0 * p + c.sample(0, x - e)) / (e * e);
+            assert!((v - fv).abs() < 1e-6, "x = {x}: v {v} vs {fv}");
+            assert!((a - fa).abs() < 1e-3, "x = {x}: a {a} vs {fa}");
+        }
+        // Beyond the ends the plan holds.
+        assert_eq!(c.sample_derivatives(0, 20.0).1, 0.0);
+        assert_eq!(c.sample_derivatives(0, -1.0).2, 0.0);
     }
 
     #[test]

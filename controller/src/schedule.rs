@@ -55,6 +55,7 @@ use crate::ring::{Chunk, ChunkRing};
 use crate::weights::{Schedule, Weights};
 use core::fmt;
 use seam_hal::{Duration, Instant};
+use seam_limiter::State;
 
 /// Slots in the chunk ring.
 pub const RING_SLOTS: usize = 4;
@@ -529,6 +530,40 @@ impl Scheduler {
             _ => (x, PlanStatus::Active),
         };
         plan.sample_all(x, out);
+        status
+    }
+
+    /// The reference at `t` with its velocity and acceleration (per second) into `out`: the
+    /// plan's spline and its analytic derivatives; held values (no plan, `sync` waiting, an
+    /// exhausted plan) are at rest. `hold` is used when there is no plan.
+    pub fn reference_state(&self, t: Instant, hold: &[f64], out: &mut [State]) -> PlanStatus {
+        let Some(plan) = self.ring.active() else {
+            for (o, h) in out.iter_mut().zip(hold) {
+                *o = State::rest(*h);
+            }
+            return PlanStatus::NoPlan;
+        };
+        let x = self.plan_x(plan, t);
+        let (x, status) = match self.method {
+            Method::Sync if x >= self.bounds.s as f64 => {
+                (self.bounds.s as f64, PlanStatus::Waiting)
+            }
+            _ if x > plan.last_index() => (plan.last_index(), PlanStatus::Exhausted),
+            _ => (x, PlanStatus::Active),
+        };
+        let frame_s = self.frame_us() as f64 * 1e-6;
+        for (d, o) in out.iter_mut().enumerate().take(plan.dof()) {
+            let (p, v, a) = plan.sample_derivatives(d, x);
+            *o = if status == PlanStatus::Active {
+                State {
+                    p,
+                    v: v / frame_s,
+                    a: a / (frame_s * frame_s),
+                }
+            } else {
+                State::rest(p)
+            };
+        }
         status
     }
 

@@ -81,7 +81,7 @@ fn bench_limiter(
         black_box(o);
         let ns = t0.elapsed().as_nanos() as u64;
         let s = lim.stats();
-        let plans = s.rejoins_started + s.replans;
+        let plans = s.offsets_planned + s.replans;
         if plans != planned {
             planned = plans;
             plan.ns.push(ns);

@@ -12,10 +12,13 @@
 
 extern crate alloc;
 
+mod follower;
 pub mod limiter;
 pub mod limits;
+mod offset;
 mod reference;
 mod sample;
 
 pub use limiter::{Limiter, LimiterError, LimiterStats, Mode};
 pub use limits::{JointLimits, LimitsError};
+pub use offset::State;

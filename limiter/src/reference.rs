@@ -4,12 +4,13 @@
 use crate::sample::{FdState, History};
 
 /// What [`Tracker::observe`] saw in the new reference sample.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub(crate) enum RefEvent {
     /// Consistent with the reference's recent samples (jerk within the limit).
     Consistent,
-    /// An infeasible jump: the older samples were shifted by the jump.
-    Jump,
+    /// An infeasible jump of this size (from the reference's zero-jerk continuation): the
+    /// older samples were shifted by it.
+    Jump(f64),
     /// The corrected history was replaced by the raw one (the jump model no longer fits).
     Rebased,
 }
@@ -77,7 +78,7 @@ impl Tracker {
         }
         let d = x - s.position_for_jerk(0.0, dt);
         self.smooth.shift(d);
-        RefEvent::Jump
+        RefEvent::Jump(d)
     }
 
     /// Jerk of the last consistent sample (kept across jumps).
@@ -110,7 +111,9 @@ mod tests {
         });
         // Moving at 1 rad/s; the next sample jumps by 0.1.
         let x = 0.012 + 0.1;
-        assert_eq!(t.observe(x, 100.0, 0.0, DT), RefEvent::Jump);
+        assert!(
+            matches!(t.observe(x, 100.0, 0.0, DT), RefEvent::Jump(d) if (d - 0.1).abs() < 1e-12)
+        );
         let s = t.state(DT);
         assert!((s.p - 0.108).abs() < 1e-12);
         assert!((s.v - 1.0).abs() < 1e-9);
@@ -135,8 +138,8 @@ mod tests {
             *e = t.observe(0.008, 100.0, 0.0, DT);
             t.commit(0.008);
         }
-        assert_eq!(events[0], RefEvent::Jump);
-        assert_eq!(events[1], RefEvent::Jump);
+        assert!(matches!(events[0], RefEvent::Jump(_)));
+        assert!(matches!(events[1], RefEvent::Jump(_)));
         assert_eq!(events[2], RefEvent::Rebased);
         assert_eq!(events[3], RefEvent::Consistent);
         assert_eq!(t.state(DT).v, 0.0);
@@ -158,10 +161,10 @@ mod tests {
         t.commit(x);
         assert_eq!(t.state(DT).p, x);
         // A real step is still one.
-        assert_eq!(
+        assert!(matches!(
             t.observe(x + 0.01, 100.0, 10.0 * DT * DT, DT),
-            RefEvent::Jump
-        );
+            RefEvent::Jump(_)
+        ));
     }
 
     #[test]

@@ -198,6 +198,35 @@ impl Bounds {
         self.viable(&n, jn, side)
     }
 
+    /// Jerk interval of the next sample allowed by the jerk, acceleration and velocity limits
+    /// (less the rounding tolerance at position magnitude `p`); empty (`lo > hi`) only for a
+    /// state already outside the limits.
+    fn raw_interval(&self, s: &FdState, p: f64) -> (f64, f64) {
+        let dt = self.dt;
+        let l = &self.lim;
+        let jm = l.jmax * (1.0 - 1e-9) - self.rounding(p, 3);
+        let am = l.amax * (1.0 - 1e-9) - self.rounding(p, 2);
+        let vm = l.vmax * (1.0 - 1e-9) - self.rounding(p, 1);
+        let lo = (-jm)
+            .max((-am - s.a) / dt)
+            .max(((-vm - s.v) / dt - s.a) / dt);
+        let hi = jm.min((am - s.a) / dt).min(((vm - s.v) / dt - s.a) / dt);
+        (lo, hi)
+    }
+
+    /// Jerk interval of the next sample allowed by the jerk, acceleration and velocity
+    /// limits, never empty (a state outside the limits gets the midpoint); viability is left
+    /// to [`Bounds::clamp`].
+    pub(crate) fn jerk_interval(&self, s: &FdState) -> (f64, f64) {
+        let (lo, hi) = self.raw_interval(s, libm::fabs(s.p));
+        if lo <= hi {
+            (lo, hi)
+        } else {
+            let mid = 0.5 * (lo + hi);
+            (mid, mid)
+        }
+    }
+
     /// The admissible sample closest (in jerk) to `x_des`: the jerk is clamped into the
     /// interval allowed by the jerk, acceleration and velocity limits, then lowered (raised)
     /// by bisection until the upper (lower) viability holds. The result is finally clamped
@@ -207,14 +236,7 @@ impl Bounds {
         let l = &self.lim;
         let p = libm::fabs(s.p).max(libm::fabs(x_des));
         let jm = l.jmax * (1.0 - 1e-9) - self.rounding(p, 3);
-        let am = l.amax * (1.0 - 1e-9) - self.rounding(p, 2);
-        let vm = l.vmax * (1.0 - 1e-9) - self.rounding(p, 1);
-        let mut lo = -jm;
-        let mut hi = jm;
-        lo = lo.max((-am - s.a) / dt);
-        hi = hi.min((am - s.a) / dt);
-        lo = lo.max(((-vm - s.v) / dt - s.a) / dt);
-        hi = hi.min(((vm - s.v) / dt - s.a) / dt);
+        let (mut lo, mut hi) = self.raw_interval(s, p);
         let j_des = if x_des.is_finite() {
             s.next(x_des, dt).1
         } else {

@@ -3,7 +3,7 @@
 mod common;
 
 use common::*;
-use seam_limiter::{JointLimits, Limiter, Mode};
+use seam_limiter::{JointLimits, Limiter, Mode, State};
 
 fn sine(t: f64) -> (f64, f64, f64) {
     (
@@ -21,20 +21,34 @@ fn run_1dof(
     ticks: usize,
     reference: impl Fn(usize) -> f64,
 ) -> (Vec<f64>, Vec<f64>, Vec<Mode>, Limiter<8>) {
+    let (out, refs, modes, _, lim) = run_1dof_from(l, ticks, sine(0.0), reference);
+    (out, refs, modes, lim)
+}
+
+/// [`run_1dof`] started at the continuous state `(p0, v0, a0)`; also returns the duration of
+/// the plan in force after each tick.
+#[allow(clippy::type_complexity)]
+fn run_1dof_from(
+    l: JointLimits,
+    ticks: usize,
+    (p0, v0, a0): (f64, f64, f64),
+    reference: impl Fn(usize) -> f64,
+) -> (Vec<f64>, Vec<f64>, Vec<Mode>, Vec<Option<f64>>, Limiter<8>) {
     let mut lim = Limiter::<8>::new(&[l], DT).unwrap();
-    let (p0, v0, a0) = sine(0.0);
     lim.reset_state(&[p0], &[v0], &[a0]);
     let h = state_history(p0, v0, a0, DT);
     let mut out = h.to_vec();
     let mut refs = h.to_vec();
     let mut modes = vec![Mode::PassThrough; 3];
+    let mut plans = vec![None; 3];
     for k in 1..=ticks {
         let r = reference(k);
         out.push(lim.step(&[r])[0]);
         refs.push(r);
         modes.push(lim.mode());
+        plans.push(lim.plan_duration());
     }
-    (out, refs, modes, lim)
+    (out, refs, modes, plans, lim)
 }
 
 #[test]
@@ -60,6 +74,7 @@ fn pass_through_equals_a_feasible_reference() {
 
 struct StepReport {
     within_s: f64,
+    plan_s: f64,
     rejoin_s: f64,
     rest_to_rest_s: f64,
     rms_out: f64,
@@ -71,10 +86,13 @@ fn seam_step(d: f64, at_s: f64) -> StepReport {
     let ticks = 1500;
     let k_step = (at_s / DT) as usize;
     let reference = |k: usize| sine(k as f64 * DT).0 + if k >= k_step { d } else { 0.0 };
-    let (out, refs, modes, lim) = run_1dof(JOINT, ticks, reference);
+    let (out, refs, modes, plans, lim) = run_1dof_from(JOINT, ticks, sine(0.0), reference);
     check(&JOINT, &out, DT).unwrap_or_else(|e| panic!("step {d}: {e}"));
     // Sample index of tick k is k + 2.
     let idx_step = k_step + 2;
+    // The seam offset's plan, made at the step: its own rest-to-rest time at the limits it
+    // was planned with (what the reference leaves free).
+    let plan_s = plans[idx_step].expect("the step must plan an offset");
     let last_bad = (0..out.len())
         .rev()
         .find(|&i| (out[i] - refs[i]).abs() > 1e-6)
@@ -111,16 +129,17 @@ fn seam_step(d: f64, at_s: f64) -> StepReport {
     }
     let s = lim.stats();
     println!(
-        "step {d:>5} rad at {at_s} s: within 1e-6 after {within_s:.3} s, handed back after {rejoin_s:.3} s, time-optimal rest-to-rest {rest_to_rest_s:.3} s \
-         (ratio {:.2}); RMS jerk next 1 s out {rms_out:.4} ref {rms_ref:.4}; chatter flips {flips}; \
-         rejoins {} replans {} fallbacks {}",
+        "step {d:>5} rad at {at_s} s: within 1e-6 after {within_s:.3} s, handed back after {rejoin_s:.3} s, offset plan {plan_s:.3} s, \
+         time-optimal rest-to-rest at the full limits {rest_to_rest_s:.3} s (ratio {:.2}); RMS jerk next 1 s out {rms_out:.4} ref {rms_ref:.4}; chatter flips {flips}; \
+         offsets {} linear {} min-time {} clamped {}",
         rejoin_s / rest_to_rest_s,
-        s.rejoins_started,
-        s.replans,
-        s.fallbacks
+        s.offsets_planned,
+        s.linear_ticks, s.min_time_ticks,
+        s.clamped
     );
     StepReport {
         within_s,
+        plan_s,
         rejoin_s,
         rest_to_rest_s,
         rms_out,
@@ -135,12 +154,30 @@ fn seam_steps_rejoin_in_bounded_time_without_chatter() {
         for at in [0.3, 1.0, 2.1] {
             let r = seam_step(d, at);
             assert!(r.within_s <= r.rejoin_s);
+            // The offset plan is within 1.3× the time-optimal rest-to-rest time at the full
+            // limits, and so is the rejoin. Up to 0.1 rad the rejoin ends with the plan
+            // (+3 ticks); a 0.5 rad plan outlasts the peak-held headroom on this sine (its
+            // velocity grows into it), and the follower finishes the rejoin.
             assert!(
-                r.rejoin_s <= 3.0 * r.rest_to_rest_s + 2.0 * DT,
+                r.plan_s <= 1.3 * r.rest_to_rest_s,
+                "step {d} at {at}: plan {} s vs rest-to-rest {} s",
+                r.plan_s,
+                r.rest_to_rest_s
+            );
+            assert!(
+                r.rejoin_s <= 1.3 * r.rest_to_rest_s,
                 "step {d} at {at}: rejoin {} s vs rest-to-rest {} s",
                 r.rejoin_s,
                 r.rest_to_rest_s
             );
+            if d.abs() <= 0.1 {
+                assert!(
+                    r.rejoin_s <= r.plan_s + 3.0 * DT,
+                    "step {d} at {at}: rejoin {} s vs its plan {} s",
+                    r.rejoin_s,
+                    r.plan_s
+                );
+            }
             assert!(
                 (r.rms_out / r.rms_ref - 1.0).abs() <= 0.05,
                 "step {d} at {at}: RMS jerk {} vs {}",
@@ -235,7 +272,7 @@ fn seven_dof_group_with_per_dof_limits() {
     }
     assert_eq!(lim.mode(), Mode::PassThrough);
     // Three steps; the group's rejoin of the first may still run when the second comes.
-    assert!((2..=3).contains(&lim.stats().rejoins_started));
+    assert_eq!(lim.stats().offsets_planned, 3);
     assert_eq!(lim.stats().fallbacks, 0);
 }
 
@@ -346,7 +383,8 @@ fn jerky_run(seam: impl Fn(usize) -> f64) -> (Vec<f64>, Vec<f64>, Limiter<8>) {
         // Ripple jerk amplitude 0.002·40³ = 128 > jmax = 100.
         0.3 * (2.0 * t).sin() + 0.002 * (40.0 * t).sin() + seam(k)
     };
-    let (out, refs, _, lim) = run_1dof(JOINT, 2500, reference);
+    // Started at the reference's own state (velocity 0.3·2 + 0.002·40).
+    let (out, refs, _, _, lim) = run_1dof_from(JOINT, 2500, (0.0, 0.68, 0.0), reference);
     check(&JOINT, &out, DT).unwrap();
     (out, refs, lim)
 }
@@ -358,27 +396,45 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// The jerky reference alone should be followed within a few times the ripple's amplitude
-/// (2 mm). It is not yet: the clamp carries most samples, each clamped sample replans the
-/// rejoin, and the error grows to 0.58 rad over the 10 s.
+/// Jerk sign changes per second over samples `from..` (|j| above 1 % of jmax counted).
+fn jerk_flips_per_s(p: &[f64], from: usize) -> f64 {
+    let d = differences(p, DT);
+    let signs: Vec<f64> = d[from - 3..]
+        .iter()
+        .filter(|(_, _, j)| j.abs() > 0.01 * JOINT.jmax)
+        .map(|(_, _, j)| j.signum())
+        .collect();
+    let flips = signs.windows(2).filter(|w| w[0] != w[1]).count();
+    flips as f64 / ((p.len() - from) as f64 * DT)
+}
+
+/// The jerky reference alone (its jerk 128 against jmax 100) is followed within 1.5 mm, the
+/// error does not grow, and the output's jerk changes sign no more often than the
+/// reference's own (+1 per second).
 #[test]
-#[ignore = "known defect: a reference too jerky to follow is tracked with a growing error"]
 fn a_jerky_reference_is_tracked_closely() {
     let (out, refs, lim) = jerky_run(|_| 0.0);
     let worst = max_abs_diff(&out, &refs);
+    let first = max_abs_diff(&out[3..503], &refs[3..503]);
+    let last = max_abs_diff(&out[out.len() - 500..], &refs[refs.len() - 500..]);
+    let from = out.len() - 1250;
+    let (f_out, f_ref) = (jerk_flips_per_s(&out, from), jerk_flips_per_s(&refs, from));
     println!(
-        "jerky reference: worst error {worst:.5}; stats {:?}",
+        "jerky reference: worst error {worst:.3e} (first 2 s {first:.3e}, last 2 s {last:.3e}); \
+         jerk sign changes per s in the last 5 s: out {f_out:.1}, reference {f_ref:.1}; stats {:?}",
         lim.stats()
     );
-    assert!(worst <= 0.01, "worst error {worst}");
+    assert!(worst <= 1.5e-3, "worst error {worst}");
+    assert!(last <= first, "error grows: {first} then {last}");
+    assert!(f_out <= f_ref + 1.0, "jerk sign changes {f_out} vs {f_ref}");
+    assert_eq!(lim.stats().position_clamps, 0);
+    assert_eq!(lim.stats().ruckig_errors, 0);
 }
 
-/// The jerky reference with seam steps of ±0.1 rad once a second: the output should never
-/// stray further from the reference than the step it rejoins and be back within a few
-/// millimetres half a second after each step. It does not yet (worst error 0.96 rad), for
-/// the reason above.
+/// The jerky reference with seam steps of ±0.1 rad once a second: the output never strays
+/// further from the reference than the step it rejoins and is back within 5 mm half a second
+/// after each step.
 #[test]
-#[ignore = "known defect: rejoins of a reference too jerky to follow overshoot"]
 fn a_jerky_reference_with_seams_is_tracked_closely() {
     let seam = |k: usize| if (k / 250) % 2 == 1 { 0.1 } else { 0.0 };
     let (out, refs, lim) = jerky_run(seam);
@@ -397,4 +453,48 @@ fn a_jerky_reference_with_seams_is_tracked_closely() {
     );
     assert!(worst <= 0.11, "worst error {worst}");
     assert!(settled <= 0.005, "0.5 s after a step: {settled}");
+}
+
+/// The controller's path: the reference's analytic state and an explicit seam flag. A 0.1 rad
+/// seam on the sine is rejoined when the offset plan ends (+3 ticks) and the output is the
+/// reference bit for bit afterwards; without the flag the same samples are rejoined too,
+/// the seam being found in them.
+#[test]
+fn an_explicit_seam_with_analytic_state_rejoins_with_its_plan() {
+    let k_step = 250;
+    let state = |k: usize| {
+        let (p, v, a) = sine(k as f64 * DT);
+        State {
+            p: p + if k >= k_step { 0.1 } else { 0.0 },
+            v,
+            a,
+        }
+    };
+    let mut lim = Limiter::<8>::new(&[JOINT], DT).unwrap();
+    let (p0, v0, a0) = sine(0.0);
+    lim.reset_state(&[p0], &[v0], &[a0]);
+    let mut out = state_history(p0, v0, a0, DT).to_vec();
+    let mut refs = out.clone();
+    let mut plan = None;
+    for k in 1..=1000 {
+        let r = state(k);
+        out.push(lim.track(&[r], k == k_step)[0]);
+        refs.push(r.p);
+        if k == k_step {
+            plan = lim.plan_duration();
+        }
+    }
+    check(&JOINT, &out, DT).unwrap();
+    let plan = plan.expect("the seam plans an offset");
+    let idx = k_step + 2;
+    let last_bad = (0..out.len()).rev().find(|&i| out[i] != refs[i]).unwrap();
+    let rejoin = (last_bad + 1 - idx) as f64 * DT;
+    println!(
+        "explicit seam 0.1 rad: rejoined exactly after {rejoin:.3} s, offset plan {plan:.3} s"
+    );
+    assert!(rejoin <= plan + 3.0 * DT, "{rejoin} vs {plan}");
+    assert!(out[..idx].iter().zip(&refs[..idx]).all(|(o, r)| o == r));
+    let s = lim.stats();
+    assert_eq!((s.jumps, s.offsets_planned, s.clamped), (1, 1, 0));
+    assert_eq!(lim.mode(), Mode::PassThrough);
 }

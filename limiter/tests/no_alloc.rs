@@ -111,7 +111,7 @@ fn no_allocation_in_the_control_loop() {
         modes.iter().all(|&m| m > 100),
         "every mode exercised: {modes:?}"
     );
-    assert!(s.rejoins_started >= 100);
+    assert!(s.offsets_planned >= 100);
     assert_eq!(s.ruckig_errors, 0);
     assert_eq!(n, 0, "allocations in step/step_stop/reset");
 }

@@ -1,0 +1,269 @@
+//! The seam offset of one DoF: the open-loop, time-optimal removal of a jump.
+//!
+//! At a seam the reference jumps. Instead of chasing the new reference, the limiter adds an
+//! offset `e_o(t)` that starts at the output's state less the new reference's (so the
+//! modified reference `r̃ = r + e_o` continues the output across the seam) and is planned
+//! once, with Ruckig, from there to zero in position, velocity and acceleration. Its limits are the
+//! joint's less what the reference uses itself (peak-held |v|, |a|, |j|), each with a floor,
+//! so that `r̃` stays admissible while the reference moves. Once the plan ends, `e_o` is 0
+//! and `r̃` is the reference bit for bit. Nothing but a new seam re-plans.
+
+use crate::limits::JointLimits;
+use alloc::boxed::Box;
+use rsruckig::prelude::{
+    DataArrayOrVec, InputParameter, Ruckig, RuckigResult, ThrowErrorHandler, Trajectory,
+};
+
+/// Fraction of the velocity and acceleration limits the offset and the reference may use
+/// together,
+const SHARE: f64 = 0.98;
+/// ... and of the jerk limit (more room: the reference's jerk is what changes fastest while
+/// a plan runs).
+const SHARE_J: f64 = 0.95;
+/// Smallest share of the velocity, acceleration and jerk limits left to the offset, however
+/// fast the reference moves.
+const FLOOR_V: f64 = 0.1;
+const FLOOR_A: f64 = 0.3;
+const FLOOR_J: f64 = 0.3;
+/// Time constant of the peak-holds of the reference's |v|, |a|, |j|, s.
+const PEAK_TAU: f64 = 0.2;
+
+/// A continuous state (position, velocity, acceleration) in a joint's unit and seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct State {
+    /// Position.
+    pub p: f64,
+    /// Velocity, unit/s.
+    pub v: f64,
+    /// Acceleration, unit/s².
+    pub a: f64,
+}
+
+impl State {
+    /// At rest at `p`.
+    #[must_use]
+    pub const fn rest(p: f64) -> Self {
+        Self { p, v: 0.0, a: 0.0 }
+    }
+
+    /// All three values finite?
+    #[must_use]
+    pub fn is_finite(&self) -> bool {
+        self.p.is_finite() && self.v.is_finite() && self.a.is_finite()
+    }
+
+    pub(crate) fn minus(&self, o: &State) -> State {
+        State {
+            p: self.p - o.p,
+            v: self.v - o.v,
+            a: self.a - o.a,
+        }
+    }
+}
+
+/// Peak-holds of the reference's |v|, |a|, |j|: what the reference uses of the limits.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct Peaks {
+    v: f64,
+    a: f64,
+    j: f64,
+    /// The reference's last state, for its extrapolation over a plan.
+    now: State,
+}
+
+impl Peaks {
+    /// Takes the reference's state and jerk of one tick.
+    pub(crate) fn update(&mut self, s: &State, j: f64, dt: f64) {
+        let k = libm::exp(-dt / PEAK_TAU);
+        self.v = libm::fabs(s.v).max(self.v * k);
+        self.a = libm::fabs(s.a).max(self.a * k);
+        self.j = libm::fabs(j).max(self.j * k);
+        self.now = *s;
+    }
+
+    /// The peaks raised to what the reference's acceleration reaches over the next `t`
+    /// seconds if it keeps changing at the peak jerk. Only for a reference whose jerk is
+    /// within `jmax/2`: the jerk of a jerky one (a ripple) oscillates, and extrapolating it
+    /// would leave the offset no room.
+    fn over(&self, t: f64, lim: &JointLimits) -> Peaks {
+        if self.j > 0.5 * lim.jmax {
+            return *self;
+        }
+        Peaks {
+            a: self.a.max(libm::fabs(self.now.a) + self.j * t),
+            ..*self
+        }
+    }
+}
+
+/// Ruckig and its buffers for one DoF, allocated once.
+struct Plan {
+    otg: Ruckig<1, ThrowErrorHandler>,
+    input: InputParameter<1>,
+    traj: Trajectory<1>,
+    p: DataArrayOrVec<f64, 1>,
+    v: DataArrayOrVec<f64, 1>,
+    a: DataArrayOrVec<f64, 1>,
+}
+
+fn set(d: &mut DataArrayOrVec<f64, 1>, x: f64) {
+    if let Some(e) = d.get_mut(0) {
+        *e = x;
+    }
+}
+
+fn first(d: &DataArrayOrVec<f64, 1>) -> f64 {
+    d.get(0).copied().unwrap_or(0.0)
+}
+
+/// The seam offset of one DoF.
+pub(crate) struct Offset {
+    plan: Box<Plan>,
+    active: bool,
+    /// Time since the plan's start, s.
+    t: f64,
+    peaks: Peaks,
+}
+
+impl Offset {
+    pub(crate) fn new(dt: f64) -> Self {
+        let mut input = InputParameter::<1>::new(None);
+        input.min_velocity = Some(DataArrayOrVec::new(None, -1.0));
+        input.min_acceleration = Some(DataArrayOrVec::new(None, -1.0));
+        Self {
+            plan: Box::new(Plan {
+                otg: Ruckig::new(None, dt),
+                input,
+                traj: Trajectory::new(None),
+                p: DataArrayOrVec::new(None, 0.0),
+                v: DataArrayOrVec::new(None, 0.0),
+                a: DataArrayOrVec::new(None, 0.0),
+            }),
+            active: false,
+            t: 0.0,
+            peaks: Peaks::default(),
+        }
+    }
+
+    /// Is a plan running?
+    pub(crate) fn active(&self) -> bool {
+        self.active
+    }
+
+    /// Duration of the plan in force, s.
+    pub(crate) fn duration(&self) -> Option<f64> {
+        self.active.then(|| self.plan.traj.get_duration())
+    }
+
+    /// Drops the plan and the peak-holds.
+    pub(crate) fn clear(&mut self) {
+        self.active = false;
+        self.t = 0.0;
+        self.peaks = Peaks::default();
+    }
+
+    /// Takes the reference's state and jerk of the tick (not on a seam's own tick).
+    pub(crate) fn observe(&mut self, s: &State, j: f64, dt: f64) {
+        self.peaks.update(s, j, dt);
+    }
+
+    fn sample(&mut self, t: f64) -> State {
+        let pl = &mut *self.plan;
+        let mut section = None;
+        pl.traj.at_time(
+            t,
+            &mut Some(&mut pl.p),
+            &mut Some(&mut pl.v),
+            &mut Some(&mut pl.a),
+            &mut None,
+            &mut section,
+        );
+        State {
+            p: first(&pl.p),
+            v: first(&pl.v),
+            a: first(&pl.a),
+        }
+    }
+
+    /// The offset at the next tick: the plan advanced by `dt`, exactly 0 once it is over.
+    pub(crate) fn advance(&mut self, dt: f64) -> f64 {
+        if !self.active {
+            return 0.0;
+        }
+        self.t += dt;
+        if self.t >= self.plan.traj.get_duration() {
+            self.active = false;
+            return 0.0;
+        }
+        self.sample(self.t).p
+    }
+
+    /// Plans the offset from `start` to zero. Returns the offset at the next tick (the
+    /// plan's start) and whether a plan was found.
+    ///
+    /// The headroom is planned twice: once from the peak-holds, then with the acceleration
+    /// the reference reaches over that plan's duration (see [`Peaks::over`]), so that the
+    /// reference and the offset together stay inside the limits while the reference keeps
+    /// accelerating.
+    pub(crate) fn start(&mut self, start: &State, lim: &JointLimits) -> (f64, bool) {
+        self.t = 0.0;
+        self.active = false;
+        let tiny = 1e-12 * (1.0 + libm::fabs(lim.max) + libm::fabs(lim.min));
+        if !start.is_finite() {
+            return (0.0, false);
+        }
+        if libm::fabs(start.p) <= tiny
+            && libm::fabs(start.v) * 1e-3 <= tiny
+            && libm::fabs(start.a) * 1e-6 <= tiny
+        {
+            return (0.0, true);
+        }
+        let first = self.peaks;
+        if !self.plan_with(start, lim, &first) {
+            return (0.0, false);
+        }
+        let wider = first.over(self.plan.traj.get_duration(), lim);
+        if wider.a > first.a && !self.plan_with(start, lim, &wider) {
+            return (0.0, false);
+        }
+        self.active = true;
+        (start.p, true)
+    }
+
+    /// One Ruckig plan from `start` to zero with the headroom the peaks `pk` leave.
+    fn plan_with(&mut self, start: &State, lim: &JointLimits, pk: &Peaks) -> bool {
+        // A start beyond these (the output still carrying the old plan's motion) is braked
+        // into them first, by Ruckig.
+        let vmax = (SHARE * lim.vmax - pk.v)
+            .max(FLOOR_V * lim.vmax)
+            .max(libm::fabs(start.v));
+        let amax = (SHARE * lim.amax - pk.a)
+            .max(FLOOR_A * lim.amax)
+            .max(libm::fabs(start.a));
+        let jmax = (SHARE_J * lim.jmax - pk.j).max(FLOOR_J * lim.jmax);
+        if !vmax.is_finite() || !amax.is_finite() || !jmax.is_finite() {
+            return false;
+        }
+        let inp = &mut self.plan.input;
+        set(&mut inp.current_position, start.p);
+        set(&mut inp.current_velocity, start.v);
+        set(&mut inp.current_acceleration, start.a);
+        set(&mut inp.target_position, 0.0);
+        set(&mut inp.target_velocity, 0.0);
+        set(&mut inp.target_acceleration, 0.0);
+        set(&mut inp.max_velocity, vmax);
+        set(&mut inp.max_acceleration, amax);
+        set(&mut inp.max_jerk, jmax);
+        if let Some(m) = inp.min_velocity.as_mut() {
+            set(m, -vmax);
+        }
+        if let Some(m) = inp.min_acceleration.as_mut() {
+            set(m, -amax);
+        }
+        let pl = &mut *self.plan;
+        matches!(
+            pl.otg.calculate(&pl.input, &mut pl.traj),
+            Ok(RuckigResult::Working)
+        )
+    }
+}
