@@ -513,14 +513,10 @@ impl Scheduler {
         (t - chunk.t0).as_micros() as f64 / self.frame_us() as f64
     }
 
-    /// The reference at `t` into `out` (DoF values); `hold` is used when there is no plan.
-    pub fn reference(&self, t: Instant, hold: &[f64], out: &mut [f64]) -> PlanStatus {
-        let Some(plan) = self.ring.active() else {
-            for (o, h) in out.iter_mut().zip(hold) {
-                *o = *h;
-            }
-            return PlanStatus::NoPlan;
-        };
+    /// The plan in force at `t`, the fractional frame it is sampled at (after any hold) and
+    /// its status; `None` without a plan.
+    fn locate(&self, t: Instant) -> Option<(&Chunk, f64, PlanStatus)> {
+        let plan = self.ring.active()?;
         let x = self.plan_x(plan, t);
         let (x, status) = match self.method {
             Method::Sync if x >= self.bounds.s as f64 => {
@@ -528,6 +524,17 @@ impl Scheduler {
             }
             _ if x > plan.last_index() => (plan.last_index(), PlanStatus::Exhausted),
             _ => (x, PlanStatus::Active),
+        };
+        Some((plan, x, status))
+    }
+
+    /// The reference at `t` into `out` (DoF values); `hold` is used when there is no plan.
+    pub fn reference(&self, t: Instant, hold: &[f64], out: &mut [f64]) -> PlanStatus {
+        let Some((plan, x, status)) = self.locate(t) else {
+            for (o, h) in out.iter_mut().zip(hold) {
+                *o = *h;
+            }
+            return PlanStatus::NoPlan;
         };
         plan.sample_all(x, out);
         status
@@ -537,19 +544,11 @@ impl Scheduler {
     /// plan's spline and its analytic derivatives; held values (no plan, `sync` waiting, an
     /// exhausted plan) are at rest. `hold` is used when there is no plan.
     pub fn reference_state(&self, t: Instant, hold: &[f64], out: &mut [State]) -> PlanStatus {
-        let Some(plan) = self.ring.active() else {
+        let Some((plan, x, status)) = self.locate(t) else {
             for (o, h) in out.iter_mut().zip(hold) {
                 *o = State::rest(*h);
             }
             return PlanStatus::NoPlan;
-        };
-        let x = self.plan_x(plan, t);
-        let (x, status) = match self.method {
-            Method::Sync if x >= self.bounds.s as f64 => {
-                (self.bounds.s as f64, PlanStatus::Waiting)
-            }
-            _ if x > plan.last_index() => (plan.last_index(), PlanStatus::Exhausted),
-            _ => (x, PlanStatus::Active),
         };
         let frame_s = self.frame_us() as f64 * 1e-6;
         for (d, o) in out.iter_mut().enumerate().take(plan.dof()) {
