@@ -12,11 +12,13 @@
 //!   A finite gain: when the reference's own jerk is beyond the limit (a ripple, a spline
 //!   through noisy frames) the clamp cuts the peaks and the error stays bounded instead of
 //!   exciting itself.
-//! - **Minimum-time law.** For large corrections (the linear law asks for more than twice the
-//!   jerk limit beyond the reference's own), the jerk whose braking stop point of the error
-//!   lands on zero (bisection on the jerk; braking with 98 % of the jerk limit, 60 % when the
-//!   reference itself is jerky). Back to the linear law, with hysteresis, once the correction
-//!   is small again on a jerky reference; a clean reference is finished by pass-through.
+//! - **Minimum-time law.** On a clean reference (its own peak-held jerk within half the
+//!   limit), and on a jerky one for large corrections (the linear law asks for more than
+//!   twice the jerk limit beyond the reference's own): the jerk whose braking stop point of
+//!   the error lands on zero (bisection on the jerk; braking with 98 % of the jerk limit,
+//!   60 % when the reference is jerky). On a jerky reference it hands back to the linear law,
+//!   with hysteresis, once the correction is small again; on a clean one pass-through
+//!   captures the reference.
 
 use crate::sample::{Bounds, FdState, History};
 

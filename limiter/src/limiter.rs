@@ -3,13 +3,13 @@
 //! Every tick the limiter receives the reference for the next tick and emits the commanded
 //! position. Per DoF, two stages (derivation and measurements in `docs/limiter.md`):
 //!
-//! - **Seam offset** ([`crate::offset`]). A seam (a jump of the reference where the
-//!   scheduler switches chunks, declared with its size through [`Limiter::track`], or
-//!   detected from the samples by [`Limiter::step`]) is not chased: an offset `e_o`, planned
-//!   once with Ruckig from minus the jump to zero with the headroom the reference leaves, is
-//!   added to the reference. The modified reference `r̃ = r + e_o` is continuous across the
-//!   seam and equals `r` bit for bit once the plan ends.
-//! - **Follower** ([`crate::follower`]). A finite-gain tracker of `r̃`: pass-through when
+//! - **Seam offset** (`offset.rs`). A seam (a jump of the reference where the scheduler
+//!   switches chunks, declared through [`Limiter::track`], or detected from the samples by
+//!   [`Limiter::step`]) is not chased: an offset `e_o`, planned once with Ruckig from the
+//!   output's state less the new reference's to zero, with the headroom the reference
+//!   leaves, is added to the reference. The modified reference `r̃ = r + e_o` continues the
+//!   output across the seam and equals `r` bit for bit once the plan ends.
+//! - **Follower** (`follower.rs`). A finite-gain tracker of `r̃`: pass-through when
 //!   `r̃` is admissible (so a feasible reference is emitted unchanged), a linear law with a
 //!   triple pole for small corrections, a minimum-time law for large ones; every sample is
 //!   clamped into the admissible interval of the finite-difference limits.
@@ -195,8 +195,6 @@ struct Dof {
     next: f64,
     /// The modified reference `r̃ = r + e_o` of this tick.
     modified: f64,
-    /// The follower's law of this tick.
-    law: Law,
 }
 
 /// Placeholder limits of unused DoFs.
@@ -219,7 +217,6 @@ impl Dof {
             follower: Follower::new(History::rest(0.0)),
             next: 0.0,
             modified: 0.0,
-            law: Law::PassThrough,
         }
     }
 
@@ -238,7 +235,6 @@ impl Dof {
         self.follower.restart(h);
         self.next = s.p;
         self.modified = s.p;
-        self.law = Law::PassThrough;
     }
 
     /// The output's zero-jerk continuation at the next tick, as a continuous state.
@@ -254,15 +250,15 @@ impl Dof {
     }
 }
 
-/// What the reference does at the next tick, for one DoF.
-#[derive(Clone, Copy, Debug)]
-enum Event {
-    /// Continues: its state and jerk.
-    Continue(State, f64),
-    /// Jumps (a seam) to state `.0`.
-    Seam(State),
-    /// Is joined from a stop or hold at state `.0`.
-    Join(State),
+/// The reference of one DoF at the next tick.
+#[derive(Clone, Copy, Debug, Default)]
+struct RefTick {
+    /// Its continuous state.
+    state: State,
+    /// Its own jerk (0 when unknown, e.g. at a seam).
+    jerk: f64,
+    /// It jumps here (a seam).
+    seam: bool,
 }
 
 /// One actuator group of up to `N` DoF with per-DoF limits.
@@ -426,9 +422,8 @@ impl<const N: usize> Limiter<N> {
             return self.refuse();
         }
         let dt = self.dt;
-        let join = matches!(self.mode, Mode::Stopping | Mode::Holding);
-        let mut events = [Event::Continue(State::default(), 0.0); N];
-        for ((d, x), e) in self.dofs.iter_mut().zip(reference).zip(events.iter_mut()) {
+        let mut ticks = [RefTick::default(); N];
+        for ((d, x), t) in self.dofs.iter_mut().zip(reference).zip(ticks.iter_mut()) {
             let l = d.bounds.lim;
             let x = l.clamp_position(*x);
             let seen = d
@@ -436,18 +431,17 @@ impl<const N: usize> Limiter<N> {
                 .observe(x, l.jmax * (1.0 + 1e-9), l.amax * dt * dt, dt);
             d.tracker.commit(x);
             let s = d.tracker.state(dt);
-            let state = State {
-                p: x,
-                v: s.continuous_velocity(dt),
-                a: s.a,
-            };
-            *e = match seen {
-                _ if join => Event::Join(state),
-                RefEvent::Jump(j) if libm::fabs(j) > l.amax * dt * dt => Event::Seam(state),
-                _ => Event::Continue(state, d.tracker.jerk()),
+            *t = RefTick {
+                state: State {
+                    p: x,
+                    v: s.continuous_velocity(dt),
+                    a: s.a,
+                },
+                jerk: d.tracker.jerk(),
+                seam: matches!(seen, RefEvent::Jump(j) if libm::fabs(j) > l.amax * dt * dt),
             };
         }
-        self.follow(&events);
+        self.follow(&ticks);
         self.finish()
     }
 
@@ -466,24 +460,20 @@ impl<const N: usize> Limiter<N> {
             return self.refuse();
         }
         let dt = self.dt;
-        let join = matches!(self.mode, Mode::Stopping | Mode::Holding);
-        let mut events = [Event::Continue(State::default(), 0.0); N];
-        for ((d, r), e) in self.dofs.iter_mut().zip(reference).zip(events.iter_mut()) {
+        let mut ticks = [RefTick::default(); N];
+        for ((d, r), t) in self.dofs.iter_mut().zip(reference).zip(ticks.iter_mut()) {
             let l = d.bounds.lim;
             let p = l.clamp_position(r.p);
             let state = if p == r.p { *r } else { State::rest(p) };
-            d.tracker
-                .observe(p, l.jmax * (1.0 + 1e-9), l.amax * dt * dt, dt);
+            // Kept for a later `step`: the positions-only path reads the samples' history.
             d.tracker.commit(p);
-            *e = if join {
-                Event::Join(state)
-            } else if seam {
-                Event::Seam(state)
-            } else {
-                Event::Continue(state, (state.a - d.last.a) / dt)
+            *t = RefTick {
+                state,
+                jerk: (state.a.clamp(-l.amax, l.amax) - d.last.a) / dt,
+                seam,
             };
         }
-        self.follow(&events);
+        self.follow(&ticks);
         self.finish()
     }
 
@@ -497,57 +487,51 @@ impl<const N: usize> Limiter<N> {
         self.finish()
     }
 
-    /// Offsets and follower, per DoF, for this tick's reference events.
-    fn follow(&mut self, events: &[Event; N]) {
+    /// Offsets and follower, per DoF, for this tick's reference.
+    fn follow(&mut self, ticks: &[RefTick; N]) {
         let dt = self.dt;
+        // From a stop or hold, every DoF joins the reference afresh.
+        let join = matches!(self.mode, Mode::Stopping | Mode::Holding);
         let mut following = false;
-        for (d, e) in self.dofs.iter_mut().zip(events).take(self.dof) {
+        for (d, t) in self.dofs.iter_mut().zip(ticks).take(self.dof) {
             let lim = d.bounds.lim;
             // The reference's motion as far as the joint can follow it: a reference faster
             // than the limits is rejoined and measured as if it moved at them.
-            let within = |r: State| State {
-                p: r.p,
-                v: r.v.clamp(-lim.vmax, lim.vmax),
-                a: r.a.clamp(-lim.amax, lim.amax),
+            let r = State {
+                p: t.state.p,
+                v: t.state.v.clamp(-lim.vmax, lim.vmax),
+                a: t.state.a.clamp(-lim.amax, lim.amax),
             };
-            let e = match *e {
-                Event::Continue(r, j) => Event::Continue(within(r), j.clamp(-lim.jmax, lim.jmax)),
-                Event::Seam(r) => Event::Seam(within(r)),
-                Event::Join(r) => Event::Join(within(r)),
-            };
-            let (r, eo, jerk) = match e {
-                Event::Continue(r, j) => {
-                    d.offset.observe(&r, j, dt);
-                    (r, d.offset.advance(dt), j)
+            let (eo, jerk) = if join || t.seam {
+                if join {
+                    // Nothing is known of the reference's motion before it.
+                    d.offset.clear();
+                    d.offset.observe(&r, 0.0, dt);
+                } else {
+                    self.stats.jumps += 1;
                 }
-                Event::Seam(r) | Event::Join(r) => {
-                    if matches!(e, Event::Seam(_)) {
-                        self.stats.jumps += 1;
-                    } else {
-                        // From a stop or hold: nothing is known of the reference's motion.
-                        d.offset.clear();
-                        d.offset.observe(&r, 0.0, dt);
-                    }
-                    // The offset starts where the output coasts to, so the follower starts
-                    // with no error, whatever it was doing.
-                    d.follower.restart(d.out);
-                    let start = d.coasting().minus(&r);
-                    let (eo, ok) = d.offset.start(&start, &lim);
-                    if d.offset.active() {
-                        self.stats.offsets_planned += 1;
-                    }
-                    if !ok {
-                        self.stats.ruckig_errors += 1;
-                    }
-                    (r, eo, 0.0)
+                // The offset starts where the output coasts to, so the follower starts with
+                // no error, whatever it was doing.
+                d.follower.restart(d.out);
+                let start = d.coasting().minus(&r);
+                let (eo, ok) = d.offset.start(&start, &lim);
+                if d.offset.active() {
+                    self.stats.offsets_planned += 1;
                 }
+                if !ok {
+                    self.stats.ruckig_errors += 1;
+                }
+                (eo, 0.0)
+            } else {
+                let j = t.jerk.clamp(-lim.jmax, lim.jmax);
+                d.offset.observe(&r, j, dt);
+                (d.offset.advance(dt), j)
             };
             d.last = r;
             let x = r.p + eo;
             d.modified = x;
             let em = d.follower.step(&d.bounds, &d.out, x, jerk);
             d.next = em.x;
-            d.law = em.law;
             match em.law {
                 Law::PassThrough => {}
                 Law::Linear => self.stats.linear_ticks += 1,

@@ -3,8 +3,8 @@
 //! At a seam the reference jumps. Instead of chasing the new reference, the limiter adds an
 //! offset `e_o(t)` that starts at the output's state less the new reference's (so the
 //! modified reference `r̃ = r + e_o` continues the output across the seam) and is planned
-//! once, with Ruckig, from there to zero in position, velocity and acceleration. Its limits are the
-//! joint's less what the reference uses itself (peak-held |v|, |a|, |j|), each with a floor,
+//! once, with Ruckig, from there to zero in position, velocity and acceleration. Its limits
+//! are the joint's less what the reference uses itself (peak-held |v|, |a|, |j|), each with a floor,
 //! so that `r̃` stays admissible while the reference moves. Once the plan ends, `e_o` is 0
 //! and `r̃` is the reference bit for bit. Nothing but a new seam re-plans.
 
@@ -20,10 +20,11 @@ const SHARE: f64 = 0.98;
 /// ... and of the jerk limit (more room: the reference's jerk is what changes fastest while
 /// a plan runs).
 const SHARE_J: f64 = 0.95;
-/// Smallest share of the velocity, acceleration and jerk limits left to the offset, however
-/// fast the reference moves.
+/// Smallest share of the velocity limit left to the offset, however fast the reference moves,
 const FLOOR_V: f64 = 0.1;
+/// ... of the acceleration limit,
 const FLOOR_A: f64 = 0.3;
+/// ... and of the jerk limit.
 const FLOOR_J: f64 = 0.3;
 /// Time constant of the peak-holds of the reference's |v|, |a|, |j|, s.
 const PEAK_TAU: f64 = 0.2;
