@@ -264,6 +264,9 @@ pub struct SimReport {
     /// running: above 1 the reference asks for more than the joint can do, and the tracking
     /// error is the reference's fault.
     pub reference_v_ratio: f64,
+    /// Largest |a|/amax of the reference itself (the plan's analytic acceleration) while
+    /// running.
+    pub reference_a_ratio: f64,
     /// RMS over revolute joints of (drive position − command), rad.
     pub following_rms: f64,
     /// Per-group RMS jerk.
@@ -475,7 +478,8 @@ pub fn run_observed(
     let mut jerk_n = vec![0u64; config.groups().len()];
     let (mut jump_sum, mut jump_max, mut switches) = (0.0f64, 0.0f64, 0u32);
     let (mut track_sq, mut track_n, mut follow_sq, mut follow_n) = (0.0, 0u64, 0.0, 0u64);
-    let (mut track_max, mut follow_max, mut ref_v_ratio) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut track_max, mut follow_max) = (0.0f64, 0.0f64);
+    let (mut ref_v_ratio, mut ref_a_ratio) = (0.0f64, 0.0f64);
     let mut modified = vec![0.0; dof];
     let (mut running_ticks, mut ticks, mut can_frames) = (0u64, 0u64, 0u64);
     let mut util_max = 0.0f64;
@@ -622,6 +626,7 @@ pub fn run_observed(
             if state == SafetyState::Running {
                 if let Some(r) = ctl.reference_state().get(d) {
                     ref_v_ratio = ref_v_ratio.max(r.v.abs() / lim.vmax);
+                    ref_a_ratio = ref_a_ratio.max(r.a.abs() / lim.amax);
                 }
             }
             if revolute[d] {
@@ -695,6 +700,7 @@ pub fn run_observed(
         tracking_max: track_max,
         follower_max: follow_max,
         reference_v_ratio: ref_v_ratio,
+        reference_a_ratio: ref_a_ratio,
         following_rms: rms(follow_sq, follow_n),
         groups: config
             .groups()
@@ -772,6 +778,7 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         tracking_max: 0.0,
         follower_max: 0.0,
         reference_v_ratio: 0.0,
+        reference_a_ratio: 0.0,
         following_rms: 0.0,
         groups: config
             .groups()

@@ -64,6 +64,13 @@ pub struct TrialRecord {
     pub tracking_rms: f64,
     /// Largest |command − reference| over the arm joints while running, rad.
     pub tracking_max: f64,
+    /// Largest |command − (reference + the limiter's planned seam offsets)| over revolute
+    /// joints while running, rad.
+    pub follower_max: f64,
+    /// The reference's own peak |v|/vmax (analytic) while running.
+    pub reference_v_ratio: f64,
+    /// The reference's own peak |a|/amax (analytic) while running.
+    pub reference_a_ratio: f64,
     /// Requests the policy failed to answer.
     pub policy_errors: u32,
 }
@@ -107,6 +114,9 @@ impl TrialRecord {
             underruns: r.underruns,
             tracking_rms: r.tracking_rms,
             tracking_max: t.tracking_max,
+            follower_max: r.follower_max,
+            reference_v_ratio: r.reference_v_ratio,
+            reference_a_ratio: r.reference_a_ratio,
             policy_errors: t.policy_errors,
         }
     }
@@ -146,6 +156,12 @@ pub struct Summary {
     /// Largest |command − reference| on the arms over the trials, rad (how far the jerk
     /// limiter strayed from the reference).
     pub tracking_max: f64,
+    /// Largest follower error over the trials, rad (see [`TrialRecord::follower_max`]).
+    pub follower_max: f64,
+    /// The reference's own largest |v|/vmax over the trials.
+    pub reference_v_ratio: f64,
+    /// The reference's own largest |a|/amax over the trials.
+    pub reference_a_ratio: f64,
     /// Stale chunks, summed.
     pub chunks_stale: u64,
     /// Policy errors, summed.
@@ -187,6 +203,9 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
                 violations_command: rs.iter().map(|r| r.violations_command).sum(),
                 violations_can: rs.iter().map(|r| r.violations_can).sum(),
                 tracking_max: rs.iter().map(|r| r.tracking_max).fold(0.0, f64::max),
+                follower_max: rs.iter().map(|r| r.follower_max).fold(0.0, f64::max),
+                reference_v_ratio: rs.iter().map(|r| r.reference_v_ratio).fold(0.0, f64::max),
+                reference_a_ratio: rs.iter().map(|r| r.reference_a_ratio).fold(0.0, f64::max),
                 chunks_stale: rs.iter().map(|r| u64::from(r.chunks_stale)).sum(),
                 policy_errors: rs.iter().map(|r| u64::from(r.policy_errors)).sum(),
                 task,
@@ -199,13 +218,15 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
 /// The results table: one row per (task, method): mean and lowest score, trials completed,
 /// mean completion time of the completed ones, trials ended by a failure, mean arm RMS
 /// jerk (rad/s³), mean and largest seam jump (rad), largest |command − reference| on the
-/// arms (rad) and limit violations on the commands / decoded CAN targets.
+/// arms (rad), the largest follower error (rad), the reference's own peak |v|/vmax and
+/// |a|/amax, and limit
+/// violations on the commands / decoded CAN targets.
 #[must_use]
 pub fn table(summaries: &[Summary]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<10} {:<12} {:>6} {:>6} {:>5} {:>7} {:>5} {:>9} {:>9} {:>8} {:>7} {:>9}",
+        "{:<10} {:<12} {:>6} {:>6} {:>5} {:>7} {:>5} {:>9} {:>9} {:>8} {:>7} {:>7} {:>6} {:>6} {:>9}",
         "task",
         "method",
         "score",
@@ -217,6 +238,9 @@ pub fn table(summaries: &[Summary]) -> String {
         "seam_mean",
         "seam_max",
         "trk_max",
+        "fol_max",
+        "ref_v",
+        "ref_a",
         "viol c/can"
     );
     let mut last = String::new();
@@ -227,7 +251,7 @@ pub fn table(summaries: &[Summary]) -> String {
         last.clone_from(&r.task);
         let _ = writeln!(
             s,
-            "{:<10} {:<12} {:>6.3} {:>6.3} {:>5} {:>7} {:>5} {:>9.1} {:>9.4} {:>8.4} {:>7.3} {:>9}",
+            "{:<10} {:<12} {:>6.3} {:>6.3} {:>5} {:>7} {:>5} {:>9.1} {:>9.4} {:>8.4} {:>7.3} {:>7.3} {:>6.2} {:>6.2} {:>9}",
             r.task,
             r.method,
             r.score_mean,
@@ -240,6 +264,9 @@ pub fn table(summaries: &[Summary]) -> String {
             r.seam_jump_mean,
             r.seam_jump_max,
             r.tracking_max,
+            r.follower_max,
+            r.reference_v_ratio,
+            r.reference_a_ratio,
             format!("{}/{}", r.violations_command, r.violations_can),
         );
     }
