@@ -23,7 +23,7 @@ use core::fmt;
 use heapless::Vec;
 use seam_can_protocol::{JointScale, Nmt, NmtCommand, NodeId, SyncFrame};
 use seam_hal::{CanFrame, Duration, Instant};
-use seam_limiter::{Limiter, LimiterError, Mode, State};
+use seam_limiter::{Limiter, LimiterError, Lookahead, Mode, State, Usage};
 
 /// Why a controller could not be made.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -412,9 +412,10 @@ impl Controller {
                 let mut state = [State::default(); MAX_DOF];
                 let status = self.scheduler.reference_state(now, &hold, &mut state);
                 // A seam: the reference's source changed since the last tick (a chunk was
-                // switched in, or the plan began or ended holding).
+                // switched in, or the plan began or ended holding), or the limiter joins the
+                // plan from holding.
                 let source = (self.scheduler.counters().executed, status);
-                let seam = self.ref_source.is_some_and(|s| s != source);
+                let seam = self.ref_source != Some(source);
                 for ((r, s), old) in self
                     .reference
                     .iter_mut()
@@ -430,7 +431,17 @@ impl Controller {
                     if let (Some(r), Some(c)) =
                         (state.get(range.clone()), self.command.get_mut(range))
                     {
-                        c.copy_from_slice(g.limiter.track(r, seam));
+                        let out = if seam {
+                            let ahead = Ahead {
+                                scheduler: &self.scheduler,
+                                now,
+                                first: g.first,
+                            };
+                            g.limiter.track_seam(r, &ahead)
+                        } else {
+                            g.limiter.track(r, false)
+                        };
+                        c.copy_from_slice(out);
                     }
                 }
             }
@@ -495,5 +506,20 @@ impl Controller {
             send(bus, SyncFrame { counter: None }.emit());
         }
         self.can.tx = self.can.tx.saturating_add(sent);
+    }
+}
+
+/// The plan's future for a group's limiter at a seam: its DoF's usage of the limits, read off
+/// the spline.
+struct Ahead<'a> {
+    scheduler: &'a Scheduler,
+    now: Instant,
+    /// The group's first DoF.
+    first: usize,
+}
+
+impl Lookahead for Ahead<'_> {
+    fn usage(&self, dof: usize, horizon: f64) -> Usage {
+        self.scheduler.usage(self.now, self.first + dof, horizon)
     }
 }

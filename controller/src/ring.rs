@@ -201,6 +201,51 @@ impl Chunk {
         (p, v, a)
     }
 
+    /// The peak |first|, |second| and |third| derivative of DoF `d`'s spline over frame
+    /// indices [`x0`, `x1`] (per frame, frame², frame³), exact: per segment the second
+    /// derivative is linear (its peak at an end), the third constant, and the first has its
+    /// extremum where the second crosses zero. Beyond the frames the plan holds (zero).
+    #[must_use]
+    pub fn usage(&self, d: usize, x0: f64, x1: f64) -> (f64, f64, f64) {
+        let last = self.last_index();
+        let (x0, x1) = (x0.max(0.0), x1.min(last));
+        // NaN bounds compare false: no span.
+        if self.h < 2 || x0.is_nan() || x1.is_nan() || x0 > x1 {
+            return (0.0, 0.0, 0.0);
+        }
+        let curv = |i: usize| -> f64 {
+            f64::from(
+                self.curv
+                    .get(i)
+                    .and_then(|r| r.get(d))
+                    .copied()
+                    .unwrap_or(0.0),
+            )
+        };
+        let (mut v, mut a, mut j) = (0.0f64, 0.0f64, 0.0f64);
+        let mut peak = |x: f64| {
+            let (_, dv, da) = self.sample_derivatives(d, x);
+            v = v.max(libm::fabs(dv));
+            a = a.max(libm::fabs(da));
+        };
+        let first = (x0 as usize).min(self.h - 2);
+        let end = (libm::ceil(x1) as usize).clamp(first + 1, self.h - 1);
+        for i in first..end {
+            let (lo, hi) = (x0.max(i as f64), x1.min((i + 1) as f64));
+            let (m0, m1) = (curv(i), curv(i + 1));
+            peak(lo);
+            peak(hi);
+            if m0 != m1 {
+                let zero = i as f64 + m0 / (m0 - m1);
+                if zero > lo && zero < hi {
+                    peak(zero);
+                }
+            }
+            j = j.max(libm::fabs(m1 - m0));
+        }
+        (v, a, j)
+    }
+
     /// Samples every DoF at `x` into `out` (its length bounds the DoF written).
     pub fn sample_all(&self, x: f64, out: &mut [f64]) {
         for (d, o) in out.iter_mut().enumerate().take(self.dof) {
@@ -345,6 +390,71 @@ mod tests {
         // Beyond the ends the plan holds.
         assert_eq!(c.sample_derivatives(0, 20.0).1, 0.0);
         assert_eq!(c.sample_derivatives(0, -1.0).2, 0.0);
+    }
+
+    #[test]
+    fn usage_is_the_peak_of_the_derivatives() {
+        let c = chunk(24, |i| {
+            (i as f32 * 0.4).sin() + 0.02 * (i as f32 * 2.1).cos()
+        });
+        for (x0, x1) in [(0.0, 23.0), (2.3, 7.9), (10.5, 10.6), (20.2, 30.0)] {
+            let (v, a, j) = c.usage(0, x0, x1);
+            // Dense sampling of the same interval never exceeds the exact peaks, and comes
+            // within a whisker of them.
+            let (mut sv, mut sa) = (0.0f64, 0.0f64);
+            let n = 20_000;
+            for k in 0..=n {
+                let x = x0 + (x1.min(23.0) - x0) * k as f64 / n as f64;
+                let (_, dv, da) = c.sample_derivatives(0, x);
+                sv = sv.max(dv.abs());
+                sa = sa.max(da.abs());
+            }
+            assert!(
+                sv <= v + 1e-9 && v - sv <= 1e-4,
+                "{x0}..{x1}: v {v} vs sampled {sv}"
+            );
+            assert!(
+                sa <= a + 1e-9 && a - sa <= 1e-4,
+                "{x0}..{x1}: a {a} vs sampled {sa}"
+            );
+            let first = x0 as usize;
+            let last = (x1.min(23.0).ceil() as usize).max(first + 1);
+            let jerk = (first..last)
+                .map(|i| (f64::from(c.curv[i + 1][0]) - f64::from(c.curv[i][0])).abs())
+                .fold(0.0, f64::max);
+            assert_eq!(j, jerk);
+        }
+        assert_eq!(c.usage(0, 30.0, 40.0), (0.0, 0.0, 0.0));
+    }
+
+    /// The interpolant bounds what frame noise does to the reference's jerk: a natural
+    /// cubic spline through frames 0.1 s apart turns white noise of 1 mm per frame into a
+    /// jerk of a few rad/s³, a fraction of any arm joint's limit (100–120 rad/s³ on the
+    /// default robot), so the limiter passes such a reference through.
+    #[test]
+    fn frame_noise_of_one_millimetre_gives_a_small_jerk() {
+        let frame_s = 0.1f64;
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut worst = 0.0f64;
+        for _ in 0..2000 {
+            let mut noise = [0.0f32; 24];
+            for n in noise.iter_mut() {
+                // xorshift64: uniform in [−1, 1] mm.
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                *n = ((state >> 11) as f64 / (1u64 << 53) as f64 * 2e-3 - 1e-3) as f32;
+            }
+            let c = chunk(24, |i| 0.3 * (i as f32 * 0.05).sin() + noise[i]);
+            let (_, _, j) = c.usage(0, 0.0, 23.0);
+            worst = worst.max(j / (frame_s * frame_s * frame_s));
+        }
+        println!("1 mm of frame noise: worst spline jerk {worst:.2} rad/s³ over 2000 chunks");
+        assert!(worst > 1.0, "the noise must show: {worst}");
+        assert!(
+            worst < 25.0,
+            "1 mm of frame noise gave a jerk of {worst} rad/s³"
+        );
     }
 
     #[test]

@@ -55,7 +55,7 @@ use crate::ring::{Chunk, ChunkRing};
 use crate::weights::{Schedule, Weights};
 use core::fmt;
 use seam_hal::{Duration, Instant};
-use seam_limiter::State;
+use seam_limiter::{State, Usage};
 
 /// Slots in the chunk ring.
 pub const RING_SLOTS: usize = 4;
@@ -564,6 +564,27 @@ impl Scheduler {
             };
         }
         status
+    }
+
+    /// What the reference uses of DoF `d`'s limits over the `horizon` seconds from `t`: the
+    /// peaks of the plan's spline (exact; see [`Chunk::usage`]) up to where it holds. A held
+    /// reference uses nothing.
+    #[must_use]
+    pub fn usage(&self, t: Instant, d: usize, horizon: f64) -> Usage {
+        let Some((plan, x, PlanStatus::Active)) = self.locate(t) else {
+            return Usage::default();
+        };
+        let frame_s = self.frame_us() as f64 * 1e-6;
+        let end = match self.method {
+            Method::Sync => self.bounds.s as f64,
+            _ => plan.last_index(),
+        };
+        let (v, a, j) = plan.usage(d, x, (x + horizon / frame_s).min(end));
+        Usage {
+            v: v / frame_s,
+            a: a / (frame_s * frame_s),
+            j: j / (frame_s * frame_s * frame_s),
+        }
     }
 
     /// Decides at `now` whether a request is due; if so it is prepared and

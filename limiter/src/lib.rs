@@ -21,4 +21,4 @@ mod sample;
 
 pub use limiter::{Limiter, LimiterError, LimiterStats, Mode};
 pub use limits::{JointLimits, LimitsError};
-pub use offset::State;
+pub use offset::{Lookahead, State, Usage};

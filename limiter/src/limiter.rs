@@ -24,7 +24,7 @@
 
 use crate::follower::{Follower, Law};
 use crate::limits::{JointLimits, LimitsError};
-use crate::offset::{Offset, State};
+use crate::offset::{Lookahead, Offset, State, Usage};
 use crate::reference::{RefEvent, Tracker};
 use crate::sample::{Bounds, History};
 use alloc::boxed::Box;
@@ -441,7 +441,7 @@ impl<const N: usize> Limiter<N> {
                 seam: matches!(seen, RefEvent::Jump(j) if libm::fabs(j) > l.amax * dt * dt),
             };
         }
-        self.follow(&ticks);
+        self.follow(&ticks, None);
         self.finish()
     }
 
@@ -455,6 +455,22 @@ impl<const N: usize> Limiter<N> {
     /// A reference of the wrong length or with a non-finite value counts as no reference:
     /// the group stops (Stopping, then Holding) and the event is counted.
     pub fn track(&mut self, reference: &[State], seam: bool) -> &[f64] {
+        self.track_with(reference, seam, None)
+    }
+
+    /// [`Limiter::track`] at a seam whose reference's future the caller knows: the seam
+    /// offsets are planned with the headroom the reference will leave while they run
+    /// (`ahead`'s [`Usage`] from this tick on), instead of the headroom it left before the seam.
+    pub fn track_seam(&mut self, reference: &[State], ahead: &dyn Lookahead) -> &[f64] {
+        self.track_with(reference, true, Some(ahead))
+    }
+
+    fn track_with(
+        &mut self,
+        reference: &[State],
+        seam: bool,
+        ahead: Option<&dyn Lookahead>,
+    ) -> &[f64] {
         let ok = reference.len() == self.dof && reference.iter().all(State::is_finite);
         if !ok {
             return self.refuse();
@@ -473,7 +489,7 @@ impl<const N: usize> Limiter<N> {
                 seam,
             };
         }
-        self.follow(&ticks);
+        self.follow(&ticks, ahead);
         self.finish()
     }
 
@@ -488,12 +504,12 @@ impl<const N: usize> Limiter<N> {
     }
 
     /// Offsets and follower, per DoF, for this tick's reference.
-    fn follow(&mut self, ticks: &[RefTick; N]) {
+    fn follow(&mut self, ticks: &[RefTick; N], ahead: Option<&dyn Lookahead>) {
         let dt = self.dt;
         // From a stop or hold, every DoF joins the reference afresh.
         let join = matches!(self.mode, Mode::Stopping | Mode::Holding);
         let mut following = false;
-        for (d, t) in self.dofs.iter_mut().zip(ticks).take(self.dof) {
+        for (i, (d, t)) in self.dofs.iter_mut().zip(ticks).take(self.dof).enumerate() {
             let lim = d.bounds.lim;
             // The reference's motion as far as the joint can follow it: a reference faster
             // than the limits is rejoined and measured as if it moved at them.
@@ -514,7 +530,13 @@ impl<const N: usize> Limiter<N> {
                 // no error, whatever it was doing.
                 d.follower.restart(d.out);
                 let start = d.coasting().minus(&r);
-                let (eo, ok) = d.offset.start(&start, &lim);
+                let future =
+                    |h: f64| -> Usage { ahead.map_or(Usage::default(), |a| a.usage(i, h)) };
+                let (eo, ok) = d.offset.start(
+                    &start,
+                    &lim,
+                    ahead.map(|_| &future as &dyn Fn(f64) -> Usage),
+                );
                 if d.offset.active() {
                     self.stats.offsets_planned += 1;
                 }

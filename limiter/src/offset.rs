@@ -28,6 +28,9 @@ const FLOOR_A: f64 = 0.3;
 const FLOOR_J: f64 = 0.3;
 /// Time constant of the peak-holds of the reference's |v|, |a|, |j|, s.
 const PEAK_TAU: f64 = 0.2;
+/// Horizon of the reference's known future for the first of the two plans at a seam, s (a
+/// typical rejoin's duration).
+const FIRST_HORIZON: f64 = 0.3;
 
 /// A continuous state (position, velocity, acceleration) in a joint's unit and seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -62,12 +65,46 @@ impl State {
     }
 }
 
-/// Peak-holds of the reference's |v|, |a|, |j|: what the reference uses of the limits.
+/// What a reference uses of the limits over a span of time: its peak |v|, |a| and |j|.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Usage {
+    /// Peak |velocity|, unit/s.
+    pub v: f64,
+    /// Peak |acceleration|, unit/s².
+    pub a: f64,
+    /// Peak |jerk|, unit/s³.
+    pub j: f64,
+}
+
+impl Usage {
+    /// The larger of each component.
+    #[must_use]
+    pub fn max(self, o: Usage) -> Usage {
+        Usage {
+            v: self.v.max(o.v),
+            a: self.a.max(o.a),
+            j: self.j.max(o.j),
+        }
+    }
+
+    fn is_finite(&self) -> bool {
+        self.v.is_finite() && self.a.is_finite() && self.j.is_finite()
+    }
+}
+
+/// The reference's future, where the caller knows it (the plan's spline): what it uses of the
+/// limits from the seam on. A seam offset planned with it leaves exactly the headroom the
+/// reference will need while the offset runs.
+pub trait Lookahead {
+    /// The reference's [`Usage`] of DoF `dof` (index within the group) over the next
+    /// `horizon` seconds from the tick being computed.
+    fn usage(&self, dof: usize, horizon: f64) -> Usage;
+}
+
+/// Peak-holds of the reference's |v|, |a|, |j|: what the reference has used of the limits.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub(crate) struct Peaks {
-    v: f64,
-    a: f64,
-    j: f64,
+    held: Usage,
     /// The reference's last state, for its extrapolation over a plan.
     now: State,
 }
@@ -76,9 +113,10 @@ impl Peaks {
     /// Takes the reference's state and jerk of one tick.
     pub(crate) fn update(&mut self, s: &State, j: f64, dt: f64) {
         let k = libm::exp(-dt / PEAK_TAU);
-        self.v = libm::fabs(s.v).max(self.v * k);
-        self.a = libm::fabs(s.a).max(self.a * k);
-        self.j = libm::fabs(j).max(self.j * k);
+        let h = &mut self.held;
+        h.v = libm::fabs(s.v).max(h.v * k);
+        h.a = libm::fabs(s.a).max(h.a * k);
+        h.j = libm::fabs(j).max(h.j * k);
         self.now = *s;
     }
 
@@ -86,13 +124,14 @@ impl Peaks {
     /// seconds if it keeps changing at the peak jerk. Only for a reference whose jerk is
     /// within `jmax/2`: the jerk of a jerky one (a ripple) oscillates, and extrapolating it
     /// would leave the offset no room.
-    fn over(&self, t: f64, lim: &JointLimits) -> Peaks {
-        if self.j > 0.5 * lim.jmax {
-            return *self;
+    fn over(&self, t: f64, lim: &JointLimits) -> Usage {
+        let h = self.held;
+        if h.j > 0.5 * lim.jmax {
+            return h;
         }
-        Peaks {
-            a: self.a.max(libm::fabs(self.now.a) + self.j * t),
-            ..*self
+        Usage {
+            a: h.a.max(libm::fabs(self.now.a) + h.j * t),
+            ..h
         }
     }
 }
@@ -202,11 +241,18 @@ impl Offset {
     /// Plans the offset from `start` to zero. Returns the offset at the next tick (the
     /// plan's start) and whether a plan was found.
     ///
-    /// The headroom is planned twice: once from the peak-holds, then with the acceleration
-    /// the reference reaches over that plan's duration (see [`Peaks::over`]), so that the
-    /// reference and the offset together stay inside the limits while the reference keeps
-    /// accelerating.
-    pub(crate) fn start(&mut self, start: &State, lim: &JointLimits) -> (f64, bool) {
+    /// The headroom is planned twice. With the reference's future known (`ahead`, its usage
+    /// over a horizon from now): once with its usage over [`FIRST_HORIZON`], then with its
+    /// usage over the first plan's duration and a margin. Without it: once from the
+    /// peak-holds of its past, then with the acceleration it reaches over that plan's
+    /// duration (see [`Peaks::over`]). Either way the reference and the offset together stay
+    /// inside the limits while the reference keeps moving.
+    pub(crate) fn start(
+        &mut self,
+        start: &State,
+        lim: &JointLimits,
+        ahead: Option<&dyn Fn(f64) -> Usage>,
+    ) -> (f64, bool) {
         self.t = 0.0;
         self.active = false;
         let tiny = 1e-12 * (1.0 + libm::fabs(lim.max) + libm::fabs(lim.min));
@@ -219,12 +265,19 @@ impl Offset {
         {
             return (0.0, true);
         }
-        let first = self.peaks;
+        let first = match ahead {
+            Some(f) => f(FIRST_HORIZON),
+            None => self.peaks.held,
+        };
         if !self.plan_with(start, lim, &first) {
             return (0.0, false);
         }
-        let wider = first.over(self.plan.traj.get_duration(), lim);
-        if wider.a > first.a && !self.plan_with(start, lim, &wider) {
+        let t = self.plan.traj.get_duration();
+        let wider = match ahead {
+            Some(f) => f(t * 1.25 + 0.02).max(first),
+            None => self.peaks.over(t, lim),
+        };
+        if wider != first && !self.plan_with(start, lim, &wider) {
             return (0.0, false);
         }
         self.active = true;
@@ -232,15 +285,14 @@ impl Offset {
     }
 
     /// One Ruckig plan from `start` to zero with the headroom the peaks `pk` leave.
-    fn plan_with(&mut self, start: &State, lim: &JointLimits, pk: &Peaks) -> bool {
+    fn plan_with(&mut self, start: &State, lim: &JointLimits, pk: &Usage) -> bool {
+        if !pk.is_finite() {
+            return false;
+        }
         // A start beyond these (the output still carrying the old plan's motion) is braked
         // into them first, by Ruckig.
-        let vmax = (SHARE * lim.vmax - pk.v)
-            .max(FLOOR_V * lim.vmax)
-            .max(libm::fabs(start.v));
-        let amax = (SHARE * lim.amax - pk.a)
-            .max(FLOOR_A * lim.amax)
-            .max(libm::fabs(start.a));
+        let vmax = (SHARE * lim.vmax - pk.v).max(FLOOR_V * lim.vmax);
+        let amax = (SHARE * lim.amax - pk.a).max(FLOOR_A * lim.amax);
         let jmax = (SHARE_J * lim.jmax - pk.j).max(FLOOR_J * lim.jmax);
         if !vmax.is_finite() || !amax.is_finite() || !jmax.is_finite() {
             return false;

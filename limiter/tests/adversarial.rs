@@ -6,7 +6,7 @@ mod common;
 
 use common::*;
 use proptest::prelude::*;
-use seam_limiter::{JointLimits, Limiter};
+use seam_limiter::{JointLimits, Limiter, Lookahead, State, Usage};
 
 /// One tick of input for the whole group.
 #[derive(Clone, Debug)]
@@ -123,11 +123,84 @@ proptest! {
                 }
             }
         }
-        for i in 0..3 {
-            if let Err(e) = check(&LIMITS[i], &out[i], DT) {
-                prop_assert!(false, "dof {}: {} (stats {:?})", i, e, lim.stats());
+        limits_held(&out, &lim)?;
+    }
+
+    /// The controller's path: analytic states whatever their values (jumps, velocities and
+    /// accelerations far beyond the limits, non-finite), seams declared at random, and a
+    /// future at the seams that may lie (any usage, negative, huge or NaN). The limits hold
+    /// just the same.
+    #[test]
+    fn limits_hold_for_any_state_and_any_declared_future(
+        ticks in prop::collection::vec((state_tick(), 0u8..4, usage()), 1..300),
+    ) {
+        let mut lim = Limiter::<8>::new(&LIMITS, DT).unwrap();
+        lim.reset(&[0.0, 0.0, 0.0]);
+        let mut out: Vec<Vec<f64>> = vec![vec![0.0; 3]; 3];
+        for (k, (states, seam, future)) in ticks.iter().enumerate() {
+            let t = k as f64 * DT;
+            let r: Vec<State> = states
+                .iter()
+                .enumerate()
+                .map(|(i, s)| State {
+                    p: s.p + 0.5 * (t + i as f64).sin(),
+                    ..*s
+                })
+                .collect();
+            let o = match seam {
+                0 | 1 => lim.track(&r, *seam == 1).to_vec(),
+                2 => lim.track_seam(&r, &Claimed(*future)).to_vec(),
+                _ => lim.step_stop().to_vec(),
+            };
+            prop_assert_eq!(o.len(), 3);
+            for i in 0..3 {
+                out[i].push(o[i]);
             }
         }
-        prop_assert_eq!(lim.stats().position_clamps, 0);
+        limits_held(&out, &lim)?;
     }
+}
+
+/// Every DoF's output keeps its limits, and the last-resort position clamp never acted.
+fn limits_held(out: &[Vec<f64>], lim: &Limiter<8>) -> Result<(), TestCaseError> {
+    for (i, o) in out.iter().enumerate() {
+        if let Err(e) = check(&LIMITS[i], o, DT) {
+            prop_assert!(false, "dof {}: {} (stats {:?})", i, e, lim.stats());
+        }
+    }
+    prop_assert_eq!(lim.stats().position_clamps, 0);
+    Ok(())
+}
+
+/// A future that says whatever it was given.
+struct Claimed(Usage);
+
+impl Lookahead for Claimed {
+    fn usage(&self, _dof: usize, _horizon: f64) -> Usage {
+        self.0
+    }
+}
+
+fn value() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        8 => -1.0f64..1.0,
+        2 => -100.0f64..100.0,
+        1 => prop_oneof![Just(f64::NAN), Just(f64::INFINITY), Just(-1e300), Just(0.0)],
+    ]
+}
+
+fn state() -> impl Strategy<Value = State> {
+    (value(), value(), value()).prop_map(|(p, v, a)| State {
+        p,
+        v: v * 3.0,
+        a: a * 20.0,
+    })
+}
+
+fn state_tick() -> impl Strategy<Value = [State; 3]> {
+    [state(), state(), state()]
+}
+
+fn usage() -> impl Strategy<Value = Usage> {
+    (value(), value(), value()).prop_map(|(v, a, j)| Usage { v, a, j: j * 100.0 })
 }

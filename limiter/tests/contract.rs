@@ -3,7 +3,7 @@
 mod common;
 
 use common::*;
-use seam_limiter::{JointLimits, Limiter, Mode, State};
+use seam_limiter::{JointLimits, Limiter, Lookahead, Mode, State, Usage};
 
 fn sine(t: f64) -> (f64, f64, f64) {
     (
@@ -185,6 +185,114 @@ fn seam_steps_rejoin_in_bounded_time_without_chatter() {
                 r.rms_ref
             );
             assert_eq!(r.flips, 0, "step {d} at {at}: chatter");
+        }
+    }
+}
+
+/// The sine's future from tick `k0`, as the controller gives it at a seam: its peak |v|, |a|,
+/// |j| over the horizon (sampled every tick; the sine's jerk is `−4·cos 2t`).
+struct SineAhead {
+    k0: usize,
+}
+
+impl Lookahead for SineAhead {
+    fn usage(&self, _dof: usize, horizon: f64) -> Usage {
+        let n = (horizon / DT).ceil() as usize;
+        (self.k0..=self.k0 + n).fold(Usage::default(), |u, k| {
+            let t = k as f64 * DT;
+            let (_, v, a) = sine(t);
+            u.max(Usage {
+                v: v.abs(),
+                a: a.abs(),
+                j: (4.0 * (2.0 * t).cos()).abs(),
+            })
+        })
+    }
+}
+
+/// A step of `d` at tick `k_step` on the sine, through the controller's path (analytic state,
+/// the seam declared; with `future`, its future known too). Returns the output and reference
+/// samples (with the three history samples), the offset plan's duration and the limiter.
+fn track_step(
+    d: f64,
+    k_step: usize,
+    future: bool,
+) -> (Vec<f64>, Vec<f64>, Option<f64>, Limiter<8>) {
+    let state = |k: usize| {
+        let (p, v, a) = sine(k as f64 * DT);
+        State {
+            p: p + if k >= k_step { d } else { 0.0 },
+            v,
+            a,
+        }
+    };
+    let mut lim = Limiter::<8>::new(&[JOINT], DT).unwrap();
+    let (p0, v0, a0) = sine(0.0);
+    lim.reset_state(&[p0], &[v0], &[a0]);
+    let mut out = state_history(p0, v0, a0, DT).to_vec();
+    let mut refs = out.clone();
+    let mut plan = None;
+    for k in 1..=1000 {
+        let r = state(k);
+        let o = if k == k_step && future {
+            lim.track_seam(&[r], &SineAhead { k0: k })[0]
+        } else {
+            lim.track(&[r], k == k_step)[0]
+        };
+        out.push(o);
+        refs.push(r.p);
+        if k == k_step {
+            plan = lim.plan_duration();
+        }
+    }
+    (out, refs, plan, lim)
+}
+
+/// The controller's path for every step of the table: analytic state, an explicit seam and
+/// the reference's future known at it. The offset is planned with the headroom the sine will
+/// leave, so every step, 0.5 rad included, is rejoined when its plan ends (+3 ticks), bit for
+/// bit, with no follower correction at all.
+#[test]
+fn seam_steps_with_a_known_future_rejoin_with_their_plan() {
+    for d in [0.01, 0.1, 0.5, -0.01, -0.1, -0.5] {
+        for at in [0.3, 1.0, 2.1] {
+            let k_step = (at / DT) as usize;
+            let (out, refs, plan, lim) = track_step(d, k_step, true);
+            check(&JOINT, &out, DT).unwrap_or_else(|e| panic!("step {d} at {at}: {e}"));
+            let plan = plan.expect("the seam plans an offset");
+            let idx = k_step + 2;
+            let last_bad = (0..out.len()).rev().find(|&i| out[i] != refs[i]).unwrap();
+            let rejoin = (last_bad + 1 - idx) as f64 * DT;
+            let r2r = rest_to_rest(&JOINT, d.abs());
+            // The plan is no slower than rest-to-rest at the headroom the sine leaves at
+            // worst (its peaks |v| 1, |a| 2, |j| 4 off the shared limits).
+            let headroom = JointLimits {
+                vmax: 0.98 * JOINT.vmax - 1.0,
+                amax: 0.98 * JOINT.amax - 2.0,
+                jmax: 0.95 * JOINT.jmax - 4.0,
+                ..JOINT
+            };
+            let r2r_headroom = rest_to_rest(&headroom, d.abs());
+            let s = lim.stats();
+            println!(
+                "known future, step {d:>5} rad at {at} s: rejoined exactly after {rejoin:.3} s, \
+                 offset plan {plan:.3} s, rest-to-rest at the full limits {r2r:.3} s, at the worst headroom {r2r_headroom:.3} s; \
+                 linear {} min-time {} clamped {}",
+                s.linear_ticks, s.min_time_ticks, s.clamped
+            );
+            assert!(
+                rejoin <= plan + 3.0 * DT,
+                "step {d} at {at}: {rejoin} vs {plan}"
+            );
+            assert!(
+                plan <= r2r_headroom + 3.0 * DT,
+                "step {d} at {at}: plan {plan} vs {r2r_headroom}"
+            );
+            assert_eq!(
+                (s.linear_ticks, s.min_time_ticks, s.clamped),
+                (0, 0, 0),
+                "step {d} at {at}: the follower had to correct"
+            );
         }
     }
 }
@@ -462,28 +570,7 @@ fn a_jerky_reference_with_seams_is_tracked_closely() {
 #[test]
 fn an_explicit_seam_with_analytic_state_rejoins_with_its_plan() {
     let k_step = 250;
-    let state = |k: usize| {
-        let (p, v, a) = sine(k as f64 * DT);
-        State {
-            p: p + if k >= k_step { 0.1 } else { 0.0 },
-            v,
-            a,
-        }
-    };
-    let mut lim = Limiter::<8>::new(&[JOINT], DT).unwrap();
-    let (p0, v0, a0) = sine(0.0);
-    lim.reset_state(&[p0], &[v0], &[a0]);
-    let mut out = state_history(p0, v0, a0, DT).to_vec();
-    let mut refs = out.clone();
-    let mut plan = None;
-    for k in 1..=1000 {
-        let r = state(k);
-        out.push(lim.track(&[r], k == k_step)[0]);
-        refs.push(r.p);
-        if k == k_step {
-            plan = lim.plan_duration();
-        }
-    }
+    let (out, refs, plan, lim) = track_step(0.1, k_step, false);
     check(&JOINT, &out, DT).unwrap();
     let plan = plan.expect("the seam plans an offset");
     let idx = k_step + 2;
