@@ -9,8 +9,8 @@ pub fn sim_table(reports: &[SimReport]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<12} {:>5} {:>5} {:>5} {:>5} {:>6} {:>6} {:>5} {:>5} {:>6} {:>6} {:>6} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8}",
-        "method", "recv", "exec", "stale", "rej", "d_med", "d_p95", "undr", "viol", "v/vmx", "a/amx", "j/jmx", "jump_mean", "jump_max", "jerk_arm", "trk_rms", "trk_max", "fol_max", "ref_v/vm", "ref_a/am"
+        "{:<12} {:>5} {:>5} {:>5} {:>5} {:>6} {:>6} {:>5} {:>5} {:>6} {:>6} {:>6} {:>9} {:>9} {:>8} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8}",
+        "method", "recv", "exec", "stale", "rej", "d_med", "d_p95", "undr", "viol", "v/vmx", "a/amx", "j/jmx", "jump_mean", "jump_max", "rejoin", "jerk_arm", "trk_rms", "trk_max", "fol_max", "ref_v/vm", "ref_a/am"
     );
     for r in reports {
         let arm = r
@@ -21,7 +21,7 @@ pub fn sim_table(reports: &[SimReport]) -> String {
             .fold(0.0, f64::max);
         let _ = writeln!(
             s,
-            "{:<12} {:>5} {:>5} {:>5} {:>5} {:>6} {:>6} {:>5} {:>5} {:>6.3} {:>6.3} {:>6.3} {:>9.4} {:>9.4} {:>9.2} {:>8.4} {:>8.4} {:>8.4} {:>8.2} {:>8.2}",
+            "{:<12} {:>5} {:>5} {:>5} {:>5} {:>6} {:>6} {:>5} {:>5} {:>6.3} {:>6.3} {:>6.3} {:>9.4} {:>9.4} {:>8.4} {:>9.2} {:>8.4} {:>8.4} {:>8.4} {:>8.2} {:>8.2}",
             r.method,
             r.chunks_received,
             r.chunks_executed,
@@ -36,6 +36,7 @@ pub fn sim_table(reports: &[SimReport]) -> String {
             r.limits.max_j_ratio,
             r.seam_jump_mean,
             r.seam_jump_max,
+            r.rejoin_peak_max,
             arm,
             r.tracking_rms,
             r.tracking_max,

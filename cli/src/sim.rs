@@ -20,12 +20,14 @@
 //! themselves would measure quantisation noise (one count at 250 Hz is a jerk step of
 //! 1/(cpu·δ³)), so the CAN-side check allows exactly that quantisation bound.
 
+use rsruckig::prelude::{InputParameter, Ruckig, ThrowErrorHandler, Trajectory};
 use seam_can_protocol::{Direction, Message};
 use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
 use seam_controller::schedule::{Method, RequestView};
 use seam_controller::uplink::{Event, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState, TickInput};
 use seam_hal::{CanFrame, Duration, Instant};
+use seam_limiter::{JointLimits, State};
 use seam_sim_bus::drive::{Cia402Drive, InjectedFault};
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
@@ -245,13 +247,18 @@ pub struct SimReport {
     pub can_violations: u64,
     /// Largest |decoded CAN target − command|, in counts.
     pub can_quantisation_counts: f64,
-    /// Seam jump (reference discontinuity at a switch, before the limiter) over revolute
-    /// joints, rad: mean.
+    /// Seam jump (reference discontinuity at a switch between plans, before the limiter)
+    /// over revolute joints, rad: mean.
     pub seam_jump_mean: f64,
     /// Seam jump, rad: max.
     pub seam_jump_max: f64,
     /// Switches measured.
     pub switches: u32,
+    /// Largest peak |error| of the time-optimal rejoin (Ruckig at the joint's limits) from
+    /// the error state at a switch or at joining a plan from holding (output less the new
+    /// reference, in position, velocity and acceleration) over revolute joints, rad: what a
+    /// rejoin within the limits costs, for comparison with `tracking_max`.
+    pub rejoin_peak_max: f64,
     /// RMS over revolute joints of (command − reference) while running, rad.
     pub tracking_rms: f64,
     /// Largest |command − reference| over revolute joints while running, rad.
@@ -336,6 +343,59 @@ impl Diff {
         let a = (p3 - 2.0 * p2 + p1) / (dt * dt);
         let j = (p3 - 3.0 * p2 + 3.0 * p1 - p0) / (dt * dt * dt);
         Some((v, a, j))
+    }
+}
+
+/// The output state `out` less the reference's `r`, the reference's velocity and
+/// acceleration clamped into the limits (as the limiter rejoins a reference faster than the
+/// limits: as if it moved at them).
+fn rejoin_error(out: State, r: State, lim: &JointLimits) -> State {
+    State {
+        p: out.p - r.p,
+        v: out.v - r.v.clamp(-lim.vmax, lim.vmax),
+        a: out.a - r.a.clamp(-lim.amax, lim.amax),
+    }
+}
+
+/// The peak error of time-optimal rejoins: per switch and joint, Ruckig plans the error
+/// state to zero at the joint's limits and the plan's position extremum is kept.
+struct RejoinBound {
+    otg: Ruckig<1, ThrowErrorHandler>,
+    input: InputParameter<1>,
+    traj: Trajectory<1>,
+    max: f64,
+}
+
+impl RejoinBound {
+    fn new(dt: f64) -> Self {
+        RejoinBound {
+            otg: Ruckig::new(None, dt),
+            input: InputParameter::new(None),
+            traj: Trajectory::new(None),
+            max: 0.0,
+        }
+    }
+
+    fn add(&mut self, e: State, lim: &JointLimits) {
+        let i = &mut self.input;
+        i.current_position[0] = e.p;
+        i.current_velocity[0] = e.v;
+        i.current_acceleration[0] = e.a;
+        i.target_position[0] = 0.0;
+        i.target_velocity[0] = 0.0;
+        i.target_acceleration[0] = 0.0;
+        i.max_velocity[0] = lim.vmax;
+        i.max_acceleration[0] = lim.amax;
+        i.max_jerk[0] = lim.jmax;
+        let peak = match self.otg.calculate(&self.input, &mut self.traj) {
+            Ok(_) => {
+                let b = self.traj.get_position_extrema()[0];
+                b.max.abs().max(b.min.abs())
+            }
+            // No plan (a state Ruckig cannot start from): count the jump itself.
+            Err(_) => e.p.abs(),
+        };
+        self.max = self.max.max(peak);
     }
 }
 
@@ -496,6 +556,11 @@ pub fn run_observed(
     let mut last_speed = 0.0f64;
     let mut before = [0.0f64; MAX_DOF];
     let mut after = [0.0f64; MAX_DOF];
+    let mut held = [0.0f64; MAX_DOF];
+    // The commanded state (p, v, a) of the last tick, by finite differences.
+    let mut out_state = vec![State::default(); dof];
+    let mut ref_after = [State::default(); MAX_DOF];
+    let mut rejoin = RejoinBound::new(dt);
     let mut actual = vec![0.0f64; dof];
     while now < end {
         world.run_until(now);
@@ -511,7 +576,6 @@ pub fn run_observed(
         while let Some((t_arr, d)) = net.receive(Toward::Controller, now) {
             let running = ctl.state() == SafetyState::Running;
             let hold: Vec<f64> = ctl.command().to_vec();
-            let had_plan = ctl.scheduler().plan().is_some();
             let _ = ctl.scheduler().reference(now, &hold, &mut before);
             let chunks_before = uplink.counters().chunks + uplink.counters().chunks_invalid;
             scope(Call::Datagram, true);
@@ -525,8 +589,13 @@ pub fn run_observed(
                 },
                 false,
             );
-            if matches!(r, Ok(Event::Chunk(_))) && had_plan && running {
+            if matches!(r, Ok(Event::Chunk(_))) && running {
                 let _ = ctl.scheduler().reference(now, &hold, &mut after);
+                let _ = ctl.scheduler().reference_state(now, &hold, &mut ref_after);
+                for d in (0..dof).filter(|d| revolute[*d]) {
+                    let lim = &joints[d].1.limits;
+                    rejoin.add(rejoin_error(out_state[d], ref_after[d], lim), lim);
+                }
                 let jump = (0..dof)
                     .filter(|d| revolute[*d])
                     .map(|d| (after[d] - before[d]).abs())
@@ -553,6 +622,10 @@ pub fn run_observed(
             }
         }
         tx_buf.clear();
+        let was_running = ctl.state() == SafetyState::Running;
+        for (p, c) in held.iter_mut().zip(ctl.command()) {
+            *p = *c;
+        }
         scope(Call::Tick, true);
         ctl.tick(now, TickInput { estop }, &mut |bus, f: CanFrame| {
             // Capacity is reserved up front: pushing here does not allocate.
@@ -580,6 +653,16 @@ pub fn run_observed(
         let cmd = ctl.command();
         let reference = ctl.reference();
         ctl.modified_reference(&mut modified);
+        if state == SafetyState::Running && !was_running {
+            // Joining a plan from holding (the first chunk, or a chunk after an underrun or
+            // a stop) is rejoined like a seam, from the held position.
+            for d in (0..dof).filter(|d| revolute[*d]) {
+                if let Some(r) = ctl.reference_state().get(d) {
+                    let lim = &joints[d].1.limits;
+                    rejoin.add(rejoin_error(State::rest(held[d]), *r, lim), lim);
+                }
+            }
+        }
         if state == SafetyState::Enabling {
             // Targets follow the drives' feedback until they are enabled; the limiter takes
             // over from their positions, so measurement starts there.
@@ -590,10 +673,12 @@ pub fn run_observed(
         for d in 0..dof {
             let j = &joints[d].1;
             let lim = &j.limits;
+            out_state[d] = State::rest(cmd[d]);
             if state == SafetyState::Enabling {
                 continue;
             }
             if let Some((v, a, jerk)) = diffs[d].push(cmd[d], dt) {
+                out_state[d] = State { p: cmd[d], v, a };
                 let rv = v.abs() / lim.vmax;
                 let ra = a.abs() / lim.amax;
                 let rj = jerk.abs() / lim.jmax;
@@ -696,6 +781,7 @@ pub fn run_observed(
         },
         seam_jump_max: jump_max,
         switches,
+        rejoin_peak_max: rejoin.max,
         tracking_rms: rms(track_sq, track_n),
         tracking_max: track_max,
         follower_max: follow_max,
@@ -773,6 +859,7 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         can_quantisation_counts: 0.0,
         seam_jump_mean: 0.0,
         seam_jump_max: 0.0,
+        rejoin_peak_max: 0.0,
         switches: 0,
         tracking_rms: 0.0,
         tracking_max: 0.0,

@@ -48,6 +48,9 @@ pub struct TrialRecord {
     pub seam_jump_mean: f64,
     /// Largest seam jump, rad.
     pub seam_jump_max: f64,
+    /// Largest peak error of a time-optimal rejoin of a switch, rad (see
+    /// [`SimReport::rejoin_peak_max`](crate::sim::SimReport::rejoin_peak_max)).
+    pub rejoin_peak_max: f64,
     /// Limit violations on the commanded positions.
     pub violations_command: u64,
     /// Limit violations on the decoded CAN targets.
@@ -62,7 +65,7 @@ pub struct TrialRecord {
     pub underruns: u32,
     /// RMS of command − reference over revolute joints while running, rad.
     pub tracking_rms: f64,
-    /// Largest |command − reference| over the arm joints while running, rad.
+    /// Largest |command − reference| over revolute joints while running, rad.
     pub tracking_max: f64,
     /// Largest |command − (reference + the limiter's planned seam offsets)| over revolute
     /// joints while running, rad.
@@ -106,6 +109,7 @@ impl TrialRecord {
             rms_jerk_arm: arm_jerk(r),
             seam_jump_mean: r.seam_jump_mean,
             seam_jump_max: r.seam_jump_max,
+            rejoin_peak_max: r.rejoin_peak_max,
             violations_command: r.limits.violations,
             violations_can: r.can_violations,
             chunks_executed: r.chunks_executed,
@@ -113,7 +117,7 @@ impl TrialRecord {
             chunks_skipped: r.chunks_skipped,
             underruns: r.underruns,
             tracking_rms: r.tracking_rms,
-            tracking_max: t.tracking_max,
+            tracking_max: r.tracking_max,
             follower_max: r.follower_max,
             reference_v_ratio: r.reference_v_ratio,
             reference_a_ratio: r.reference_a_ratio,
@@ -149,12 +153,17 @@ pub struct Summary {
     pub seam_jump_mean: f64,
     /// Largest seam jump over the trials, rad.
     pub seam_jump_max: f64,
+    /// Largest time-optimal rejoin peak over the trials, rad.
+    pub rejoin_peak_max: f64,
+    /// Largest excess of a trial's `tracking_max` over its `rejoin_peak_max`, rad: how much
+    /// further than a time-optimal rejoin of its worst switch the command strayed.
+    pub tracking_excess: f64,
     /// Command limit violations, summed.
     pub violations_command: u64,
     /// CAN limit violations, summed.
     pub violations_can: u64,
-    /// Largest |command − reference| on the arms over the trials, rad (how far the jerk
-    /// limiter strayed from the reference).
+    /// Largest |command − reference| over revolute joints over the trials, rad (how far
+    /// the jerk limiter strayed from the reference).
     pub tracking_max: f64,
     /// Largest follower error over the trials, rad (see [`TrialRecord::follower_max`]).
     pub follower_max: f64,
@@ -200,6 +209,11 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
                 rms_jerk_arm: mean(rs.iter().map(|r| r.rms_jerk_arm)).unwrap_or(0.0),
                 seam_jump_mean: mean(rs.iter().map(|r| r.seam_jump_mean)).unwrap_or(0.0),
                 seam_jump_max: rs.iter().map(|r| r.seam_jump_max).fold(0.0, f64::max),
+                rejoin_peak_max: rs.iter().map(|r| r.rejoin_peak_max).fold(0.0, f64::max),
+                tracking_excess: rs
+                    .iter()
+                    .map(|r| r.tracking_max - r.rejoin_peak_max)
+                    .fold(f64::NEG_INFINITY, f64::max),
                 violations_command: rs.iter().map(|r| r.violations_command).sum(),
                 violations_can: rs.iter().map(|r| r.violations_can).sum(),
                 tracking_max: rs.iter().map(|r| r.tracking_max).fold(0.0, f64::max),
@@ -226,7 +240,7 @@ pub fn table(summaries: &[Summary]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<10} {:<12} {:>6} {:>6} {:>5} {:>7} {:>5} {:>9} {:>9} {:>8} {:>7} {:>7} {:>6} {:>6} {:>9}",
+        "{:<10} {:<12} {:>6} {:>6} {:>5} {:>7} {:>5} {:>9} {:>9} {:>8} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>9}",
         "task",
         "method",
         "score",
@@ -237,7 +251,9 @@ pub fn table(summaries: &[Summary]) -> String {
         "jerk_arm",
         "seam_mean",
         "seam_max",
+        "rejoin",
         "trk_max",
+        "trk_ovr",
         "fol_max",
         "ref_v",
         "ref_a",
@@ -251,7 +267,7 @@ pub fn table(summaries: &[Summary]) -> String {
         last.clone_from(&r.task);
         let _ = writeln!(
             s,
-            "{:<10} {:<12} {:>6.3} {:>6.3} {:>5} {:>7} {:>5} {:>9.1} {:>9.4} {:>8.4} {:>7.3} {:>7.3} {:>6.2} {:>6.2} {:>9}",
+            "{:<10} {:<12} {:>6.3} {:>6.3} {:>5} {:>7} {:>5} {:>9.1} {:>9.4} {:>8.4} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>6.2} {:>6.2} {:>9}",
             r.task,
             r.method,
             r.score_mean,
@@ -263,7 +279,9 @@ pub fn table(summaries: &[Summary]) -> String {
             r.rms_jerk_arm,
             r.seam_jump_mean,
             r.seam_jump_max,
+            r.rejoin_peak_max,
             r.tracking_max,
+            r.tracking_excess,
             r.follower_max,
             r.reference_v_ratio,
             r.reference_a_ratio,

@@ -4,7 +4,7 @@
 use crate::sim::{run_observed, ChunkSource, Request, Response, SimOptions, SimReport, TickView};
 use seam_controller::config::RobotConfig;
 use seam_controller::config::{Component, GroupConfig};
-use seam_controller::{Method, SafetyState};
+use seam_controller::Method;
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
     Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, TaskKind, TaskOptions, TaskPolicy,
@@ -193,8 +193,6 @@ pub struct Trial {
     pub report: SimReport,
     /// Requests the policy could not answer (always 0 unless the model failed).
     pub policy_errors: u32,
-    /// Largest |command − reference| over the arm joints while running, rad.
-    pub tracking_max: f64,
     /// The trace, if asked for.
     pub trace: Option<Trace>,
 }
@@ -327,18 +325,9 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
     });
     let opts = SimOptions::new(spec.method, spec.seconds, spec.seed);
     let observer_world = Rc::clone(&world);
-    let arm_joints: Vec<usize> = body.arms().iter().flat_map(|a| a.joints).collect();
-    let mut tracking_max = 0.0f64;
     let mut observer = |v: &TickView<'_>| {
         let mut w = observer_world.borrow_mut();
         w.observe(v.t.as_micros(), v.actual);
-        if v.state == SafetyState::Running {
-            for &d in &arm_joints {
-                if let (Some(c), Some(r)) = (v.command.get(d), v.reference.get(d)) {
-                    tracking_max = tracking_max.max((c - r).abs());
-                }
-            }
-        }
         if let Some(tr) = trace.as_mut() {
             let d = tr.dof;
             tr.t.push(w.time_s());
@@ -364,7 +353,6 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         score: w.score(),
         report: outcome.report,
         policy_errors: source.errors,
-        tracking_max,
         trace,
     })
 }
