@@ -359,6 +359,9 @@ pub struct Scheduler {
     ring: ChunkRing<RING_SLOTS>,
     blend: Weights,
     upstream: Option<Weights>,
+    /// The weights of the request being handed out: `upstream`, its ramp ending where the
+    /// committed plan does.
+    request_weights: Weights,
     /// The weights an in-flight chunk is expected to honour its plan with (the upstream
     /// weights, a `step` replaced by the `linear` ramp of the same start: a prefix-conditioned
     /// chunk continues smoothly from its prefix).
@@ -413,6 +416,7 @@ impl Scheduler {
             upstream: method
                 .upstream_schedule()
                 .map(|sch| Weights::new(sch, h, s, start)),
+            request_weights: Weights::new(Schedule::Ones, h, s, start),
             estimate: method
                 .upstream_schedule()
                 .map(|sch| Weights::new(estimate_schedule(sch), h, s, start)),
@@ -716,7 +720,8 @@ impl Scheduler {
                 id,
                 t_obs,
                 frames,
-                weights: estimate,
+                // The weights go out tapered to the plan's length (see `take_request`).
+                weights: estimate.ending_at(frames),
             });
         }
     }
@@ -737,10 +742,18 @@ impl Scheduler {
     pub fn take_request(&mut self) -> Option<RequestView<'_>> {
         let (id, t_obs) = self.request_ready.take()?;
         let dof = self.dof;
+        if let Some(w) = self.upstream {
+            // An empty plan leaves the weights unused: they go out as the schedule has them.
+            self.request_weights = if self.plan_frames == 0 {
+                w
+            } else {
+                w.ending_at(self.plan_frames)
+            };
+        }
         let (plan, weights) = match &self.upstream {
-            Some(w) => (
+            Some(_) => (
                 self.plan_buf.get(..self.plan_frames * dof).unwrap_or(&[]),
-                w.as_slice(),
+                self.request_weights.as_slice(),
             ),
             None => (&[][..], &[][..]),
         };
@@ -1260,7 +1273,8 @@ mod tests {
             let r = s.take_request().unwrap();
             r.plan[i * dof]
         };
-        let w = Weights::new(Schedule::Linear, c.h, c.s, c.d_est);
+        // Request 4's plan reached 12 frames, so its ramp ended there.
+        let w = Weights::new(Schedule::Linear, c.h, c.s, c.d_est).ending_at(12);
         for i in [0, 3, 5, 7, 8, 12] {
             let x = i + 4; // frame of chunk 4
             let want = if x < 12 {

@@ -92,6 +92,18 @@ impl Weights {
         true
     }
 
+    /// The same schedule over an overlap that ends at frame `end` instead (a committed plan
+    /// that reaches only that far): the ramp ends with the plan, so the new chunk leaves the
+    /// plan gradually instead of at a drop of the weight to 0 at its end. `self` when `end`
+    /// is not shorter than the overlap.
+    #[must_use]
+    pub fn ending_at(&self, end: usize) -> Weights {
+        if end >= self.h.saturating_sub(self.s) {
+            return *self;
+        }
+        Weights::new(self.schedule, self.h, self.h - end, self.d_est)
+    }
+
     /// The weights, H of them.
     #[must_use]
     pub fn as_slice(&self) -> &[f32] {
@@ -191,6 +203,26 @@ mod tests {
         assert!(close(
             w.as_slice(),
             &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
+        ));
+    }
+
+    #[test]
+    fn a_short_plan_ends_the_ramp() {
+        // H 24, s 4, d_est 8: the full ramp runs to frame 20; a plan of 12 frames ends it at 12.
+        let full = Weights::new(Schedule::Linear, 24, 4, 8);
+        let short = full.ending_at(12);
+        assert!(close(&short.as_slice()[..8], &[1.0; 8]));
+        assert!(close(&short.as_slice()[8..13], &[0.8, 0.6, 0.4, 0.2, 0.0]));
+        assert!(short.as_slice()[12..].iter().all(|w| *w == 0.0));
+        assert_eq!(short.d_est(), 8);
+        // As long as the overlap, or longer: unchanged.
+        assert_eq!(full.ending_at(20), full);
+        assert_eq!(full.ending_at(24), full);
+        // The delay region only: the hard mask.
+        let mask = full.ending_at(8);
+        assert!(close(
+            mask.as_slice(),
+            &Weights::new(Schedule::Step, 24, 16, 8).w[..24]
         ));
     }
 

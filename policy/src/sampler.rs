@@ -25,7 +25,9 @@ pub enum Guidance<'a> {
     None,
     /// `x̂₁' = w·Y + (1 − w)·x̂₁` over the plan, velocity re-derived from `x̂₁'`.
     Simple(Prior<'a>),
-    /// RTC: `v ← v + r(τ)·eᵀ∂x̂₁/∂x_τ` with `e = (Y − x̂₁) ⊙ W`.
+    /// RTC: `v ← v + r(τ)·eᵀ∂x̂₁/∂x_τ` with `e = (Y − x̂₁) ⊙ W`, `r(τ)` the RTC weight
+    /// capped by `β` and by the least-squares step along the guidance (see
+    /// [`optimal_step`]).
     Infer {
         /// The committed plan and its weights.
         prior: Prior<'a>,
@@ -83,6 +85,27 @@ pub fn guidance_weight(tau: f64, beta: f64) -> f64 {
         q.min(beta)
     } else {
         beta
+    }
+}
+
+/// The step `α` along the guidance direction `g = Jᵀe` (with `e = W ⊙ (Y − x̂₁)`) that
+/// minimises the linearised weighted error: `x̂₁` moves by `αJg`, and
+/// `½‖Y − x̂₁ − αJg‖²_W` is least at `α = ‖g‖² / (Jg)ᵀW(Jg)`. Infinite when the weighted
+/// error does not depend on the step (nothing to overshoot).
+///
+/// RTC's Euler step moves `x_τ` by `r(τ)/N · g`. Where `J` has eigenvalues above 1, which a
+/// model with spread about one unit in normalised space has early in the flow
+/// (`τλ/(τ²λ + (1−τ)²)` reaches `√λ/2`), `r/N·‖J‖²` exceeds 2 with β = 5 and few steps: each
+/// step overshoots the plan by more than it corrects, the error grows from step to step, and
+/// in the closed loop, where the next committed plan is this chunk, the chunks run away.
+/// Capping `r` at `N·α` keeps every step at or below the least-squares step.
+fn optimal_step(g: &[f64], jg: &[f64], w: &[f64]) -> f64 {
+    let num: f64 = g.iter().map(|x| x * x).sum();
+    let den: f64 = jg.iter().zip(w).map(|(x, wi)| wi * x * x).sum();
+    if den > 0.0 && num.is_finite() {
+        num / den
+    } else {
+        f64::INFINITY
     }
 }
 
@@ -158,6 +181,7 @@ pub fn integrate<D: Denoiser + ?Sized>(
     let mut v = vec![0.0; dim];
     let mut e = vec![0.0; dim];
     let mut g = vec![0.0; dim];
+    let mut jg = vec![0.0; dim];
     for i in 0..steps {
         let tau = i as f64 / n;
         let one_m = 1.0 - tau;
@@ -177,7 +201,11 @@ pub fn integrate<D: Denoiser + ?Sized>(
                     *ei = (yi - x1) * wi;
                 }
                 model.vjp(x, tau, &e, &mut g)?;
-                let r = guidance_weight(tau, beta);
+                // ∂x̂₁/∂x_τ is symmetric (Tweedie: (τ/(1−τ)²)·Cov[x₁ | x_τ]), so a second
+                // vector–Jacobian product gives Jg, and with it the gain that minimises the
+                // linearised weighted error ½(Y − x̂₁)ᵀW(Y − x̂₁) along g.
+                model.vjp(x, tau, &g, &mut jg)?;
+                let r = guidance_weight(tau, beta).min(n * optimal_step(&g, &jg, w));
                 for (vi, gi) in v.iter_mut().zip(&g) {
                     *vi += r * gi;
                 }
