@@ -10,8 +10,8 @@
 
 use crate::config_file;
 use crate::eval::{
-    body_from_config, default_jobs, plots, run_with_results, specs, table, PrefixSource, RunSpec,
-    Trial,
+    body_from_config, default_jobs, plots, report_tables, run_with_results, specs, PrefixSource,
+    RunSpec, Trial,
 };
 use seam_controller::Method;
 use seam_policy::TaskKind;
@@ -124,7 +124,7 @@ pub fn main(args: Args) -> Result<(), String> {
         "seam demo: task {task}, {} trial(s) of {seconds} s per method, seed {}",
         args.trials, args.seed
     );
-    print!("{}", table(&results.summaries));
+    print!("{}", report_tables(&results));
 
     let dir = &args.out;
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;

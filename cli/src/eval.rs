@@ -13,6 +13,7 @@
 //! parallel threads but each is independent, and the output is in a fixed order.
 
 pub mod plots;
+pub mod stats;
 pub mod summary;
 pub mod trial;
 
@@ -26,7 +27,10 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-pub use summary::{summarise, table, Summary, TrialRecord};
+pub use summary::{
+    differences, differences_table, summarise, table, tracking_table, Difference, Summary,
+    TrialRecord,
+};
 pub use trial::{body_from_config, run_trial, trial_seed, PrefixSource, Trace, Trial, TrialSpec};
 
 /// Arguments of `seam eval`.
@@ -39,7 +43,7 @@ pub struct Args {
     #[arg(long, default_value = "all")]
     pub method: String,
     /// Trials per (task, method).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 20)]
     pub trials: u32,
     /// Run seed; trial seeds derive from it.
     #[arg(long, default_value_t = 1)]
@@ -221,9 +225,27 @@ pub fn run_with_results(
         steps: run.steps,
         prefix: run.prefix.as_str().into(),
         summaries: summarise(&runs),
+        differences: differences(&runs, BASELINE),
         runs,
     };
     Ok((trials, results))
+}
+
+/// The method every other is compared with in [`Results::differences`]: the controller-side
+/// method with the smallest seams.
+pub const BASELINE: &str = "async-blend";
+
+/// The three tables of a run: outcome, tracking, and the score differences to [`BASELINE`].
+#[must_use]
+pub fn report_tables(results: &Results) -> String {
+    let mut s = table(&results.summaries);
+    s.push('\n');
+    s.push_str(&tracking_table(&results.summaries));
+    if !results.differences.is_empty() {
+        s.push('\n');
+        s.push_str(&differences_table(&results.differences));
+    }
+    s
 }
 
 /// The JSON document of `seam eval --json` and `results.json`.
@@ -239,6 +261,8 @@ pub struct Results {
     pub prefix: String,
     /// Per (task, method).
     pub summaries: Vec<Summary>,
+    /// Every other method's score against [`BASELINE`], paired by trial seed.
+    pub differences: Vec<Difference>,
     /// Every trial.
     pub runs: Vec<TrialRecord>,
 }
@@ -291,7 +315,7 @@ pub fn main(args: Args) -> Result<(), String> {
             "seam eval: {} trial(s) per task and method, seed {}, {} denoising steps, H {}, s {}, d_est {}, plan from {}",
             args.trials, args.seed, args.steps, config.h, config.s, config.d_est, prefix.as_str()
         );
-        print!("{}", table(&results.summaries));
+        print!("{}", report_tables(&results));
     }
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;

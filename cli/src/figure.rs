@@ -141,6 +141,9 @@ enum Body {
     Bars {
         categories: Vec<String>,
         series: Vec<(String, Vec<f64>)>,
+        /// Per series (same order), an interval per category drawn as a whisker; empty
+        /// for none.
+        intervals: Vec<Vec<(f64, f64)>>,
     },
 }
 
@@ -192,6 +195,7 @@ impl Panel {
             Body::Bars {
                 categories: categories.iter().map(|c| (*c).to_string()).collect(),
                 series: Vec::new(),
+                intervals: Vec::new(),
             },
         )
     }
@@ -228,9 +232,25 @@ impl Panel {
     /// Adds one bar per category for series `name` (bar panels; ignored on line panels).
     /// Missing values count as 0; extra values are ignored.
     #[must_use]
-    pub fn bar_series(mut self, name: &str, values: &[f64]) -> Self {
-        if let Body::Bars { series, .. } = &mut self.body {
+    pub fn bar_series(self, name: &str, values: &[f64]) -> Self {
+        self.bar_series_with_intervals(name, values, &[])
+    }
+
+    /// [`Panel::bar_series`] with an interval `(lo, hi)` per category, drawn as a whisker
+    /// over the bar (non-finite intervals are not drawn).
+    #[must_use]
+    pub fn bar_series_with_intervals(
+        mut self,
+        name: &str,
+        values: &[f64],
+        ranges: &[(f64, f64)],
+    ) -> Self {
+        if let Body::Bars {
+            series, intervals, ..
+        } = &mut self.body
+        {
             series.push((name.to_string(), values.to_vec()));
+            intervals.push(ranges.to_vec());
         }
         self
     }
@@ -510,10 +530,17 @@ impl Figure {
                 }
                 None
             }
-            Body::Bars { categories, series } => {
+            Body::Bars {
+                categories,
+                series,
+                intervals,
+            } => {
                 ys.push(0.0);
                 for (_, vals) in series {
                     ys.extend(vals.iter().filter(|v| v.is_finite()));
+                }
+                for (lo, hi) in intervals.iter().flatten() {
+                    ys.extend([lo, hi].into_iter().filter(|v| v.is_finite()));
                 }
                 Some((categories, series))
             }
@@ -663,7 +690,11 @@ impl Figure {
                     }
                 }
             }
-            Body::Bars { categories, series } => {
+            Body::Bars {
+                categories,
+                series,
+                intervals,
+            } => {
                 let n = series.len().max(1) as f64;
                 let group = 0.8;
                 let bw = group / n;
@@ -688,6 +719,29 @@ impl Figure {
                             esc(name),
                             num(v)
                         );
+                        let whisker = intervals.get(si).and_then(|iv| iv.get(ci));
+                        if let Some(&(lo, hi)) =
+                            whisker.filter(|(lo, hi)| lo.is_finite() && hi.is_finite())
+                        {
+                            let xm = sx(x0 + bw / 2.0);
+                            let cap = 0.25 * (sx(x0 + bw) - sx(x0));
+                            let _ = writeln!(
+                                s,
+                                r##"<path class="whisker" d="M{} {}V{}M{} {}H{}M{} {}H{}" stroke="#222" fill="none"><title>{}: 95 % interval {} to {}</title></path>"##,
+                                num(xm),
+                                num(sy(lo)),
+                                num(sy(hi)),
+                                num(xm - cap),
+                                num(sy(lo)),
+                                num(xm + cap),
+                                num(xm - cap),
+                                num(sy(hi)),
+                                num(xm + cap),
+                                esc(name),
+                                num(lo),
+                                num(hi)
+                            );
+                        }
                     }
                 }
             }
@@ -1114,11 +1168,27 @@ mod tests {
         assert!(svg.contains("stroke-dasharray=\"6 4\""));
         assert_eq!(svg.matches(r#"class="span""#).count(), 1);
         assert_eq!(svg.matches(r#"class="bar""#).count(), 2);
+        assert_eq!(svg.matches(r#"class="whisker""#).count(), 0);
         assert!(svg.contains("t &lt;1&gt;"));
         // Same name, same colour in every panel.
         let c0 = PALETTE[0];
         assert!(svg.contains(&format!(r#"data-name="async" fill="none" stroke="{c0}""#)));
         assert!(svg.contains(r#"class="bar" data-name="async""#));
+    }
+
+    #[test]
+    fn bar_intervals_are_whiskers_within_the_axis() {
+        let svg = Figure::new("ci")
+            .panel(Panel::bars("score", &["a", "b"]).bar_series_with_intervals(
+                "async",
+                &[0.5, 0.8],
+                &[(0.4, 0.6), (f64::NAN, 0.9)],
+            ))
+            .render();
+        check_well_formed(&svg).unwrap();
+        // The finite interval is drawn, the one with a NaN end is not.
+        assert_eq!(svg.matches(r#"class="whisker""#).count(), 1);
+        assert!(svg.contains("95 % interval 0.4 to 0.6"));
     }
 
     #[test]

@@ -170,6 +170,54 @@ impl TaskKind {
     }
 }
 
+/// Margin around a task's scene within which a hand's reference counts as inside the task's
+/// workspace ([`TaskKind::workspace`]), m.
+pub const WORKSPACE_MARGIN_M: f64 = 0.25;
+
+impl TaskKind {
+    /// The box (lower and upper corner, m) the task's hands work in: its scene (belt, slot
+    /// with its seeded spread and approach height, door sweep, microwave, food, button,
+    /// staging point), the resting hands and the hands at the zero pose the robot starts
+    /// in, with [`WORKSPACE_MARGIN_M`] all round. A reference that takes a hand outside it
+    /// has left the task, whatever the limiter then makes of it.
+    #[must_use]
+    pub fn workspace(self) -> ([f64; 3], [f64; 3]) {
+        let reach = UPPER_ARM_M + FOREARM_M;
+        let mut points: Vec<V3> = vec![
+            REST[0],
+            REST[1],
+            add(SHOULDER_LEFT, [reach, 0.0, 0.0]),
+            add(SHOULDER_RIGHT, [reach, 0.0, 0.0]),
+        ];
+        match self {
+            TaskKind::Conveyor => {
+                points.push([BELT_X, BELT_Y_IN, BELT_Z]);
+                points.push([BELT_X, BELT_Y_OUT, BELT_Z]);
+            }
+            TaskKind::Placement => {
+                for (dx, dy) in [(-0.04, -0.04), (0.04, 0.04)] {
+                    points.push(add(SLOT, [dx, dy, PRE_HEIGHT]));
+                    points.push(add(SLOT, [dx, dy, -SLOT_DEPTH]));
+                }
+            }
+            TaskKind::Sequence => {
+                points.push(add(HINGE, [DOOR_WIDTH, 0.0, 0.0]));
+                points.push(add(HINGE, [0.0, -DOOR_WIDTH, 0.0]));
+                points.extend([HINGE, INTERIOR, FOOD, BUTTON, STAGING]);
+            }
+        }
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in &points {
+            for ((l, h), x) in lo.iter_mut().zip(hi.iter_mut()).zip(p) {
+                *l = l.min(x - WORKSPACE_MARGIN_M);
+                *h = h.max(x + WORKSPACE_MARGIN_M);
+            }
+        }
+        (lo, hi)
+    }
+}
+
 impl fmt::Display for TaskKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())
@@ -1554,6 +1602,30 @@ mod tests {
             ..TaskOptions::default()
         };
         TaskWorld::new(kind, Body::default_robot(), options, seed)
+    }
+
+    #[test]
+    fn workspaces_hold_the_scene_and_not_a_swinging_arm() {
+        let body = Body::default_robot();
+        let [left, right] = *body.arms();
+        let zero = vec![0.0; body.dof()];
+        let inside = |b: &([f64; 3], [f64; 3]), p: [f64; 3]| {
+            (0..3).all(|i| p[i] >= b.0[i] && p[i] <= b.1[i])
+        };
+        for kind in TaskKind::ALL {
+            let b = kind.workspace();
+            assert!(inside(&b, left.end_effector(&zero)), "{kind}");
+            assert!(inside(&b, right.end_effector(&zero)), "{kind}");
+            assert!(inside(&b, REST[0]) && inside(&b, REST[1]), "{kind}");
+            // The right arm swung back and down (yaw π, pitch −1.2): behind the robot.
+            let mut q = zero.clone();
+            q[right.joints[0]] = PI;
+            q[right.joints[1]] = -1.2;
+            assert!(!inside(&b, right.end_effector(&q)), "{kind}");
+        }
+        let (lo, hi) = TaskKind::Conveyor.workspace();
+        assert!(inside(&(lo, hi), [BELT_X, BELT_Y_IN, BELT_Z]));
+        assert!((lo[2] - (BELT_Z - WORKSPACE_MARGIN_M)).abs() < 1e-12);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The figures of `seam eval` and `seam demo`.
 
+use super::stats::Estimate;
 use super::summary::Summary;
 use super::trial::Trial;
 use crate::figure::{Figure, Panel, Series};
@@ -21,10 +22,11 @@ fn with_colors(mut f: Figure) -> Figure {
     f
 }
 
-/// One figure of a summary.
-type Metric = fn(&Summary) -> f64;
+/// One figure of a summary: its value with the 95 % interval (NaN ends: none).
+type Metric = fn(&Summary) -> Option<Estimate>;
 
-/// Score, completion time, arm RMS jerk and seam jump per task (groups) and method (bars).
+/// Score, completion time, arm and hand RMS jerk (each with its 95 % bootstrap interval as a
+/// whisker) and mean seam jump per task (groups) and method (bars).
 #[must_use]
 pub fn summary_figure(title: &str, summaries: &[Summary]) -> Figure {
     let mut tasks: Vec<&str> = Vec::new();
@@ -37,21 +39,26 @@ pub fn summary_figure(title: &str, summaries: &[Summary]) -> Figure {
             methods.push(&s.method);
         }
     }
-    let value = |t: &str, m: &str, f: Metric| {
-        summaries
-            .iter()
-            .find(|s| s.task == t && s.method == m)
-            .map_or(f64::NAN, f)
-    };
-    let metrics: [(&str, &str, Metric); 4] = [
+    let find = |t: &str, m: &str| summaries.iter().find(|s| s.task == t && s.method == m);
+    let metrics: [(&str, &str, Metric); 5] = [
         ("completion score", "fraction of milestones", |s| {
-            s.score_mean
+            Some(s.score)
         }),
         ("completion time (completed trials)", "s", |s| {
-            s.completion_s_mean.unwrap_or(f64::NAN)
+            s.completion_s
         }),
-        ("RMS jerk, arms", "rad/s³", |s| s.rms_jerk_arm),
-        ("seam jump, mean", "rad", |s| s.seam_jump_mean),
+        ("RMS jerk, arms", "rad/s³", |s| Some(s.jerk_arm)),
+        ("RMS jerk, hands (translational)", "m/s³", |s| {
+            Some(s.ee_jerk)
+        }),
+        ("seam jump, mean", "rad", |s| {
+            Some(Estimate {
+                mean: s.seam_jump_mean,
+                lo: f64::NAN,
+                hi: f64::NAN,
+                n: s.trials,
+            })
+        }),
     ];
     let mut fig = with_colors(Figure::new(title))
         .columns(2)
@@ -59,18 +66,16 @@ pub fn summary_figure(title: &str, summaries: &[Summary]) -> Figure {
     for (name, unit, f) in metrics {
         let mut p = Panel::bars(name, &tasks).y_label(unit);
         for m in &methods {
-            let vals: Vec<f64> = tasks
+            let est: Vec<Option<Estimate>> = tasks
                 .iter()
-                .map(|t| {
-                    let v = value(t, m, f);
-                    if v.is_finite() {
-                        v
-                    } else {
-                        0.0
-                    }
-                })
+                .map(|t| find(t, m).and_then(f).filter(|e| e.mean.is_finite()))
                 .collect();
-            p = p.bar_series(m, &vals);
+            let vals: Vec<f64> = est.iter().map(|e| e.map_or(0.0, |e| e.mean)).collect();
+            let ranges: Vec<(f64, f64)> = est
+                .iter()
+                .map(|e| e.map_or((f64::NAN, f64::NAN), |e| (e.lo, e.hi)))
+                .collect();
+            p = p.bar_series_with_intervals(m, &vals, &ranges);
         }
         fig = fig.panel(p);
     }

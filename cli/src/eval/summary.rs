@@ -1,5 +1,6 @@
 //! Per-trial records and per-(task, method) summaries: JSON, the terminal table.
 
+use super::stats::{bootstrap_mean, paired_difference, seed_of, Estimate};
 use super::trial::Trial;
 use serde::Serialize;
 use std::fmt::Write;
@@ -76,6 +77,10 @@ pub struct TrialRecord {
     pub reference_a_ratio: f64,
     /// Requests the policy failed to answer.
     pub policy_errors: u32,
+    /// RMS translational jerk of the hands (the larger arm), m/s³.
+    pub ee_rms_jerk: f64,
+    /// Running ticks at which the reference put a hand outside the task's workspace.
+    pub workspace_exits: u64,
 }
 
 impl TrialRecord {
@@ -122,6 +127,8 @@ impl TrialRecord {
             reference_v_ratio: r.reference_v_ratio,
             reference_a_ratio: r.reference_a_ratio,
             policy_errors: t.policy_errors,
+            ee_rms_jerk: t.ee_rms_jerk,
+            workspace_exits: t.workspace_exits,
         }
     }
 }
@@ -137,18 +144,28 @@ pub struct Summary {
     pub trials: usize,
     /// Mean score.
     pub score_mean: f64,
+    /// Mean score with its 95 % bootstrap interval.
+    pub score: Estimate,
     /// Lowest score.
     pub score_min: f64,
     /// Trials that reached every milestone.
     pub completed: usize,
     /// Mean completion time over the completed trials, s.
     pub completion_s_mean: Option<f64>,
+    /// The same with its 95 % bootstrap interval (over the completed trials).
+    pub completion_s: Option<Estimate>,
     /// Trials ended by a failure.
     pub failures: usize,
     /// Non-terminal incidents over all trials.
     pub incidents: usize,
     /// Mean arm RMS jerk, rad/s³.
     pub rms_jerk_arm: f64,
+    /// The same with its 95 % bootstrap interval.
+    pub jerk_arm: Estimate,
+    /// Mean RMS translational jerk of the hands, m/s³, with its 95 % bootstrap interval.
+    pub ee_jerk: Estimate,
+    /// Trials in which the reference put a hand outside the task's workspace.
+    pub workspace_exit_trials: usize,
     /// Mean seam jump, rad.
     pub seam_jump_mean: f64,
     /// Largest seam jump over the trials, rad.
@@ -177,6 +194,28 @@ pub struct Summary {
     pub policy_errors: u64,
 }
 
+/// No values.
+const EMPTY: Estimate = Estimate {
+    mean: f64::NAN,
+    lo: f64::NAN,
+    hi: f64::NAN,
+    n: 0,
+};
+
+/// The bootstrap estimate of `f` over the trials of one cell, seeded by the cell and the
+/// metric's name.
+fn estimate(
+    rs: &[&TrialRecord],
+    metric: &str,
+    f: impl Fn(&TrialRecord) -> Option<f64>,
+) -> Option<Estimate> {
+    let xs: Vec<f64> = rs.iter().filter_map(|r| f(r)).collect();
+    let label = rs.first().map_or(String::new(), |r| {
+        format!("{}/{}/{metric}", r.task, r.method)
+    });
+    bootstrap_mean(&xs, seed_of(&label))
+}
+
 fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
     let (s, n) = xs.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / n as f64)
@@ -201,12 +240,17 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
             Summary {
                 trials: rs.len(),
                 score_mean: mean(rs.iter().map(|r| r.score)).unwrap_or(0.0),
+                score: estimate(&rs, "score", |r| Some(r.score)).unwrap_or(EMPTY),
                 score_min: rs.iter().map(|r| r.score).fold(f64::INFINITY, f64::min),
                 completed: rs.iter().filter(|r| r.completed).count(),
                 completion_s_mean: mean(rs.iter().filter_map(|r| r.completion_s)),
+                completion_s: estimate(&rs, "time", |r| r.completion_s),
                 failures: rs.iter().filter(|r| r.failure.is_some()).count(),
                 incidents: rs.iter().map(|r| r.incidents.len()).sum(),
                 rms_jerk_arm: mean(rs.iter().map(|r| r.rms_jerk_arm)).unwrap_or(0.0),
+                jerk_arm: estimate(&rs, "jerk", |r| Some(r.rms_jerk_arm)).unwrap_or(EMPTY),
+                ee_jerk: estimate(&rs, "ee_jerk", |r| Some(r.ee_rms_jerk)).unwrap_or(EMPTY),
+                workspace_exit_trials: rs.iter().filter(|r| r.workspace_exits > 0).count(),
                 seam_jump_mean: mean(rs.iter().map(|r| r.seam_jump_mean)).unwrap_or(0.0),
                 seam_jump_max: rs.iter().map(|r| r.seam_jump_max).fold(0.0, f64::max),
                 rejoin_peak_max: rs.iter().map(|r| r.rejoin_peak_max).fold(0.0, f64::max),
@@ -229,26 +273,79 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
         .collect()
 }
 
-/// The results table: one row per (task, method): mean and lowest score, trials completed,
-/// mean completion time of the completed ones, trials ended by a failure, mean arm RMS
-/// jerk (rad/s³), mean and largest seam jump (rad), largest |command − reference| on the
-/// arms (rad), the largest follower error (rad), the reference's own peak |v|/vmax and
-/// |a|/amax, and limit
-/// violations on the commands / decoded CAN targets.
+/// `mean [lo, hi]` with `d` decimals, `-` without values.
+fn interval(e: Option<&Estimate>, d: usize) -> String {
+    match e {
+        Some(e) if e.n > 0 => format!("{:.d$} [{:.d$},{:.d$}]", e.mean, e.lo, e.hi),
+        _ => "-".into(),
+    }
+}
+
+/// The outcome table: one row per (task, method): mean score with its 95 % bootstrap
+/// interval, trials completed, mean completion time of the completed ones with its
+/// interval, trials ended by a failure, mean arm RMS jerk (rad/s³) and hand RMS jerk (m/s³)
+/// with their intervals, trials whose reference left the workspace, and limit violations on
+/// the commands / decoded CAN targets.
 #[must_use]
 pub fn table(summaries: &[Summary]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<10} {:<12} {:>6} {:>6} {:>5} {:>7} {:>5} {:>9} {:>9} {:>8} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>9}",
+        "{:<10} {:<12} {:>19} {:>5} {:>19} {:>4} {:>19} {:>19} {:>4} {:>9}",
         "task",
         "method",
-        "score",
-        "min",
+        "score [95% CI]",
         "done",
-        "time_s",
+        "time_s [95% CI]",
         "fail",
-        "jerk_arm",
+        "jerk_arm [95% CI]",
+        "ee_jerk [95% CI]",
+        "out",
+        "viol c/can"
+    );
+    by_task(&mut s, summaries, |s, r| {
+        let _ = writeln!(
+            s,
+            "{:<10} {:<12} {:>19} {:>5} {:>19} {:>4} {:>19} {:>19} {:>4} {:>9}",
+            r.task,
+            r.method,
+            interval(Some(&r.score), 3),
+            format!("{}/{}", r.completed, r.trials),
+            interval(r.completion_s.as_ref(), 2),
+            r.failures,
+            interval(Some(&r.jerk_arm), 1),
+            interval(Some(&r.ee_jerk), 2),
+            r.workspace_exit_trials,
+            format!("{}/{}", r.violations_command, r.violations_can),
+        );
+    });
+    s
+}
+
+/// Writes one row per summary with `row`, a blank line between tasks.
+fn by_task(s: &mut String, summaries: &[Summary], row: impl Fn(&mut String, &Summary)) {
+    let mut last = "";
+    for r in summaries {
+        if !last.is_empty() && last != r.task {
+            s.push('\n');
+        }
+        last = &r.task;
+        row(s, r);
+    }
+}
+
+/// The tracking table: one row per (task, method): mean and largest seam jump, the largest
+/// time-optimal rejoin peak, largest |command − reference| over revolute joints and its
+/// largest excess over a trial's own rejoin peak, the largest follower error (rad), and the
+/// reference's own peak |v|/vmax and |a|/amax.
+#[must_use]
+pub fn tracking_table(summaries: &[Summary]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<10} {:<12} {:>9} {:>8} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6}",
+        "task",
+        "method",
         "seam_mean",
         "seam_max",
         "rejoin",
@@ -256,27 +353,14 @@ pub fn table(summaries: &[Summary]) -> String {
         "trk_ovr",
         "fol_max",
         "ref_v",
-        "ref_a",
-        "viol c/can"
+        "ref_a"
     );
-    let mut last = String::new();
-    for r in summaries {
-        if !last.is_empty() && last != r.task {
-            s.push('\n');
-        }
-        last.clone_from(&r.task);
+    by_task(&mut s, summaries, |s, r| {
         let _ = writeln!(
             s,
-            "{:<10} {:<12} {:>6.3} {:>6.3} {:>5} {:>7} {:>5} {:>9.1} {:>9.4} {:>8.4} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>6.2} {:>6.2} {:>9}",
+            "{:<10} {:<12} {:>9.4} {:>8.4} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>6.2} {:>6.2}",
             r.task,
             r.method,
-            r.score_mean,
-            r.score_min,
-            format!("{}/{}", r.completed, r.trials),
-            r.completion_s_mean
-                .map_or_else(|| "-".to_string(), |t| format!("{t:.2}")),
-            r.failures,
-            r.rms_jerk_arm,
             r.seam_jump_mean,
             r.seam_jump_max,
             r.rejoin_peak_max,
@@ -285,7 +369,84 @@ pub fn table(summaries: &[Summary]) -> String {
             r.follower_max,
             r.reference_v_ratio,
             r.reference_a_ratio,
-            format!("{}/{}", r.violations_command, r.violations_can),
+        );
+    });
+    s
+}
+
+/// One method's score against a reference method on the same trial seeds.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Difference {
+    /// Task.
+    pub task: String,
+    /// The method.
+    pub method: String,
+    /// The method it is compared with.
+    pub against: String,
+    /// Mean paired score difference (method − against) with its 95 % bootstrap interval.
+    pub score: Estimate,
+    /// Does the interval exclude 0?
+    pub significant: bool,
+}
+
+/// Every method's score against `against` per task, paired by trial seed; cells whose
+/// trial seeds do not line up are left out.
+#[must_use]
+pub fn differences(records: &[TrialRecord], against: &str) -> Vec<Difference> {
+    let summaries = summarise(records);
+    let mut out = Vec::new();
+    for s in &summaries {
+        if s.method == against {
+            continue;
+        }
+        let of = |m: &str| -> Vec<&TrialRecord> {
+            records
+                .iter()
+                .filter(|r| r.task == s.task && r.method == m)
+                .collect()
+        };
+        let (a, b) = (of(&s.method), of(against));
+        if a.iter().map(|r| r.seed).ne(b.iter().map(|r| r.seed)) {
+            continue;
+        }
+        let xa: Vec<f64> = a.iter().map(|r| r.score).collect();
+        let xb: Vec<f64> = b.iter().map(|r| r.score).collect();
+        let label = format!("{}/{}-{against}", s.task, s.method);
+        if let Some(e) = paired_difference(&xa, &xb, seed_of(&label)) {
+            out.push(Difference {
+                task: s.task.clone(),
+                method: s.method.clone(),
+                against: against.into(),
+                score: e,
+                significant: e.excludes(0.0),
+            });
+        }
+    }
+    out
+}
+
+/// The differences as a table.
+#[must_use]
+pub fn differences_table(diffs: &[Difference]) -> String {
+    let mut s = String::new();
+    let Some(first) = diffs.first() else {
+        return s;
+    };
+    let _ = writeln!(
+        s,
+        "{:<10} {:<12} {:>26} significant",
+        "task",
+        "method",
+        format!("score − {} [95% CI]", first.against),
+    );
+    for d in diffs {
+        let _ = writeln!(
+            s,
+            "{:<10} {:<12} {:>26} {}",
+            d.task,
+            d.method,
+            interval(Some(&d.score), 3),
+            if d.significant { "yes" } else { "no" }
         );
     }
     s

@@ -4,7 +4,7 @@
 use crate::sim::{run_observed, ChunkSource, Request, Response, SimOptions, SimReport, TickView};
 use seam_controller::config::RobotConfig;
 use seam_controller::config::{Component, GroupConfig};
-use seam_controller::Method;
+use seam_controller::{Method, SafetyState};
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
     Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, TaskKind, TaskOptions, TaskPolicy,
@@ -193,8 +193,52 @@ pub struct Trial {
     pub report: SimReport,
     /// Requests the policy could not answer (always 0 unless the model failed).
     pub policy_errors: u32,
+    /// RMS translational jerk of the hands (forward kinematics of the commanded joint
+    /// positions, third backward difference at the servo period) while running, m/s³, the
+    /// larger of the two arms: the paper's smoothness metric.
+    pub ee_rms_jerk: f64,
+    /// Running ticks at which the reference put a hand outside the task's workspace
+    /// ([`TaskKind::workspace`]).
+    pub workspace_exits: u64,
     /// The trace, if asked for.
     pub trace: Option<Trace>,
+}
+
+/// The RMS translational jerk of one hand from its positions at the servo period.
+#[derive(Clone, Copy, Debug, Default)]
+struct HandJerk {
+    last: [[f64; 3]; 3],
+    seen: u32,
+    sum_sq: f64,
+    n: u64,
+}
+
+impl HandJerk {
+    fn push(&mut self, p: [f64; 3], dt: f64) {
+        if self.seen >= 3 {
+            let [a, b, c] = self.last;
+            let j: f64 = (0..3)
+                .map(|i| ((p[i] - 3.0 * c[i] + 3.0 * b[i] - a[i]) / (dt * dt * dt)).powi(2))
+                .sum();
+            self.sum_sq += j;
+            self.n += 1;
+        }
+        self.last = [self.last[1], self.last[2], p];
+        self.seen = self.seen.saturating_add(1);
+    }
+
+    /// Differences do not span a stop or a fault.
+    fn restart(&mut self) {
+        self.seen = 0;
+    }
+
+    fn rms(&self) -> f64 {
+        if self.n == 0 {
+            0.0
+        } else {
+            (self.sum_sq / self.n as f64).sqrt()
+        }
+    }
 }
 
 struct TaskSource {
@@ -325,9 +369,27 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
     });
     let opts = SimOptions::new(spec.method, spec.seconds, spec.seed);
     let observer_world = Rc::clone(&world);
+    let arms = *body.arms();
+    let (lo, hi) = spec.task.workspace();
+    let dt = config.servo_period_us() as f64 * 1e-6;
+    let mut hands: [HandJerk; 2] = Default::default();
+    let mut workspace_exits = 0u64;
     let mut observer = |v: &TickView<'_>| {
         let mut w = observer_world.borrow_mut();
         w.observe(v.t.as_micros(), v.actual);
+        if v.state == SafetyState::Running {
+            for (arm, hand) in arms.iter().zip(hands.iter_mut()) {
+                hand.push(arm.end_effector(v.command), dt);
+                let r = arm.end_effector(v.reference);
+                if (0..3).any(|i| r[i] < lo[i] || r[i] > hi[i]) {
+                    workspace_exits += 1;
+                }
+            }
+        } else {
+            for hand in &mut hands {
+                hand.restart();
+            }
+        }
         if let Some(tr) = trace.as_mut() {
             let d = tr.dof;
             tr.t.push(w.time_s());
@@ -353,6 +415,8 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         score: w.score(),
         report: outcome.report,
         policy_errors: source.errors,
+        ee_rms_jerk: hands.iter().map(HandJerk::rms).fold(0.0, f64::max),
+        workspace_exits,
         trace,
     })
 }
