@@ -30,6 +30,8 @@ use std::time::Instant;
 
 use crate::figure::{Figure, Panel};
 
+pub mod sweep;
+
 const INPUT_HELP: &str = "Recorded chunk pairs instead of the reference model: JSON lines, \
 one pair per line, {\"method\":\"train\",\"h\":24,\"dof\":20,\"s\":4,\"d_est\":8,\
 \"groups\":[[\"arm\",0,14],[\"torso\",14,2],[\"head\",16,2],[\"gripper\",18,2]],\
@@ -78,6 +80,14 @@ pub struct Args {
     /// below the unit noise scale.
     #[arg(long)]
     pub raw_units: bool,
+    /// Also sweep the true delay d around d_est (fixed, and adaptive d_est = d): the seam at
+    /// the switch against d − d_est; writes delay_sweep.csv and delay_sweep.svg.
+    #[arg(long)]
+    pub sweep_delay: bool,
+    /// Also sweep the execution horizon s (d = d_est): the seam at the switch, Δ_delay and
+    /// Δ_rem against s; writes s_sweep.csv and s_sweep.svg.
+    #[arg(long)]
+    pub sweep_s: bool,
 }
 
 /// What `seam analyze` draws from the reference model.
@@ -185,7 +195,41 @@ pub fn main(args: Args) -> Result<(), String> {
         }
         (analysis, Source::Reference(spec))
     };
-    let written = write_outputs(&analysis, &source, &args.out)?;
+    let mut written = write_outputs(&analysis, &source, &args.out)?;
+    let mut sweeps = String::new();
+    if args.sweep_delay || args.sweep_s {
+        let Source::Reference(spec) = &source else {
+            return Err("--sweep-delay and --sweep-s draw from the reference model; they cannot be used with --input".into());
+        };
+        if args.sweep_delay {
+            let points = sweep::delay_sweep(spec)?;
+            sweeps.push_str(&delay_table(&points));
+            written.extend(write_files(
+                &args.out,
+                &[
+                    ("delay_sweep.csv", sweep::delay_csv(&points)),
+                    (
+                        "delay_sweep.svg",
+                        sweep::delay_figure(&points, spec.d_est).render(),
+                    ),
+                ],
+            )?);
+        }
+        if args.sweep_s {
+            let points = sweep::horizon_sweep(spec, analysis.h)?;
+            sweeps.push_str(&horizon_table(&points));
+            written.extend(write_files(
+                &args.out,
+                &[
+                    ("s_sweep.csv", sweep::horizon_csv(&points)),
+                    (
+                        "s_sweep.svg",
+                        sweep::horizon_figure(&points, spec.d_est).render(),
+                    ),
+                ],
+            )?);
+        }
+    }
     if args.json {
         let v = to_json(&analysis, &source);
         println!(
@@ -194,6 +238,7 @@ pub fn main(args: Args) -> Result<(), String> {
         );
     } else {
         print!("{}", table(&analysis, &source));
+        print!("{sweeps}");
         for w in &written {
             println!("wrote {}", w.display());
         }
@@ -940,6 +985,12 @@ pub fn write_outputs(a: &Analysis, source: &Source, dir: &Path) -> Result<Vec<Pa
         ("inter_chunk_error.svg", figure(a, source).render()),
         ("analysis.json", json + "\n"),
     ];
+    write_files(dir, &files)
+}
+
+/// Writes `(name, text)` files into `dir`; returns their paths.
+fn write_files(dir: &Path, files: &[(&str, String)]) -> Result<Vec<PathBuf>, String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let mut out = Vec::new();
     for (name, text) in files {
         let p = dir.join(name);
@@ -947,6 +998,66 @@ pub fn write_outputs(a: &Analysis, source: &Source, dir: &Path) -> Result<Vec<Pa
         out.push(p);
     }
     Ok(out)
+}
+
+/// The arm rows of the delay sweep: per true delay, each method's seam at the switch with
+/// d_est fixed / adaptive.
+fn delay_table(points: &[sweep::DelayPoint]) -> String {
+    let arm: Vec<&sweep::DelayPoint> = points.iter().filter(|p| p.component == "arm").collect();
+    let mut methods: Vec<&str> = Vec::new();
+    for p in &arm {
+        if !methods.contains(&p.method.as_str()) {
+            methods.push(&p.method);
+        }
+    }
+    let mut s = String::from(
+        "\narm, seam at the switch (mean |Δ|, rad) against the true delay d: d_est fixed / d_est = d\n",
+    );
+    let _ = write!(s, "{:>3} {:>8}", "d", "d-d_est");
+    for m in &methods {
+        let _ = write!(s, " {:>17}", m);
+    }
+    s.push('\n');
+    let mut ds: Vec<usize> = arm.iter().map(|p| p.d).collect();
+    ds.dedup();
+    for d in ds {
+        let row: Vec<&&sweep::DelayPoint> = arm.iter().filter(|p| p.d == d).collect();
+        let Some(first) = row.first() else { continue };
+        let _ = write!(s, "{:>3} {:>8}", d, first.offset);
+        for m in &methods {
+            match row.iter().find(|p| p.method == *m) {
+                Some(p) => {
+                    let _ = write!(s, " {:>8.4}/{:<8.4}", p.fixed, p.adaptive);
+                }
+                None => {
+                    let _ = write!(s, " {:>17}", "-");
+                }
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// The arm rows of the horizon sweep.
+fn horizon_table(points: &[sweep::HorizonPoint]) -> String {
+    let mut s = String::from(
+        "\narm against the execution horizon s (d = d_est): seam at the switch / Δ_delay / Δ_rem\n",
+    );
+    let mut last = 0;
+    for p in points.iter().filter(|p| p.component == "arm") {
+        if p.s != last {
+            let _ = write!(s, "{}s {:>2}:", if last == 0 { "" } else { "\n" }, p.s);
+            last = p.s;
+        }
+        let _ = write!(
+            s,
+            "  {} {:.4}/{:.4}/{:.4}",
+            p.method, p.at_switch, p.delay, p.rem
+        );
+    }
+    s.push('\n');
+    s
 }
 
 #[cfg(test)]

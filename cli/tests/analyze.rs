@@ -321,3 +321,43 @@ fn infer_pulls_hard_once_the_spread_matches_the_noise_scale() {
     .unwrap_err();
     assert!(err.contains("--spread-scale"), "{err}");
 }
+
+/// The paper's delay threshold, offline: with d_est fixed, train's seam at the switch is 0
+/// (the frames it was told about are the plan, bit for bit) until the true delay passes
+/// d_est, then grows toward async's; with d_est following the delay it stays small. async
+/// does not care about d_est. The horizon sweep keeps train's delay region exact for every s.
+#[test]
+fn the_delay_threshold_shows_in_the_sweeps() {
+    use seam_cli::analyze::sweep::{delay_figure, delay_sweep, horizon_sweep};
+    let spec = ReferenceSpec::new(12, 3);
+    let points = delay_sweep(&spec).unwrap();
+    let at = |m: &str, d: usize| {
+        points
+            .iter()
+            .find(|p| p.method == m && p.component == "arm" && p.d == d)
+            .unwrap()
+            .clone()
+    };
+    for d in 1..spec.d_est {
+        assert_eq!(at("train", d).fixed, 0.0, "d {d}");
+        assert!(at("async", d).fixed > 0.0);
+    }
+    let over = at("train", spec.d_est + 4);
+    assert!(
+        over.fixed > 10.0 * at("train", spec.d_est).fixed.max(1e-4),
+        "{over:?}"
+    );
+    assert!(over.adaptive < 0.2 * over.fixed, "{over:?}");
+    for d in 1..spec.d_est + 6 {
+        let a = at("async", d);
+        assert_eq!(a.fixed, a.adaptive, "async ignores d_est (d {d})");
+    }
+    check_well_formed(&delay_figure(&points, spec.d_est).render()).unwrap();
+    let hs = horizon_sweep(&ReferenceSpec::new(6, 3), 24).unwrap();
+    let train: Vec<_> = hs
+        .iter()
+        .filter(|p| p.method == "train" && p.component == "arm")
+        .collect();
+    assert_eq!(train.len(), 15);
+    assert!(train.iter().all(|p| p.delay == 0.0));
+}
