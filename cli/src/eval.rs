@@ -21,7 +21,7 @@ use crate::config_file;
 use indicatif::{ProgressBar, ProgressStyle};
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
-use seam_policy::{Body, TaskKind};
+use seam_policy::{Body, LatencyShape, TaskKind};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -31,7 +31,9 @@ pub use summary::{
     differences, differences_table, summarise, table, tracking_table, Difference, Summary,
     TrialRecord,
 };
-pub use trial::{body_from_config, run_trial, trial_seed, PrefixSource, Trace, Trial, TrialSpec};
+pub use trial::{
+    body_from_config, run_trial, trial_seed, Latency, PrefixSource, Trace, Trial, TrialSpec,
+};
 
 /// Arguments of `seam eval`.
 #[derive(Debug, clap::Args)]
@@ -70,7 +72,28 @@ pub struct Args {
     /// `latest` (the policy's own previous chunk; an idealisation, see the docs).
     #[arg(long, default_value = "controller")]
     pub prefix: String,
+    /// Shape of the inference time: lognormal (with 3 % stalls), fixed, normal, heavy
+    /// (three times the spread and the stalls) or spike (requests 20–29 take 1.2 s longer).
+    #[arg(long, default_value = "lognormal")]
+    pub latency: String,
+    /// Factor on infer's inference time, the cost of its guidance (default: see the docs of
+    /// `eval::trial::INFER_COST`).
+    #[arg(long, default_value_t = trial::INFER_COST)]
+    pub infer_cost: f64,
+    /// d_est: `adaptive` (following the measured delay's median, as a robot would, so each
+    /// method plans with its own latency), `fixed` at the configuration's value, or `config`
+    /// (as the robot configuration says).
+    #[arg(long, default_value = "adaptive")]
+    pub d_est: String,
+    /// Sweep the median delay from 3 frames below d_est to 4 above, with d_est fixed and
+    /// adaptive: score and jerk against the shift (delay_sweep.svg and .json in --out).
+    /// Runs 16 times the trials: use --task, --method and --trials to size it.
+    #[arg(long)]
+    pub sweep_delay: bool,
 }
+
+/// Shifts of the median delay, frames, that `--sweep-delay` runs.
+pub const SWEEP_OFFSETS: [i32; 8] = [-3, -2, -1, 0, 1, 2, 3, 4];
 
 /// Parses `--task`.
 ///
@@ -298,7 +321,39 @@ pub fn main(args: Args) -> Result<(), String> {
         args.steps,
         prefix,
     );
+    let shape = LatencyShape::from_name(&args.latency).ok_or_else(|| {
+        format!(
+            "unknown --latency {:?}: lognormal, fixed, normal, heavy or spike",
+            args.latency
+        )
+    })?;
+    if !(args.infer_cost.is_finite() && args.infer_cost > 0.0) {
+        return Err("--infer-cost must be positive".into());
+    }
+    let adaptive = match args.d_est.as_str() {
+        "config" => None,
+        "fixed" => Some(false),
+        "adaptive" => Some(true),
+        other => {
+            return Err(format!(
+                "unknown --d-est {other:?}: fixed, adaptive or config"
+            ))
+        }
+    };
+    let latency = Latency {
+        shape,
+        infer_cost: args.infer_cost,
+        offset_frames: 0,
+    };
+    let mut all = all;
+    for s in &mut all {
+        s.latency = latency;
+        s.adaptive_d_est = adaptive;
+    }
     let started = std::time::Instant::now();
+    if args.sweep_delay {
+        return sweep_delay(&args, &config, &body, &all, started);
+    }
     let run = RunSpec {
         seed: args.seed,
         trials: args.trials,
@@ -312,8 +367,8 @@ pub fn main(args: Args) -> Result<(), String> {
         println!("{json}");
     } else {
         println!(
-            "seam eval: {} trial(s) per task and method, seed {}, {} denoising steps, H {}, s {}, d_est {}, plan from {}",
-            args.trials, args.seed, args.steps, config.h, config.s, config.d_est, prefix.as_str()
+            "seam eval: {} trial(s) per task and method, seed {}, {} denoising steps, H {}, s {}, d_est {} ({}), latency {}, infer cost ×{}, plan from {}",
+            args.trials, args.seed, args.steps, config.h, config.s, config.d_est, args.d_est, shape.as_str(), args.infer_cost, prefix.as_str()
         );
         print!("{}", report_tables(&results));
     }
@@ -332,6 +387,77 @@ pub fn main(args: Args) -> Result<(), String> {
     eprintln!(
         "seam eval: {} trials in {:.1} s",
         all.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// One cell of the delay sweep.
+#[derive(Debug, Serialize)]
+pub struct SweepCell {
+    /// Shift of the median delay, frames.
+    pub offset_frames: i32,
+    /// d_est follows the measured delay.
+    pub adaptive: bool,
+    /// The cell's summary.
+    pub summary: Summary,
+}
+
+/// `seam eval --sweep-delay`: every spec at every [`SWEEP_OFFSETS`] shift, with d_est fixed
+/// and adaptive; a table, and `delay_sweep.svg` / `delay_sweep.json` in `--out`.
+fn sweep_delay(
+    args: &Args,
+    config: &RobotConfig,
+    body: &Body,
+    specs: &[TrialSpec],
+    started: std::time::Instant,
+) -> Result<(), String> {
+    let mut cells: Vec<SweepCell> = Vec::new();
+    let jobs = args.jobs.unwrap_or_else(default_jobs);
+    for adaptive in [false, true] {
+        for offset in SWEEP_OFFSETS {
+            let run: Vec<TrialSpec> = specs
+                .iter()
+                .map(|s| {
+                    let mut s = s.clone();
+                    s.latency.offset_frames = offset;
+                    s.adaptive_d_est = Some(adaptive);
+                    s
+                })
+                .collect();
+            let label = format!(
+                "seam eval --sweep-delay {offset:+} {}",
+                if adaptive { "adaptive" } else { "fixed" }
+            );
+            let bar = progress_bar(run.len(), &label);
+            let trials = run_all(config, body, &run, jobs, Some(&bar))?;
+            bar.finish_and_clear();
+            let records: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
+            for summary in summarise(&records) {
+                cells.push(SweepCell {
+                    offset_frames: offset,
+                    adaptive,
+                    summary,
+                });
+            }
+        }
+    }
+    println!(
+        "seam eval --sweep-delay: {} trial(s) per cell, seed {}, d_est {} (fixed or adaptive), median delay shifted by the offset",
+        args.trials, args.seed, config.d_est
+    );
+    print!("{}", plots::sweep_table(&cells));
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let p = dir.join("delay_sweep.json");
+        let json = serde_json::to_string_pretty(&cells).map_err(|e| e.to_string())?;
+        std::fs::write(&p, json).map_err(|e| format!("{}: {e}", p.display()))?;
+        plots::sweep_figure(&cells, config.d_est).write(&dir.join("delay_sweep.svg"))?;
+        eprintln!("wrote {} and delay_sweep.svg", p.display());
+    }
+    eprintln!(
+        "seam eval --sweep-delay: {} trials in {:.1} s",
+        specs.len() * SWEEP_OFFSETS.len() * 2,
         started.elapsed().as_secs_f64()
     );
     Ok(())

@@ -12,9 +12,66 @@ use rand::Rng;
 
 use crate::noise::{rng_for, standard_normal};
 
+/// The distribution of the inference time.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LatencyShape {
+    /// Log-normal around the median with `inference_log_sigma`, plus the late chunks.
+    #[default]
+    LogNormal,
+    /// Exactly the median, every time: no spread, no late chunks.
+    Fixed,
+    /// Normal around the median with standard deviation `inference_log_sigma × median`
+    /// (cut at 0), plus the late chunks.
+    Normal,
+    /// Heavy-tailed: log-normal with three times the spread, and late chunks three times as
+    /// often.
+    HeavyTail,
+    /// Log-normal as the default, without late chunks, but requests 20 to 29 take
+    /// `late_extra_max_us` longer: one sustained spike (a loaded policy host) a few seconds
+    /// into a run.
+    Spike,
+}
+
+impl LatencyShape {
+    /// Every shape, in order.
+    pub const ALL: [LatencyShape; 5] = [
+        LatencyShape::LogNormal,
+        LatencyShape::Fixed,
+        LatencyShape::Normal,
+        LatencyShape::HeavyTail,
+        LatencyShape::Spike,
+    ];
+
+    /// The name on the command line.
+    #[must_use]
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            LatencyShape::LogNormal => "lognormal",
+            LatencyShape::Fixed => "fixed",
+            LatencyShape::Normal => "normal",
+            LatencyShape::HeavyTail => "heavy",
+            LatencyShape::Spike => "spike",
+        }
+    }
+
+    /// Parses a command-line name.
+    #[must_use]
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == name)
+    }
+}
+
+/// Requests that [`LatencyShape::Spike`] slows down.
+const SPIKE_REQUESTS: core::ops::Range<u32> = 20..30;
+
 /// Parameters of [`DelayModel`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct DelayConfig {
+    /// Shape of the inference time's distribution.
+    pub shape: LatencyShape,
+    /// Factor on the inference time (before stalls), e.g. a method's extra computation
+    /// per chunk; 1 for plain sampling.
+    pub inference_factor: f64,
     /// Median inference time, µs.
     pub inference_median_us: u64,
     /// Standard deviation of the logarithm of the inference time.
@@ -39,6 +96,8 @@ impl Default for DelayConfig {
     /// Median end-to-end delay near 8 frames of 100 ms (the paper's d_est).
     fn default() -> Self {
         DelayConfig {
+            shape: LatencyShape::LogNormal,
+            inference_factor: 1.0,
             inference_median_us: 760_000,
             inference_log_sigma: 0.12,
             late_probability: 0.03,
@@ -61,6 +120,8 @@ pub enum DelayConfigError {
     Probability,
     /// `late_extra_min_us > late_extra_max_us`.
     LateRange,
+    /// `inference_factor` is not a finite positive number.
+    Factor,
 }
 
 impl fmt::Display for DelayConfigError {
@@ -69,6 +130,7 @@ impl fmt::Display for DelayConfigError {
             DelayConfigError::Sigma => "inference log sigma negative or not finite",
             DelayConfigError::Probability => "late probability outside [0, 1]",
             DelayConfigError::LateRange => "late extra minimum above maximum",
+            DelayConfigError::Factor => "inference factor not a finite positive number",
         })
     }
 }
@@ -121,6 +183,9 @@ impl DelayModel {
         if config.late_extra_min_us > config.late_extra_max_us {
             return Err(DelayConfigError::LateRange);
         }
+        if !(config.inference_factor.is_finite() && config.inference_factor > 0.0) {
+            return Err(DelayConfigError::Factor);
+        }
         Ok(DelayModel {
             config,
             seed,
@@ -141,12 +206,28 @@ impl DelayModel {
         // Stream 2³² + id keeps these draws apart from the chunk streams.
         let mut rng = rng_for(self.seed, (1u64 << 32) | u64::from(request_id));
         let z = standard_normal(&mut rng);
-        let inference = (c.inference_median_us as f64) * (c.inference_log_sigma * z).exp();
-        let late = rng.gen::<f64>() < c.late_probability;
-        let extra = if late {
-            rng.gen_range(c.late_extra_min_us..=c.late_extra_max_us)
-        } else {
-            0
+        let median = c.inference_median_us as f64 * c.inference_factor;
+        let sigma = c.inference_log_sigma;
+        let (inference, late_p) = match c.shape {
+            LatencyShape::LogNormal | LatencyShape::Spike => {
+                (median * (sigma * z).exp(), c.late_probability)
+            }
+            LatencyShape::Fixed => (median, 0.0),
+            LatencyShape::Normal => ((median * (1.0 + sigma * z)).max(0.0), c.late_probability),
+            LatencyShape::HeavyTail => (
+                median * (3.0 * sigma * z).exp(),
+                (3.0 * c.late_probability).min(1.0),
+            ),
+        };
+        let u: f64 = rng.gen();
+        let late = match c.shape {
+            LatencyShape::Spike => SPIKE_REQUESTS.contains(&request_id),
+            _ => u < late_p,
+        };
+        let extra = match c.shape {
+            LatencyShape::Spike if late => c.late_extra_max_us,
+            _ if late => rng.gen_range(c.late_extra_min_us..=c.late_extra_max_us),
+            _ => 0,
         };
         let leg = |rng: &mut rand_chacha::ChaCha8Rng| {
             let u: f64 = rng.gen();
@@ -209,6 +290,78 @@ mod tests {
         assert!(p99 > 11.0, "p99 {p99}");
         let late = (0..3000).filter(|&id| m.peek(id).late).count();
         assert!((50..130).contains(&late), "late {late}");
+    }
+
+    fn inference(shape: LatencyShape, factor: f64) -> Vec<u64> {
+        let m = DelayModel::new(
+            DelayConfig {
+                shape,
+                inference_factor: factor,
+                cold_start_requests: 0,
+                ..DelayConfig::default()
+            },
+            11,
+        )
+        .unwrap();
+        (0..400).map(|id| m.peek(id).inference_us).collect()
+    }
+
+    fn spread(xs: &[u64]) -> f64 {
+        let logs: Vec<f64> = xs.iter().map(|x| (*x as f64).ln()).collect();
+        let mean = logs.iter().sum::<f64>() / logs.len() as f64;
+        (logs.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / logs.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn latency_shapes() {
+        let median = DelayConfig::default().inference_median_us;
+        // Fixed: the median, every time, scaled by the factor.
+        assert!(inference(LatencyShape::Fixed, 1.0)
+            .iter()
+            .all(|x| *x == median));
+        assert!(inference(LatencyShape::Fixed, 1.5)
+            .iter()
+            .all(|x| *x == median * 3 / 2));
+        // The factor scales the log-normal draws, stalls aside.
+        let one = inference(LatencyShape::LogNormal, 1.0);
+        let two = inference(LatencyShape::LogNormal, 2.0);
+        let doubled = one
+            .iter()
+            .zip(&two)
+            .filter(|(a, b)| (**b as f64 / **a as f64 - 2.0).abs() < 1e-3);
+        assert!(doubled.count() > 360);
+        // Heavy tail: three times the spread of the log.
+        let heavy = inference(LatencyShape::HeavyTail, 1.0);
+        assert!(spread(&heavy) > 2.0 * spread(&one));
+        // Spike: requests 20..30 take the longest stall on top, the others none.
+        let spike = inference(LatencyShape::Spike, 1.0);
+        let extra = DelayConfig::default().late_extra_max_us;
+        for (id, x) in spike.iter().enumerate() {
+            if (20..30).contains(&id) {
+                assert!(*x > extra, "request {id}: {x}");
+            } else {
+                assert!(*x < median * 2, "request {id}: {x}");
+            }
+        }
+        // Normal: centred on the median.
+        let normal = inference(LatencyShape::Normal, 1.0);
+        let mut sorted = normal.clone();
+        sorted.sort_unstable();
+        let mid = sorted[200] as f64;
+        assert!((mid / median as f64 - 1.0).abs() < 0.03, "{mid}");
+        assert_eq!(
+            LatencyShape::from_name("heavy"),
+            Some(LatencyShape::HeavyTail)
+        );
+        assert_eq!(LatencyShape::from_name("gauss"), None);
+        let bad = DelayConfig {
+            inference_factor: 0.0,
+            ..DelayConfig::default()
+        };
+        assert_eq!(
+            DelayModel::new(bad, 1).unwrap_err(),
+            DelayConfigError::Factor
+        );
     }
 
     #[test]

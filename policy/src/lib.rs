@@ -23,7 +23,7 @@ pub mod task;
 pub mod weights;
 
 pub use chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError, DEFAULT_BETA};
-pub use delay::{Delay, DelayConfig, DelayConfigError, DelayModel};
+pub use delay::{Delay, DelayConfig, DelayConfigError, DelayModel, LatencyShape};
 pub use denoiser::{DenoiseError, Denoiser};
 pub use mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
 pub use model::{ConfigError, DofGroup, ModeConfig, ModelConfig, ReferencePolicy, RespondError};

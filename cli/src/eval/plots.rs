@@ -170,3 +170,101 @@ pub fn trajectory_figure(title: &str, trials: &[&Trial], joint: &str) -> Figure 
         .panel(p)
         .panel(v)
 }
+
+/// The delay sweep as text: per task and method, the score with its interval at every
+/// shift, d_est fixed then adaptive.
+#[must_use]
+pub fn sweep_table(cells: &[super::SweepCell]) -> String {
+    use std::fmt::Write as _;
+    let mut keys: Vec<(&str, &str)> = Vec::new();
+    for c in cells {
+        let k = (c.summary.task.as_str(), c.summary.method.as_str());
+        if !keys.contains(&k) {
+            keys.push(k);
+        }
+    }
+    let mut s = String::new();
+    for adaptive in [false, true] {
+        let _ = writeln!(
+            s,
+            "score (mean [95% CI]) against the shift of the median delay, frames; d_est {}",
+            if adaptive { "adaptive" } else { "fixed" }
+        );
+        let _ = write!(s, "{:<10} {:<12}", "task", "method");
+        for o in super::SWEEP_OFFSETS {
+            let _ = write!(s, " {:>19}", format!("{o:+}"));
+        }
+        s.push('\n');
+        for (task, method) in &keys {
+            let _ = write!(s, "{task:<10} {method:<12}");
+            for o in super::SWEEP_OFFSETS {
+                let e = cells.iter().find(|c| {
+                    c.adaptive == adaptive
+                        && c.offset_frames == o
+                        && c.summary.task == *task
+                        && c.summary.method == *method
+                });
+                let text = e.map_or("-".to_string(), |c| {
+                    let e = c.summary.score;
+                    format!("{:.2} [{:.2},{:.2}]", e.mean, e.lo, e.hi)
+                });
+                let _ = write!(s, " {text:>19}");
+            }
+            s.push('\n');
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// A summary's plotted value.
+type Value = fn(&Summary) -> f64;
+
+/// Score and hand jerk against the shift of the median delay, per task: solid d_est
+/// fixed, dashed adaptive.
+#[must_use]
+pub fn sweep_figure(cells: &[super::SweepCell], d_est: usize) -> Figure {
+    let mut tasks: Vec<&str> = Vec::new();
+    let mut methods: Vec<&str> = Vec::new();
+    for c in cells {
+        if !tasks.contains(&c.summary.task.as_str()) {
+            tasks.push(&c.summary.task);
+        }
+        if !methods.contains(&c.summary.method.as_str()) {
+            methods.push(&c.summary.method);
+        }
+    }
+    let mut fig = with_colors(Figure::new(&format!(
+        "seam eval --sweep-delay (d_est {d_est}; dashed: adaptive)"
+    )))
+    .columns(2)
+    .shared_legend(true);
+    let metrics: [(&str, &str, Value); 2] = [
+        ("score", "fraction of milestones", |s| s.score.mean),
+        ("RMS jerk, hands", "m/s³", |s| s.ee_jerk.mean),
+    ];
+    for task in &tasks {
+        for (name, unit, f) in metrics {
+            let mut p = Panel::lines(&format!("{task}: {name}"))
+                .x_label("shift of the median delay from d_est, frames")
+                .y_label(unit);
+            for m in &methods {
+                for adaptive in [false, true] {
+                    let pts: Vec<(f64, f64)> = cells
+                        .iter()
+                        .filter(|c| {
+                            c.adaptive == adaptive
+                                && c.summary.task == *task
+                                && c.summary.method == *m
+                        })
+                        .map(|c| (f64::from(c.offset_frames), f(&c.summary)))
+                        .collect();
+                    let se = Series::new(m, &pts).markers();
+                    p = p.series(if adaptive { se.dashed() } else { se });
+                }
+            }
+            fig = fig.panel(p);
+        }
+    }
+    fig
+}

@@ -3,12 +3,12 @@
 
 use crate::sim::{run_observed, ChunkSource, Request, Response, SimOptions, SimReport, TickView};
 use seam_controller::config::RobotConfig;
-use seam_controller::config::{Component, GroupConfig};
+use seam_controller::config::{Component, DelayMode, GroupConfig};
 use seam_controller::{Method, SafetyState};
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
-    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, TaskKind, TaskOptions, TaskPolicy,
-    TaskScore, TaskWorld,
+    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, LatencyShape, TaskKind,
+    TaskOptions, TaskPolicy, TaskScore, TaskWorld,
 };
 use std::cell::RefCell;
 use std::rc::Rc;
@@ -146,10 +146,47 @@ pub struct TrialSpec {
     pub trace_dof: Option<usize>,
     /// Where `simple`, `infer` and `train` take the committed plan from.
     pub prefix: PrefixSource,
+    /// The latency model.
+    pub latency: Latency,
+    /// `Some(true)`: d_est follows the measured delay; `Some(false)`: fixed; `None`: as
+    /// the robot configuration says.
+    pub adaptive_d_est: Option<bool>,
+}
+
+/// What the latency model charges a trial.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Latency {
+    /// Shape of the inference time's distribution.
+    pub shape: LatencyShape,
+    /// Factor on `infer`'s inference time (the guidance's cost; see [`INFER_COST`]).
+    pub infer_cost: f64,
+    /// Frames added to the median inference time (negative: removed), to move the true
+    /// delay against a fixed d_est.
+    pub offset_frames: i32,
+}
+
+/// The default factor on `infer`'s inference time: `1 + share·(c − 1)` with `c = 5`, the
+/// denoising work of an RTC step against a plain one (the velocity, then a vector–Jacobian
+/// product for the guidance and a second one for its gain cap, each about two forward
+/// passes by the cheap-gradient principle of reverse-mode differentiation; the reference
+/// model's own sampler measures 3.4×), and `share = 1/8`, the part of a chunk's inference
+/// time spent denoising rather than encoding the observation. The share depends on the
+/// policy; `seam eval --infer-cost` sets the factor.
+pub const INFER_COST: f64 = 1.5;
+
+impl Default for Latency {
+    fn default() -> Self {
+        Latency {
+            shape: LatencyShape::LogNormal,
+            infer_cost: INFER_COST,
+            offset_frames: 0,
+        }
+    }
 }
 
 impl TrialSpec {
-    /// A trial of the task's full length with 8 denoising steps.
+    /// A trial of the task's full length with 8 denoising steps, the default latency model
+    /// and an adaptive d_est.
     #[must_use]
     pub fn new(task: TaskKind, method: Method, seed: u64) -> Self {
         TrialSpec {
@@ -161,6 +198,9 @@ impl TrialSpec {
             misdirected: false,
             trace_dof: None,
             prefix: PrefixSource::Controller,
+            latency: Latency::default(),
+            // As on a robot: d_est follows the measured delay.
+            adaptive_d_est: Some(true),
         }
     }
 }
@@ -344,10 +384,28 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
     )));
     // The policy server is warm when a trial starts: no cold-start requests. Stalls and
     // network jitter stay.
+    let base = DelayConfig::default();
+    let shift = i64::from(spec.latency.offset_frames) * options.frame_period_us as i64;
     let delay_config = DelayConfig {
         cold_start_requests: 0,
-        ..DelayConfig::default()
+        shape: spec.latency.shape,
+        inference_factor: if spec.method == Method::Infer {
+            spec.latency.infer_cost
+        } else {
+            1.0
+        },
+        inference_median_us: (base.inference_median_us as i64 + shift).max(1_000) as u64,
+        ..base
     };
+    let mut config = *config;
+    if let Some(adaptive) = spec.adaptive_d_est {
+        config.delay_mode = if adaptive {
+            DelayMode::Adaptive
+        } else {
+            DelayMode::Fixed
+        };
+    }
+    let config = &config;
     let delay =
         DelayModel::new(delay_config, spec.seed).map_err(|e| format!("delay model: {e}"))?;
     let mut source = TaskSource {
