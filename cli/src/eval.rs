@@ -90,6 +90,10 @@ pub struct Args {
     /// Runs 16 times the trials: use --task, --method and --trials to size it.
     #[arg(long)]
     pub sweep_delay: bool,
+    /// Sweep the execution horizon s over 2, 3, 4, 5, 6, 8 frames (d_est adaptive): score and
+    /// jerk against s (s_sweep.svg and .json in --out).
+    #[arg(long)]
+    pub sweep_s: bool,
 }
 
 /// Shifts of the median delay, frames, that `--sweep-delay` runs.
@@ -352,7 +356,10 @@ pub fn main(args: Args) -> Result<(), String> {
     }
     let started = std::time::Instant::now();
     if args.sweep_delay {
-        return sweep_delay(&args, &config, &body, &all, started);
+        return sweep(SweepAxis::Delay, &args, &config, &body, &all, started);
+    }
+    if args.sweep_s {
+        return sweep(SweepAxis::Horizon, &args, &config, &body, &all, started);
     }
     let run = RunSpec {
         seed: args.seed,
@@ -392,20 +399,72 @@ pub fn main(args: Args) -> Result<(), String> {
     Ok(())
 }
 
-/// One cell of the delay sweep.
+/// What a sweep varies.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum SweepAxis {
+    /// The median delay's shift from d_est, frames ([`SWEEP_OFFSETS`]), with d_est fixed and
+    /// adaptive.
+    Delay,
+    /// The execution horizon s, frames ([`SWEEP_HORIZONS`]), with d_est adaptive.
+    Horizon,
+}
+
+impl SweepAxis {
+    /// The values swept.
+    #[must_use]
+    pub const fn values(self) -> &'static [i32] {
+        match self {
+            SweepAxis::Delay => &SWEEP_OFFSETS,
+            SweepAxis::Horizon => &SWEEP_HORIZONS,
+        }
+    }
+
+    /// d_est modes swept (`true`: adaptive).
+    #[must_use]
+    pub const fn modes(self) -> &'static [bool] {
+        match self {
+            SweepAxis::Delay => &[false, true],
+            SweepAxis::Horizon => &[true],
+        }
+    }
+
+    /// The axis label.
+    #[must_use]
+    pub const fn label(self) -> &'static str {
+        match self {
+            SweepAxis::Delay => "shift of the median delay from d_est, frames",
+            SweepAxis::Horizon => "execution horizon s, frames",
+        }
+    }
+
+    /// The option and file stem.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            SweepAxis::Delay => "delay",
+            SweepAxis::Horizon => "s",
+        }
+    }
+}
+
+/// Execution horizons, frames, that `--sweep-s` runs.
+pub const SWEEP_HORIZONS: [i32; 6] = [2, 3, 4, 5, 6, 8];
+
+/// One cell of a sweep.
 #[derive(Debug, Serialize)]
 pub struct SweepCell {
-    /// Shift of the median delay, frames.
-    pub offset_frames: i32,
+    /// The swept value: the median delay's shift (frames) or s (frames).
+    pub value: i32,
     /// d_est follows the measured delay.
     pub adaptive: bool,
     /// The cell's summary.
     pub summary: Summary,
 }
 
-/// `seam eval --sweep-delay`: every spec at every [`SWEEP_OFFSETS`] shift, with d_est fixed
-/// and adaptive; a table, and `delay_sweep.svg` / `delay_sweep.json` in `--out`.
-fn sweep_delay(
+/// `seam eval --sweep-delay` / `--sweep-s`: every spec at every value of the axis, in each of
+/// its d_est modes; a table, and `<axis>_sweep.svg` / `.json` in `--out`.
+fn sweep(
+    axis: SweepAxis,
     args: &Args,
     config: &RobotConfig,
     body: &Body,
@@ -414,19 +473,23 @@ fn sweep_delay(
 ) -> Result<(), String> {
     let mut cells: Vec<SweepCell> = Vec::new();
     let jobs = args.jobs.unwrap_or_else(default_jobs);
-    for adaptive in [false, true] {
-        for offset in SWEEP_OFFSETS {
+    for &adaptive in axis.modes() {
+        for &value in axis.values() {
             let run: Vec<TrialSpec> = specs
                 .iter()
                 .map(|s| {
                     let mut s = s.clone();
-                    s.latency.offset_frames = offset;
+                    match axis {
+                        SweepAxis::Delay => s.latency.offset_frames = value,
+                        SweepAxis::Horizon => s.horizon = usize::try_from(value).ok(),
+                    }
                     s.adaptive_d_est = Some(adaptive);
                     s
                 })
                 .collect();
             let label = format!(
-                "seam eval --sweep-delay {offset:+} {}",
+                "seam eval --sweep-{} {value} {}",
+                axis.name(),
                 if adaptive { "adaptive" } else { "fixed" }
             );
             let bar = progress_bar(run.len(), &label);
@@ -435,7 +498,7 @@ fn sweep_delay(
             let records: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
             for summary in summarise(&records) {
                 cells.push(SweepCell {
-                    offset_frames: offset,
+                    value,
                     adaptive,
                     summary,
                 });
@@ -443,21 +506,27 @@ fn sweep_delay(
         }
     }
     println!(
-        "seam eval --sweep-delay: {} trial(s) per cell, seed {}, d_est {} (fixed or adaptive), median delay shifted by the offset",
-        args.trials, args.seed, config.d_est
+        "seam eval --sweep-{}: {} trial(s) per cell, seed {}, d_est {}; x = {}",
+        axis.name(),
+        args.trials,
+        args.seed,
+        config.d_est,
+        axis.label()
     );
-    print!("{}", plots::sweep_table(&cells));
+    print!("{}", plots::sweep_table(axis, &cells));
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        let p = dir.join("delay_sweep.json");
+        let stem = format!("{}_sweep", axis.name());
+        let p = dir.join(format!("{stem}.json"));
         let json = serde_json::to_string_pretty(&cells).map_err(|e| e.to_string())?;
         std::fs::write(&p, json).map_err(|e| format!("{}: {e}", p.display()))?;
-        plots::sweep_figure(&cells, config.d_est).write(&dir.join("delay_sweep.svg"))?;
-        eprintln!("wrote {} and delay_sweep.svg", p.display());
+        plots::sweep_figure(axis, &cells, config.d_est).write(&dir.join(format!("{stem}.svg")))?;
+        eprintln!("wrote {} and {stem}.svg", p.display());
     }
     eprintln!(
-        "seam eval --sweep-delay: {} trials in {:.1} s",
-        specs.len() * SWEEP_OFFSETS.len() * 2,
+        "seam eval --sweep-{}: {} trials in {:.1} s",
+        axis.name(),
+        specs.len() * axis.values().len() * axis.modes().len(),
         started.elapsed().as_secs_f64()
     );
     Ok(())

@@ -163,3 +163,33 @@ fn table_json_and_figure() {
     check_well_formed(&tj).unwrap();
     assert!(tj.contains("data-name=\"sync\""));
 }
+
+/// The sweeps' overrides reach the controller and the latency model: a longer execution
+/// horizon halves the requests; a delay shifted by 4 frames lengthens the measured median by
+/// about 4 frames; infer's inference cost lengthens its own delay only.
+#[test]
+fn sweep_overrides_take_effect() {
+    let (c, b) = setup();
+    let trial = |m: Method, f: &dyn Fn(&mut TrialSpec)| {
+        let mut s = TrialSpec::new(TaskKind::Conveyor, m, 5);
+        s.seconds = 8.0;
+        f(&mut s);
+        run_trial(&c, &b, &s).unwrap().report
+    };
+    let base = trial(Method::Async, &|_| {});
+    let long = trial(Method::Async, &|s| s.horizon = Some(8));
+    assert!(
+        2 * long.requests <= base.requests + 2,
+        "{} vs {}",
+        long.requests,
+        base.requests
+    );
+    let late = trial(Method::Async, &|s| s.latency.offset_frames = 4);
+    let shift = late.delay_median.unwrap() - base.delay_median.unwrap();
+    assert!((shift - 4.0).abs() < 0.5, "{shift}");
+    let cheap = trial(Method::Infer, &|s| s.latency.infer_cost = 1.0);
+    let dear = trial(Method::Infer, &|s| s.latency.infer_cost = 1.5);
+    let grew = dear.delay_median.unwrap() - cheap.delay_median.unwrap();
+    // 760 ms of inference × 0.5 = 3.8 frames.
+    assert!((grew - 3.8).abs() < 0.6, "{grew}");
+}

@@ -171,10 +171,10 @@ pub fn trajectory_figure(title: &str, trials: &[&Trial], joint: &str) -> Figure 
         .panel(v)
 }
 
-/// The delay sweep as text: per task and method, the score with its interval at every
-/// shift, d_est fixed then adaptive.
+/// A sweep as text: per task and method, the score with its interval at every value of the
+/// axis, in each of its d_est modes.
 #[must_use]
-pub fn sweep_table(cells: &[super::SweepCell]) -> String {
+pub fn sweep_table(axis: super::SweepAxis, cells: &[super::SweepCell]) -> String {
     use std::fmt::Write as _;
     let mut keys: Vec<(&str, &str)> = Vec::new();
     for c in cells {
@@ -184,23 +184,24 @@ pub fn sweep_table(cells: &[super::SweepCell]) -> String {
         }
     }
     let mut s = String::new();
-    for adaptive in [false, true] {
+    for &adaptive in axis.modes() {
         let _ = writeln!(
             s,
-            "score (mean [95% CI]) against the shift of the median delay, frames; d_est {}",
+            "score (mean [95% CI]) against the {}; d_est {}",
+            axis.label(),
             if adaptive { "adaptive" } else { "fixed" }
         );
         let _ = write!(s, "{:<10} {:<12}", "task", "method");
-        for o in super::SWEEP_OFFSETS {
-            let _ = write!(s, " {:>19}", format!("{o:+}"));
+        for o in axis.values() {
+            let _ = write!(s, " {o:>19}");
         }
         s.push('\n');
         for (task, method) in &keys {
             let _ = write!(s, "{task:<10} {method:<12}");
-            for o in super::SWEEP_OFFSETS {
+            for &o in axis.values() {
                 let e = cells.iter().find(|c| {
                     c.adaptive == adaptive
-                        && c.offset_frames == o
+                        && c.value == o
                         && c.summary.task == *task
                         && c.summary.method == *method
                 });
@@ -220,10 +221,10 @@ pub fn sweep_table(cells: &[super::SweepCell]) -> String {
 /// A summary's plotted value.
 type Value = fn(&Summary) -> f64;
 
-/// Score and hand jerk against the shift of the median delay, per task: solid d_est
-/// fixed, dashed adaptive.
+/// Score and hand jerk against the swept value, per task: solid d_est fixed, dashed
+/// adaptive.
 #[must_use]
-pub fn sweep_figure(cells: &[super::SweepCell], d_est: usize) -> Figure {
+pub fn sweep_figure(axis: super::SweepAxis, cells: &[super::SweepCell], d_est: usize) -> Figure {
     let mut tasks: Vec<&str> = Vec::new();
     let mut methods: Vec<&str> = Vec::new();
     for c in cells {
@@ -235,7 +236,8 @@ pub fn sweep_figure(cells: &[super::SweepCell], d_est: usize) -> Figure {
         }
     }
     let mut fig = with_colors(Figure::new(&format!(
-        "seam eval --sweep-delay (d_est {d_est}; dashed: adaptive)"
+        "seam eval --sweep-{} (d_est {d_est}; dashed: adaptive)",
+        axis.name()
     )))
     .columns(2)
     .shared_legend(true);
@@ -246,10 +248,10 @@ pub fn sweep_figure(cells: &[super::SweepCell], d_est: usize) -> Figure {
     for task in &tasks {
         for (name, unit, f) in metrics {
             let mut p = Panel::lines(&format!("{task}: {name}"))
-                .x_label("shift of the median delay from d_est, frames")
+                .x_label(axis.label())
                 .y_label(unit);
             for m in &methods {
-                for adaptive in [false, true] {
+                for &adaptive in axis.modes() {
                     let pts: Vec<(f64, f64)> = cells
                         .iter()
                         .filter(|c| {
@@ -257,7 +259,7 @@ pub fn sweep_figure(cells: &[super::SweepCell], d_est: usize) -> Figure {
                                 && c.summary.task == *task
                                 && c.summary.method == *m
                         })
-                        .map(|c| (f64::from(c.offset_frames), f(&c.summary)))
+                        .map(|c| (f64::from(c.value), f(&c.summary)))
                         .collect();
                     let se = Series::new(m, &pts).markers();
                     p = p.series(if adaptive { se.dashed() } else { se });

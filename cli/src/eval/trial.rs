@@ -151,6 +151,8 @@ pub struct TrialSpec {
     /// `Some(true)`: d_est follows the measured delay; `Some(false)`: fixed; `None`: as
     /// the robot configuration says.
     pub adaptive_d_est: Option<bool>,
+    /// The execution horizon s, frames, instead of the configuration's.
+    pub horizon: Option<usize>,
 }
 
 /// What the latency model charges a trial.
@@ -201,6 +203,7 @@ impl TrialSpec {
             latency: Latency::default(),
             // As on a robot: d_est follows the measured delay.
             adaptive_d_est: Some(true),
+            horizon: None,
         }
     }
 }
@@ -404,6 +407,9 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         } else {
             DelayMode::Fixed
         };
+    }
+    if let Some(s) = spec.horizon {
+        config.s = s;
     }
     let config = &config;
     let delay =
