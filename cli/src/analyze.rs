@@ -202,7 +202,7 @@ pub fn main(args: Args) -> Result<(), String> {
             return Err("--sweep-delay and --sweep-s draw from the reference model; they cannot be used with --input".into());
         };
         if args.sweep_delay {
-            let points = sweep::delay_sweep(spec)?;
+            let points = sweep::delay_sweep(spec, &analysis)?;
             sweeps.push_str(&delay_table(&points));
             written.extend(write_files(
                 &args.out,

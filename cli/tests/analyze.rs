@@ -330,7 +330,7 @@ fn infer_pulls_hard_once_the_spread_matches_the_noise_scale() {
 fn the_delay_threshold_shows_in_the_sweeps() {
     use seam_cli::analyze::sweep::{delay_figure, delay_sweep, horizon_sweep};
     let spec = ReferenceSpec::new(12, 3);
-    let points = delay_sweep(&spec).unwrap();
+    let points = delay_sweep(&spec, &run_reference(&spec).unwrap()).unwrap();
     let at = |m: &str, d: usize| {
         points
             .iter()

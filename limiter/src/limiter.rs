@@ -24,7 +24,7 @@
 
 use crate::follower::{Follower, Law};
 use crate::limits::{JointLimits, LimitsError};
-use crate::offset::{Lookahead, Offset, State, Usage};
+use crate::offset::{Lookahead, Offset, State};
 use crate::reference::{RefEvent, Tracker};
 use crate::sample::{Bounds, History};
 use alloc::boxed::Box;
@@ -460,7 +460,8 @@ impl<const N: usize> Limiter<N> {
 
     /// [`Limiter::track`] at a seam whose reference's future the caller knows: the seam
     /// offsets are planned with the headroom the reference will leave while they run
-    /// (`ahead`'s [`Usage`] from this tick on), instead of the headroom it left before the seam.
+    /// (`ahead`'s [`Usage`](crate::Usage) from this tick on), instead of the headroom it
+    /// left before the seam.
     pub fn track_seam(&mut self, reference: &[State], ahead: &dyn Lookahead) -> &[f64] {
         self.track_with(reference, true, Some(ahead))
     }
@@ -530,13 +531,7 @@ impl<const N: usize> Limiter<N> {
                 // no error, whatever it was doing.
                 d.follower.restart(d.out);
                 let start = d.coasting().minus(&r);
-                let future =
-                    |h: f64| -> Usage { ahead.map_or(Usage::default(), |a| a.usage(i, h)) };
-                let (eo, ok) = d.offset.start(
-                    &start,
-                    &lim,
-                    ahead.map(|_| &future as &dyn Fn(f64) -> Usage),
-                );
+                let (eo, ok) = d.offset.start(&start, &lim, ahead.map(|a| (a, i)));
                 if d.offset.active() {
                     self.stats.offsets_planned += 1;
                 }

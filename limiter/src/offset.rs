@@ -241,8 +241,8 @@ impl Offset {
     /// Plans the offset from `start` to zero. Returns the offset at the next tick (the
     /// plan's start) and whether a plan was found.
     ///
-    /// The headroom is planned twice. With the reference's future known (`ahead`, its usage
-    /// over a horizon from now): once with its usage over [`FIRST_HORIZON`], then with its
+    /// The headroom is planned twice. With the reference's future known (`ahead`: the
+    /// caller's [`Lookahead`] and this DoF's index in it): once with its usage over [`FIRST_HORIZON`], then with its
     /// usage over the first plan's duration and a margin. Without it: once from the
     /// peak-holds of its past, then with the acceleration it reaches over that plan's
     /// duration (see [`Peaks::over`]). Either way the reference and the offset together stay
@@ -251,7 +251,7 @@ impl Offset {
         &mut self,
         start: &State,
         lim: &JointLimits,
-        ahead: Option<&dyn Fn(f64) -> Usage>,
+        ahead: Option<(&dyn Lookahead, usize)>,
     ) -> (f64, bool) {
         self.t = 0.0;
         self.active = false;
@@ -266,7 +266,7 @@ impl Offset {
             return (0.0, true);
         }
         let first = match ahead {
-            Some(f) => f(FIRST_HORIZON),
+            Some((a, dof)) => a.usage(dof, FIRST_HORIZON),
             None => self.peaks.held,
         };
         if !self.plan_with(start, lim, &first) {
@@ -274,7 +274,7 @@ impl Offset {
         }
         let t = self.plan.traj.get_duration();
         let wider = match ahead {
-            Some(f) => f(t * 1.25 + 0.02).max(first),
+            Some((a, dof)) => a.usage(dof, t * 1.25 + 0.02).max(first),
             None => self.peaks.over(t, lim),
         };
         if wider != first && !self.plan_with(start, lim, &wider) {
@@ -291,9 +291,10 @@ impl Offset {
         }
         // A start beyond these (the output still carrying the old plan's motion) is braked
         // into them first, by Ruckig.
-        let vmax = (SHARE * lim.vmax - pk.v).max(FLOOR_V * lim.vmax);
-        let amax = (SHARE * lim.amax - pk.a).max(FLOOR_A * lim.amax);
-        let jmax = (SHARE_J * lim.jmax - pk.j).max(FLOOR_J * lim.jmax);
+        // A usage below zero (a caller's mistake) leaves no more than the shared limits.
+        let vmax = (SHARE * lim.vmax - pk.v.max(0.0)).max(FLOOR_V * lim.vmax);
+        let amax = (SHARE * lim.amax - pk.a.max(0.0)).max(FLOOR_A * lim.amax);
+        let jmax = (SHARE_J * lim.jmax - pk.j.max(0.0)).max(FLOOR_J * lim.jmax);
         if !vmax.is_finite() || !amax.is_finite() || !jmax.is_finite() {
             return false;
         }

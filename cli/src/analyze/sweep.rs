@@ -44,12 +44,11 @@ pub struct DelayPoint {
     pub adaptive: f64,
 }
 
-/// The delay sweep around `spec.d_est`.
+/// The delay sweep around `spec.d_est`; `fixed` is the analysis of `spec` itself.
 ///
 /// # Errors
 /// A message for the user (an analysis that cannot run).
-pub fn delay_sweep(spec: &ReferenceSpec) -> Result<Vec<DelayPoint>, String> {
-    let fixed = run_reference(spec)?;
+pub fn delay_sweep(spec: &ReferenceSpec, fixed: &Analysis) -> Result<Vec<DelayPoint>, String> {
     let overlap = fixed.overlap();
     let mut out = Vec::new();
     for d in 1..overlap {
@@ -57,7 +56,7 @@ pub fn delay_sweep(spec: &ReferenceSpec) -> Result<Vec<DelayPoint>, String> {
         for m in &fixed.methods {
             for c in &fixed.components {
                 let (Some(f), Some(a)) = (
-                    at_switch(&fixed, &m.method, c, d),
+                    at_switch(fixed, &m.method, c, d),
                     at_switch(&adaptive, &m.method, c, d),
                 ) else {
                     continue;

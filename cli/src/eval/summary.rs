@@ -142,25 +142,20 @@ pub struct Summary {
     pub method: String,
     /// Trials.
     pub trials: usize,
-    /// Mean score.
-    pub score_mean: f64,
     /// Mean score with its 95 % bootstrap interval.
     pub score: Estimate,
     /// Lowest score.
     pub score_min: f64,
     /// Trials that reached every milestone.
     pub completed: usize,
-    /// Mean completion time over the completed trials, s.
-    pub completion_s_mean: Option<f64>,
-    /// The same with its 95 % bootstrap interval (over the completed trials).
+    /// Mean completion time over the completed trials, s, with its 95 % bootstrap interval;
+    /// `None` when no trial completed.
     pub completion_s: Option<Estimate>,
     /// Trials ended by a failure.
     pub failures: usize,
     /// Non-terminal incidents over all trials.
     pub incidents: usize,
-    /// Mean arm RMS jerk, rad/s³.
-    pub rms_jerk_arm: f64,
-    /// The same with its 95 % bootstrap interval.
+    /// Mean arm RMS jerk, rad/s³, with its 95 % bootstrap interval.
     pub jerk_arm: Estimate,
     /// Mean RMS translational jerk of the hands, m/s³, with its 95 % bootstrap interval.
     pub ee_jerk: Estimate,
@@ -221,9 +216,8 @@ fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| s / n as f64)
 }
 
-/// Summaries of `records`, one per (task, method) in order of first appearance.
-#[must_use]
-pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
+/// The (task, method) cells of `records`, in order of first appearance.
+fn cells(records: &[TrialRecord]) -> Vec<(String, String)> {
     let mut keys: Vec<(String, String)> = Vec::new();
     for r in records {
         let k = (r.task.clone(), r.method.clone());
@@ -231,7 +225,14 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
             keys.push(k);
         }
     }
-    keys.into_iter()
+    keys
+}
+
+/// Summaries of `records`, one per (task, method) in order of first appearance.
+#[must_use]
+pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
+    cells(records)
+        .into_iter()
         .map(|(task, method)| {
             let rs: Vec<&TrialRecord> = records
                 .iter()
@@ -239,15 +240,12 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
                 .collect();
             Summary {
                 trials: rs.len(),
-                score_mean: mean(rs.iter().map(|r| r.score)).unwrap_or(0.0),
                 score: estimate(&rs, "score", |r| Some(r.score)).unwrap_or(EMPTY),
                 score_min: rs.iter().map(|r| r.score).fold(f64::INFINITY, f64::min),
                 completed: rs.iter().filter(|r| r.completed).count(),
-                completion_s_mean: mean(rs.iter().filter_map(|r| r.completion_s)),
                 completion_s: estimate(&rs, "time", |r| r.completion_s),
                 failures: rs.iter().filter(|r| r.failure.is_some()).count(),
                 incidents: rs.iter().map(|r| r.incidents.len()).sum(),
-                rms_jerk_arm: mean(rs.iter().map(|r| r.rms_jerk_arm)).unwrap_or(0.0),
                 jerk_arm: estimate(&rs, "jerk", |r| Some(r.rms_jerk_arm)).unwrap_or(EMPTY),
                 ee_jerk: estimate(&rs, "ee_jerk", |r| Some(r.ee_rms_jerk)).unwrap_or(EMPTY),
                 workspace_exit_trials: rs.iter().filter(|r| r.workspace_exits > 0).count(),
@@ -393,29 +391,28 @@ pub struct Difference {
 /// trial seeds do not line up are left out.
 #[must_use]
 pub fn differences(records: &[TrialRecord], against: &str) -> Vec<Difference> {
-    let summaries = summarise(records);
     let mut out = Vec::new();
-    for s in &summaries {
-        if s.method == against {
+    for (task, method) in cells(records) {
+        if method == against {
             continue;
         }
         let of = |m: &str| -> Vec<&TrialRecord> {
             records
                 .iter()
-                .filter(|r| r.task == s.task && r.method == m)
+                .filter(|r| r.task == task && r.method == m)
                 .collect()
         };
-        let (a, b) = (of(&s.method), of(against));
+        let (a, b) = (of(&method), of(against));
         if a.iter().map(|r| r.seed).ne(b.iter().map(|r| r.seed)) {
             continue;
         }
         let xa: Vec<f64> = a.iter().map(|r| r.score).collect();
         let xb: Vec<f64> = b.iter().map(|r| r.score).collect();
-        let label = format!("{}/{}-{against}", s.task, s.method);
+        let label = format!("{task}/{method}-{against}");
         if let Some(e) = paired_difference(&xa, &xb, seed_of(&label)) {
             out.push(Difference {
-                task: s.task.clone(),
-                method: s.method.clone(),
+                task: task.clone(),
+                method: method.clone(),
                 against: against.into(),
                 score: e,
                 significant: e.excludes(0.0),
