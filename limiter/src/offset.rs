@@ -31,6 +31,13 @@ const PEAK_TAU: f64 = 0.2;
 /// Horizon of the reference's known future for the first of the two plans at a seam, s (a
 /// typical rejoin's duration).
 const FIRST_HORIZON: f64 = 0.3;
+/// How much further from zero than the plan with the whole shared limits a plan with the
+/// headroom may take the offset. A seam whose velocity mismatch is large brakes over
+/// `v²/2a`: with the floor's acceleration alone that is several times the distance the
+/// joint needs, and an offset that strays that far carries the output away from a reference
+/// it could have stayed near. Beyond this ratio the offset takes the whole shared limits
+/// and the follower absorbs what `r̃` then asks beyond the joint's.
+const EXCURSION: f64 = 1.25;
 
 /// A continuous state (position, velocity, acceleration) in a joint's unit and seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -280,8 +287,29 @@ impl Offset {
         if wider != first && !self.plan_with(start, lim, &wider) {
             return (0.0, false);
         }
+        let headroom = self.excursion();
+        if headroom > EXCURSION * libm::fabs(start.p) + tiny {
+            // The offset moves away from zero first: compare with the whole shared limits.
+            if !self.plan_with(start, lim, &Usage::default()) {
+                return (0.0, false);
+            }
+            if headroom <= EXCURSION * self.excursion() + tiny
+                && !self.plan_with(start, lim, &wider)
+            {
+                return (0.0, false);
+            }
+        }
         self.active = true;
         (start.p, true)
+    }
+
+    /// The largest |offset| of the plan just made.
+    fn excursion(&mut self) -> f64 {
+        self.plan
+            .traj
+            .get_position_extrema()
+            .get(0)
+            .map_or(f64::INFINITY, |b| libm::fabs(b.min).max(libm::fabs(b.max)))
     }
 
     /// One Ruckig plan from `start` to zero with the headroom the peaks `pk` leave.

@@ -585,3 +585,48 @@ fn an_explicit_seam_with_analytic_state_rejoins_with_its_plan() {
     assert_eq!((s.jumps, s.offsets_planned, s.clamped), (1, 1, 0));
     assert_eq!(lim.mode(), Mode::PassThrough);
 }
+
+/// A reference beyond the limits (a sine up to 3.2× amax and 2× vmax) with seams of up to
+/// ±0.5 rad every 0.4 s (and without them), over several seeds: the output stays inside
+/// the range the reference itself spans, widened by a tenth of its span. An offset braked with the headroom's floor alone once carried it to the
+/// position limit (3.0 rad against a reference within ±0.8).
+#[test]
+fn an_infeasible_reference_with_seams_keeps_the_output_near_it() {
+    for seed in 1..=4u64 {
+        for seam_on in [0.0, 1.0] {
+            for (amp, w, seam) in [
+                (1.0, 4.0, 0.2),
+                (0.8, 6.0, 0.3),
+                (1.2, 3.0, 0.5),
+                (0.5, 8.0, 0.3),
+            ] {
+                let reference = |k: usize| {
+                    let n = (k / 100) as u64 + 1000 * seed;
+                    let h =
+                        (n.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 40) as f64 / (1u64 << 24) as f64;
+                    amp * (w * k as f64 * DT).sin() + seam_on * seam * (2.0 * h - 1.0)
+                };
+                let (out, refs, _, _, lim) = run_1dof_from(JOINT, 5000, (0.0, 0.0, 0.0), reference);
+                check(&JOINT, &out, DT).unwrap();
+                let worst = max_abs_diff(&out, &refs);
+                let (lo, hi) = refs
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |(l, h), &r| (l.min(r), h.max(r)));
+                let (olo, ohi) = out
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |(l, h), &r| (l.min(r), h.max(r)));
+                println!(
+                    "seed {seed} amp {amp} ω {w} seams ±{}: reference [{lo:.3}, {hi:.3}], \
+                 output [{olo:.3}, {ohi:.3}], worst |output − reference| {worst:.3}",
+                    seam_on * seam
+                );
+                let m = 0.1 * (hi - lo);
+                assert!(
+                    olo >= lo - m && ohi <= hi + m,
+                    "output [{olo}, {ohi}] beyond [{lo}, {hi}]"
+                );
+                assert_eq!(lim.stats().ruckig_errors, 0);
+            }
+        }
+    }
+}
