@@ -15,6 +15,7 @@ pub mod config;
 pub mod controller;
 pub mod delay;
 pub mod drives;
+pub mod node;
 pub mod ring;
 pub mod safety;
 pub mod schedule;
@@ -23,6 +24,7 @@ pub mod weights;
 
 pub use config::RobotConfig;
 pub use controller::{Controller, InitError, TickInput};
+pub use node::{HalIo, Node, NodeError, NodeIo, Outcome};
 pub use safety::SafetyState;
 pub use schedule::{ChunkIn, Method};
 pub use uplink::{Uplink, UplinkConfig};

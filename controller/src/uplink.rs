@@ -654,55 +654,101 @@ fn chunk_in(c: &Chunk) -> ChunkIn<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::controller::TickInput;
+    use crate::node::{Node, NodeIo};
     use seam_can_protocol::{
         Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, SdoResponse,
         SdoResponseOp, Tpdo1,
     };
     use seam_hal::CanFrame;
     use seam_link_protocol::{Received, TimeSyncRequest};
+    use std::collections::VecDeque;
     use std::vec::Vec;
 
     const KEY: [u8; 32] = [0x5e; 32];
 
-    /// The controller and its uplink, fake drives that answer SDOs and report operation
-    /// enabled, and the policy's end of the link.
+    /// The node's devices in memory: frames from the fake drives, datagrams from the
+    /// policy, and what the node sent.
+    #[derive(Default)]
+    struct RigIo {
+        frames_in: VecDeque<(u8, CanFrame)>,
+        can_out: Vec<(u8, CanFrame)>,
+        datagrams_in: VecDeque<Vec<u8>>,
+        sent: Vec<Vec<u8>>,
+        results: Vec<Result<Event, Dropped>>,
+    }
+
+    impl NodeIo for RigIo {
+        fn receive_frame(&mut self, now: Instant) -> Option<(u8, Instant, CanFrame)> {
+            self.frames_in.pop_front().map(|(b, f)| (b, now, f))
+        }
+        fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
+            self.can_out.push((bus, *frame));
+        }
+        fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
+            let d = self.datagrams_in.pop_front()?;
+            // As a transport does, an oversized datagram is cut to the buffer.
+            let n = d.len().min(buf.len());
+            buf[..n].copy_from_slice(&d[..n]);
+            Some((now, n))
+        }
+        fn send_datagram(&mut self, _t: Instant, datagram: &[u8]) {
+            self.sent.push(datagram.to_vec());
+        }
+        fn estop(&mut self, _now: Instant) -> bool {
+            false
+        }
+        fn after_datagram(
+            &mut self,
+            _ctl: &Controller,
+            _t: Instant,
+            _datagram: &[u8],
+            result: &Result<Event, Dropped>,
+        ) {
+            self.results.push(*result);
+        }
+    }
+
+    /// A node (the controller and its uplink), fake drives that answer SDOs and report
+    /// operation enabled, and the policy's end of the link.
     struct Rig {
-        ctl: Controller,
-        up: Uplink,
+        node: Node,
+        io: RigIo,
         policy: Sender,
         policy_rx: Receiver,
         now: Instant,
         nodes: Vec<(u8, u8)>,
-        can_out: Vec<(u8, CanFrame)>,
-        sent: Vec<Vec<u8>>,
     }
 
     impl Rig {
         fn new(method: Method) -> Rig {
             let cfg = RobotConfig::bimanual();
             let now = Instant::from_millis(1_000);
-            let ctl = Controller::new(cfg, method, now).unwrap();
-            let up = Uplink::new(Key::new(KEY), &cfg, UplinkConfig::default()).unwrap();
+            let node = Node::new(cfg, method, Key::new(KEY), UplinkConfig::default(), now).unwrap();
             let dof = cfg.dof() as u8;
             Rig {
-                ctl,
-                up,
+                node,
+                io: RigIo::default(),
                 policy: Sender::new(Key::new(KEY), 1, 1),
                 policy_rx: Receiver::new(Key::new(KEY), LinkConfig::new(dof, cfg.h as u8).unwrap()),
                 now,
                 nodes: cfg.joints().map(|j| (j.group.bus, j.joint.node)).collect(),
-                can_out: Vec::new(),
-                sent: Vec::new(),
             }
         }
 
-        /// One servo tick: drive frames in, tick, uplink poll.
+        fn ctl(&self) -> &Controller {
+            self.node.controller()
+        }
+
+        fn up(&self) -> &Uplink {
+            self.node.uplink()
+        }
+
+        /// One servo period: the drives answer the last period's frames, then the node
+        /// polls.
         fn tick(&mut self) {
-            let mut replies = Vec::new();
-            for (bus, f) in self.can_out.drain(..) {
+            for (bus, f) in self.io.can_out.drain(..) {
                 match Can::parse(&f, Direction::ToNodes) {
-                    Ok(Can::SdoRequest(r)) => replies.push((
+                    Ok(Can::SdoRequest(r)) => self.io.frames_in.push_back((
                         bus,
                         Can::SdoResponse(SdoResponse {
                             node: r.node,
@@ -712,7 +758,7 @@ mod tests {
                         })
                         .emit(),
                     )),
-                    Ok(Can::Rpdo1(p)) => replies.push((
+                    Ok(Can::Rpdo1(p)) => self.io.frames_in.push_back((
                         bus,
                         Tpdo1 {
                             node: p.node,
@@ -730,26 +776,16 @@ mod tests {
                     node,
                     state: NmtState::Operational,
                 };
-                replies.push((bus, hb.emit()));
+                self.io.frames_in.push_back((bus, hb.emit()));
             }
-            for (bus, f) in replies {
-                self.ctl.on_can_frame(self.now, bus, &f);
-            }
-            let out = &mut self.can_out;
-            self.ctl
-                .tick(self.now, TickInput::default(), &mut |bus, f| {
-                    out.push((bus, f))
-                });
-            let sent = &mut self.sent;
-            self.up
-                .poll(self.now, &mut self.ctl, &mut |d| sent.push(d.to_vec()));
-            self.now += Duration::from_micros(self.ctl.config().servo_period_us() as i64);
+            self.node.poll(self.now, &mut self.io);
+            self.now += Duration::from_micros(self.ctl().config().servo_period_us() as i64);
         }
 
         fn deliver(&mut self, d: &[u8]) -> Result<Event, Dropped> {
-            let sent = &mut self.sent;
-            self.up
-                .on_datagram(self.now, d, &mut self.ctl, &mut |x| sent.push(x.to_vec()))
+            self.io.datagrams_in.push_back(d.to_vec());
+            assert_eq!(self.node.serve_link(self.now, &mut self.io), 1);
+            self.io.results.pop().unwrap()
         }
 
         fn encode(&mut self, m: &Message) -> Vec<Vec<u8>> {
@@ -759,7 +795,7 @@ mod tests {
         /// Decodes everything the controller sent since the last call.
         fn replies(&mut self) -> Vec<Message> {
             let mut out = Vec::new();
-            for d in core::mem::take(&mut self.sent) {
+            for d in core::mem::take(&mut self.io.sent) {
                 if let Ok(Some(Received { message, .. })) = self.policy_rx.receive(self.now, &d) {
                     out.push(message);
                 }
@@ -813,7 +849,7 @@ mod tests {
     #[test]
     fn hello_and_time_sync_are_answered() {
         let mut rig = Rig::new(Method::Async);
-        let hello = rig.up.hello();
+        let hello = rig.up().hello();
         assert_eq!(hello.protocol_version, VERSION);
         assert_eq!((hello.dof, hello.h, hello.s), (20, 24, 4));
         assert_eq!(
@@ -822,7 +858,7 @@ mod tests {
         );
         let d = rig.encode(&Message::Hello(hello));
         assert_eq!(rig.deliver(&d[0]), Ok(Event::Hello(hello)));
-        assert_eq!(rig.up.peer_hello(), Some(hello));
+        assert_eq!(rig.up().peer_hello(), Some(hello));
         assert_eq!(rig.replies(), [Message::Hello(hello)]);
         let d = rig.encode(&Message::TimeSyncRequest(TimeSyncRequest { t1_us: 77 }));
         assert_eq!(rig.deliver(&d[0]), Ok(Event::TimeSync));
@@ -835,8 +871,8 @@ mod tests {
                 t3_us: t
             })]
         );
-        assert_eq!(rig.up.counters().hellos, 1);
-        assert_eq!(rig.up.counters().time_syncs, 1);
+        assert_eq!(rig.up().counters().hellos, 1);
+        assert_eq!(rig.up().counters().time_syncs, 1);
         // A Hello with another frame period is refused and answered.
         let other = Hello {
             frame_period_us: 200_000,
@@ -862,16 +898,16 @@ mod tests {
         assert_eq!((r.h, r.s, r.d_est), (24, 4, 8));
         assert_eq!(r.state.len(), 20);
         assert_eq!(r.weights.len(), 24, "train sends its step weights");
-        assert_eq!(rig.up.counters().requests_sent, 1);
+        assert_eq!(rig.up().counters().requests_sent, 1);
         let c = chunk_for(&r, |d| r.state[d]);
         let dgs = rig.encode(&c);
         assert_eq!(dgs.len(), 2, "a 24 × 20 chunk takes two datagrams");
         assert_eq!(rig.deliver(&dgs[1]), Ok(Event::Fragment));
         assert!(matches!(rig.deliver(&dgs[0]), Ok(Event::Chunk(_))));
-        assert_eq!(rig.ctl.scheduler().counters().executed, 1);
-        assert!(rig.ctl.scheduler().plan().is_some());
+        assert_eq!(rig.ctl().scheduler().counters().executed, 1);
+        assert!(rig.ctl().scheduler().plan().is_some());
         // The periodic Status reflects it.
-        let st = rig.up.status(rig.now, &rig.ctl);
+        let st = rig.up().status(rig.now, rig.ctl());
         assert_eq!(st.counters.requests_sent, 1);
         assert_eq!(st.counters.chunks_executed, 1);
         assert_eq!(st.counters.messages, 1);
@@ -897,10 +933,16 @@ mod tests {
         assert_eq!(statuses[3].t_us, 4_000_000);
         let last = statuses[3];
         assert_eq!(last.state, RunState::Holding);
-        assert_eq!(last.counters.requests_sent, rig.up.counters().requests_sent);
+        assert_eq!(
+            last.counters.requests_sent,
+            rig.up().counters().requests_sent
+        );
         assert!(last.counters.requests_sent > 0);
-        rig.up.set_servo_overruns(3);
-        assert_eq!(rig.up.status(rig.now, &rig.ctl).counters.servo_overruns, 3);
+        rig.node.set_servo_overruns(3);
+        assert_eq!(
+            rig.up().status(rig.now, rig.ctl()).counters.servo_overruns,
+            3
+        );
     }
 
     #[test]
@@ -918,12 +960,15 @@ mod tests {
         // Ticks at 0, 0.1, ..., 0.9 s after start (250 ticks = 1 s at 250 Hz).
         assert_eq!(seen.len(), 10);
         assert_eq!(seen[1].t_us - seen[0].t_us, 100_000);
-        assert_eq!(rig.up.counters().telemetry_sent, 10);
+        assert_eq!(rig.up().counters().telemetry_sent, 10);
         let last = seen[9];
-        assert_eq!(usize::from(last.d_est), rig.ctl.scheduler().delay().d_est());
+        assert_eq!(
+            usize::from(last.d_est),
+            rig.ctl().scheduler().delay().d_est()
+        );
         assert!(last.tracking_error_max.is_finite() && last.tracking_error_max >= 0.0);
-        rig.up.set_servo_overruns(7);
-        assert_eq!(rig.up.telemetry(rig.now, &rig.ctl).servo_overruns, 7);
+        rig.node.set_servo_overruns(7);
+        assert_eq!(rig.up().telemetry(rig.now, rig.ctl()).servo_overruns, 7);
     }
 
     /// Every reason a datagram or message can be refused for: counted once, answered with
@@ -1041,20 +1086,20 @@ mod tests {
             }
         }
         assert_eq!(seen.iter().filter(|n| **n == 1).count(), REJECT_REASONS);
-        let st = rig.up.status(rig.now, &rig.ctl);
+        let st = rig.up().status(rig.now, rig.ctl());
         assert_eq!(st.counters.dropped, seen, "every refusal counted once");
         assert_eq!(st.counters.rejects_sent, 11);
         assert_eq!(st.counters.chunks_stale, 1);
         assert_eq!(st.counters.chunks_rejected, 2, "future and unknown request");
-        assert_eq!(rig.up.counters().chunks, 3, "offered to the scheduler");
+        assert_eq!(rig.up().counters().chunks, 3, "offered to the scheduler");
         assert_eq!(
-            rig.up.counters().chunks_invalid,
+            rig.up().counters().chunks_invalid,
             3,
             "shape, non-finite, limits"
         );
-        assert_eq!(rig.ctl.scheduler().counters().executed, 0);
+        assert_eq!(rig.ctl().scheduler().counters().executed, 0);
         assert!(
-            rig.ctl.scheduler().plan().is_none(),
+            rig.ctl().scheduler().plan().is_none(),
             "nothing became the plan"
         );
     }
@@ -1077,10 +1122,10 @@ mod tests {
         assert!(!e.answered && e.fresh);
         rig.now += Duration::from_millis(60);
         assert!(rig.deliver(&malformed(3)).unwrap_err().answered);
-        let c = rig.up.counters();
+        let c = rig.up().counters();
         assert_eq!((c.rejects_sent, c.rejects_suppressed), (2, 1));
         assert_eq!(
-            rig.up.link_counters().count(DecodeError::Malformed),
+            rig.up().link_counters().count(DecodeError::Malformed),
             3,
             "suppressed answers are still counted"
         );

@@ -60,6 +60,44 @@ impl EStop for SoftEStop {
     }
 }
 
+/// An e-stop read from a file each time: its first character, `1` or `0` (a sysfs GPIO
+/// value file such as `/sys/class/gpio/gpio17/value`, or any file a supervisor writes).
+/// A read that fails or finds anything else counts as asserted.
+#[cfg(feature = "std")]
+#[derive(Debug)]
+pub struct FileEStop {
+    file: std::fs::File,
+    active: ActiveLevel,
+}
+
+#[cfg(feature = "std")]
+impl FileEStop {
+    /// Opens `path` for reading.
+    ///
+    /// # Errors
+    /// The file cannot be opened.
+    pub fn open(path: &std::path::Path, active: ActiveLevel) -> std::io::Result<Self> {
+        Ok(FileEStop {
+            file: std::fs::File::open(path)?,
+            active,
+        })
+    }
+}
+
+#[cfg(feature = "std")]
+impl EStop for FileEStop {
+    fn is_asserted(&mut self) -> bool {
+        use std::os::unix::fs::FileExt;
+        let mut b = [0u8; 1];
+        let high = match self.file.read_at(&mut b, 0) {
+            Ok(1) if b[0] == b'1' => true,
+            Ok(1) if b[0] == b'0' => false,
+            _ => return true,
+        };
+        high == (self.active == ActiveLevel::High)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -92,6 +130,31 @@ mod tests {
         assert!(!PinEStop::new(Pin(Ok(true)), ActiveLevel::Low).is_asserted());
         assert!(PinEStop::new(Pin(Ok(false)), ActiveLevel::Low).is_asserted());
         assert!(PinEStop::new(Pin(Ok(true)), ActiveLevel::High).is_asserted());
+    }
+
+    #[cfg(feature = "std")]
+    #[test]
+    fn a_file_estop_reads_its_level_each_time() {
+        let path = std::env::temp_dir().join(format!("seam-estop-{}", std::process::id()));
+        std::fs::write(&path, "0\n").unwrap();
+        let mut high = FileEStop::open(&path, ActiveLevel::High).unwrap();
+        let mut low = FileEStop::open(&path, ActiveLevel::Low).unwrap();
+        assert!(!high.is_asserted());
+        assert!(low.is_asserted());
+        std::fs::write(&path, "1\n").unwrap();
+        assert!(high.is_asserted());
+        assert!(!low.is_asserted());
+        std::fs::write(&path, "").unwrap();
+        assert!(
+            high.is_asserted() && low.is_asserted(),
+            "an empty file is asserted"
+        );
+        std::fs::write(&path, "x").unwrap();
+        assert!(
+            high.is_asserted() && low.is_asserted(),
+            "garbage is asserted"
+        );
+        std::fs::remove_file(&path).unwrap();
     }
 
     #[test]

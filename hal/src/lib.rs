@@ -12,6 +12,8 @@ pub mod socketcan;
 pub mod udp;
 
 pub use can::{BusError, CanBus, CanFrame};
+pub use embedded_can;
 pub use estop::EStop;
 pub use link::DatagramLink;
+pub use nb;
 pub use time::{Clock, Duration, Instant};
