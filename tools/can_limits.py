@@ -26,7 +26,7 @@ that respects |v| <= vmax, |a| <= amax, |j| <= jmax at every cycle, v_m, a_m and
 weighted averages of the per-cycle values and respect the same limits. The targets on the
 bus are that command rounded to whole counts (an error of at most half a count q/2 per
 sample, q = one count in units), which adds at most q/(m delta), 2q/(m delta)^2 and
-4q/(m delta)^3: these are the allowances (for m = 1 they are the bound cli/src/sim.rs
+4q/(m delta)^3: these are the allowances (for m = 1 they are the bound world/src/sim.rs
 documents; larger m make the jerk check tight, since one count at 250 Hz is a jerk step of
 1/(cpu delta^3)). A relative tolerance of 1e-6 covers float rounding. Positions must lie
 within [min, max] widened by half a count.

@@ -8,13 +8,13 @@
 //! around a chunk switch, one panel per method), `trajectory.svg` (that joint's commanded
 //! position and velocity over the first trial, every method) and `results.json`.
 
-use crate::config_file;
 use crate::eval::{
-    body_from_config, default_jobs, plots, report_tables, run_with_results, specs, PrefixSource,
+    body_from_config, default_jobs, plots, report_tables, run_with_bar, specs, PrefixSource,
     RunSpec, Trial,
 };
 use seam_controller::Method;
 use seam_policy::TaskKind;
+use seam_world::config_file;
 use std::path::PathBuf;
 
 /// Arguments of `seam demo`.
@@ -119,7 +119,7 @@ pub fn main(args: Args) -> Result<(), String> {
         prefix: PrefixSource::Controller,
         jobs: args.jobs.unwrap_or_else(default_jobs),
     };
-    let (trials, results) = run_with_results(&config, &body, &all, &run, "seam demo")?;
+    let (trials, results) = run_with_bar(&config, &body, &all, &run, "seam demo")?;
     println!(
         "seam demo: task {task}, {} trial(s) of {seconds} s per method, seed {}",
         args.trials, args.seed

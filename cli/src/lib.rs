@@ -1,15 +1,9 @@
-//! The std edge of seam: configuration files, the closed-loop simulation, chunk sources,
-//! and the reports the `seam` binary prints.
+//! The `seam` binary's commands: argument parsing, the tables they print and the figures
+//! they draw. The loop lives in `seam-controller` (the `Node`), its virtual-time world in
+//! `seam-world` and its Linux daemon in `seam-daemon`.
 
 pub mod analyze;
-pub mod config_file;
-pub mod daemon;
 pub mod demo;
-pub mod drives_host;
 pub mod eval;
 pub mod figure;
-pub mod linked;
 pub mod report;
-pub mod serve;
-pub mod sim;
-pub mod source;

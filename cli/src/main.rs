@@ -1,11 +1,11 @@
 //! `seam`: configuration, closed-loop simulation.
 
 use clap::{Parser, Subcommand};
-use seam_cli::config_file;
 use seam_cli::report::sim_table;
-use seam_cli::sim::{run, SimOptions};
-use seam_cli::source::ScriptedChunks;
 use seam_controller::Method;
+use seam_world::config_file;
+use seam_world::sim::{run, SimOptions};
+use seam_world::source::ScriptedChunks;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -57,11 +57,11 @@ enum Command {
         loss: f64,
     },
     /// The daemon: the controller in a real-time loop (SocketCAN or simulated drives).
-    Run(seam_cli::daemon::Args),
+    Run(seam_daemon::Args),
     /// Simulated CiA 402 drives on a real CAN interface.
-    Drives(seam_cli::drives_host::Args),
+    Drives(seam_daemon::drives_host::Args),
     /// The policy server: the reference model behind the link.
-    Serve(seam_cli::serve::Args),
+    Serve(seam_daemon::serve::Args),
     /// Offline inter-chunk error analysis.
     Analyze(seam_cli::analyze::Args),
     /// Closed-loop evaluation of the methods on simulated tasks.
@@ -131,7 +131,7 @@ fn main() -> ExitCode {
         } => (|| {
             let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
             let ms = methods(&method)?;
-            let kind = seam_cli::source::SourceKind::from_name(&source)
+            let kind = seam_world::source::SourceKind::from_name(&source)
                 .ok_or_else(|| format!("unknown source {source:?}: reference or scripted"))?;
             if !(seconds > 0.0 && seconds.is_finite()) {
                 return Err("--seconds must be positive".to_string());
@@ -144,11 +144,11 @@ fn main() -> ExitCode {
                 let mut opts = SimOptions::new(*m, seconds, seed);
                 opts.can_log = can_log.is_some();
                 opts.net.loss = loss;
-                let mut source: Box<dyn seam_cli::sim::ChunkSource> = match kind {
-                    seam_cli::source::SourceKind::Scripted => {
+                let mut source: Box<dyn seam_world::sim::ChunkSource> = match kind {
+                    seam_world::source::SourceKind::Scripted => {
                         Box::new(ScriptedChunks::new(&c, seed))
                     }
-                    seam_cli::source::SourceKind::Reference => kind.build(&c, seed)?,
+                    seam_world::source::SourceKind::Reference => kind.build(&c, seed)?,
                 };
                 let out = run(&c, &opts, source.as_mut());
                 if let (Some(base), Some(text)) = (&can_log, &out.can_log) {
@@ -177,9 +177,9 @@ fn main() -> ExitCode {
             }
             Ok(())
         })(),
-        Command::Run(a) => seam_cli::daemon::main(a),
-        Command::Drives(a) => seam_cli::drives_host::main(a),
-        Command::Serve(a) => seam_cli::serve::main(a),
+        Command::Run(a) => seam_daemon::main(a),
+        Command::Drives(a) => seam_daemon::drives_host::main(a),
+        Command::Serve(a) => seam_daemon::serve::main(a),
         Command::Analyze(a) => seam_cli::analyze::main(a),
         Command::Eval(a) => seam_cli::eval::main(a),
         Command::Demo(a) => seam_cli::demo::main(a),

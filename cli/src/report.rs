@@ -1,6 +1,6 @@
 //! Terminal tables.
 
-use crate::sim::SimReport;
+use seam_world::sim::SimReport;
 use std::fmt::Write;
 
 /// One row per method.

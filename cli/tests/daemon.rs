@@ -508,3 +508,24 @@ fn a_policy_over_serial_gets_its_chunks_executed_within_limits() {
     assert!(s["link"]["peer"].is_null());
     assert_eq!(u(&s, "/link/transport/rx_errors"), 0);
 }
+
+/// `--estop FILE`: the daemon reads the input every period; asserted mid-run it latches the
+/// e-stop fault, and the run still ends at rest, its summary saying why.
+#[test]
+fn the_estop_input_latches_the_fault() {
+    let scratch = Scratch::new("estop");
+    let estop = scratch.0.join("estop");
+    std::fs::write(&estop, "0\n").unwrap();
+    let child = seam_run(
+        &scratch,
+        "udp:127.0.0.1:0",
+        &["--duration", "3", "--estop", estop.to_str().unwrap()],
+    );
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    std::fs::write(&estop, "1\n").unwrap();
+    let s = summary(&child.wait_with_output().unwrap());
+    assert_eq!(u(&s, "/controller/estops"), 1, "{s}");
+    assert_eq!(s["stop"]["final_state"], "fault (e-stop)", "{s}");
+    assert_eq!(s["stop"]["at_rest"], true, "{s}");
+    assert_eq!(u(&s, "/limits/violations"), 0, "{s}");
+}

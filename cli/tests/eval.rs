@@ -39,7 +39,7 @@ fn same_seed_gives_identical_results() {
             4,
             PrefixSource::Controller,
         );
-        let t = run_all(&c, &b, &s, 2, None).unwrap();
+        let t = run_all(&c, &b, &s, 2, &|| {}).unwrap();
         json(&t.iter().map(TrialRecord::of).collect::<Vec<_>>())
     };
     let a = run(7);
@@ -53,7 +53,7 @@ fn same_seed_gives_identical_results() {
         4,
         PrefixSource::Controller,
     );
-    let one = run_all(&c, &b, &s, 1, None).unwrap();
+    let one = run_all(&c, &b, &s, 1, &|| {}).unwrap();
     assert_eq!(
         a,
         json(&one.iter().map(TrialRecord::of).collect::<Vec<_>>())
@@ -74,7 +74,7 @@ fn every_method_in_every_task_stays_within_limits() {
         4,
         PrefixSource::Controller,
     );
-    let trials = run_all(&c, &b, &s, 2, None).unwrap();
+    let trials = run_all(&c, &b, &s, 2, &|| {}).unwrap();
     assert_eq!(trials.len(), 18);
     for t in &trials {
         let r = &t.report;
@@ -140,7 +140,7 @@ fn table_json_and_figure() {
     );
     let mut s = s;
     s[0].trace_dof = Some(8);
-    let trials = run_all(&c, &b, &s, 2, None).unwrap();
+    let trials = run_all(&c, &b, &s, 2, &|| {}).unwrap();
     let records: Vec<TrialRecord> = trials.iter().map(TrialRecord::of).collect();
     let sums = summarise(&records);
     assert_eq!(sums.len(), 2);

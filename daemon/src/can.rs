@@ -1,12 +1,12 @@
 //! The daemon's CAN side: one bus per configured bus, either Linux SocketCAN interfaces or
 //! the simulated drives in process on sim-bus buses advanced in real time.
 
-use super::sim_drives::drive_config;
 use seam_controller::config::RobotConfig;
 use seam_hal::{BusError, CanFrame, Instant};
 use seam_sim_bus::port::SendError;
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::{Cia402Drive, SimPort};
+use seam_world::drives::drive_config;
 use serde::Serialize;
 
 /// The error for `socketcan:` in a build without SocketCAN.

@@ -7,7 +7,7 @@
 //! wall clock read once at start, so the daemon's log lines up with a `candump` of the
 //! same interfaces.
 
-use super::rt::MonoClock;
+use crate::rt::MonoClock;
 use seam_hal::{CanFrame, Clock, Instant};
 use seam_sim_bus::LogEntry;
 use serde::Serialize;

@@ -1,7 +1,7 @@
 //! Simulated CiA 402 drives served on a real CAN interface: `seam drives`.
 //!
 //! The drives of the configuration (one [`seam_sim_bus::Cia402Drive`] per joint, with the
-//! plant `seam run --can sim` uses, see [`crate::daemon::sim_drives`]) run in real time on
+//! plant `seam run --can sim` uses, see [`seam_world::drives`]) run in real time on
 //! one SocketCAN interface per configured bus, in configuration order, so that a daemon on
 //! the same interfaces has drives to talk to. The loop sleeps until a frame arrives on any
 //! interface or a drive has something due (a TPDO after a SYNC, a heartbeat, its monitor),
@@ -10,11 +10,11 @@
 //! when the command starts.
 //! SIGINT/SIGTERM or `--duration` end it with a summary (JSON with `--json`).
 
-use crate::daemon::sim_drives::drives_per_bus;
-use crate::daemon::{flush_logging, init_logging, CanSpec};
+use crate::{flush_logging, init_logging, CanSpec};
 use seam_controller::config::RobotConfig;
 use seam_hal::{CanBus, Instant};
 use seam_sim_bus::{DriveHost, NmtState, PowerState};
+use seam_world::drives::drives_per_bus;
 use serde::Serialize;
 use std::path::PathBuf;
 use tracing::warn;
@@ -86,7 +86,7 @@ pub struct HostSummary {
     /// Passes that began more than [`LATE_US`] after the drive deadline they slept to.
     pub overruns: u64,
     /// How late passes began after the drive deadline they slept to, µs.
-    pub deadline_lateness_us: crate::daemon::Quantiles,
+    pub deadline_lateness_us: crate::Quantiles,
     /// Per bus.
     pub buses: Vec<HostBusSummary>,
 }
@@ -201,7 +201,7 @@ fn nmt_name(s: NmtState) -> &'static str {
 
 #[cfg(feature = "socketcan")]
 fn serve(args: &Args, config: &RobotConfig, names: &[String]) -> Result<HostSummary, String> {
-    use crate::daemon::{wait_any_readable, Histogram, MonoClock};
+    use crate::{wait_any_readable, Histogram, MonoClock};
     use seam_hal::socketcan::SocketCanBus;
     use seam_hal::{Clock, Duration};
     use std::sync::atomic::{AtomicBool, Ordering};
@@ -274,7 +274,7 @@ fn serve(args: &Args, config: &RobotConfig, names: &[String]) -> Result<HostSumm
 
 #[cfg(not(feature = "socketcan"))]
 fn serve(_: &Args, _: &RobotConfig, _: &[String]) -> Result<HostSummary, String> {
-    Err(crate::daemon::NO_SOCKETCAN.into())
+    Err(crate::NO_SOCKETCAN.into())
 }
 
 /// Runs `seam drives`.
@@ -283,7 +283,8 @@ fn serve(_: &Args, _: &RobotConfig, _: &[String]) -> Result<HostSummary, String>
 /// A message for the user.
 pub fn main(args: Args) -> Result<(), String> {
     init_logging();
-    let config = crate::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let config =
+        seam_world::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
     if let Some(d) = args.duration {
         if !(d > 0.0 && d.is_finite()) {
             return Err("--duration must be positive".into());
@@ -310,7 +311,7 @@ pub fn main(args: Args) -> Result<(), String> {
             summary.seconds,
             summary.periods,
             summary.overruns,
-            crate::daemon::quantiles_text(&summary.deadline_lateness_us)
+            crate::quantiles_text(&summary.deadline_lateness_us)
         );
         for b in &summary.buses {
             println!(

@@ -6,19 +6,19 @@
 //!
 //! 1. sleep to the deadline, read the clock (the controller's `now`), record the wake-up
 //!    latency;
-//! 2. CAN: advance the simulated buses to `now` (sim), read every waiting frame into the
-//!    controller;
-//! 3. upstream: read every waiting datagram into the uplink (chunks reach the scheduler,
-//!    Hello and time-sync are answered);
-//! 4. `Controller::tick`, its frames straight onto the buses; `Uplink::poll` (requests,
-//!    Status with the overrun count);
-//! 5. limit checks, status line, stop logic; then the next deadline, counting an overrun if
+//! 2. CAN: advance the simulated buses to `now` (sim), read every waiting frame;
+//! 3. one [`Node::poll`]: the frames into the controller, every waiting datagram into the
+//!    uplink (chunks reach the scheduler, Hello and time-sync are answered), the e-stop
+//!    input (`--estop`), the tick with its frames straight onto the buses, then the
+//!    request, Status (with the overrun count) and Telemetry upstream;
+//! 4. limit checks, status line, stop logic; then the next deadline, counting an overrun if
 //!    the work ran past it;
-//! 6. until shortly before that deadline, wait on the upstream transport and serve each
-//!    datagram as it arrives (a chunk reaches the scheduler at its arrival time, a
-//!    time-sync request is answered at once), then sleep to the deadline itself.
+//! 5. until shortly before that deadline, wait on the upstream transport and serve each
+//!    datagram as it arrives ([`Node::serve_link`]: a chunk reaches the scheduler at its
+//!    arrival time, a time-sync request is answered at once), then sleep to the deadline
+//!    itself.
 //!
-//! SIGINT, SIGTERM or the end of `--duration` requests the stop ([`Controller::request_stop`]):
+//! SIGINT, SIGTERM or the end of `--duration` requests the stop ([`Node::request_stop`]):
 //! the commanded targets come to rest under the jerk limiter while the drives stay in
 //! operation enabled and follow them, the requests in flight are given up and chunks that
 //! arrive afterwards are refused (counted as unknown requests). The loop keeps ticking until
@@ -26,17 +26,18 @@
 //! holding, every drive's reported speed below 0.5 % of its limit) or `--stop-timeout`
 //! passes; the controller then holds in `holding (Requested)`, nothing latched. The drives
 //! are left enabled, holding the last target: the loop sends no disable command before it
-//! exits. The e-stop input of the controller is not asserted by the daemon. Then the summary
-//! is printed (text, or JSON with `--json`) on stdout; logs go to stderr (`RUST_LOG`, default
-//! `info`).
+//! exits. An asserted e-stop input latches the e-stop fault (every drive in its own quick
+//! stop). Then the summary is printed (text, or JSON with `--json`) on stdout; logs go to
+//! stderr (`RUST_LOG`, default `info`).
 
 mod can;
 mod canlog;
+pub mod drives_host;
 mod limits;
 mod logwriter;
 mod rt;
 mod rtt;
-pub mod sim_drives;
+pub mod serve;
 mod stats;
 mod summary;
 mod upstream;
@@ -53,10 +54,13 @@ use canlog::CanLog;
 use limits::LimitCheck;
 use rtt::RttTracker;
 use seam_controller::config::RobotConfig;
+use seam_controller::node::{Node, NodeIo};
 use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
-use seam_controller::{Controller, Method, SafetyState, TickInput};
-use seam_hal::{CanFrame, Clock, Duration, Instant};
-use seam_link_protocol::{Key, RejectReason, MAX_DATAGRAM};
+use seam_controller::{Controller, Method, SafetyState};
+use seam_hal::estop::{ActiveLevel, FileEStop};
+use seam_hal::{CanFrame, Clock, Duration, EStop, Instant};
+use seam_link_protocol::{Key, RejectReason};
+use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -109,13 +113,19 @@ pub struct Args {
     /// Seconds between status lines in the log.
     #[arg(long, default_value_t = 1.0)]
     pub status_interval: f64,
+    /// The e-stop input: a file whose first character is `1` or `0`, such as a sysfs GPIO
+    /// value file (`/sys/class/gpio/gpioN/value`), read every period; a read that fails
+    /// counts as asserted. Without it the daemon has no e-stop input.
+    #[arg(long)]
+    pub estop: Option<PathBuf>,
+    /// Which level of `--estop` asserts the e-stop.
+    #[arg(long, value_enum, default_value_t = EstopActive::High)]
+    pub estop_active: EstopActive,
     /// Seed of the simulated buses' fault injector (`--can sim`).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
 }
 
-/// Datagrams read per period at most.
-const MAX_DATAGRAMS_PER_PERIOD: usize = 256;
 /// A drive moving slower than this fraction of its velocity limit counts as at rest.
 const REST_SPEED: f64 = 0.005;
 /// The idle wait for datagrams ends this long before the next deadline; the loop then
@@ -123,6 +133,24 @@ const REST_SPEED: f64 = 0.005;
 const IDLE_GUARD: Duration = Duration::from_micros(200);
 /// Histogram ceiling, µs.
 const HIST_CEILING_US: usize = 100_000;
+
+/// Which level of the e-stop input asserts it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EstopActive {
+    /// `1` asserts (a normally-open button pulling the line high).
+    High,
+    /// `0` asserts (a normally-closed loop: a cut wire stops the robot).
+    Low,
+}
+
+impl EstopActive {
+    const fn level(self) -> ActiveLevel {
+        match self {
+            EstopActive::High => ActiveLevel::High,
+            EstopActive::Low => ActiveLevel::Low,
+        }
+    }
+}
 
 /// Reads a key file: 64 hex digits on one line, surrounding whitespace ignored.
 ///
@@ -242,41 +270,86 @@ fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary
     }
 }
 
-/// Reads every waiting datagram (at most [`MAX_DATAGRAMS_PER_PERIOD`]) into the uplink,
-/// each at the time it is read. Returns how many were read.
-fn serve_upstream(
-    clock: &MonoClock,
-    upstream: &mut Upstream,
-    uplink: &mut Uplink,
-    ctl: &mut Controller,
-    rtt: &mut RttTracker,
-    rx_buf: &mut [u8],
-) -> usize {
-    let mut count = 0;
-    while count < MAX_DATAGRAMS_PER_PERIOD {
-        let Some(n) = upstream.receive(rx_buf) else {
-            break;
-        };
-        count += 1;
-        let t = clock.now();
-        let d = &rx_buf[..n];
-        let r = uplink.on_datagram(t, d, ctl, &mut |out| {
-            upstream.send(out);
-            rtt.on_sent(t, out);
-        });
-        let fresh = match &r {
+/// The daemon's [`NodeIo`]: the CAN backend (SocketCAN or the in-process simulated drives),
+/// the upstream transport, the e-stop input, with the CAN log and the round-trip tracker
+/// beside them.
+struct DaemonIo<'c> {
+    clock: &'c MonoClock,
+    bus: CanBackend,
+    bus_counters: Vec<BusCounters>,
+    /// Frames read from the buses for this period (capacity reserved up front).
+    rx: VecDeque<(u8, Instant, CanFrame)>,
+    upstream: Upstream,
+    estop: Option<FileEStop>,
+    can_log: Option<CanLog>,
+    rtt: RttTracker,
+}
+
+impl DaemonIo<'_> {
+    /// Reads every waiting frame of every bus (logged as it is read).
+    fn read_buses(&mut self, now: Instant) {
+        self.bus.advance(now);
+        let (rx, log) = (&mut self.rx, &mut self.can_log);
+        self.bus
+            .receive(now, &mut self.bus_counters, &mut |b, t, f| {
+                if rx.len() < rx.capacity() {
+                    rx.push_back((b, t, *f));
+                }
+                if let Some(log) = log.as_mut() {
+                    log.record(t, b, f);
+                }
+            });
+    }
+}
+
+impl NodeIo for DaemonIo<'_> {
+    fn receive_frame(&mut self, _now: Instant) -> Option<(u8, Instant, CanFrame)> {
+        self.rx.pop_front()
+    }
+
+    fn transmit_frame(&mut self, now: Instant, bus: u8, frame: &CanFrame) {
+        if self.bus.transmit(bus, frame, &mut self.bus_counters) {
+            if let Some(log) = self.can_log.as_mut() {
+                log.record(now, bus, frame);
+            }
+        }
+    }
+
+    fn receive_datagram(&mut self, _now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
+        // Each datagram at the time it is read.
+        let n = self.upstream.receive(buf)?;
+        Some((self.clock.now(), n))
+    }
+
+    fn send_datagram(&mut self, t: Instant, datagram: &[u8]) {
+        self.upstream.send(datagram);
+        self.rtt.on_sent(t, datagram);
+    }
+
+    fn estop(&mut self, _now: Instant) -> bool {
+        self.estop.as_mut().is_some_and(EStop::is_asserted)
+    }
+
+    fn after_datagram(
+        &mut self,
+        _ctl: &Controller,
+        t: Instant,
+        d: &[u8],
+        r: &Result<Event, Dropped>,
+    ) {
+        let fresh = match r {
             Ok(_) => true,
             Err(Dropped { fresh, .. }) => *fresh,
         };
         if fresh {
-            rtt.on_authenticated(d);
-            if let Some(p) = upstream.accept_source() {
+            self.rtt.on_authenticated(d);
+            if let Some(p) = self.upstream.accept_source() {
                 info!(peer = %p, "upstream peer");
             }
         }
         match r {
             Ok(Event::Chunk(a)) => {
-                rtt.on_chunk_complete(t, d);
+                self.rtt.on_chunk_complete(t, d);
                 debug!(k = a.k, delay_frames = a.delay_frames, "chunk accepted");
             }
             Ok(Event::Hello(h)) => info!(?h, "hello from the policy"),
@@ -287,13 +360,12 @@ fn serve_upstream(
                     e.reason,
                     RejectReason::Stale | RejectReason::FromFuture | RejectReason::UnknownRequest
                 ) {
-                    rtt.on_chunk_complete(t, d);
+                    self.rtt.on_chunk_complete(t, d);
                 }
                 debug!(reason = ?e.reason, fresh = e.fresh, answered = e.answered, "datagram dropped");
             }
         }
     }
-    count
 }
 
 /// Why the loop was asked to stop.
@@ -309,7 +381,7 @@ enum StopReason {
 /// A message for the user: bad arguments, a device that cannot be opened, a failed sleep.
 pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let config: RobotConfig =
-        crate::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+        seam_world::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
     let method = Method::from_name(&args.method).ok_or_else(|| {
         format!(
             "unknown method {:?}: sync, async, async-blend, simple, infer or train",
@@ -332,19 +404,35 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let key = read_key(&args.key)?;
 
     let clock = MonoClock::new();
-    let (mut bus, mut bus_counters) = CanBackend::open(&can_spec, &config, args.seed)?;
-    let mut upstream = Upstream::open(&up_spec, args.peer)?;
+    let (bus, bus_counters) = CanBackend::open(&can_spec, &config, args.seed)?;
+    let upstream = Upstream::open(&up_spec, args.peer)?;
+    let estop = match &args.estop {
+        Some(p) => Some(
+            FileEStop::open(p, args.estop_active.level())
+                .map_err(|e| format!("--estop {}: {e}", p.display()))?,
+        ),
+        None => None,
+    };
     let uplink_config = UplinkConfig {
         first_counter: first_counter(),
         ..UplinkConfig::default()
     };
-    let mut uplink = Uplink::new(key, &config, uplink_config).map_err(|e| e.to_string())?;
-    let mut can_log = match &args.can_log {
+    let can_log = match &args.can_log {
         Some(p) => {
             let names = bus_counters.iter().map(|b| b.name.clone()).collect();
             Some(CanLog::create(p, names, &clock).map_err(|e| format!("{}: {e}", p.display()))?)
         }
         None => None,
+    };
+    let mut io = DaemonIo {
+        clock: &clock,
+        rx: VecDeque::with_capacity(can::MAX_RX_PER_PERIOD * bus_counters.len().max(1)),
+        bus,
+        bus_counters,
+        upstream,
+        estop,
+        can_log,
+        rtt: RttTracker::new(Duration::from_secs(60)),
     };
     let period = Duration::from_micros(config.servo_period_us() as i64);
     let vmax: Vec<f64> = config.joints().map(|j| j.joint.limits.vmax).collect();
@@ -352,15 +440,13 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let mut wake_hist = Histogram::new(HIST_CEILING_US);
     let mut period_hist = Histogram::new(HIST_CEILING_US);
     let mut work_hist = Histogram::new(HIST_CEILING_US);
-    let mut rtt = RttTracker::new(Duration::from_secs(60));
-    let mut rx_buf = vec![0u8; 2 * MAX_DATAGRAM];
 
     info!(
         dof = config.dof(),
         servo_hz = config.servo_hz,
         method = method.as_str(),
         can = %args.can,
-        upstream = %upstream.describe(),
+        upstream = %io.upstream.describe(),
         peer = ?args.peer,
         "seam run starting"
     );
@@ -396,7 +482,8 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     };
 
     let start = clock.now();
-    let mut ctl = Controller::new(config, method, start).map_err(|e| e.to_string())?;
+    let mut node =
+        Node::new(config, method, key, uplink_config, start).map_err(|e| e.to_string())?;
     let mut pacer = Pacer::new(start + period, period);
     let end = args
         .duration
@@ -407,7 +494,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let mut stop_at: Option<(Instant, StopReason)> = None;
     let mut rest_at: Option<Instant> = None;
     let mut last_wake: Option<Instant> = None;
-    let mut last_state = ctl.state();
+    let mut last_state = node.state();
     let mut running_ticks = 0u64;
     let mut now;
 
@@ -423,25 +510,6 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
         last_wake = Some(now);
 
-        // CAN in.
-        bus.advance(now);
-        bus.receive(now, &mut bus_counters, &mut |b, t, f| {
-            ctl.on_can_frame(t, b, f);
-            if let Some(log) = can_log.as_mut() {
-                log.record(t, b, f);
-            }
-        });
-
-        // Upstream in (what came since the idle wait ended).
-        serve_upstream(
-            &clock,
-            &mut upstream,
-            &mut uplink,
-            &mut ctl,
-            &mut rtt,
-            &mut rx_buf,
-        );
-
         // Stop requests.
         if stop_at.is_none() {
             let reason = if stop.load(Ordering::Relaxed) {
@@ -452,27 +520,19 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
                 None
             };
             if let Some(r) = reason {
-                ctl.request_stop(now);
-                info!(reason = ?r, state = %ctl.state(), "stop requested: stopping under jerk limits, drives held enabled");
+                node.request_stop(now);
+                info!(reason = ?r, state = %node.state(), "stop requested: stopping under jerk limits, drives held enabled");
                 stop_at = Some((now, r));
             }
         }
 
-        // Tick, frames out.
-        ctl.tick(now, TickInput::default(), &mut |b, f: CanFrame| {
-            if bus.transmit(b, &f, &mut bus_counters) {
-                if let Some(log) = can_log.as_mut() {
-                    log.record(now, b, &f);
-                }
-            }
-        });
-        uplink.set_servo_overruns(u32::try_from(pacer.overruns).unwrap_or(u32::MAX));
-        uplink.poll(now, &mut ctl, &mut |out| {
-            upstream.send(out);
-            rtt.on_sent(now, out);
-        });
-        upstream.flush();
+        // One servo period: CAN in, upstream in, e-stop, tick, CAN out, upstream out.
+        io.read_buses(now);
+        node.set_servo_overruns(u32::try_from(pacer.overruns).unwrap_or(u32::MAX));
+        node.poll(now, &mut io);
+        io.upstream.flush();
 
+        let ctl = node.controller();
         let state = ctl.state();
         if state == SafetyState::Running {
             running_ticks += 1;
@@ -497,14 +557,14 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
                 wake_p99_us = w.p99,
                 wake_max_us = w.max,
                 overruns = pacer.overruns,
-                rtt_median_us = rtt.summary().median,
-                peer = ?upstream.peer(),
+                rtt_median_us = io.rtt.summary().median,
+                peer = ?io.upstream.peer(),
                 "status"
             );
         }
 
         if let Some((t0, _)) = stop_at {
-            if at_rest(&ctl, &vmax) {
+            if at_rest(ctl, &vmax) {
                 rest_at = Some(now);
                 break;
             }
@@ -528,18 +588,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
                 break;
             }
             let left = std::time::Duration::from_micros(left.as_micros().unsigned_abs());
-            if !upstream.wait(left) {
+            if !io.upstream.wait(left) {
                 break;
             }
-            if serve_upstream(
-                &clock,
-                &mut upstream,
-                &mut uplink,
-                &mut ctl,
-                &mut rtt,
-                &mut rx_buf,
-            ) == 0
-            {
+            if node.serve_link(clock.now(), &mut io) == 0 {
                 // Woken by something the transport did not deliver (a foreign or broken
                 // datagram): do not spin on it.
                 break;
@@ -548,15 +600,16 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     }
 
     let (t_stop, reason) = stop_at.unwrap_or((now, StopReason::Duration));
-    let can_log = match can_log {
+    let can_log = match io.can_log.take() {
         Some(l) => Some(l.finish().map_err(|e| format!("CAN log: {e}"))?),
         None => None,
     };
-    let sim = bus.sim();
+    let ctl = node.controller();
+    let sim = io.bus.sim();
     let summary = Summary {
         method: method.as_str().to_string(),
         can: args.can.clone(),
-        upstream: upstream.describe(),
+        upstream: io.upstream.describe(),
         dof: config.dof(),
         servo_hz: config.servo_hz,
         seconds: (now - start).as_secs_f64(),
@@ -583,11 +636,11 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
             final_command_speed_ratio: limits.last_speed_ratio,
             final_drive_speed_ratio: sim.map(can::SimBackend::speed_ratio),
         },
-        controller: controller_summary(&ctl, running_ticks),
+        controller: controller_summary(ctl, running_ticks),
         limits: limits.stats,
-        link: link_summary(&uplink, &upstream),
-        rtt_us: rtt.summary(),
-        can_buses: bus_counters,
+        link: link_summary(node.uplink(), &io.upstream),
+        rtt_us: io.rtt.summary(),
+        can_buses: io.bus_counters.clone(),
         sim_bus_utilisation_max: sim.map(can::SimBackend::utilisation_max),
         can_log,
     };

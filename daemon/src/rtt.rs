@@ -8,7 +8,7 @@
 //! daemon waits on the transport and reads each datagram as it comes, so that is within
 //! microseconds of its arrival, unless it came while a tick was being computed.
 
-use super::stats::{Histogram, Quantiles};
+use crate::stats::{Histogram, Quantiles};
 use seam_hal::{Duration, Instant};
 use seam_link_protocol::header::Kind;
 use seam_link_protocol::{Header, HEADER_LEN};

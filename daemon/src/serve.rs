@@ -3,7 +3,7 @@
 //! `seam serve --upstream udp:DAEMON_ADDR:PORT --key FILE [--config FILE] [--steps N]
 //! [--seed S] [--chunks N]` binds an ephemeral UDP port, introduces itself to the daemon
 //! (Hello, then a time-sync request every 500 ms), and answers every inference request with
-//! a chunk from the reference world action model ([`crate::source::ReferenceChunks`], built
+//! a chunk from the reference world action model ([`seam_world::source::ReferenceChunks`], built
 //! for the robot so that its chunks lie within the joint limits) using the request's method
 //! (`simple`, `infer`, `train` while denoising; plain sampling otherwise). Chunks carry the
 //! request's observation time, which is controller time. It runs until Ctrl-C, or until `N`
@@ -24,9 +24,9 @@ use seam_policy::server::{
 };
 use tracing::{debug, info, warn};
 
-use crate::config_file;
-use crate::linked::{robot_hello, robot_link};
-use crate::source::{ReferenceChunks, DEFAULT_STEPS};
+use seam_world::config_file;
+use seam_world::linked::{robot_hello, robot_link};
+use seam_world::source::{ReferenceChunks, DEFAULT_STEPS};
 
 /// Arguments of `seam serve`.
 #[derive(Debug, clap::Args)]

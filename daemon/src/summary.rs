@@ -1,11 +1,11 @@
 //! The summary `seam run` prints when it ends: timing of the loop, how the stop went, and
 //! every counter of the controller, the link, the transport and the buses.
 
-use super::can::BusCounters;
-use super::canlog::CanLogStats;
-use super::limits::LimitStats;
-use super::stats::Quantiles;
-use super::upstream::TransportCounters;
+use crate::can::BusCounters;
+use crate::canlog::CanLogStats;
+use crate::limits::LimitStats;
+use crate::stats::Quantiles;
+use crate::upstream::TransportCounters;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write;

@@ -165,7 +165,7 @@ impl SerialLink {
         if self.pos < self.len {
             return Ok(true);
         }
-        super::rt::wait_readable(&self.port, timeout).map_err(|_| LinkError::Io)
+        crate::rt::wait_readable(&self.port, timeout).map_err(|_| LinkError::Io)
     }
 
     /// Queues one datagram; `false` if the queue is full.
@@ -311,7 +311,7 @@ impl Upstream {
     pub fn wait(&mut self, timeout: StdDuration) -> bool {
         let r = match &mut self.transport {
             Transport::Udp { link, .. } => {
-                super::rt::wait_readable(&std::os::fd::AsFd::as_fd(link), timeout)
+                crate::rt::wait_readable(&std::os::fd::AsFd::as_fd(link), timeout)
                     .map_err(|_| LinkError::Io)
             }
             Transport::Serial(s) => s.wait(timeout),

@@ -1,7 +1,7 @@
 //! The controller's servo tick for the default 20-DoF robot, timed inside the closed loop,
 //! beside a bare rsruckig `update` of the same groups in the same run.
 //!
-//! Run with `cargo bench -p seam-cli --bench tick`. Prints mean, p99, p99.99 and max of
+//! Run with `cargo bench -p seam-world --bench tick`. Prints mean, p99, p99.99 and max of
 //! `Controller::tick` (plan lookup, spline interpolation, the jerk limiter of every group,
 //! RPDO1 + SYNC encoding for every node) over all six methods, the same for chunk arrival
 //! through the link (`Uplink::on_datagram` of the datagram that completes a chunk: MAC,
@@ -11,10 +11,10 @@
 //! (7, 7, 2, 2, 1, 1 DoF) re-targeted every tick.
 
 use rsruckig::prelude::*;
-use seam_cli::sim::{run, Call, SimOptions};
-use seam_cli::source::ScriptedChunks;
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
+use seam_world::sim::{run, Call, SimOptions};
+use seam_world::source::ScriptedChunks;
 use std::cell::RefCell;
 use std::hint::black_box;
 use std::time::Instant;

@@ -22,10 +22,11 @@
 
 use rsruckig::prelude::{InputParameter, Ruckig, ThrowErrorHandler, Trajectory};
 use seam_can_protocol::{Direction, Message};
-use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
+use seam_controller::config::{JointConfig, RobotConfig, Unit, MAX_DOF};
+use seam_controller::node::{Node, NodeIo};
 use seam_controller::schedule::{Method, RequestView};
-use seam_controller::uplink::{Event, Uplink, UplinkConfig};
-use seam_controller::{Controller, SafetyState, TickInput};
+use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
+use seam_controller::{Controller, SafetyState};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{JointLimits, State};
 use seam_sim_bus::drive::{Cia402Drive, InjectedFault};
@@ -33,26 +34,10 @@ use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
 use serde::Serialize;
 
-use crate::daemon::sim_drives::drive_config;
+use crate::drives::drive_config;
 use crate::linked::{sim_key, HostStats, NetConfig, NetStats, Network, PolicyHost, Toward};
 
-/// Which controller call a [`SimOptions::control_scope`] hook brackets.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Call {
-    /// `Controller::on_can_frame`.
-    Frame,
-    /// `Uplink::on_datagram` (length, header, MAC, replay window, reassembly, decode,
-    /// validation, the reply) of a datagram that did not complete a chunk.
-    Datagram,
-    /// `Uplink::on_datagram` of the datagram that completed a chunk: the link's checks
-    /// and `Controller::on_chunk` (validate, align, blend, spline). Only the closing call
-    /// says `Chunk`: the opening one, made before the datagram is read, says `Datagram`.
-    Chunk,
-    /// `Controller::tick`: supervise, reference, limiter, CAN encode.
-    Tick,
-    /// `Uplink::poll`: take the request, encode it (and the periodic Status).
-    Poll,
-}
+pub use seam_controller::node::Call;
 
 /// A request as a chunk source sees it (owned copy of the controller's view).
 #[derive(Clone, Debug, PartialEq)]
@@ -399,33 +384,34 @@ impl RejoinBound {
     }
 }
 
-/// Datagrams the uplink sends during one call, held in memory reserved up front so that
+/// Datagrams the node sends during one call, held in memory reserved up front so that
 /// the call allocates nothing, and handed to the network after it.
 struct Outbox {
     bytes: Vec<u8>,
-    ends: Vec<usize>,
+    ends: Vec<(usize, Instant)>,
 }
 
 impl Outbox {
     fn new() -> Self {
-        // A call sends at most one message of four fragments and a Status: 16 datagrams
-        // leave room to spare (the allocation-counting test would see a reallocation).
+        // A call sends at most one message of four fragments, a Status and a Telemetry:
+        // 16 datagrams leave room to spare (the allocation-counting test would see a
+        // reallocation).
         Outbox {
             bytes: Vec::with_capacity(16 * seam_link_protocol::MAX_DATAGRAM),
             ends: Vec::with_capacity(16),
         }
     }
 
-    fn push(&mut self, d: &[u8]) {
+    fn push(&mut self, t: Instant, d: &[u8]) {
         self.bytes.extend_from_slice(d);
-        self.ends.push(self.bytes.len());
+        self.ends.push((self.bytes.len(), t));
     }
 
-    fn drain(&mut self, mut to: impl FnMut(&[u8])) {
+    fn drain(&mut self, mut to: impl FnMut(Instant, &[u8])) {
         let mut start = 0;
-        for end in self.ends.drain(..) {
+        for (end, t) in self.ends.drain(..) {
             if let Some(d) = self.bytes.get(start..end) {
-                to(d);
+                to(t, d);
             }
             start = end;
         }
@@ -457,7 +443,126 @@ pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource
     run_observed(config, opts, source, &mut |_| {})
 }
 
-/// Runs one closed loop, calling `observer` once per servo tick, after the controller's tick.
+/// The [`NodeIo`] of the virtual-time world: sim-bus's CAN buses and drives, the simulated
+/// network to the policy host, the e-stop window of [`SimOptions`]; its hooks measure the
+/// seam of every chunk switched in and bracket the controller's calls for
+/// [`SimOptions::control_scope`].
+struct SimIo<'a> {
+    ports: Vec<SimPort>,
+    net: Network,
+    outbox: Outbox,
+    /// Frames the tick emitted, handed to the buses after it (memory reserved up front).
+    tx: Vec<(u8, CanFrame)>,
+    estop: Option<(f64, f64)>,
+    start: Instant,
+    scope: Option<fn(Call, bool)>,
+    /// The tick being run.
+    now: Instant,
+    seams: Seams<'a>,
+}
+
+/// The seam measurement at every chunk switched in while running.
+struct Seams<'a> {
+    joints: &'a [(u8, JointConfig)],
+    revolute: &'a [bool],
+    running: bool,
+    before: [f64; MAX_DOF],
+    after: [f64; MAX_DOF],
+    ref_after: [State; MAX_DOF],
+    /// The commanded state (p, v, a) of the last tick, by finite differences.
+    out_state: Vec<State>,
+    rejoin: RejoinBound,
+    jump_sum: f64,
+    jump_max: f64,
+    switches: u32,
+}
+
+impl NodeIo for SimIo<'_> {
+    fn receive_frame(&mut self, _now: Instant) -> Option<(u8, Instant, CanFrame)> {
+        self.ports.iter().enumerate().find_map(|(bus, port)| {
+            port.receive()
+                .map(|(t, f)| (u8::try_from(bus).unwrap_or(u8::MAX), t, f))
+        })
+    }
+
+    fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
+        // Capacity is reserved up front: pushing here does not allocate.
+        if self.tx.len() < self.tx.capacity() {
+            self.tx.push((bus, *frame));
+        }
+    }
+
+    fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
+        // The replies to the previous datagram go out first, at its arrival time.
+        let net = &mut self.net;
+        self.outbox.drain(|t, d| net.send(Toward::Policy, t, d));
+        let (t, d) = self.net.receive(Toward::Controller, now)?;
+        let n = d.len().min(buf.len());
+        buf[..n].copy_from_slice(&d[..n]);
+        Some((t, n))
+    }
+
+    fn send_datagram(&mut self, t: Instant, datagram: &[u8]) {
+        self.outbox.push(t, datagram);
+    }
+
+    fn estop(&mut self, now: Instant) -> bool {
+        self.estop.is_some_and(|(a, b)| {
+            let t = (now - self.start).as_secs_f64();
+            t >= a && t < b
+        })
+    }
+
+    fn before_datagram(&mut self, ctl: &Controller) {
+        let s = &mut self.seams;
+        s.running = ctl.state() == SafetyState::Running;
+        let _ = ctl
+            .scheduler()
+            .reference(self.now, ctl.command(), &mut s.before);
+    }
+
+    fn after_datagram(
+        &mut self,
+        ctl: &Controller,
+        _t: Instant,
+        _datagram: &[u8],
+        result: &Result<Event, Dropped>,
+    ) {
+        let s = &mut self.seams;
+        if !(matches!(result, Ok(Event::Chunk(_))) && s.running) {
+            return;
+        }
+        let hold = ctl.command();
+        let _ = ctl.scheduler().reference(self.now, hold, &mut s.after);
+        let _ = ctl
+            .scheduler()
+            .reference_state(self.now, hold, &mut s.ref_after);
+        let mut jump = 0.0f64;
+        for d in (0..s.joints.len()).filter(|d| s.revolute[*d]) {
+            let lim = &s.joints[d].1.limits;
+            s.rejoin
+                .add(rejoin_error(s.out_state[d], s.ref_after[d], lim), lim);
+            jump = jump.max((s.after[d] - s.before[d]).abs());
+        }
+        s.jump_sum += jump;
+        s.jump_max = s.jump_max.max(jump);
+        s.switches += 1;
+    }
+
+    fn enter(&mut self, call: Call) {
+        if let Some(f) = self.scope {
+            f(call, true);
+        }
+    }
+
+    fn leave(&mut self, call: Call) {
+        if let Some(f) = self.scope {
+            f(call, false);
+        }
+    }
+}
+
+/// Runs one closed loop, calling `observer` once per servo period, after the node's poll.
 pub fn run_observed(
     config: &RobotConfig,
     opts: &SimOptions,
@@ -477,7 +582,7 @@ pub fn run_observed(
         .map(|b| world.add_bus(b.name.as_str(), b.bitrate))
         .collect();
     let ports: Vec<SimPort> = buses.iter().map(|b| world.port(*b)).collect();
-    let joints: Vec<_> = config.joints().map(|j| (j.group.bus, *j.joint)).collect();
+    let joints: Vec<(u8, JointConfig)> = config.joints().map(|j| (j.group.bus, *j.joint)).collect();
     let handles: Vec<NodeHandle> = joints
         .iter()
         .map(|(bus, j)| {
@@ -494,18 +599,14 @@ pub fn run_observed(
             can_log: None,
         }
     };
-    let mut ctl = match Controller::new(*config, opts.method, start) {
-        Ok(c) => c,
-        Err(e) => return fail(e.to_string()),
-    };
     // The link: one key per run, counters starting at "boot epoch" 1 on both sides.
     let key = sim_key(opts.seed);
     let uplink_cfg = UplinkConfig {
         first_counter: 1 << 32,
         ..UplinkConfig::default()
     };
-    let mut uplink = match Uplink::new(key.clone(), config, uplink_cfg) {
-        Ok(u) => u,
+    let mut node = match Node::new(*config, opts.method, key.clone(), uplink_cfg, start) {
+        Ok(n) => n,
         Err(e) => return fail(e.to_string()),
     };
     let mut host = match PolicyHost::new(config, key, &opts.net, start, 1 << 32) {
@@ -528,6 +629,29 @@ pub fn run_observed(
         .flat_map(|(g, grp)| std::iter::repeat_n(g, grp.dof()))
         .collect();
 
+    let mut io = SimIo {
+        ports,
+        net,
+        outbox: Outbox::new(),
+        tx: Vec::with_capacity(4 * MAX_DOF + 16),
+        estop: opts.estop,
+        start,
+        scope: opts.control_scope,
+        now: start,
+        seams: Seams {
+            joints: &joints,
+            revolute: &revolute,
+            running: false,
+            before: [0.0; MAX_DOF],
+            after: [0.0; MAX_DOF],
+            ref_after: [State::default(); MAX_DOF],
+            out_state: vec![State::default(); dof],
+            rejoin: RejoinBound::new(dt),
+            jump_sum: 0.0,
+            jump_max: 0.0,
+            switches: 0,
+        },
+    };
     let mut diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
     let mut can_diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
     let mut can_pos = vec![f64::NAN; dof];
@@ -536,7 +660,6 @@ pub fn run_observed(
     let mut quant_max = 0.0f64;
     let mut jerk_sq = vec![0.0f64; config.groups().len()];
     let mut jerk_n = vec![0u64; config.groups().len()];
-    let (mut jump_sum, mut jump_max, mut switches) = (0.0f64, 0.0f64, 0u32);
     let (mut track_sq, mut track_n, mut follow_sq, mut follow_n) = (0.0, 0u64, 0.0, 0u64);
     let (mut track_max, mut follow_max) = (0.0f64, 0.0f64);
     let (mut ref_v_ratio, mut ref_a_ratio) = (0.0f64, 0.0f64);
@@ -545,71 +668,12 @@ pub fn run_observed(
     let mut util_max = 0.0f64;
     let end = start + Duration::from_micros((opts.seconds * 1e6) as i64);
     let mut now = start;
-    let scope = |call: Call, inside: bool| {
-        if let Some(f) = opts.control_scope {
-            f(call, inside);
-        }
-    };
     let mut fault_done = false;
-    let mut tx_buf: Vec<(u8, CanFrame)> = Vec::with_capacity(4 * MAX_DOF + 16);
-    let mut outbox = Outbox::new();
     let mut last_speed = 0.0f64;
-    let mut before = [0.0f64; MAX_DOF];
-    let mut after = [0.0f64; MAX_DOF];
     let mut held = [0.0f64; MAX_DOF];
-    // The commanded state (p, v, a) of the last tick, by finite differences.
-    let mut out_state = vec![State::default(); dof];
-    let mut ref_after = [State::default(); MAX_DOF];
-    let mut rejoin = RejoinBound::new(dt);
     let mut actual = vec![0.0f64; dof];
     while now < end {
         world.run_until(now);
-        for (bus, port) in ports.iter().enumerate() {
-            while let Some((t, f)) = port.receive() {
-                scope(Call::Frame, true);
-                ctl.on_can_frame(t, bus as u8, &f);
-                scope(Call::Frame, false);
-            }
-        }
-        // Deliver the datagrams that have arrived, in arrival order, each at its arrival
-        // time; replies go back onto the network.
-        while let Some((t_arr, d)) = net.receive(Toward::Controller, now) {
-            let running = ctl.state() == SafetyState::Running;
-            let hold: Vec<f64> = ctl.command().to_vec();
-            let _ = ctl.scheduler().reference(now, &hold, &mut before);
-            let chunks_before = uplink.counters().chunks + uplink.counters().chunks_invalid;
-            scope(Call::Datagram, true);
-            let r = uplink.on_datagram(t_arr, &d, &mut ctl, &mut |x| outbox.push(x));
-            let chunk = uplink.counters().chunks + uplink.counters().chunks_invalid;
-            scope(
-                if chunk == chunks_before {
-                    Call::Datagram
-                } else {
-                    Call::Chunk
-                },
-                false,
-            );
-            if matches!(r, Ok(Event::Chunk(_))) && running {
-                let _ = ctl.scheduler().reference(now, &hold, &mut after);
-                let _ = ctl.scheduler().reference_state(now, &hold, &mut ref_after);
-                for d in (0..dof).filter(|d| revolute[*d]) {
-                    let lim = &joints[d].1.limits;
-                    rejoin.add(rejoin_error(out_state[d], ref_after[d], lim), lim);
-                }
-                let jump = (0..dof)
-                    .filter(|d| revolute[*d])
-                    .map(|d| (after[d] - before[d]).abs())
-                    .fold(0.0, f64::max);
-                jump_sum += jump;
-                jump_max = jump_max.max(jump);
-                switches += 1;
-            }
-            outbox.drain(|x| net.send(Toward::Policy, t_arr, x));
-        }
-        let estop = opts.estop.is_some_and(|(a, b)| {
-            let t = (now - start).as_secs_f64();
-            t >= a && t < b
-        });
         if let Some((t, d, fault)) = opts.drive_fault {
             if !fault_done && (now - start).as_secs_f64() >= t {
                 fault_done = true;
@@ -621,45 +685,44 @@ pub fn run_observed(
                 }
             }
         }
-        tx_buf.clear();
-        let was_running = ctl.state() == SafetyState::Running;
-        for (p, c) in held.iter_mut().zip(ctl.command()) {
+        let was_running = node.state() == SafetyState::Running;
+        for (p, c) in held.iter_mut().zip(node.controller().command()) {
             *p = *c;
         }
-        scope(Call::Tick, true);
-        ctl.tick(now, TickInput { estop }, &mut |bus, f: CanFrame| {
-            // Capacity is reserved up front: pushing here does not allocate.
-            if tx_buf.len() < tx_buf.capacity() {
-                tx_buf.push((bus, f));
-            }
-        });
-        scope(Call::Tick, false);
-        for (bus, f) in tx_buf.iter().copied() {
+        io.now = now;
+        io.tx.clear();
+        let state = node.poll(now, &mut io).state;
+        let net = &mut io.net;
+        io.outbox.drain(|t, d| net.send(Toward::Policy, t, d));
+        for (bus, f) in io.tx.iter().copied() {
             can_frames += 1;
             if let Ok(Message::Rpdo1(p)) = Message::parse(&f, Direction::ToNodes) {
                 if let Some(d) = node_to_dof(bus, p.node.get()) {
                     can_pos[d] = f64::from(p.target_position) / joints[d].1.counts_per_unit;
                 }
             }
-            if let Some(port) = ports.get(usize::from(bus)) {
+            if let Some(port) = io.ports.get(usize::from(bus)) {
                 let _ = port.send(f);
             }
         }
         ticks += 1;
-        let state = ctl.state();
         if state == SafetyState::Running {
             running_ticks += 1;
         }
+        let ctl = node.controller();
         let cmd = ctl.command();
         let reference = ctl.reference();
         ctl.modified_reference(&mut modified);
+        let seams = &mut io.seams;
         if state == SafetyState::Running && !was_running {
             // Joining a plan from holding (the first chunk, or a chunk after an underrun or
             // a stop) is rejoined like a seam, from the held position.
             for d in (0..dof).filter(|d| revolute[*d]) {
                 if let Some(r) = ctl.reference_state().get(d) {
                     let lim = &joints[d].1.limits;
-                    rejoin.add(rejoin_error(State::rest(held[d]), *r, lim), lim);
+                    seams
+                        .rejoin
+                        .add(rejoin_error(State::rest(held[d]), *r, lim), lim);
                 }
             }
         }
@@ -673,12 +736,12 @@ pub fn run_observed(
         for d in 0..dof {
             let j = &joints[d].1;
             let lim = &j.limits;
-            out_state[d] = State::rest(cmd[d]);
+            seams.out_state[d] = State::rest(cmd[d]);
             if state == SafetyState::Enabling {
                 continue;
             }
             if let Some((v, a, jerk)) = diffs[d].push(cmd[d], dt) {
-                out_state[d] = State { p: cmd[d], v, a };
+                seams.out_state[d] = State { p: cmd[d], v, a };
                 let rv = v.abs() / lim.vmax;
                 let ra = a.abs() / lim.amax;
                 let rj = jerk.abs() / lim.jmax;
@@ -739,19 +802,18 @@ pub fn run_observed(
             reference,
             state,
         });
-        scope(Call::Poll, true);
-        uplink.poll(now, &mut ctl, &mut |x| outbox.push(x));
-        scope(Call::Poll, false);
-        outbox.drain(|x| net.send(Toward::Policy, now, x));
-        host.advance(now, &mut net, source);
+        host.advance(now, &mut io.net, source);
         now += Duration::from_micros(dt_us as i64);
     }
     world.run_until(now);
     for b in &buses {
         util_max = util_max.max(world.stats(*b).utilisation());
     }
+    let ctl = node.controller();
     let sc = ctl.scheduler().counters();
     let delay = ctl.scheduler().delay();
+    let uplink = node.uplink();
+    let seams = &io.seams;
     let rms = |sq: f64, n: u64| if n == 0 { 0.0 } else { (sq / n as f64).sqrt() };
     let report = SimReport {
         method: opts.method.as_str().into(),
@@ -774,14 +836,14 @@ pub fn run_observed(
         limits,
         can_violations,
         can_quantisation_counts: quant_max,
-        seam_jump_mean: if switches == 0 {
+        seam_jump_mean: if seams.switches == 0 {
             0.0
         } else {
-            jump_sum / f64::from(switches)
+            seams.jump_sum / f64::from(seams.switches)
         },
-        seam_jump_max: jump_max,
-        switches,
-        rejoin_peak_max: rejoin.max,
+        seam_jump_max: seams.jump_max,
+        switches: seams.switches,
+        rejoin_peak_max: seams.rejoin.max,
         tracking_rms: rms(track_sq, track_n),
         tracking_max: track_max,
         follower_max: follow_max,
@@ -808,7 +870,7 @@ pub fn run_observed(
         final_state: ctl.state().to_string(),
         running_ticks,
         ticks,
-        link: link_report(&uplink, &host, &net, now),
+        link: link_report(uplink, &host, &io.net, now),
     };
     SimOutcome {
         report,

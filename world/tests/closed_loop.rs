@@ -4,12 +4,12 @@
 //! stop path ends at rest within limits; runs are deterministic byte for byte.
 
 use proptest::prelude::*;
-use seam_cli::linked::NetConfig;
-use seam_cli::sim::{run, ChunkSource, Request, Response, SimOptions, SimReport};
-use seam_cli::source::{ReferenceChunks, ScriptedChunks, DEFAULT_STEPS};
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
 use seam_sim_bus::InjectedFault;
+use seam_world::linked::NetConfig;
+use seam_world::sim::{run, ChunkSource, Request, Response, SimOptions, SimReport};
+use seam_world::source::{ReferenceChunks, ScriptedChunks, DEFAULT_STEPS};
 
 fn cfg() -> RobotConfig {
     RobotConfig::bimanual()

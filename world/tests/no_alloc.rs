@@ -6,12 +6,12 @@
 //! timeouts, drive faults, the e-stop, a lossy link and chunks the link refuses.
 //! Construction (which sizes the jerk limiters' buffers) is outside the count.
 
-use seam_cli::linked::NetConfig;
-use seam_cli::sim::{run, Call, ChunkSource, Request, Response, SimOptions};
-use seam_cli::source::ScriptedChunks;
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
 use seam_sim_bus::InjectedFault;
+use seam_world::linked::NetConfig;
+use seam_world::sim::{run, Call, ChunkSource, Request, Response, SimOptions};
+use seam_world::source::ScriptedChunks;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 

@@ -1,9 +1,9 @@
 //! The figures of `seam eval` and `seam demo`.
 
-use super::stats::Estimate;
-use super::summary::Summary;
 use super::trial::Trial;
 use crate::figure::{Figure, Panel, Series};
+use seam_world::eval::stats::Estimate;
+use seam_world::eval::summary::Summary;
 
 /// Fixed colours per method, the same in every figure.
 pub const METHOD_COLORS: [(&str, &str); 6] = [

@@ -1,0 +1,15 @@
+//! The virtual-time world around the [`Node`](seam_controller::Node): the closed loop with
+//! a simulated network, policy host and CiA 402 drives ([`sim`]), the chunk sources behind
+//! the link ([`source`], [`linked`]), the evaluation tasks ([`eval`]), the simulated drives'
+//! configuration ([`drives`]), the robot configuration files ([`config_file`]) and the
+//! chunk-pairs files of the offline analysis ([`pairs`]).
+//!
+//! Everything here runs on one virtual clock, so a run is a pure function of its inputs.
+
+pub mod config_file;
+pub mod drives;
+pub mod eval;
+pub mod linked;
+pub mod pairs;
+pub mod sim;
+pub mod source;
