@@ -64,76 +64,7 @@ pub const MAX_IN_FLIGHT: usize = 8;
 /// Delay measurements skipped at start (cold start).
 pub const COLD_START_CHUNKS: u32 = 2;
 
-/// A chunk-transition method.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Method {
-    /// Execute, hold while inferring, switch at frame 0.
-    Sync,
-    /// Switch at the aligned frame, no blending.
-    Async,
-    /// Blend the overlap on the controller, then switch at the aligned frame.
-    AsyncBlend,
-    /// The policy blends its clean estimate with the committed plan at every denoising step.
-    Simple,
-    /// The policy guides denoising toward the committed plan (real-time chunking).
-    Infer,
-    /// The policy conditions on the committed prefix (prefix-conditioned training).
-    Train,
-}
-
-impl Method {
-    /// All six, in the study's order.
-    pub const ALL: [Method; 6] = [
-        Method::Sync,
-        Method::Async,
-        Method::AsyncBlend,
-        Method::Simple,
-        Method::Infer,
-        Method::Train,
-    ];
-
-    /// The name on the command line (`async-blend`).
-    #[must_use]
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Method::Sync => "sync",
-            Method::Async => "async",
-            Method::AsyncBlend => "async-blend",
-            Method::Simple => "simple",
-            Method::Infer => "infer",
-            Method::Train => "train",
-        }
-    }
-
-    /// Parses a command-line name.
-    #[must_use]
-    pub fn from_name(s: &str) -> Option<Method> {
-        Method::ALL.into_iter().find(|m| m.as_str() == s)
-    }
-
-    /// `true` for every method that aligns chunks to their observation time.
-    #[must_use]
-    pub const fn is_aligned(self) -> bool {
-        !matches!(self, Method::Sync)
-    }
-
-    /// The schedule of the weights sent upstream, for the policy-side methods.
-    #[must_use]
-    pub const fn upstream_schedule(self) -> Option<Schedule> {
-        match self {
-            Method::Simple => Some(Schedule::Linear),
-            Method::Infer => Some(Schedule::Exp),
-            Method::Train => Some(Schedule::Step),
-            _ => None,
-        }
-    }
-}
-
-impl fmt::Display for Method {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
+pub use seam_link_protocol::Method;
 
 /// How the policy-side methods handle requests in flight (see the module documentation).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
@@ -413,12 +344,10 @@ impl Scheduler {
             pipeline,
             ring: ChunkRing::new(),
             blend: Weights::new(Schedule::Linear, h, s, d_est),
-            upstream: method
-                .upstream_schedule()
-                .map(|sch| Weights::new(sch, h, s, start)),
+            upstream: method.schedule().map(|sch| Weights::new(sch, h, s, start)),
             request_weights: Weights::new(Schedule::Ones, h, s, start),
             estimate: method
-                .upstream_schedule()
+                .schedule()
                 .map(|sch| Weights::new(estimate_schedule(sch), h, s, start)),
             pending: heapless::Vec::new(),
             sent: None,

@@ -32,7 +32,7 @@ use crate::align::AlignError;
 use crate::config::{RobotConfig, MAX_DOF};
 use crate::controller::Controller;
 use crate::safety::{FaultReason, SafetyState};
-use crate::schedule::{Accepted, ChunkError, ChunkIn, Method};
+use crate::schedule::{Accepted, ChunkError, ChunkIn};
 
 /// Bytes of the transmit buffer: the largest message, fragmented.
 pub const TX_BUFFER: usize = MAX_FRAGMENTS * MAX_DATAGRAM;
@@ -188,20 +188,6 @@ impl fmt::Debug for Uplink {
             .field("peer_hello", &self.peer_hello)
             .field("counters", &self.counters)
             .finish_non_exhaustive()
-    }
-}
-
-/// The wire method for a controller method.
-#[must_use]
-pub const fn wire_method(m: Method) -> seam_link_protocol::Method {
-    use seam_link_protocol::Method as W;
-    match m {
-        Method::Sync => W::Sync,
-        Method::Async => W::Async,
-        Method::AsyncBlend => W::AsyncBlend,
-        Method::Simple => W::Simple,
-        Method::Infer => W::Infer,
-        Method::Train => W::Train,
     }
 }
 
@@ -533,7 +519,7 @@ impl Uplink {
                     r.d_est = u8::try_from(view.d_est).unwrap_or(u8::MAX);
                     r.s = u8::try_from(view.s).unwrap_or(u8::MAX);
                     r.h = u8::try_from(view.h).unwrap_or(u8::MAX);
-                    r.method = wire_method(view.method);
+                    r.method = view.method;
                     r.state.clear();
                     r.plan.clear();
                     r.weights.clear();
@@ -655,6 +641,7 @@ fn chunk_in(c: &Chunk) -> ChunkIn<'_> {
 mod tests {
     use super::*;
     use crate::node::{Node, NodeIo};
+    use crate::schedule::Method;
     use seam_can_protocol::{
         Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, SdoResponse,
         SdoResponseOp, Tpdo1,

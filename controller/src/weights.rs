@@ -1,4 +1,4 @@
-//! Blend-weight schedules over a chunk (DESIGN.md section 2).
+//! Blend-weight schedules over a chunk (docs/design.md §2).
 //!
 //! Over a chunk of H frames with start = d_est and end = H − s (start = min(start, end)):
 //! - `ones`: 1 for i < end, else 0;
@@ -12,31 +12,7 @@
 
 use crate::config::MAX_H;
 
-/// A weight schedule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Schedule {
-    /// 1 over the whole overlap.
-    Ones,
-    /// 1 over the delay region, 0 beyond (the hard mask).
-    Step,
-    /// 1 over the delay region, falling linearly to 0 at the end of the overlap.
-    Linear,
-    /// RTC's exponential decay of the linear ramp.
-    Exp,
-}
-
-impl Schedule {
-    /// Lower-case name.
-    #[must_use]
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Schedule::Ones => "ones",
-            Schedule::Step => "step",
-            Schedule::Linear => "linear",
-            Schedule::Exp => "exp",
-        }
-    }
-}
+pub use seam_link_protocol::Schedule;
 
 /// A weight vector over one chunk, with the parameters it was computed for.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -53,25 +29,11 @@ impl Weights {
     #[must_use]
     pub fn new(schedule: Schedule, h: usize, s: usize, d_est: usize) -> Weights {
         let h = h.min(MAX_H);
-        let end = h.saturating_sub(s);
-        let start = d_est.min(end);
         let mut w = [0.0f32; MAX_H];
-        for (i, slot) in w.iter_mut().enumerate().take(end) {
-            *slot = match schedule {
-                Schedule::Ones => 1.0,
-                Schedule::Step => {
-                    if i < start {
-                        1.0
-                    } else {
-                        0.0
-                    }
-                }
-                Schedule::Linear => linear(i, start, end),
-                Schedule::Exp => {
-                    let c = linear(i, start, end);
-                    c * (libm::expf(c) - 1.0) / (core::f32::consts::E - 1.0)
-                }
-            };
+        for (i, slot) in w.iter_mut().enumerate().take(h) {
+            #[allow(clippy::cast_possible_truncation)]
+            let x = schedule.weight(i, h, s, d_est) as f32;
+            *slot = x;
         }
         Weights {
             schedule,
@@ -138,12 +100,6 @@ impl Weights {
     pub const fn d_est(&self) -> usize {
         self.d_est
     }
-}
-
-fn linear(i: usize, start: usize, end: usize) -> f32 {
-    let num = start as f32 - 1.0 - i as f32;
-    let den = (end - start) as f32 + 1.0;
-    (num / den + 1.0).clamp(0.0, 1.0)
 }
 
 #[cfg(test)]

@@ -1,4 +1,4 @@
-//! The limiter's contract (DESIGN.md §3) at 250 Hz with limits v 2, a 10, j 100.
+//! The limiter's contract (docs/limiter.md) at 250 Hz with limits v 2, a 10, j 100.
 
 mod common;
 

@@ -17,6 +17,7 @@ pub mod fragment;
 pub mod header;
 pub mod mac;
 pub mod message;
+pub mod method;
 pub mod receiver;
 pub mod replay;
 pub mod sender;
@@ -30,6 +31,7 @@ pub use message::{
     Chunk, Hello, InferenceRequest, Message, Method, Reject, RejectReason, RunState, Status,
     StatusCounters, Telemetry, TimeSyncReply, TimeSyncRequest, REJECT_REASONS,
 };
+pub use method::{Schedule, UnknownSchedule};
 pub use receiver::{DecodeError, LinkCounters, Received, Receiver};
 pub use sender::{datagrams, encoded_len, EncodeError, Sender};
 pub use validate::{ConfigError, LinkConfig, ValidationError};

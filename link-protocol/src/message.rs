@@ -8,24 +8,8 @@ use heapless::Vec;
 use serde::{Deserialize, Serialize};
 
 use crate::header::Kind;
+pub use crate::method::Method;
 use crate::{MAX_DOF, MAX_H, MAX_PLAN};
-
-/// How the policy and the controller reconcile consecutive chunks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Method {
-    /// Execute, hold the last action while inference runs, switch at frame 0.
-    Sync,
-    /// Switch at the measured frame k, no blending.
-    Async,
-    /// Switch at k and blend over the overlap on the controller.
-    AsyncBlend,
-    /// Blend with the committed plan at every denoising step (policy side).
-    Simple,
-    /// Guided diffusion toward the committed plan (real-time chunking, policy side).
-    Infer,
-    /// Prefix-conditioned model: the delay region is fixed to the committed plan.
-    Train,
-}
 
 /// Version and robot configuration, sent by each side when it starts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -61,7 +61,7 @@ fn main() {
             t_obs_us: (s as u64) * 100_000,
             state: next_state.clone(),
             prefix: prefix.clone(),
-            weights: method.default_schedule().weights(h, s, d_est),
+            weights: seam_policy::weights::weights(method.default_schedule(), h, s, d_est),
             method,
             ..first.clone()
         };

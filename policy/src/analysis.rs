@@ -754,7 +754,7 @@ pub fn reference_pairs(
             let (prefix, weights) = match method {
                 DenoiseMethod::None => (Vec::new(), Vec::new()),
                 m => {
-                    let mut w = m.default_schedule().weights(h, s, opts.d_est);
+                    let mut w = crate::weights::weights(m.default_schedule(), h, s, opts.d_est);
                     wire(&mut w);
                     (committed.clone(), w)
                 }

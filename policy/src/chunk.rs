@@ -2,9 +2,9 @@
 
 use core::fmt;
 
-use crate::weights::WeightSchedule;
+use crate::weights::Schedule;
 
-/// The RTC guidance cap β used when nothing else is configured (DESIGN.md section 2).
+/// The RTC guidance cap β used when nothing else is configured (docs/design.md §2).
 pub const DEFAULT_BETA: f64 = 5.0;
 
 /// A chunk of `h` frames × `dof` actions predicted from the observation taken at `t_obs_us`.
@@ -59,7 +59,7 @@ pub enum DenoiseMethod {
     Simple,
     /// Real-time chunking: velocity guidance toward the committed plan, capped by `beta`.
     Infer {
-        /// Guidance cap β (DESIGN.md default 5).
+        /// Guidance cap β (docs/design.md §2: 5 by default).
         beta: f64,
     },
     /// Prefix conditioning: the delay region is the committed plan, the rest is sampled
@@ -71,14 +71,27 @@ impl DenoiseMethod {
     /// `Infer` with the default β.
     pub const INFER: DenoiseMethod = DenoiseMethod::Infer { beta: DEFAULT_BETA };
 
+    /// What the policy does for a request of `method`: plain sampling for the
+    /// controller-side methods, `beta` the guidance cap of `infer`.
+    #[must_use]
+    pub const fn of(method: seam_link_protocol::Method, beta: f64) -> DenoiseMethod {
+        use seam_link_protocol::Method as M;
+        match method {
+            M::Sync | M::Async | M::AsyncBlend => DenoiseMethod::None,
+            M::Simple => DenoiseMethod::Simple,
+            M::Infer => DenoiseMethod::Infer { beta },
+            M::Train => DenoiseMethod::Train,
+        }
+    }
+
     /// The weight schedule the controller pairs with this method by default.
     #[must_use]
-    pub const fn default_schedule(self) -> WeightSchedule {
+    pub const fn default_schedule(self) -> Schedule {
         match self {
-            DenoiseMethod::None => WeightSchedule::Ones,
-            DenoiseMethod::Simple => WeightSchedule::Linear,
-            DenoiseMethod::Infer { .. } => WeightSchedule::Exp,
-            DenoiseMethod::Train => WeightSchedule::Step,
+            DenoiseMethod::None => Schedule::Ones,
+            DenoiseMethod::Simple => Schedule::Linear,
+            DenoiseMethod::Infer { .. } => Schedule::Exp,
+            DenoiseMethod::Train => Schedule::Step,
         }
     }
 }
@@ -241,11 +254,8 @@ mod tests {
 
     #[test]
     fn default_schedules() {
-        assert_eq!(
-            DenoiseMethod::Train.default_schedule(),
-            WeightSchedule::Step
-        );
-        assert_eq!(DenoiseMethod::INFER.default_schedule(), WeightSchedule::Exp);
+        assert_eq!(DenoiseMethod::Train.default_schedule(), Schedule::Step);
+        assert_eq!(DenoiseMethod::INFER.default_schedule(), Schedule::Exp);
         assert_eq!(DenoiseMethod::INFER, DenoiseMethod::Infer { beta: 5.0 });
     }
 }

@@ -30,4 +30,4 @@ pub use model::{ConfigError, DofGroup, ModeConfig, ModelConfig, ReferencePolicy,
 pub use sampler::{guidance_weight, integrate, sample, Guidance, Prior, SampleError};
 pub use scripted::{ScriptConfig, ScriptConfigError, ScriptedSource};
 pub use task::{Body, TaskError, TaskKind, TaskOptions, TaskPolicy, TaskScore, TaskWorld};
-pub use weights::{weights, WeightSchedule};
+pub use weights::{weights, Schedule};

@@ -1,4 +1,4 @@
-//! The exact flow-matching model of a Gaussian mixture over trajectories (DESIGN.md section 6).
+//! The exact flow-matching model of a Gaussian mixture over trajectories (docs/design.md §6).
 //!
 //! Chunks are `frames × dof`, flattened frame-major. Each component is Gaussian with a
 //! block-diagonal covariance: the DoFs are independent, each with a `frames × frames` temporal

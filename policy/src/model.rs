@@ -1,5 +1,5 @@
 //! The reference world action model: an observation-dependent Gaussian mixture over chunks,
-//! and the policy that answers [`ChunkRequest`]s with it (DESIGN.md section 6).
+//! and the policy that answers [`ChunkRequest`]s with it (docs/design.md §6).
 //!
 //! Given the observation (robot state `q` at `t_obs`), component `k` has the mean
 //!
@@ -665,7 +665,7 @@ pub(crate) fn sample_method(
 mod tests {
     use super::*;
     use crate::denoiser::Denoiser;
-    use crate::weights::WeightSchedule;
+    use crate::weights::Schedule;
 
     fn policy() -> ReferencePolicy {
         ReferencePolicy::new(ModelConfig::default_robot(), 10).unwrap()
@@ -698,7 +698,7 @@ mod tests {
             t_obs_us: 400_000,
             state: chunk.frame(4).unwrap().to_vec(),
             prefix,
-            weights: method.default_schedule().weights(24, 4, 8),
+            weights: crate::weights::weights(method.default_schedule(), 24, 4, 8),
             method,
             ..prev
         }
@@ -810,7 +810,7 @@ mod tests {
         let p = policy();
         let mut req = request(&p, DenoiseMethod::Train);
         req.prefix.clear();
-        req.weights = WeightSchedule::Step.weights(24, 4, 8);
+        req.weights = crate::weights::weights(Schedule::Step, 24, 4, 8);
         let t = p.respond(&req, 8).unwrap();
         req.method = DenoiseMethod::None;
         let n = p.respond(&req, 8).unwrap();

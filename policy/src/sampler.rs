@@ -1,5 +1,5 @@
 //! The flow-matching Euler sampler and the denoising-time methods `simple` and `infer`
-//! (DESIGN.md section 2). `train` changes the model, not the sampler: see
+//! (docs/design.md §2). `train` changes the model, not the sampler: see
 //! [`TrajectoryMixture::condition_on_prefix`](crate::mixture::TrajectoryMixture::condition_on_prefix).
 
 use core::fmt;

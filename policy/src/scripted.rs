@@ -348,7 +348,7 @@ fn smoothstep(u: f64) -> f64 {
 mod tests {
     use super::*;
     use crate::delay::DelayConfig;
-    use crate::weights::WeightSchedule;
+    use crate::weights::Schedule;
 
     fn source(seed: u64) -> ScriptedSource {
         let delay = DelayModel::new(DelayConfig::default(), seed).unwrap();
@@ -437,7 +437,7 @@ mod tests {
         let prefix = prev.frames[4 * 20..24 * 20].to_vec();
         let mut simple = request(2, 400_000, DenoiseMethod::Simple);
         simple.prefix = prefix.clone();
-        simple.weights = WeightSchedule::Linear.weights(24, 4, 8);
+        simple.weights = crate::weights::weights(Schedule::Linear, 24, 4, 8);
         let raw = src
             .chunk(&request(2, 400_000, DenoiseMethod::None))
             .unwrap();

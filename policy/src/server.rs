@@ -364,18 +364,6 @@ impl PolicyEndpoint {
     }
 }
 
-/// The denoising method a wire method asks of the policy (`beta` for `infer`).
-#[must_use]
-pub fn denoise_method(m: seam_link_protocol::Method, beta: f64) -> DenoiseMethod {
-    use seam_link_protocol::Method as W;
-    match m {
-        W::Sync | W::Async | W::AsyncBlend => DenoiseMethod::None,
-        W::Simple => DenoiseMethod::Simple,
-        W::Infer => DenoiseMethod::Infer { beta },
-        W::Train => DenoiseMethod::Train,
-    }
-}
-
 /// The policy's request for a wire request (`beta` for `infer`).
 #[must_use]
 pub fn chunk_request(r: &InferenceRequest, beta: f64) -> ChunkRequest {
@@ -389,7 +377,7 @@ pub fn chunk_request(r: &InferenceRequest, beta: f64) -> ChunkRequest {
         h: usize::from(r.h),
         prefix: wide(&r.plan),
         weights: wide(&r.weights),
-        method: denoise_method(r.method, beta),
+        method: DenoiseMethod::of(r.method, beta),
     }
 }
 

@@ -1,5 +1,5 @@
 //! Closed-loop evaluation tasks: observation-dependent trajectory models and scoring
-//! (DESIGN.md section 6, online evaluation).
+//! (docs/design.md §6, online evaluation).
 //!
 //! Three tasks modelled on the paper's: `conveyor` (intercept items moving on a belt with
 //! either hand), `placement` (put a held part into a slot within a tight tolerance and hold it
@@ -1594,7 +1594,7 @@ impl TaskPolicy {
 mod tests {
     use super::*;
     use crate::chunk::DenoiseMethod;
-    use crate::weights::WeightSchedule;
+    use crate::weights::Schedule;
 
     fn world(kind: TaskKind, misdirected: bool, seed: u64) -> TaskWorld {
         let options = TaskOptions {
@@ -1712,7 +1712,7 @@ mod tests {
                 weights: if prefix.is_empty() {
                     Vec::new()
                 } else {
-                    method.default_schedule().weights(h, s, 1)
+                    crate::weights::weights(method.default_schedule(), h, s, 1)
                 },
                 prefix,
                 method,
@@ -1882,7 +1882,7 @@ mod tests {
                     weights: if prefix.is_empty() {
                         Vec::new()
                     } else {
-                        WeightSchedule::Step.weights(h, s, 1)
+                        crate::weights::weights(Schedule::Step, h, s, 1)
                     },
                     prefix,
                     method: DenoiseMethod::Train,

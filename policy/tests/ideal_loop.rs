@@ -43,7 +43,7 @@ fn run(method: DenoiseMethod, steps: usize, seed: u64, chunks: u64) -> Run {
             weights: if first {
                 Vec::new()
             } else {
-                method.default_schedule().weights(h, s, d)
+                seam_policy::weights::weights(method.default_schedule(), h, s, d)
             },
             method: if first { DenoiseMethod::None } else { method },
         };

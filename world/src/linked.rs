@@ -23,7 +23,6 @@ use std::collections::BinaryHeap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
-use seam_controller::Method;
 use seam_hal::{Duration, Instant};
 use seam_link_protocol::{Chunk, Hello, InferenceRequest, Key, LinkConfig, VERSION};
 use seam_policy::server::{EndpointConfig, PolicyEndpoint, PolicyEvent};
@@ -267,20 +266,6 @@ pub fn robot_link(config: &RobotConfig) -> Option<LinkConfig> {
         u8::try_from(config.h).ok()?,
     )
     .ok()
-}
-
-/// The controller method for a wire method.
-#[must_use]
-pub const fn method_of(m: seam_link_protocol::Method) -> Method {
-    use seam_link_protocol::Method as W;
-    match m {
-        W::Sync => Method::Sync,
-        W::Async => Method::Async,
-        W::AsyncBlend => Method::AsyncBlend,
-        W::Simple => Method::Simple,
-        W::Infer => Method::Infer,
-        W::Train => Method::Train,
-    }
 }
 
 struct Inference {

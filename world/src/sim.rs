@@ -87,7 +87,7 @@ impl Request {
             id: r.request_id,
             t_obs_us: r.t_obs_us,
             state: wide(&r.state),
-            method: crate::linked::method_of(r.method),
+            method: r.method,
             d_est: usize::from(r.d_est),
             s: usize::from(r.s),
             h: usize::from(r.h),

@@ -20,7 +20,6 @@ use crate::sim::{ChunkSource, Request, Response};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
-use seam_controller::Method;
 use seam_policy::{
     ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, DofGroup, ModeConfig, ModelConfig,
     ReferencePolicy, RespondError,
@@ -208,17 +207,6 @@ pub fn delay_config(robot: &RobotConfig) -> DelayConfig {
     }
 }
 
-/// The denoising method a controller method asks of the policy.
-#[must_use]
-pub const fn denoise_method(m: Method) -> DenoiseMethod {
-    match m {
-        Method::Sync | Method::Async | Method::AsyncBlend => DenoiseMethod::None,
-        Method::Simple => DenoiseMethod::Simple,
-        Method::Infer => DenoiseMethod::INFER,
-        Method::Train => DenoiseMethod::Train,
-    }
-}
-
 /// The reference world action model as a chunk source.
 ///
 /// Every request is answered by [`ReferencePolicy::respond`] with a noise seed drawn from
@@ -301,7 +289,7 @@ pub fn chunk_request(req: &Request) -> ChunkRequest {
         h: req.h,
         prefix: req.plan.clone(),
         weights: req.weights.clone(),
-        method: denoise_method(req.method),
+        method: DenoiseMethod::of(req.method, seam_policy::DEFAULT_BETA),
     }
 }
 

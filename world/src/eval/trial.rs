@@ -63,17 +63,6 @@ pub fn body_from_config(config: &RobotConfig) -> Result<Body, String> {
     .map_err(|e| format!("task body: {e}"))
 }
 
-/// The denoising method the policy applies for a controller method.
-#[must_use]
-pub fn denoise_method(m: Method) -> DenoiseMethod {
-    match m {
-        Method::Sync | Method::Async | Method::AsyncBlend => DenoiseMethod::None,
-        Method::Simple => DenoiseMethod::Simple,
-        Method::Infer => DenoiseMethod::INFER,
-        Method::Train => DenoiseMethod::Train,
-    }
-}
-
 /// The seed of trial `trial` of `task` under the run seed `seed`; the same for every
 /// method, so methods are compared on the same scenes and the same delays.
 #[must_use]
@@ -325,7 +314,7 @@ impl TaskSource {
 
 impl ChunkSource for TaskSource {
     fn respond(&mut self, req: &Request) -> Option<Response> {
-        let method = denoise_method(req.method);
+        let method = DenoiseMethod::of(req.method, seam_policy::DEFAULT_BETA);
         let policy_side = method != DenoiseMethod::None;
         let creq = ChunkRequest {
             request_id: req.id,
