@@ -138,8 +138,9 @@ impl Schedule {
             }
             Schedule::Linear => linear(i, start, end),
             Schedule::Exp => {
+                // At most 1; the clamp keeps the rounding of `exp(1)` from making it 1 + ε.
                 let c = linear(i, start, end);
-                c * (libm::exp(c) - 1.0) / (core::f64::consts::E - 1.0)
+                (c * (libm::exp(c) - 1.0) / (core::f64::consts::E - 1.0)).min(1.0)
             }
         }
     }
@@ -217,6 +218,22 @@ mod tests {
         for (c, w) in lin.iter().zip(&exp) {
             let want = c * (c.exp() - 1.0) / (core::f64::consts::E - 1.0);
             assert!((w - want).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn every_weight_is_within_0_and_1() {
+        for sc in Schedule::ALL {
+            for h in 1..=32 {
+                for sh in 1..=h {
+                    for d in 0..=h {
+                        for i in 0..h {
+                            let w = sc.weight(i, h, sh, d);
+                            assert!((0.0..=1.0).contains(&w), "{sc} {i} {h} {sh} {d}: {w}");
+                        }
+                    }
+                }
+            }
         }
     }
 
