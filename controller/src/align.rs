@@ -59,9 +59,11 @@ pub fn switch_frame(
     t_arr: Instant,
     bounds: &AlignBounds,
 ) -> Result<f64, AlignError> {
+    // Saturating: a t_obs 2^63 µs or more ahead gives i64::MIN, whose negation saturates
+    // to i64::MAX (beyond any tolerance) instead of wrapping to a negative "ahead".
     let age = t_arr - t_obs;
     if age.is_negative() {
-        let ahead = -age.as_micros();
+        let ahead = age.as_micros().saturating_neg();
         if ahead > bounds.future_tolerance.as_micros() {
             return Err(AlignError::Future { ahead_us: ahead });
         }
@@ -86,6 +88,31 @@ mod tests {
         max_age: Duration::from_secs(3),
         future_tolerance: Duration::from_millis(5),
     };
+
+    #[test]
+    fn any_future_t_obs_is_refused_whatever_its_size() {
+        let t_arr = Instant::from_millis(10_000);
+        for t_obs in [
+            t_arr.as_micros() + 5_001,
+            1 << 62,
+            (1 << 63) + t_arr.as_micros(),
+            u64::MAX - 1,
+            u64::MAX,
+        ] {
+            assert!(
+                matches!(
+                    switch_frame(Instant::from_micros(t_obs), t_arr, &B),
+                    Err(AlignError::Future { ahead_us }) if ahead_us > 5_000
+                ),
+                "t_obs {t_obs}"
+            );
+        }
+        // And the other way: an arrival 2^63 µs or more after t_obs is stale.
+        assert!(matches!(
+            switch_frame(Instant::ZERO, Instant::from_micros(u64::MAX), &B),
+            Err(AlignError::Stale { .. })
+        ));
+    }
 
     #[test]
     fn k_comes_from_timestamps() {

@@ -235,6 +235,11 @@ impl Controller {
         self.groups.iter().map(|g| g.limiter.mode())
     }
 
+    /// Numbers the requests from `id` on ([`Scheduler::set_next_request_id`]).
+    pub fn set_next_request_id(&mut self, id: u32) {
+        self.scheduler.set_next_request_id(id);
+    }
+
     /// Takes a frame received on bus `bus`.
     pub fn on_can_frame(&mut self, now: Instant, bus: u8, frame: &CanFrame) {
         let node = frame

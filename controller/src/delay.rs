@@ -151,6 +151,12 @@ impl<const N: usize> InFlightTable<N> {
         let _ = self.entries.push(r);
     }
 
+    /// The request with `id`, if in flight.
+    #[must_use]
+    pub fn get(&self, id: u32) -> Option<&InFlight> {
+        self.entries.iter().find(|e| e.id == id)
+    }
+
     /// Removes and returns the request with `id`.
     pub fn take(&mut self, id: u32) -> Option<InFlight> {
         let pos = self.entries.iter().position(|e| e.id == id)?;

@@ -155,8 +155,10 @@ impl Node {
         uplink: UplinkConfig,
         now: Instant,
     ) -> Result<Self, NodeError> {
+        let first_request_id = uplink.first_request_id;
         let uplink = Uplink::new(key, &config, uplink).map_err(NodeError::Uplink)?;
-        let ctl = Controller::new(config, method, now).map_err(NodeError::Controller)?;
+        let mut ctl = Controller::new(config, method, now).map_err(NodeError::Controller)?;
+        ctl.set_next_request_id(first_request_id);
         Ok(Node {
             ctl,
             uplink,

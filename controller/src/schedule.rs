@@ -164,6 +164,10 @@ pub enum ChunkError {
     },
     /// No request with this id is in flight (never sent, answered already, or given up).
     UnknownRequest,
+    /// The chunk's t_obs is not its request's: it answers no request in flight (told
+    /// upstream as [`UnknownRequest`](ChunkError::UnknownRequest)); the request stays in
+    /// flight.
+    ObservationMismatch,
     /// Not executed because the plan in force supersedes it: an older observation than the
     /// plan in force (a late chunk overtaken by a newer one), or, with
     /// [`Pipeline::Conditioned`], a chunk conditioned on a plan no longer in force while one
@@ -187,6 +191,9 @@ impl fmt::Display for ChunkError {
                 )
             }
             ChunkError::UnknownRequest => f.write_str("no such request in flight"),
+            ChunkError::ObservationMismatch => {
+                f.write_str("t_obs differs from its request's: answers no request in flight")
+            }
             ChunkError::Superseded => f.write_str("older than the plan in force"),
             ChunkError::Align(e) => fmt::Display::fmt(e, f),
         }
@@ -318,6 +325,13 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
+    /// Numbers the requests from `id` on (0 counts as 1). A controller without storage
+    /// starts each run at a random id, so that chunks recorded in an earlier run answer no
+    /// request of this one.
+    pub fn set_next_request_id(&mut self, id: u32) {
+        self.next_id = id.max(1);
+    }
+
     /// A scheduler for `config` executing `method`, with the default [`Pipeline`].
     #[must_use]
     pub fn new(config: &RobotConfig, method: Method) -> Scheduler {
@@ -752,9 +766,12 @@ impl Scheduler {
         if let Err(e @ AlignError::Future { .. }) = k {
             return Err(ChunkError::Align(e).into());
         }
-        if self.in_flight.take(c.request_id).is_none() {
-            return Err(ChunkError::UnknownRequest.into());
+        match self.in_flight.get(c.request_id) {
+            None => return Err(ChunkError::UnknownRequest.into()),
+            Some(r) if r.t_obs != c.t_obs => return Err(ChunkError::ObservationMismatch.into()),
+            Some(_) => {}
         }
+        let _ = self.in_flight.take(c.request_id);
         let base = match self.pending.iter().position(|p| p.id == c.request_id) {
             Some(i) => Some(self.pending.remove(i).base),
             None => None,

@@ -51,6 +51,10 @@ pub struct UplinkConfig {
     pub telemetry_period: Duration,
     /// Smallest interval between two Rejects with the same reason.
     pub reject_interval: Duration,
+    /// Id of the first request ([`Controller::set_next_request_id`]). A board without
+    /// storage takes it from its random number generator at every start, so a session
+    /// recorded earlier and replayed into this one answers none of its requests.
+    pub first_request_id: u32,
 }
 
 impl Default for UplinkConfig {
@@ -61,6 +65,7 @@ impl Default for UplinkConfig {
             status_period: Duration::from_secs(1),
             telemetry_period: Duration::from_millis(100),
             reject_interval: Duration::from_millis(100),
+            first_request_id: 1,
         }
     }
 }
@@ -198,7 +203,9 @@ pub const fn chunk_reason(e: &ChunkError) -> RejectReason {
         ChunkError::Shape => RejectReason::WrongShape,
         ChunkError::NonFinite { .. } => RejectReason::NonFinite,
         ChunkError::OutOfLimits { .. } => RejectReason::OutOfLimits,
-        ChunkError::UnknownRequest => RejectReason::UnknownRequest,
+        ChunkError::UnknownRequest | ChunkError::ObservationMismatch => {
+            RejectReason::UnknownRequest
+        }
         ChunkError::Superseded | ChunkError::Align(AlignError::Stale { .. }) => RejectReason::Stale,
         ChunkError::Align(AlignError::Future { .. }) => RejectReason::FromFuture,
     }
@@ -288,7 +295,7 @@ impl Uplink {
         Ok(Uplink {
             config,
             sender: Sender::new(key.clone(), config.sender_id, config.first_counter),
-            receiver: Receiver::new(key, link),
+            receiver: Receiver::new(key, link).refusing_own(config.sender_id),
             hello: Hello {
                 protocol_version: VERSION,
                 dof,
@@ -582,9 +589,10 @@ impl Uplink {
         let sc = ctl.scheduler().counters();
         let safety = ctl.supervisor().counters();
         let link = self.receiver.counters();
+        let by_reason = link.by_reason();
         let mut dropped = [0u32; REJECT_REASONS];
         for (i, d) in dropped.iter_mut().enumerate() {
-            let from_link = link.dropped.get(i).copied().map_or(0, sat32);
+            let from_link = by_reason.get(i).copied().map_or(0, sat32);
             let after = self.counters.refused.get(i).copied().unwrap_or(0);
             *d = from_link.saturating_add(after);
         }

@@ -59,7 +59,7 @@ use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
 use seam_controller::{Controller, Method, SafetyState};
 use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanFrame, Clock, Duration, EStop, Instant};
-use seam_link_protocol::{Key, RejectReason};
+use seam_link_protocol::{Key, RejectReason, MAX_DATAGRAM};
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -191,6 +191,17 @@ fn first_counter() -> u64 {
     secs << 32
 }
 
+/// Four bytes of the kernel's random number generator: the first request id of a run, so
+/// that a session recorded earlier and replayed into this one answers none of its requests.
+fn random_u32() -> Result<u32, String> {
+    use std::io::Read;
+    let mut b = [0u8; 4];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut b))
+        .map_err(|e| format!("/dev/urandom: {e}"))?;
+    Ok(u32::from_le_bytes(b))
+}
+
 /// The SIGINT/SIGTERM flag.
 fn stop_flag() -> Result<Arc<AtomicBool>, String> {
     let flag = Arc::new(AtomicBool::new(false));
@@ -215,9 +226,10 @@ fn at_rest(ctl: &Controller, vmax: &[f64]) -> bool {
 fn link_summary(up: &Uplink, transport: &Upstream) -> LinkSummary {
     let c = up.counters();
     let l = up.link_counters();
+    let by_reason = l.by_reason();
     let mut refused = std::collections::BTreeMap::new();
     for (i, r) in RejectReason::ALL.iter().enumerate() {
-        let from_link = l.dropped.get(i).copied().unwrap_or(0);
+        let from_link = by_reason.get(i).copied().unwrap_or(0);
         let after = u64::from(c.refused.get(i).copied().unwrap_or(0));
         refused.insert(format!("{r:?}"), from_link + after);
     }
@@ -283,6 +295,11 @@ struct DaemonIo<'c> {
     estop: Option<FileEStop>,
     can_log: Option<CanLog>,
     rtt: RttTracker,
+    /// Replies made while a datagram is handled, sent once it is known whether that
+    /// datagram moves the peer address (capacity reserved up front).
+    replies: Vec<u8>,
+    reply_ends: Vec<usize>,
+    in_datagram: bool,
 }
 
 impl DaemonIo<'_> {
@@ -322,8 +339,17 @@ impl NodeIo for DaemonIo<'_> {
     }
 
     fn send_datagram(&mut self, t: Instant, datagram: &[u8]) {
-        self.upstream.send(datagram);
         self.rtt.on_sent(t, datagram);
+        if self.in_datagram {
+            self.replies.extend_from_slice(datagram);
+            self.reply_ends.push(self.replies.len());
+        } else {
+            self.upstream.send(datagram);
+        }
+    }
+
+    fn before_datagram(&mut self, _ctl: &Controller) {
+        self.in_datagram = true;
     }
 
     fn estop(&mut self, _now: Instant) -> bool {
@@ -343,10 +369,24 @@ impl NodeIo for DaemonIo<'_> {
         };
         if fresh {
             self.rtt.on_authenticated(d);
+        }
+        // The peer address moves only with the policy's Hello, never with a data datagram
+        // from a new address; the Hello's own reply then goes to it.
+        if matches!(r, Ok(Event::Hello(_))) {
             if let Some(p) = self.upstream.accept_source() {
                 info!(peer = %p, "upstream peer");
             }
         }
+        self.in_datagram = false;
+        let mut start = 0;
+        for &end in &self.reply_ends {
+            if let Some(x) = self.replies.get(start..end) {
+                self.upstream.send(x);
+            }
+            start = end;
+        }
+        self.replies.clear();
+        self.reply_ends.clear();
         match r {
             Ok(Event::Chunk(a)) => {
                 self.rtt.on_chunk_complete(t, d);
@@ -415,6 +455,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     };
     let uplink_config = UplinkConfig {
         first_counter: first_counter(),
+        first_request_id: random_u32()?,
         ..UplinkConfig::default()
     };
     let can_log = match &args.can_log {
@@ -433,6 +474,9 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         estop,
         can_log,
         rtt: RttTracker::new(Duration::from_secs(60)),
+        replies: Vec::with_capacity(8 * MAX_DATAGRAM),
+        reply_ends: Vec::with_capacity(8),
+        in_datagram: false,
     };
     let period = Duration::from_micros(config.servo_period_us() as i64);
     let vmax: Vec<f64> = config.joints().map(|j| j.joint.limits.vmax).collect();

@@ -40,6 +40,10 @@ pub enum DecodeError {
     BadFragment,
     /// The MAC did not verify.
     BadMac,
+    /// The MAC verified but the sender id is the receiver's own: a datagram it sent,
+    /// reflected back. Not the peer's, so told as [`RejectReason::BadMac`] and never
+    /// answered.
+    Reflected,
     /// Authenticated, but the counter was already accepted (duplicate or replay inside
     /// the window).
     Duplicate,
@@ -62,7 +66,7 @@ pub enum DecodeError {
 
 impl DecodeError {
     /// All variants, in check order.
-    pub const ALL: [DecodeError; 15] = [
+    pub const ALL: [DecodeError; 16] = [
         DecodeError::Truncated,
         DecodeError::Oversized,
         DecodeError::BadMagic,
@@ -70,6 +74,7 @@ impl DecodeError {
         DecodeError::UnknownKind,
         DecodeError::BadFragment,
         DecodeError::BadMac,
+        DecodeError::Reflected,
         DecodeError::Duplicate,
         DecodeError::TooOld,
         DecodeError::TooManySenders,
@@ -90,7 +95,7 @@ impl DecodeError {
             DecodeError::BadVersion => RejectReason::BadVersion,
             DecodeError::UnknownKind => RejectReason::UnknownKind,
             DecodeError::BadFragment => RejectReason::BadFragment,
-            DecodeError::BadMac => RejectReason::BadMac,
+            DecodeError::BadMac | DecodeError::Reflected => RejectReason::BadMac,
             DecodeError::Duplicate => RejectReason::Duplicate,
             DecodeError::TooOld => RejectReason::TooOld,
             DecodeError::TooManySenders => RejectReason::TooManySenders,
@@ -113,6 +118,7 @@ impl fmt::Display for DecodeError {
             DecodeError::UnknownKind => "unknown message kind",
             DecodeError::BadFragment => "inconsistent fragment fields",
             DecodeError::BadMac => "MAC did not verify",
+            DecodeError::Reflected => "the receiver's own sender id (reflected)",
             DecodeError::Duplicate => "duplicate counter",
             DecodeError::TooOld => "counter older than the replay window",
             DecodeError::TooManySenders => "too many senders",
@@ -181,7 +187,7 @@ pub struct LinkCounters {
     /// Fragmented messages dropped incomplete (timeout or eviction).
     pub incomplete_dropped: u64,
     /// Drops per [`DecodeError`], indexed as [`DecodeError::ALL`].
-    pub dropped: [u64; 15],
+    pub dropped: [u64; 16],
 }
 
 impl LinkCounters {
@@ -189,6 +195,19 @@ impl LinkCounters {
     #[must_use]
     pub fn count(&self, e: DecodeError) -> u64 {
         self.dropped.get(e as usize).copied().unwrap_or(0)
+    }
+
+    /// Drops per [`RejectReason`] (indexed by its wire number): each [`DecodeError`]
+    /// counted under the reason it is told as.
+    #[must_use]
+    pub fn by_reason(&self) -> [u64; crate::message::REJECT_REASONS] {
+        let mut out = [0u64; crate::message::REJECT_REASONS];
+        for e in DecodeError::ALL {
+            if let Some(o) = out.get_mut(e.reason() as usize) {
+                *o = o.saturating_add(self.count(e));
+            }
+        }
+        out
     }
 
     /// All drops, whatever the reason (incomplete messages not included).
@@ -224,6 +243,7 @@ pub struct Receiver {
     last_reject: Option<Reject>,
     pending_request_id: Option<u32>,
     refused_kind: Option<Kind>,
+    own_sender: Option<u8>,
 }
 
 impl Receiver {
@@ -239,7 +259,17 @@ impl Receiver {
             last_reject: None,
             pending_request_id: None,
             refused_kind: None,
+            own_sender: None,
         }
+    }
+
+    /// Refuses every datagram carrying `sender`, the id this side sends with: its own
+    /// datagrams reflected back to it (by anyone, no key needed) are then dropped as
+    /// [`DecodeError::Reflected`] instead of being taken for the peer's.
+    #[must_use]
+    pub const fn refusing_own(mut self, sender: u8) -> Self {
+        self.own_sender = Some(sender);
+        self
     }
 
     /// Counters so far.
@@ -335,6 +365,9 @@ impl Receiver {
         let (signed, tag) = datagram.split_at(HEADER_LEN + payload_len);
         if !self.key.verify(signed, tag) {
             return Err(DecodeError::BadMac);
+        }
+        if self.own_sender == Some(header.sender) {
+            return Err(DecodeError::Reflected);
         }
         *authenticated = Some(header);
         self.replay.accept(header.sender, header.counter)?;

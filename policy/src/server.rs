@@ -176,7 +176,7 @@ impl PolicyEndpoint {
         PolicyEndpoint {
             config,
             sender: Sender::new(key.clone(), config.sender_id, config.first_counter),
-            receiver: Receiver::new(key, link),
+            receiver: Receiver::new(key, link).refusing_own(config.sender_id),
             hello,
             peer_hello: None,
             sync: ClockSync::new(SYNC_BEST),

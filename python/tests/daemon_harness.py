@@ -88,9 +88,16 @@ def robot_config(binary: str) -> Robot:
 class Daemon:
     """`seam run` in a subprocess, with its own key file and CAN log in a temp dir."""
 
-    def __init__(self, binary: str, duration_s: float, method: str = "async-blend", extra: Optional[list[str]] = None) -> None:
+    def __init__(
+        self,
+        binary: str,
+        duration_s: float,
+        method: str = "async-blend",
+        extra: Optional[list[str]] = None,
+        key: Optional[bytes] = None,
+    ) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="seam-daemon-"))
-        self.key = secrets.token_bytes(32)
+        self.key = key if key is not None else secrets.token_bytes(32)
         self.key_file = self.dir / "link.key"
         self.key_file.write_text(self.key.hex() + "\n")
         self.can_log = self.dir / "can.log"

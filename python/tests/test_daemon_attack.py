@@ -5,7 +5,7 @@ the same socket (so the daemon's reply address never moves) 10^5 hostile datagra
 sent, flow-controlled so that the daemon's socket buffer never overflows: random bytes, bit flips, truncations, oversize, bad MACs, wrong
 version/kind/fragment fields with a valid MAC, replays of the legitimate datagrams,
 malformed bodies, wrong shapes, NaN/Inf and out-of-limit chunks with a valid MAC, chunks
-from the future, stale chunks, chunks for unknown requests, reordered, duplicated,
+from the future, chunks whose t_obs is not their request's, chunks for unknown requests, reordered, duplicated,
 mismatched and lost fragments, and too many sender ids. Every datagram's expected
 refusal is tallied as it is sent (the pre-MAC ones by an oracle: this package's own
 receiver); then the daemon's summary must match count for count, every legitimate chunk
@@ -69,8 +69,9 @@ dropped incomplete by the daemon's 50 ms reassembly timeout."""
 ATTACKER_ID = 2
 """Sender id of the attacker's authenticated datagrams (the legitimate client is 1)."""
 STALE_EVERY = 5
-"""Requests whose id is a multiple of this are answered by the attacker with a stale
-chunk, not by the legitimate client."""
+"""Requests whose id is a multiple of this are answered by the attacker with a chunk 3 s
+older than the request (refused: its t_obs is not the request's), not by the legitimate
+client."""
 
 
 class RecordingUdp(UdpTransport):
@@ -303,8 +304,10 @@ class Attack:
             self.expect[DropReason.TooManySenders] += 1
 
     def stale(self, request_id: int, t_obs: int) -> None:
+        # A request's id with an older t_obs: it answers no request in flight (section 8,
+        # Chunk), whatever its age, and the request stays in flight.
         ds = self._chunk(request_id, t_obs - 3_000_000, self._frames(self.moving))
-        self._auth_refused(ds, RejectReason.Stale, "stale", offered=True)
+        self._auth_refused(ds, RejectReason.UnknownRequest, "t_obs-mismatch", offered=True)
 
     CATEGORIES = [
         (random_bytes, 10), (bit_flips, 15), (truncation, 7), (oversize, 6), (bad_mac, 7),

@@ -182,7 +182,11 @@ class Client:
         start = (int(time.time()) << 32) if counter_start is None else counter_start
         self.sender = Sender(self.key, sender_id, start)
         lower, upper, margin = limits if limits is not None else (None, None, 0.0)
-        self.receiver = Receiver(self.key, LinkConfig(shape.dof, shape.h, lower, upper, margin))
+        self.receiver = Receiver(
+            self.key,
+            LinkConfig(shape.dof, shape.h, lower, upper, margin),
+            own_sender=sender_id,
+        )
         self.clock = clock
         self.sync = ClockSync(sync_window, sync_best)
         self.sync_log: Deque[Sample] = deque(maxlen=100_000)

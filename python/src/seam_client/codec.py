@@ -95,7 +95,9 @@ class Receiver:
         config: LinkConfig,
         max_senders: int = MAX_SENDERS,
         reassembly_slots: int = REASSEMBLY_SLOTS,
+        own_sender: Optional[int] = None,
     ) -> None:
+        self.own_sender = own_sender
         self.key = load_key(key)
         self.config = config
         self.replay = ReplayTable(max_senders)
@@ -138,6 +140,9 @@ class Receiver:
         signed, tag = data[:-MAC_LEN], data[-MAC_LEN:]
         if not verify(self.key, signed, tag):
             raise LinkError(DropReason.BadMac, f"counter {header.counter}")
+        if self.own_sender is not None and header.sender == self.own_sender:
+            # Our own datagram reflected back: not the peer's (section 5).
+            raise LinkError(DropReason.BadMac, f"own sender id {header.sender} (reflected)")
         try:
             return self._authenticated(now_us, header, signed[HEADER_LEN:])
         except LinkError as e:
