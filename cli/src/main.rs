@@ -1,7 +1,7 @@
 //! `seam`: configuration, closed-loop simulation.
 
 use clap::{Parser, Subcommand};
-use seam_cli::report::sim_table;
+use seam_cli::report::{emit, sim_table};
 use seam_controller::Method;
 use seam_world::config_file;
 use seam_world::sim::{run, SimOptions};
@@ -108,16 +108,16 @@ fn main() -> ExitCode {
             action: ConfigAction::Show { config, json },
         } => config_file::load(config.as_deref())
             .map_err(|e| e.to_string())
-            .map(|c| {
-                if json {
-                    println!(
-                        "{}",
-                        serde_json::to_string_pretty(&config_file::to_json(&c)).unwrap_or_default()
-                    );
+            .and_then(|c| {
+                let text = if json {
+                    serde_json::to_string_pretty(&config_file::to_json(&c))
+                        .map_err(|e| e.to_string())?
+                        + "\n"
                 } else {
-                    let f = config_file::RobotFile::from_config(&c);
-                    print!("{}", toml::to_string(&f).unwrap_or_default());
-                }
+                    toml::to_string(&config_file::RobotFile::from_config(&c))
+                        .map_err(|e| e.to_string())?
+                };
+                emit(&text)
             }),
         Command::Sim {
             method,
@@ -164,18 +164,14 @@ fn main() -> ExitCode {
                     serde_json::to_value(&reports)
                 }
                 .map_err(|e| e.to_string())?;
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?
-                );
+                emit(&(serde_json::to_string_pretty(&v).map_err(|e| e.to_string())? + "\n"))
             } else {
-                println!(
-                    "seam sim: {} DoF, {} s per method, seed {seed}, servo {} Hz, frames {} Hz, H {}, s {}, d_est {}, source {}, link in the loop",
-                    c.dof(), seconds, c.servo_hz, c.frame_hz, c.h, c.s, c.d_est, kind.as_str()
-                );
-                print!("{}", sim_table(&reports));
+                emit(&format!(
+                    "seam sim: {} DoF, {} s per method, seed {seed}, servo {} Hz, frames {} Hz, H {}, s {}, d_est {}, source {}, link in the loop\n{}",
+                    c.dof(), seconds, c.servo_hz, c.frame_hz, c.h, c.s, c.d_est, kind.as_str(),
+                    sim_table(&reports)
+                ))
             }
-            Ok(())
         })(),
         Command::Run(a) => seam_daemon::main(a),
         Command::Drives(a) => seam_daemon::drives_host::main(a),

@@ -47,3 +47,17 @@ pub fn sim_table(reports: &[SimReport]) -> String {
     }
     s
 }
+
+/// Writes `text` to standard output. A reader that closed the pipe (`seam ... | head`) ends
+/// the output quietly instead of failing the command.
+///
+/// # Errors
+/// Any other write error, as a message.
+pub fn emit(text: &str) -> Result<(), String> {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(format!("stdout: {e}")),
+        _ => Ok(()),
+    }
+}

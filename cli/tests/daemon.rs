@@ -529,3 +529,111 @@ fn the_estop_input_latches_the_fault() {
     assert_eq!(s["stop"]["at_rest"], true, "{s}");
     assert_eq!(u(&s, "/limits/violations"), 0, "{s}");
 }
+
+/// `seam serve` against a robot of another shape (the daemon runs the 8-DoF single arm, the
+/// server the default 20-DoF robot) stops with a clear error instead of refusing the robot's
+/// datagrams forever: the daemon answers the refused Hello at its source.
+#[test]
+fn serve_against_a_robot_of_another_shape_exits_with_an_error() {
+    let scratch = Scratch::new("serve-shape");
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/single-arm.toml");
+    let daemon = seam_run(
+        &scratch,
+        &format!("udp:127.0.0.1:{port}"),
+        &["--duration", "5", "--config", config],
+    );
+    let started = std::time::Instant::now();
+    let serve = Command::new(env!("CARGO_BIN_EXE_seam"))
+        .args(["serve", "--upstream", &format!("udp:127.0.0.1:{port}")])
+        .arg("--key")
+        .arg(scratch.key())
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&serve.stderr);
+    assert!(!serve.status.success(), "{err}");
+    assert!(err.contains("shape"), "{err}");
+    assert!(
+        started.elapsed() < Duration::from_secs(4),
+        "{:?}",
+        started.elapsed()
+    );
+    let s = summary(&daemon.wait_with_output().unwrap());
+    assert!(u(&s, "/link/refused/WrongShape") >= 1, "{}", s["link"]);
+    assert_eq!(u(&s, "/link/transport/peer_changes"), 0);
+}
+
+/// The policy's very first datagram, a Hello sent once, is answered: the daemon learns the
+/// peer from it before sending its reply (no repeat needed).
+#[test]
+fn the_first_hello_is_answered() {
+    let config = RobotConfig::bimanual();
+    let scratch = Scratch::new("first-hello");
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let child = seam_run(
+        &scratch,
+        &format!("udp:127.0.0.1:{port}"),
+        &["--duration", "3"],
+    );
+    // Wait for the daemon's socket, then send one Hello, once.
+    let bound = |p: u16| {
+        std::fs::read_to_string("/proc/net/udp")
+            .unwrap()
+            .lines()
+            .skip(1)
+            .any(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .is_some_and(|a| a.ends_with(&format!(":{p:04X}")))
+            })
+    };
+    let t0 = std::time::Instant::now();
+    while !bound(port) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "daemon did not bind"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let key = Key::new([0x5e; 32]);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let mut tx = Sender::new(key.clone(), 1, 1);
+    let mut out = vec![0u8; MAX_DATAGRAM];
+    let hello = Hello {
+        protocol_version: VERSION,
+        dof: config.dof() as u8,
+        h: config.h as u8,
+        s: config.s as u8,
+        frame_period_us: config.frame_period_us() as u32,
+        servo_period_us: config.servo_period_us() as u32,
+    };
+    let n = tx.encode(&Message::Hello(hello), &mut out).unwrap();
+    let sent = std::time::Instant::now();
+    sock.send_to(&out[..n], ("127.0.0.1", port)).unwrap();
+    let mut rx = Receiver::new(key, LinkConfig::new(hello.dof, hello.h).unwrap());
+    let mut buf = [0u8; 2048];
+    let mut answered = None;
+    // Sent once: any answer is the answer to this Hello.
+    while sent.elapsed() < Duration::from_secs(2) && answered.is_none() {
+        let Ok(n) = sock.recv(&mut buf) else { continue };
+        if let Ok(Some(r)) = rx.receive(Instant::ZERO, &buf[..n]) {
+            if matches!(r.message, Message::Hello(_)) {
+                answered = Some(sent.elapsed());
+            }
+        }
+    }
+    let s = summary(&child.wait_with_output().unwrap());
+    assert!(answered.is_some(), "no Hello back in 2 s: {}", s["link"]);
+    assert_eq!(u(&s, "/link/hellos"), 1);
+}

@@ -420,7 +420,14 @@ impl Uplink {
     ) -> Result<Event, Dropped> {
         match msg {
             Message::Hello(h) => {
-                if h.frame_period_us != self.hello.frame_period_us {
+                if h.protocol_version != VERSION {
+                    return Err(self.refuse(now, RejectReason::BadVersion, counter, 0, tx));
+                }
+                // dof and h were checked with the body; the periods and s must agree too.
+                let mine = self.hello;
+                if (h.frame_period_us, h.servo_period_us, h.s)
+                    != (mine.frame_period_us, mine.servo_period_us, mine.s)
+                {
                     return Err(self.refuse(now, RejectReason::WrongShape, counter, 0, tx));
                 }
                 self.peer_hello = Some(*h);
@@ -868,16 +875,42 @@ mod tests {
         );
         assert_eq!(rig.up().counters().hellos, 1);
         assert_eq!(rig.up().counters().time_syncs, 1);
-        // A Hello with another frame period is refused and answered.
-        let other = Hello {
-            frame_period_us: 200_000,
-            ..hello
-        };
-        let d = rig.encode(&Message::Hello(other));
-        let e = rig.deliver(&d[0]).unwrap_err();
-        assert_eq!(e.reason, RejectReason::WrongShape);
-        assert!(e.answered && e.fresh);
-        assert_eq!(rejects(&rig.replies())[0].reason, RejectReason::WrongShape);
+        // A Hello with another frame period, servo period, s or body version is refused
+        // and answered; the peer's Hello in force stays.
+        let others = [
+            (
+                Hello {
+                    frame_period_us: 200_000,
+                    ..hello
+                },
+                RejectReason::WrongShape,
+            ),
+            (
+                Hello {
+                    servo_period_us: 2_000,
+                    ..hello
+                },
+                RejectReason::WrongShape,
+            ),
+            (Hello { s: 5, ..hello }, RejectReason::WrongShape),
+            (
+                Hello {
+                    protocol_version: 1,
+                    ..hello
+                },
+                RejectReason::BadVersion,
+            ),
+        ];
+        for (other, reason) in others {
+            // One Reject per reason per 100 ms: let the interval pass.
+            rig.now += Duration::from_millis(200);
+            let d = rig.encode(&Message::Hello(other));
+            let e = rig.deliver(&d[0]).unwrap_err();
+            assert_eq!(e.reason, reason, "{other:?}");
+            assert!(e.answered && e.fresh);
+            assert_eq!(rejects(&rig.replies())[0].reason, reason);
+            assert_eq!(rig.up().peer_hello(), Some(hello));
+        }
     }
 
     #[test]

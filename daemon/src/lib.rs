@@ -59,7 +59,7 @@ use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
 use seam_controller::{Controller, Method, SafetyState};
 use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanFrame, Clock, Duration, EStop, Instant};
-use seam_link_protocol::{Key, RejectReason, MAX_DATAGRAM};
+use seam_link_protocol::{Key, Kind, RejectReason, MAX_DATAGRAM, REJECT_REASONS};
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -223,16 +223,36 @@ fn at_rest(ctl: &Controller, vmax: &[f64]) -> bool {
             .all(|(d, vm)| d.velocity().is_none_or(|v| v.abs() <= REST_SPEED * vm))
 }
 
+/// Refusals per [`RejectReason`] so far: the link's checks and the controller's.
+fn refused_by_reason(up: &Uplink) -> [u64; REJECT_REASONS] {
+    let by_reason = up.link_counters().by_reason();
+    let mut out = [0u64; REJECT_REASONS];
+    for (i, o) in out.iter_mut().enumerate() {
+        let after = u64::from(up.counters().refused.get(i).copied().unwrap_or(0));
+        *o = by_reason.get(i).copied().unwrap_or(0) + after;
+    }
+    out
+}
+
+/// `Reason n, Reason m` for the refusals between two snapshots, or `None` if there were none.
+fn refusals_since(then: &[u64; REJECT_REASONS], now: &[u64; REJECT_REASONS]) -> Option<String> {
+    let parts: Vec<String> = RejectReason::ALL
+        .iter()
+        .zip(then.iter().zip(now))
+        .filter(|(_, (a, b))| b > a)
+        .map(|(r, (a, b))| format!("{r:?} {}", b - a))
+        .collect();
+    (!parts.is_empty()).then(|| parts.join(", "))
+}
+
 fn link_summary(up: &Uplink, transport: &Upstream) -> LinkSummary {
     let c = up.counters();
     let l = up.link_counters();
-    let by_reason = l.by_reason();
-    let mut refused = std::collections::BTreeMap::new();
-    for (i, r) in RejectReason::ALL.iter().enumerate() {
-        let from_link = by_reason.get(i).copied().unwrap_or(0);
-        let after = u64::from(c.refused.get(i).copied().unwrap_or(0));
-        refused.insert(format!("{r:?}"), from_link + after);
-    }
+    let refused = RejectReason::ALL
+        .iter()
+        .zip(refused_by_reason(up))
+        .map(|(r, n)| (format!("{r:?}"), n))
+        .collect();
     LinkSummary {
         peer: transport.peer().map(|p| p.to_string()),
         hellos: c.hellos,
@@ -371,17 +391,28 @@ impl NodeIo for DaemonIo<'_> {
             self.rtt.on_authenticated(d);
         }
         // The peer address moves only with the policy's Hello, never with a data datagram
-        // from a new address; the Hello's own reply then goes to it.
-        if matches!(r, Ok(Event::Hello(_))) {
-            if let Some(p) = self.upstream.accept_source() {
-                info!(peer = %p, "upstream peer");
+        // from a new address; the Hello's own reply then goes to it. A refused Hello (of
+        // another shape) is answered at its source without moving the peer.
+        let hello = d.get(2) == Some(&(Kind::Hello as u8));
+        let to_source = match r {
+            Ok(Event::Hello(_)) => {
+                if let Some(p) = self.upstream.accept_source() {
+                    info!(peer = %p, "upstream peer");
+                }
+                false
             }
-        }
+            Err(e) => hello && e.fresh,
+            Ok(_) => false,
+        };
         self.in_datagram = false;
         let mut start = 0;
         for &end in &self.reply_ends {
             if let Some(x) = self.replies.get(start..end) {
-                self.upstream.send(x);
+                if to_source {
+                    self.upstream.send_to_source(x);
+                } else {
+                    self.upstream.send(x);
+                }
             }
             start = end;
         }
@@ -540,6 +571,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let mut last_wake: Option<Instant> = None;
     let mut last_state = node.state();
     let mut running_ticks = 0u64;
+    let mut refused_seen = [0u64; REJECT_REASONS];
     let mut now;
 
     loop {
@@ -588,6 +620,13 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
         if now >= next_status {
             next_status += status_every;
+            // Refused datagrams, summed over the status interval: visible at INFO without a
+            // line per datagram, whatever the rate of a flood.
+            let refused = refused_by_reason(node.uplink());
+            if let Some(text) = refusals_since(&refused_seen, &refused) {
+                info!(refused = %text, "datagrams refused since the last status");
+            }
+            refused_seen = refused;
             let sc = ctl.scheduler().counters();
             let w = wake_hist.summary();
             info!(

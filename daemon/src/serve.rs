@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 use seam_hal::time::SystemClock;
 use seam_hal::udp::UdpLink;
-use seam_link_protocol::{InferenceRequest, Key};
+use seam_link_protocol::{DecodeError, InferenceRequest, Key, RejectReason};
 use seam_policy::server::{
     chunk_request, serve_udp, wire_chunk, EndpointConfig, EndpointError, PolicyEndpoint,
     PolicyEvent, ServeOptions,
@@ -162,8 +162,24 @@ pub fn main(args: Args) -> Result<(), String> {
         ..ServeOptions::default()
     };
     let clock = SystemClock::new();
+    // A robot of another shape (DoF, H, frame period) can never be served: stop and say so
+    // instead of refusing its datagrams forever.
+    let mismatch = std::cell::Cell::new(None::<&'static str>);
+    let shape_error = |what: &'static str| {
+        mismatch.set(Some(what));
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    };
     let mut log = |_t, r: &Result<PolicyEvent, EndpointError>| match r {
         Ok(PolicyEvent::Hello(h)) => info!(?h, "controller hello"),
+        Ok(PolicyEvent::Reject(j)) if j.reason == RejectReason::WrongShape => {
+            shape_error("the controller refused this policy's shape (Reject WrongShape)")
+        }
+        Err(EndpointError::Decode(DecodeError::WrongShape)) => {
+            shape_error("the controller's messages are of another shape (DoF or H)")
+        }
+        Err(EndpointError::HelloMismatch) => {
+            shape_error("the controller's Hello names another frame period or version")
+        }
         Ok(PolicyEvent::Reject(j)) => {
             warn!(reason = %j.reason, id = j.request_id, "rejected by the controller")
         }
@@ -183,6 +199,13 @@ pub fn main(args: Args) -> Result<(), String> {
         &mut log,
     )
     .map_err(|e| format!("udp: {e}"))?;
+    if let Some(what) = mismatch.get() {
+        return Err(format!(
+            "{what}: the robot is not the one configured here (dof {}, h {}, frame period {} us); \
+             pass its configuration with --config",
+            hello.dof, hello.h, hello.frame_period_us
+        ));
+    }
     println!(
         "seam serve: {} requests, {} chunks, {} unanswered, {} refused datagrams, {} send failures, clock offset {}, {} positions clamped",
         report.requests,

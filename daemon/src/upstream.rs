@@ -353,6 +353,20 @@ impl Upstream {
         }
     }
 
+    /// Sends (UDP: to the source of the last datagram, not the peer) or queues (serial) one
+    /// datagram: the answer to a datagram that does not move the peer.
+    pub fn send_to_source(&mut self, datagram: &[u8]) {
+        let ok = match &mut self.transport {
+            Transport::Udp { link, .. } => matches!(link.try_send_to_source(datagram), Ok(true)),
+            Transport::Serial(s) => s.queue(datagram),
+        };
+        if ok {
+            self.counters.tx += 1;
+        } else {
+            self.counters.tx_failed += 1;
+        }
+    }
+
     /// Writes what serial has queued, as far as the line takes it now.
     pub fn flush(&mut self) {
         if let Transport::Serial(s) = &mut self.transport {

@@ -86,6 +86,25 @@ impl UdpLink {
         self.last_source
     }
 
+    /// Sends `datagram` to the source of the last datagram received, leaving the peer as
+    /// it is (the answer to a datagram that must not move the peer). `Ok(false)` if the
+    /// socket is busy or nothing was received yet.
+    ///
+    /// # Errors
+    /// As `send`.
+    pub fn try_send_to_source(&mut self, datagram: &[u8]) -> Result<bool, LinkError> {
+        let Some(to) = self.last_source else {
+            return Ok(false);
+        };
+        match self.socket.send_to(datagram, to) {
+            Ok(_) => Ok(true),
+            Err(e) => match map_io(&e) {
+                nb::Error::WouldBlock => Ok(false),
+                nb::Error::Other(e) => Err(e),
+            },
+        }
+    }
+
     /// [`DatagramLink::receive`] as a plain `Result`: `Ok(None)` when nothing is waiting.
     ///
     /// # Errors

@@ -396,6 +396,9 @@ pub enum BodyError {
     Malformed,
     /// Bytes were left over after the message.
     TrailingBytes,
+    /// The bytes decode, but are not the encoding of what they decode to (an overlong
+    /// varint, say): every message has exactly one body.
+    NonCanonical,
 }
 
 impl core::fmt::Display for BodyError {
@@ -403,18 +406,45 @@ impl core::fmt::Display for BodyError {
         f.write_str(match self {
             BodyError::Malformed => "body does not decode",
             BodyError::TrailingBytes => "bytes left after the body",
+            BodyError::NonCanonical => "body is not the canonical encoding of its message",
         })
     }
 }
 
 impl core::error::Error for BodyError {}
 
-fn whole<'de, T: Deserialize<'de>>(body: &'de [u8]) -> Result<T, BodyError> {
+fn whole<'de, T: Deserialize<'de> + Serialize>(body: &'de [u8]) -> Result<T, BodyError> {
     let (value, rest) = postcard::take_from_bytes(body).map_err(|_| BodyError::Malformed)?;
-    if rest.is_empty() {
-        Ok(value)
-    } else {
-        Err(BodyError::TrailingBytes)
+    if !rest.is_empty() {
+        return Err(BodyError::TrailingBytes);
+    }
+    // Re-encoded without a buffer: each byte is compared with the body as it is made.
+    match postcard::serialize_with_flavor(&value, Same { body, at: 0 }) {
+        Ok(n) if n == body.len() => Ok(value),
+        _ => Err(BodyError::NonCanonical),
+    }
+}
+
+/// A postcard flavor that writes nothing and checks each byte against `body`.
+struct Same<'a> {
+    body: &'a [u8],
+    at: usize,
+}
+
+impl postcard::ser_flavors::Flavor for Same<'_> {
+    type Output = usize;
+
+    fn try_push(&mut self, b: u8) -> postcard::Result<()> {
+        if self.body.get(self.at) == Some(&b) {
+            self.at += 1;
+            Ok(())
+        } else {
+            Err(postcard::Error::SerializeBufferFull)
+        }
+    }
+
+    fn finalize(self) -> postcard::Result<usize> {
+        Ok(self.at)
     }
 }
 
@@ -426,6 +456,37 @@ mod tests {
         let mut buf = [0u8; crate::MAX_BODY];
         let n = m.encode_body(&mut buf).unwrap();
         buf[..n].to_vec()
+    }
+
+    /// An overlong varint decodes in postcard, but it is not the body of its message.
+    #[test]
+    fn an_overlong_varint_is_refused() {
+        let m = Message::TimeSyncRequest(TimeSyncRequest { t1_us: 5 });
+        assert_eq!(body(&m), [5]);
+        assert_eq!(Message::decode_body(Kind::TimeSyncRequest, &[5]), Ok(m));
+        for overlong in [&[0x85, 0x00][..], &[0x85, 0x80, 0x00][..]] {
+            assert_eq!(
+                Message::decode_body(Kind::TimeSyncRequest, overlong),
+                Err(BodyError::NonCanonical),
+                "{overlong:02x?}"
+            );
+        }
+        // A request id of 300 in two bytes is canonical, in three it is not.
+        let r = Message::Reject(Reject {
+            reason: RejectReason::Stale,
+            counter: 1,
+            request_id: 300,
+        });
+        let b = body(&r);
+        assert_eq!(Message::decode_body(Kind::Reject, &b), Ok(r));
+        let mut long = b.clone();
+        let at = long.len() - 2;
+        long[at + 1] |= 0x80;
+        long.push(0x00);
+        assert_eq!(
+            Message::decode_body(Kind::Reject, &long),
+            Err(BodyError::NonCanonical)
+        );
     }
 
     #[test]

@@ -424,7 +424,8 @@ def encode_body(message: Message) -> bytes:
 
 def decode_body(kind: Kind, body: bytes) -> Message:
     """Decodes a whole body of ``kind``; raises :class:`BodyDecodeError` if it does not
-    decode or bytes are left over."""
+    decode, bytes are left over, or the bytes are not the canonical encoding of what they
+    decode to (an overlong varint: every message has exactly one body, section 7)."""
     r = Reader(body)
     try:
         msg: Message = MESSAGE_TYPES[Kind(kind)]._read(r)
@@ -433,6 +434,8 @@ def decode_body(kind: Kind, body: bytes) -> Message:
             raise
         raise BodyDecodeError(str(e)) from e
     r.finish()
+    if msg.encode() != bytes(body):
+        raise BodyDecodeError("body is not the canonical encoding of its message")
     return msg
 
 
