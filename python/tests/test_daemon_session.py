@@ -113,6 +113,9 @@ class Reflection(unittest.TestCase):
 
     def test_reflected_datagrams_are_refused_and_counted(self) -> None:
         link = self.summary["link"]
+        print(f"\n  reflected {self.reflected}, refused as BadMac {link['refused']['BadMac']}, "
+              f"peer changes {link['transport']['peer_changes']}, "
+              f"timeouts {self.summary['controller']['timeouts']}", end=" ")
         self.assertGreater(self.reflected, 100)
         self.assertEqual(link["refused"]["BadMac"], self.reflected, link["refused"])
 
@@ -177,6 +180,9 @@ class ReplayAcrossRestart(unittest.TestCase):
 
     def test_no_replayed_chunk_is_executed(self) -> None:
         c = self.summary["controller"]
+        print(f"\n  recorded session: {self.first['controller']['chunks_executed']} chunks executed; "
+              f"replayed {self.replayed} datagrams, {self.summary['link']['chunks']} chunks offered, "
+              f"{c['chunks_executed']} executed, {c['chunks_rejected']} rejected", end=" ")
         self.assertGreater(self.summary["link"]["chunks"], 3, "the replayed chunks reached the scheduler")
         self.assertEqual(c["chunks_executed"], 0, c)
         self.assertEqual(c["chunks_rejected"], self.summary["link"]["chunks"], c)
