@@ -1,5 +1,6 @@
-//! The requested stop on the whole controller, with fake CiA 402 drives on the bus side and
-//! a chunk source answering every request: a running robot asked to stop comes to rest
+//! The requested stop on the whole node (controller and uplink, run by `Node::poll`), with
+//! fake CiA 402 drives on the bus side and a chunk source answering every request over the
+//! authenticated link: a running robot asked to stop comes to rest
 //! under the jerk limits, holds with its drives still in operation enabled, latches no
 //! fault, refuses chunks until resumed, and runs again afterwards.
 //!
@@ -10,11 +11,70 @@ use seam_can_protocol::{
     SdoResponseOp, Tpdo1,
 };
 use seam_controller::config::RobotConfig;
+use seam_controller::node::{Node, NodeIo};
 use seam_controller::safety::{SafetyState, StopReason};
-use seam_controller::schedule::{ChunkError, ChunkIn};
-use seam_controller::{Controller, Method, TickInput};
+use seam_controller::uplink::{Dropped, Event};
+use seam_controller::{Controller, Method, UplinkConfig};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::JointLimits;
+use seam_link_protocol::{
+    datagrams, Chunk, Key, LinkConfig, Message as Link, Receiver, RejectReason, Sender,
+};
+use std::collections::VecDeque;
+
+const KEY: [u8; 32] = [0x3c; 32];
+
+/// The node's devices in memory: the fake drives' frames, the policy's datagrams, and what
+/// the node sent; the e-stop input.
+#[derive(Default)]
+struct RigIo {
+    frames_in: VecDeque<(u8, CanFrame)>,
+    can_out: Vec<(u8, CanFrame)>,
+    datagrams_in: VecDeque<Vec<u8>>,
+    sent: Vec<Vec<u8>>,
+    chunk_results: Vec<Result<(), RejectReason>>,
+    estop: bool,
+}
+
+impl NodeIo for RigIo {
+    fn receive_frame(&mut self, now: Instant) -> Option<(u8, Instant, CanFrame)> {
+        self.frames_in.pop_front().map(|(b, f)| (b, now, f))
+    }
+    fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
+        self.can_out.push((bus, *frame));
+    }
+    fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
+        let d = self.datagrams_in.pop_front()?;
+        buf[..d.len()].copy_from_slice(&d);
+        Some((now, d.len()))
+    }
+    fn send_datagram(&mut self, _t: Instant, datagram: &[u8]) {
+        self.sent.push(datagram.to_vec());
+    }
+    fn estop(&mut self, _now: Instant) -> bool {
+        self.estop
+    }
+    fn after_datagram(
+        &mut self,
+        _ctl: &Controller,
+        _t: Instant,
+        _datagram: &[u8],
+        r: &Result<Event, Dropped>,
+    ) {
+        match r {
+            Ok(Event::Chunk(_)) => self.chunk_results.push(Ok(())),
+            Err(d)
+                if matches!(
+                    d.reason,
+                    RejectReason::UnknownRequest | RejectReason::Stale | RejectReason::FromFuture
+                ) =>
+            {
+                self.chunk_results.push(Err(d.reason))
+            }
+            _ => {}
+        }
+    }
+}
 
 /// A drive that answers SDOs, walks the CiA 402 power state machine on the controlword,
 /// follows the target exactly while operation is enabled and reports every cycle.
@@ -67,21 +127,23 @@ impl Wave {
 }
 
 struct Rig {
-    ctl: Controller,
+    node: Node,
+    io: RigIo,
+    policy: Sender,
+    policy_rx: Receiver,
     cfg: RobotConfig,
     drives: Vec<FakeDrive>,
     waves: Vec<Wave>,
     now: Instant,
     dt: Duration,
-    can_out: Vec<(u8, CanFrame)>,
     in_flight: Vec<InFlight>,
     /// Controlwords of every RPDO1, per tick.
     controlwords: Vec<Vec<Controlword>>,
     /// Commanded positions, per tick.
     commands: Vec<Vec<f64>>,
     states: Vec<SafetyState>,
-    /// What the controller made of every chunk delivered.
-    results: Vec<Result<(), ChunkError>>,
+    /// What the node made of every chunk delivered.
+    results: Vec<Result<(), RejectReason>>,
     /// Answer requests (off: they stay unanswered).
     answer: bool,
 }
@@ -93,7 +155,15 @@ impl Rig {
     fn new() -> Rig {
         let cfg = RobotConfig::bimanual();
         let now = Instant::from_millis(1_000);
-        let ctl = Controller::new(cfg, Method::Async, now).unwrap();
+        let node = Node::new(
+            cfg,
+            Method::Async,
+            Key::new(KEY),
+            UplinkConfig::default(),
+            now,
+        )
+        .unwrap();
+        let link = LinkConfig::new(cfg.dof() as u8, cfg.h as u8).unwrap();
         let drives = cfg
             .joints()
             .map(|j| FakeDrive {
@@ -121,13 +191,15 @@ impl Rig {
             })
             .collect();
         Rig {
-            ctl,
+            node,
+            io: RigIo::default(),
+            policy: Sender::new(Key::new(KEY), 1, 1),
+            policy_rx: Receiver::new(Key::new(KEY), link),
             cfg,
             drives,
             waves,
             now,
             dt: Duration::from_micros(cfg.servo_period_us() as i64),
-            can_out: Vec::new(),
             in_flight: Vec::new(),
             controlwords: Vec::new(),
             commands: Vec::new(),
@@ -141,29 +213,48 @@ impl Rig {
         t.as_micros() as f64 * 1e-6
     }
 
-    /// Delivers the chunks due by now; returns what the controller made of each.
-    fn deliver_due(&mut self) -> Vec<Result<(), ChunkError>> {
-        let mut out = Vec::new();
+    fn ctl(&self) -> &Controller {
+        self.node.controller()
+    }
+
+    /// Queues the chunks due by now as the policy's datagrams.
+    fn deliver_due(&mut self) {
         let dof = self.cfg.dof();
+        let mut buf = vec![0u8; 8 * seam_link_protocol::MAX_DATAGRAM];
         while let Some(i) = self.in_flight.iter().position(|c| c.at <= self.now) {
             let c = self.in_flight.remove(i);
-            let chunk = ChunkIn {
+            let chunk = Link::Chunk(Chunk {
                 request_id: c.id,
-                t_obs: c.t_obs,
-                h: self.cfg.h,
-                dof,
-                frames: &c.frames,
-            };
-            out.push(self.ctl.on_chunk(self.now, &chunk).map(|_| ()));
+                t_obs_us: c.t_obs.as_micros(),
+                dof: dof as u8,
+                h: self.cfg.h as u8,
+                frames: heapless::Vec::from_slice(&c.frames).unwrap(),
+            });
+            let n = self.policy.encode(&chunk, &mut buf).unwrap();
+            for d in datagrams(&buf[..n]) {
+                self.io.datagrams_in.push_back(d.to_vec());
+            }
+        }
+    }
+
+    /// The requests the node sent since the last call.
+    fn requests(&mut self) -> Vec<(u32, Instant)> {
+        let mut out = Vec::new();
+        for d in std::mem::take(&mut self.io.sent) {
+            if let Ok(Some(r)) = self.policy_rx.receive(self.now, &d) {
+                if let Link::InferenceRequest(q) = r.message {
+                    out.push((q.request_id, Instant::from_micros(q.t_obs_us)));
+                }
+            }
         }
         out
     }
 
     /// One servo tick: drive replies in, chunks in, tick, request out.
-    fn tick(&mut self) -> Vec<Result<(), ChunkError>> {
+    fn tick(&mut self) -> Vec<Result<(), RejectReason>> {
         let mut replies = Vec::new();
         let mut cws = Vec::new();
-        for (bus, f) in self.can_out.drain(..) {
+        for (bus, f) in std::mem::take(&mut self.io.can_out) {
             match Message::parse(&f, Direction::ToNodes) {
                 Ok(Message::SdoRequest(r)) => replies.push((
                     bus,
@@ -207,19 +298,13 @@ impl Rig {
             };
             replies.push((d.bus, hb.emit()));
         }
-        for (bus, f) in replies {
-            self.ctl.on_can_frame(self.now, bus, &f);
-        }
-        let results = self.deliver_due();
+        self.io.frames_in.extend(replies);
+        self.deliver_due();
+        self.node.poll(self.now, &mut self.io);
+        let results = std::mem::take(&mut self.io.chunk_results);
         self.results.extend_from_slice(&results);
-        let out = &mut self.can_out;
-        self.ctl
-            .tick(self.now, TickInput::default(), &mut |bus, f| {
-                out.push((bus, f))
-            });
-        if let Some((r, _)) = self.ctl.take_request() {
+        for (id, t_obs) in self.requests() {
             if self.answer {
-                let (id, t_obs) = (r.id, r.t_obs);
                 let frame_s = 1.0 / f64::from(self.cfg.frame_hz);
                 let t0 = Rig::secs(t_obs);
                 let frames = (0..self.cfg.h)
@@ -237,8 +322,8 @@ impl Rig {
             }
         }
         self.controlwords.push(cws);
-        self.commands.push(self.ctl.command().to_vec());
-        self.states.push(self.ctl.state());
+        self.commands.push(self.ctl().command().to_vec());
+        self.states.push(self.ctl().state());
         self.now += self.dt;
         results
     }
@@ -253,7 +338,7 @@ impl Rig {
         }
         panic!(
             "condition not met in {max_ticks} ticks; state {}",
-            self.ctl.state()
+            self.ctl().state()
         );
     }
 
@@ -311,14 +396,14 @@ fn check(l: &JointLimits, p: &[f64], dt: f64) -> Result<(), String> {
 fn running(secs: f64) -> Rig {
     let mut rig = Rig::new();
     rig.until(1_000, |r| {
-        r.ctl.state() == SafetyState::Holding(StopReason::Startup)
+        r.ctl().state() == SafetyState::Holding(StopReason::Startup)
     });
-    rig.until(1_000, |r| r.ctl.state() == SafetyState::Running);
+    rig.until(1_000, |r| r.ctl().state() == SafetyState::Running);
     let ticks = (secs * f64::from(rig.cfg.servo_hz)) as usize;
     for _ in 0..ticks {
         rig.tick();
         assert_eq!(
-            rig.ctl.state(),
+            rig.ctl().state(),
             SafetyState::Running,
             "the run must not stop"
         );
@@ -343,19 +428,19 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
     );
     let in_flight_before = rig.in_flight.len();
     let results_before = rig.results.len();
-    let requests_before = rig.ctl.scheduler().counters().requests;
-    let executed_before = rig.ctl.scheduler().counters().executed;
-    let rejected_before = rig.ctl.scheduler().counters().rejected;
+    let requests_before = rig.ctl().scheduler().counters().requests;
+    let executed_before = rig.ctl().scheduler().counters().executed;
+    let rejected_before = rig.ctl().scheduler().counters().rejected;
 
-    assert!(rig.ctl.request_stop(rig.now));
-    assert!(!rig.ctl.request_stop(rig.now), "asked twice, counted once");
-    assert!(rig.ctl.stop_requested());
+    assert!(rig.node.request_stop(rig.now));
+    assert!(!rig.node.request_stop(rig.now), "asked twice, counted once");
+    assert!(rig.ctl().stop_requested());
     assert_eq!(
-        rig.ctl.state(),
+        rig.ctl().state(),
         SafetyState::Stopping(StopReason::Requested)
     );
     let ticks = rig.until(2_500, |r| {
-        r.ctl.state() == SafetyState::Holding(StopReason::Requested)
+        r.ctl().state() == SafetyState::Holding(StopReason::Requested)
     });
     let stop_ms = ticks as f64 * dt * 1e3;
     println!(
@@ -377,7 +462,7 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
         assert!(v.abs() <= 1e-9, "dof {d}: commanded |v| {v} at rest");
     }
     assert!(rig
-        .ctl
+        .ctl()
         .limiter_modes()
         .all(|m| m == seam_limiter::Mode::Holding));
 
@@ -390,14 +475,14 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
         );
     }
     assert!(rig
-        .ctl
+        .ctl()
         .drives()
         .all(|d| d.is_enabled() && d.fault().is_none()));
     assert!(rig
         .drives
         .iter()
         .all(|d| d.power == PowerState::OperationEnabled));
-    let sv = rig.ctl.supervisor().counters();
+    let sv = rig.ctl().supervisor().counters();
     assert_eq!((sv.faults, sv.estops, sv.stops_requested), (0, 0, 1));
 
     // Holding: nothing moves, no request goes out, the chunks still on their way are
@@ -406,18 +491,23 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
     let rest = rig.commands.last().unwrap().clone();
     for _ in 0..500 {
         rig.tick();
-        assert_eq!(rig.ctl.state(), SafetyState::Holding(StopReason::Requested));
+        assert_eq!(
+            rig.ctl().state(),
+            SafetyState::Holding(StopReason::Requested)
+        );
         assert_eq!(rig.commands.last().unwrap(), &rest);
     }
     let after = &rig.results[results_before..];
     assert!(
-        after.iter().all(|r| *r == Err(ChunkError::UnknownRequest)),
+        after
+            .iter()
+            .all(|r| *r == Err(RejectReason::UnknownRequest)),
         "{after:?}"
     );
     let refused = after.len();
     println!("{refused} chunks refused after the stop");
     assert_eq!(refused, in_flight_before);
-    let c = rig.ctl.scheduler().counters();
+    let c = rig.ctl().scheduler().counters();
     assert_eq!(
         c.requests, requests_before,
         "a request went out while stopped"
@@ -427,14 +517,14 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
         "a chunk was executed while stopped"
     );
     assert_eq!(c.rejected, rejected_before + refused as u32);
-    assert!(rig.ctl.drives().all(|d| d.is_enabled()));
+    assert!(rig.ctl().drives().all(|d| d.is_enabled()));
 
     // Resumed: requests again, the next chunk runs the robot.
-    assert!(rig.ctl.resume(rig.now));
-    assert!(!rig.ctl.resume(rig.now));
-    let ticks = rig.until(500, |r| r.ctl.state() == SafetyState::Running);
+    assert!(rig.node.resume(rig.now));
+    assert!(!rig.node.resume(rig.now));
+    let ticks = rig.until(500, |r| r.ctl().state() == SafetyState::Running);
     println!("running again {ticks} ticks after resume");
-    let c = rig.ctl.scheduler().counters();
+    let c = rig.ctl().scheduler().counters();
     assert!(c.requests > requests_before && c.executed > executed_before);
 }
 
@@ -442,10 +532,10 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
 fn chunks_are_refused_from_the_request_on_even_before_rest() {
     let mut rig = running(2.0);
     rig.until(250, |r| !r.in_flight.is_empty());
-    let executed = rig.ctl.scheduler().counters().executed;
+    let executed = rig.ctl().scheduler().counters().executed;
     // A chunk answers a request in flight; the stop comes before it arrives.
     let pending = rig.in_flight.len();
-    assert!(rig.ctl.request_stop(rig.now));
+    assert!(rig.node.request_stop(rig.now));
     for c in &mut rig.in_flight {
         c.at = rig.now;
     }
@@ -453,10 +543,10 @@ fn chunks_are_refused_from_the_request_on_even_before_rest() {
     assert_eq!(results.len(), pending);
     assert!(results
         .iter()
-        .all(|r| *r == Err(ChunkError::UnknownRequest)));
-    assert_eq!(rig.ctl.scheduler().counters().executed, executed);
+        .all(|r| *r == Err(RejectReason::UnknownRequest)));
+    assert_eq!(rig.ctl().scheduler().counters().executed, executed);
     assert_eq!(
-        rig.ctl.state(),
+        rig.ctl().state(),
         SafetyState::Stopping(StopReason::Requested)
     );
 }
@@ -464,31 +554,36 @@ fn chunks_are_refused_from_the_request_on_even_before_rest() {
 #[test]
 fn a_stop_requested_while_enabling_holds_once_enabled() {
     let mut rig = Rig::new();
-    assert!(rig.ctl.request_stop(rig.now));
-    assert_eq!(rig.ctl.state(), SafetyState::Enabling);
-    rig.until(1_000, |r| r.ctl.state() != SafetyState::Enabling);
-    assert_eq!(rig.ctl.state(), SafetyState::Holding(StopReason::Requested));
+    assert!(rig.node.request_stop(rig.now));
+    assert_eq!(rig.ctl().state(), SafetyState::Enabling);
+    rig.until(1_000, |r| r.ctl().state() != SafetyState::Enabling);
+    assert_eq!(
+        rig.ctl().state(),
+        SafetyState::Holding(StopReason::Requested)
+    );
     for _ in 0..250 {
         rig.tick();
     }
-    assert_eq!(rig.ctl.scheduler().counters().requests, 0);
-    assert_eq!(rig.ctl.state(), SafetyState::Holding(StopReason::Requested));
-    assert!(rig.ctl.resume(rig.now));
-    rig.until(500, |r| r.ctl.state() == SafetyState::Running);
+    assert_eq!(rig.ctl().scheduler().counters().requests, 0);
+    assert_eq!(
+        rig.ctl().state(),
+        SafetyState::Holding(StopReason::Requested)
+    );
+    assert!(rig.node.resume(rig.now));
+    rig.until(500, |r| r.ctl().state() == SafetyState::Running);
 }
 
 #[test]
 fn the_estop_still_faults_and_quick_stops() {
     let mut rig = running(1.0);
     rig.answer = false;
-    rig.can_out.clear();
-    let out = &mut rig.can_out;
-    rig.ctl
-        .tick(rig.now, TickInput { estop: true }, &mut |b, f| {
-            out.push((b, f))
-        });
-    assert!(matches!(rig.ctl.state(), SafetyState::Fault(_)));
+    rig.io.can_out.clear();
+    rig.io.estop = true;
+    let now = rig.now;
+    rig.node.poll(now, &mut rig.io);
+    assert!(matches!(rig.ctl().state(), SafetyState::Fault(_)));
     let quick: Vec<Controlword> = rig
+        .io
         .can_out
         .iter()
         .filter_map(|(_, f)| match Message::parse(f, Direction::ToNodes) {

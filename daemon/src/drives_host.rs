@@ -338,13 +338,34 @@ pub fn main(args: Args) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use seam_controller::{Controller, Method, SafetyState, TickInput};
-    use seam_hal::Duration;
-    use seam_sim_bus::{SimCan, SimWorld};
+    use seam_controller::node::{Node, NodeIo};
+    use seam_controller::{Method, SafetyState, UplinkConfig};
+    use seam_hal::{CanFrame, Duration};
+    use seam_link_protocol::Key;
+    use seam_sim_bus::{SimCan, SimPort, SimWorld};
 
-    /// The drives host on sim-bus buses (as `embedded_can` buses, like SocketCAN) with a
-    /// controller on the other end of each bus: the controller brings every drive to
-    /// operation enabled and holds.
+    /// The controller's side of the buses, and no upstream link.
+    struct Buses(Vec<SimPort>);
+
+    impl NodeIo for Buses {
+        fn receive_frame(&mut self, _now: Instant) -> Option<(u8, Instant, CanFrame)> {
+            self.0
+                .iter()
+                .enumerate()
+                .find_map(|(i, p)| p.receive().map(|(t, f)| (i as u8, t, f)))
+        }
+        fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
+            let _ = self.0[usize::from(bus)].send(*frame);
+        }
+        fn receive_datagram(&mut self, _now: Instant, _buf: &mut [u8]) -> Option<(Instant, usize)> {
+            None
+        }
+        fn send_datagram(&mut self, _t: Instant, _datagram: &[u8]) {}
+        fn estop(&mut self, _now: Instant) -> bool {
+            false
+        }
+    }
+
     #[test]
     fn hosted_drives_answer_a_controller() {
         let config = RobotConfig::bimanual();
@@ -355,7 +376,7 @@ mod tests {
             .map(|b| world.add_bus(b.name.as_str(), b.bitrate))
             .collect();
         let mut host_side: Vec<SimCan> = ids.iter().map(|b| world.port(*b).into_can()).collect();
-        let ctl_side: Vec<_> = ids.iter().map(|b| world.port(*b)).collect();
+        let mut ctl_side = Buses(ids.iter().map(|b| world.port(*b)).collect());
         let names: Vec<String> = config
             .buses()
             .iter()
@@ -363,7 +384,9 @@ mod tests {
             .collect();
         let start = Instant::from_millis(1_000);
         let mut hosted = Hosted::new(&config, &names, start);
-        let mut ctl = Controller::new(config, Method::Async, start).unwrap();
+        let key = Key::new([0; 32]);
+        let mut node =
+            Node::new(config, Method::Async, key, UplinkConfig::default(), start).unwrap();
         let servo = Duration::from_micros(config.servo_period_us() as i64);
         let step = Duration::from_micros(500);
         let mut t = start;
@@ -372,22 +395,15 @@ mod tests {
             world.run_until(t);
             hosted.service(&mut host_side, t);
             if t >= next_tick {
-                for (i, p) in ctl_side.iter().enumerate() {
-                    while let Some((at, f)) = p.receive() {
-                        ctl.on_can_frame(at, i as u8, &f);
-                    }
-                }
-                ctl.tick(t, TickInput::default(), &mut |b, f| {
-                    let _ = ctl_side[usize::from(b)].send(f);
-                });
+                node.poll(t, &mut ctl_side);
                 next_tick += servo;
             }
             t += step;
         }
         assert!(
-            matches!(ctl.state(), SafetyState::Holding(_)),
+            matches!(node.state(), SafetyState::Holding(_)),
             "{}",
-            ctl.state()
+            node.state()
         );
         assert!(hosted.all_enabled());
         let s = hosted.summary();
