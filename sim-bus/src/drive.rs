@@ -5,6 +5,13 @@
 //! actual) and TPDO2 (velocity actual). It runs outside a [`crate::SimWorld`] as well: feed
 //! it frames with [`Cia402Drive::handle`], call [`Cia402Drive::poll`] at
 //! [`Cia402Drive::next_deadline`], and put what it hands to `tx` on any bus.
+//!
+//! **An independent oracle.** The drive encodes and decodes its frames by hand, from the
+//! COB-IDs and byte layouts of `docs/design.md` §4 (`0x180 + node`, `0x600 + node`, the
+//! statusword bits), and does not use `seam-can-protocol`, the master's codecs: a mistake in
+//! those codecs shows up as a drive that does not follow, instead of being made twice and
+//! cancelling out. The DBC cross-check (`tools/dbc_check.py`) is a third reading of the same
+//! layouts.
 
 use embedded_can::Frame;
 use seam_hal::can::CanFrame;
