@@ -350,6 +350,18 @@ impl Uplink {
         self.receiver.counters()
     }
 
+    /// Refusals so far per [`RejectReason`] (by wire number): the link's checks and the
+    /// controller's (chunks the scheduler refused, Hellos that do not match), what
+    /// [`Status`] reports in `dropped`.
+    #[must_use]
+    pub fn refused_by_reason(&self) -> [u64; REJECT_REASONS] {
+        let mut out = self.receiver.counters().by_reason();
+        for (o, r) in out.iter_mut().zip(self.counters.refused) {
+            *o = o.saturating_add(u64::from(r));
+        }
+        out
+    }
+
     /// The counter the next datagram sent will carry.
     #[must_use]
     pub const fn next_counter(&self) -> u64 {
@@ -596,12 +608,9 @@ impl Uplink {
         let sc = ctl.scheduler().counters();
         let safety = ctl.supervisor().counters();
         let link = self.receiver.counters();
-        let by_reason = link.by_reason();
         let mut dropped = [0u32; REJECT_REASONS];
-        for (i, d) in dropped.iter_mut().enumerate() {
-            let from_link = by_reason.get(i).copied().map_or(0, sat32);
-            let after = self.counters.refused.get(i).copied().unwrap_or(0);
-            *d = from_link.saturating_add(after);
+        for (d, n) in dropped.iter_mut().zip(self.refused_by_reason()) {
+            *d = sat32(n);
         }
         Status {
             state: run_state(ctl.state()),

@@ -223,17 +223,6 @@ fn at_rest(ctl: &Controller, vmax: &[f64]) -> bool {
             .all(|(d, vm)| d.velocity().is_none_or(|v| v.abs() <= REST_SPEED * vm))
 }
 
-/// Refusals per [`RejectReason`] so far: the link's checks and the controller's.
-fn refused_by_reason(up: &Uplink) -> [u64; REJECT_REASONS] {
-    let by_reason = up.link_counters().by_reason();
-    let mut out = [0u64; REJECT_REASONS];
-    for (i, o) in out.iter_mut().enumerate() {
-        let after = u64::from(up.counters().refused.get(i).copied().unwrap_or(0));
-        *o = by_reason.get(i).copied().unwrap_or(0) + after;
-    }
-    out
-}
-
 /// `Reason n, Reason m` for the refusals between two snapshots, or `None` if there were none.
 fn refusals_since(then: &[u64; REJECT_REASONS], now: &[u64; REJECT_REASONS]) -> Option<String> {
     let parts: Vec<String> = RejectReason::ALL
@@ -250,7 +239,7 @@ fn link_summary(up: &Uplink, transport: &Upstream) -> LinkSummary {
     let l = up.link_counters();
     let refused = RejectReason::ALL
         .iter()
-        .zip(refused_by_reason(up))
+        .zip(up.refused_by_reason())
         .map(|(r, n)| (format!("{r:?}"), n))
         .collect();
     LinkSummary {
@@ -622,7 +611,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
             next_status += status_every;
             // Refused datagrams, summed over the status interval: visible at INFO without a
             // line per datagram, whatever the rate of a flood.
-            let refused = refused_by_reason(node.uplink());
+            let refused = node.uplink().refused_by_reason();
             if let Some(text) = refusals_since(&refused_seen, &refused) {
                 info!(refused = %text, "datagrams refused since the last status");
             }

@@ -4,6 +4,7 @@ JSON summary and its candump log."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import socket
@@ -192,6 +193,33 @@ def rpdo1_targets(log: Path, robot: Robot) -> dict[int, np.ndarray]:
             raw = bytes.fromhex(data)
             out[idx].append(int.from_bytes(raw[2:6], "little", signed=True))
     return {k: np.array(v, dtype=np.int64) for k, v in out.items()}
+
+
+def sine_policy(robot: Robot):
+    """A policy answering with a slow 0.5 Hz sine around the first request's state, well
+    inside every limit (2 % of the range, half the room to either end, a tenth of the
+    velocity, acceleration and jerk limits): chunks that move the robot, smoothly."""
+    omega = 2 * math.pi * 0.5
+    frame_us = 1_000_000 // robot.frame_hz
+    state: dict = {}
+
+    def policy(req) -> np.ndarray:
+        if "hold" not in state:
+            r = robot
+            hold = req.state.astype(np.float64)
+            room = np.minimum(hold - r.lower, r.upper - hold).clip(min=0)
+            vmax = np.array([j.vmax for j in r.joints])
+            amax = np.array([j.amax for j in r.joints])
+            jmax = np.array([j.jmax for j in r.joints])
+            amp = np.minimum.reduce([
+                0.02 * (r.upper - r.lower), 0.5 * room, 0.1 * vmax / omega,
+                0.1 * amax / omega**2, 0.1 * jmax / omega**3,
+            ])
+            state.update(hold=hold, amp=amp, t0=req.t_obs_us)
+        t = (req.t_obs_us - state["t0"] + frame_us * np.arange(req.h)) * 1e-6
+        return state["hold"][None, :] + state["amp"][None, :] * np.sin(omega * t)[:, None]
+
+    return policy
 
 
 def quantile(values: list[float], q: float) -> float:

@@ -3,14 +3,13 @@ loopback UDP, answered with smooth chunks for about 5 s; the RTT figures are pri
 
 from __future__ import annotations
 
-import math
 import unittest
 
 import numpy as np
 
 from seam_client import Client, Request, RobotShape, RunState, serve
 
-from .daemon_harness import Daemon, connect, quantile, robot_config, seam_bin
+from .daemon_harness import Daemon, connect, quantile, robot_config, seam_bin, sine_policy
 
 SERVE_S = 5.0
 DURATION_S = 7.0
@@ -43,28 +42,14 @@ class ClosedLoop(unittest.TestCase):
         client = Client(d.addr, d.key, shape=cls.shape, bind=("127.0.0.1", 0))
         cls.client = client
         cls.connect_ok = connect(client, d.port)
-        omega = 2 * math.pi * 0.5  # 0.5 Hz
-        frame_us = cls.shape.frame_period_us
-        state: dict[str, np.ndarray] = {}
         cls.ages: list[int] = []
         cls.chunks: list[np.ndarray] = []
+        sine = sine_policy(r)
 
         def policy(req: Request) -> np.ndarray:
-            if "hold" not in state:
-                hold = req.state.astype(np.float64)
-                room = np.minimum(hold - r.lower, r.upper - hold).clip(min=0)
-                vmax = np.array([j.vmax for j in r.joints])
-                amax = np.array([j.amax for j in r.joints])
-                jmax = np.array([j.jmax for j in r.joints])
-                amp = np.minimum.reduce([
-                    0.02 * (r.upper - r.lower), 0.5 * room, 0.1 * vmax / omega,
-                    0.1 * amax / omega**2, 0.1 * jmax / omega**3,
-                ])
-                state.update(hold=hold, amp=amp, t0=req.t_obs_us)
             if req.age_us is not None:
                 cls.ages.append(req.age_us)
-            t = (req.t_obs_us - state["t0"] + frame_us * np.arange(req.h)) * 1e-6
-            frames = state["hold"][None, :] + state["amp"][None, :] * np.sin(omega * t)[:, None]
+            frames = sine(req)
             cls.chunks.append(frames)
             return frames
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from seam_client import Client, Request, RobotShape, UdpTransport, serve
 
-from .daemon_harness import Daemon, connect, robot_config, rpdo1_targets, seam_bin
+from .daemon_harness import Daemon, connect, robot_config, rpdo1_targets, seam_bin, sine_policy, udp_bound
 
 
 class Recording(UdpTransport):
@@ -49,29 +49,6 @@ def shape_of(r) -> RobotShape:
 def hold_policy(req: Request) -> np.ndarray:
     """Every chunk at the request's state: the robot holds where it is."""
     return np.tile(req.state.astype(np.float64), (req.h, 1))
-
-
-def moving_policy(r):
-    """A slow 0.5 Hz sine around the first request's state, well inside every limit: the
-    recorded session moves the robot, so a replayed chunk that ran would show on the bus."""
-    omega = 2 * np.pi * 0.5
-    frame_us = 1_000_000 // r.frame_hz
-    state: dict = {}
-
-    def policy(req: Request) -> np.ndarray:
-        if "hold" not in state:
-            hold = req.state.astype(np.float64)
-            room = np.minimum(hold - r.lower, r.upper - hold).clip(min=0)
-            vmax = np.array([j.vmax for j in r.joints])
-            amax = np.array([j.amax for j in r.joints])
-            jmax = np.array([j.jmax for j in r.joints])
-            amp = np.minimum.reduce([0.02 * (r.upper - r.lower), 0.5 * room, 0.1 * vmax / omega,
-                                     0.1 * amax / omega**2, 0.1 * jmax / omega**3])
-            state.update(hold=hold, amp=amp, t0=req.t_obs_us)
-        t = (req.t_obs_us - state["t0"] + frame_us * np.arange(req.h)) * 1e-6
-        return state["hold"][None, :] + state["amp"][None, :] * np.sin(omega * t)[:, None]
-
-    return policy
 
 
 class Reflection(unittest.TestCase):
@@ -140,7 +117,7 @@ class ReplayAcrossRestart(unittest.TestCase):
             tx = Recording(first.addr)
             client = Client(first.addr, first.key, shape=shape_of(r), transport=tx)
             connect(client, first.port)
-            cls.recorded_stats = serve(client, moving_policy(r), duration_s=3.0, resync_interval_s=0.05)
+            cls.recorded_stats = serve(client, sine_policy(r), duration_s=3.0, resync_interval_s=0.05)
             cls.first = first.wait(timeout=30)
             cls.first_targets = rpdo1_targets(first.can_log, r)
             client.close()
@@ -151,7 +128,7 @@ class ReplayAcrossRestart(unittest.TestCase):
         # timing, from an attacker's socket, before any real policy connects.
         cls.daemon = d = Daemon(binary, 6.0, key=first.key)
         try:
-            while not _bound(d.port):
+            while not udp_bound(d.port):
                 time.sleep(0.01)
             attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             attacker.bind(("127.0.0.1", 0))
@@ -191,12 +168,6 @@ class ReplayAcrossRestart(unittest.TestCase):
         moved = {i: int(v.max() - v.min()) for i, v in self.targets.items() if len(v) and v.max() != v.min()}
         self.assertTrue(any(len(v) for v in self.targets.values()), "no RPDO1 in the log")
         self.assertEqual(moved, {}, "RPDO1 targets moved (counts)")
-
-
-def _bound(port: int) -> bool:
-    from .daemon_harness import udp_bound
-
-    return udp_bound(port)
 
 
 if __name__ == "__main__":

@@ -880,9 +880,10 @@ pub fn run_observed(
 
 fn link_report(uplink: &Uplink, host: &PolicyHost, net: &Network, end: Instant) -> LinkReport {
     let lc = uplink.link_counters();
-    let by_reason = seam_link_protocol::DecodeError::ALL
+    let by_reason = seam_link_protocol::RejectReason::ALL
         .iter()
-        .map(|e| (e.reason().as_str().to_string(), lc.count(*e)))
+        .zip(lc.by_reason())
+        .map(|(r, n)| (r.as_str().to_string(), n))
         .filter(|(_, n)| *n > 0)
         .collect();
     LinkReport {
