@@ -5,9 +5,10 @@
 use seam_controller::RobotConfig;
 use seam_hal::Instant;
 use seam_link_protocol::serial::{encode_frame, Feed, FrameDecoder, MAX_ENCODED, MAX_FRAME};
+use seam_link_protocol::session::{hello_key, Initiator, Role};
 use seam_link_protocol::{
     datagrams, Chunk, Hello, Key, LinkConfig, Message, Receiver, Sender, TimeSyncRequest,
-    MAX_DATAGRAM, VERSION,
+    MAX_DATAGRAM, NO_SESSION, VERSION,
 };
 use serde_json::Value;
 use std::io::{Read, Write};
@@ -173,11 +174,16 @@ fn sim_run_keeps_its_period_and_stops_at_rest_after_its_duration() {
     );
     let s = summary(&child.wait_with_output().unwrap());
     check_loop_and_stop(&s, Some(3.0), "duration");
-    // No policy: the robot held after enabling; statuses had nowhere to go.
+    // No policy: the robot held after enabling; no session opened, so nothing went
+    // upstream and every Status and Telemetry was counted as not sent.
     assert_eq!(u(&s, "/controller/chunks_received"), 0);
-    assert!(u(&s, "/link/statuses_sent") >= 3);
+    assert_eq!(u(&s, "/link/sessions"), 0);
+    assert_eq!(u(&s, "/link/statuses_sent"), 0);
+    assert!(
+        u(&s, "/link/no_session") >= 3 + 30,
+        "3 Status, 30 Telemetry"
+    );
     assert_eq!(u(&s, "/link/transport/tx"), 0);
-    assert!(u(&s, "/link/transport/tx_failed") >= 3);
     // The CAN log holds every frame sent and received, in candump format.
     let text = std::fs::read_to_string(&log).unwrap();
     let entries = seam_sim_bus::candump::parse_log(&text).unwrap();
@@ -322,8 +328,9 @@ struct PolicyRun {
     chunks_sent: u64,
 }
 
-/// A small policy: Hello until answered, a time-sync request every 0.5 s, and a chunk of the
-/// sway for every request, stamped with the request's t_obs; until the daemon exits.
+/// A small policy: Hello until a session is open, then a time-sync request every 0.5 s and a
+/// chunk of the sway for every request, stamped with the request's t_obs; until the daemon
+/// exits.
 fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> PolicyRun {
     let (dof, h) = (config.dof(), config.h);
     let frame_s = config.frame_period_us() as f64 * 1e-6;
@@ -332,8 +339,13 @@ fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> P
         .map(|j| (0.1 * (j.joint.limits.max - j.joint.limits.min)) as f32)
         .collect();
     let key = Key::new([0x5e; 32]);
-    let mut tx = Sender::new(key.clone(), 1, 1);
-    let mut rx = Receiver::new(key, LinkConfig::new(dof as u8, h as u8).unwrap());
+    let mut initiator = Initiator::new(key.clone(), [0x11; 16]);
+    let hello_tx = hello_key(&key, Role::Policy);
+    let mut tx: Option<Sender> = None;
+    let mut rx = Receiver::new(
+        hello_key(&key, Role::Controller),
+        LinkConfig::new(dof as u8, h as u8).unwrap(),
+    );
     let clock = std::time::Instant::now();
     let now = || Instant::from_micros(clock.elapsed().as_micros() as u64);
     let mut out = vec![0u8; 8 * MAX_DATAGRAM];
@@ -350,24 +362,29 @@ fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> P
         s: config.s as u8,
         frame_period_us: config.frame_period_us() as u32,
         servo_period_us: config.servo_period_us() as u32,
+        nonce: initiator.nonce(),
+        echo: NO_SESSION,
     });
     let mut run = PolicyRun::default();
     let mut mid: Option<Vec<f32>> = None;
     let mut last_sync = std::time::Instant::now() - Duration::from_secs(1);
     let mut last_hello = last_sync;
     while child.try_wait().unwrap().is_none() {
-        if !run.hello_back && last_hello.elapsed() > Duration::from_millis(200) {
-            send(&hello, &mut tx, end);
-            last_hello = std::time::Instant::now();
-        }
-        if last_sync.elapsed() > Duration::from_millis(500) {
-            let t1_us = now().as_micros();
-            send(
-                &Message::TimeSyncRequest(TimeSyncRequest { t1_us }),
-                &mut tx,
-                end,
-            );
-            last_sync = std::time::Instant::now();
+        match tx.as_mut() {
+            None if last_hello.elapsed() > Duration::from_millis(200) => {
+                send(&hello, &mut Sender::new(hello_tx.clone(), 1, 0), end);
+                last_hello = std::time::Instant::now();
+            }
+            Some(tx) if last_sync.elapsed() > Duration::from_millis(500) => {
+                let t1_us = now().as_micros();
+                send(
+                    &Message::TimeSyncRequest(TimeSyncRequest { t1_us }),
+                    tx,
+                    end,
+                );
+                last_sync = std::time::Instant::now();
+            }
+            _ => {}
         }
         let Some(d) = end.recv() else { continue };
         let Ok(Some(got)) = rx.receive(now(), &d) else {
@@ -376,7 +393,12 @@ fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> P
         match got.message {
             Message::Hello(hb) => {
                 assert_eq!((usize::from(hb.dof), usize::from(hb.h)), (dof, h));
-                run.hello_back = true;
+                if let Ok(Some(keys)) = initiator.on_hello(&hb.echo, &hb.nonce) {
+                    rx.open(keys.rx);
+                    tx = Some(Sender::new(keys.tx, 1, 1));
+                    last_sync = std::time::Instant::now() - Duration::from_secs(1);
+                    run.hello_back = true;
+                }
             }
             Message::TimeSyncReply(_) => run.syncs_back += 1,
             Message::Status(_) => run.statuses += 1,
@@ -395,8 +417,10 @@ fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> P
                     h: h as u8,
                     frames,
                 });
-                send(&chunk, &mut tx, end);
-                run.chunks_sent += 1;
+                if let Some(tx) = tx.as_mut() {
+                    send(&chunk, tx, end);
+                    run.chunks_sent += 1;
+                }
             }
             _ => {}
         }
@@ -532,7 +556,8 @@ fn the_estop_input_latches_the_fault() {
 
 /// `seam serve` against a robot of another shape (the daemon runs the 8-DoF single arm, the
 /// server the default 20-DoF robot) stops with a clear error instead of refusing the robot's
-/// datagrams forever: the daemon answers the refused Hello at its source.
+/// datagrams forever: the daemon answers the refused Hello at its source with its own, which
+/// offers no session and names the robot.
 #[test]
 fn serve_against_a_robot_of_another_shape_exits_with_an_error() {
     let scratch = Scratch::new("serve-shape");
@@ -568,8 +593,8 @@ fn serve_against_a_robot_of_another_shape_exits_with_an_error() {
     assert_eq!(u(&s, "/link/transport/peer_changes"), 0);
 }
 
-/// The policy's very first datagram, a Hello sent once, is answered: the daemon learns the
-/// peer from it before sending its reply (no repeat needed).
+/// The policy's very first datagram, a Hello sent once, is answered at its source with a
+/// session offered (no repeat needed).
 #[test]
 fn the_first_hello_is_answered() {
     let config = RobotConfig::bimanual();
@@ -608,7 +633,7 @@ fn the_first_hello_is_answered() {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     sock.set_read_timeout(Some(Duration::from_millis(50)))
         .unwrap();
-    let mut tx = Sender::new(key.clone(), 1, 1);
+    let mut tx = Sender::new(hello_key(&key, Role::Policy), 1, 0);
     let mut out = vec![0u8; MAX_DATAGRAM];
     let hello = Hello {
         protocol_version: VERSION,
@@ -617,18 +642,24 @@ fn the_first_hello_is_answered() {
         s: config.s as u8,
         frame_period_us: config.frame_period_us() as u32,
         servo_period_us: config.servo_period_us() as u32,
+        nonce: [0x22; 16],
+        echo: NO_SESSION,
     };
     let n = tx.encode(&Message::Hello(hello), &mut out).unwrap();
     let sent = std::time::Instant::now();
     sock.send_to(&out[..n], ("127.0.0.1", port)).unwrap();
-    let mut rx = Receiver::new(key, LinkConfig::new(hello.dof, hello.h).unwrap());
+    let mut rx = Receiver::new(
+        hello_key(&key, Role::Controller),
+        LinkConfig::new(hello.dof, hello.h).unwrap(),
+    );
     let mut buf = [0u8; 2048];
     let mut answered = None;
     // Sent once: any answer is the answer to this Hello.
     while sent.elapsed() < Duration::from_secs(2) && answered.is_none() {
         let Ok(n) = sock.recv(&mut buf) else { continue };
         if let Ok(Some(r)) = rx.receive(Instant::ZERO, &buf[..n]) {
-            if matches!(r.message, Message::Hello(_)) {
+            if matches!(r.message, Message::Hello(h) if h.echo == [0x22; 16] && h.nonce != NO_SESSION)
+            {
                 answered = Some(sent.elapsed());
             }
         }

@@ -24,14 +24,14 @@
 use core::fmt;
 
 use seam_hal::nb;
-use seam_hal::{CanBus, CanFrame, DatagramLink, EStop, Instant};
+use seam_hal::{CanBus, CanFrame, CryptoRng, DatagramLink, EStop, Instant, RngCore};
 use seam_link_protocol::{Key, MAX_DATAGRAM};
 
 use crate::config::RobotConfig;
 use crate::controller::{Controller, InitError, TickInput};
 use crate::safety::SafetyState;
 use crate::schedule::Method;
-use crate::uplink::{Dropped, Event, SetupError, Uplink, UplinkConfig};
+use crate::uplink::{Dropped, Event, SetupError, To, Uplink, UplinkConfig};
 
 /// Most datagrams one call takes from the link: a flood cannot hold the servo period.
 pub const MAX_DATAGRAMS_PER_POLL: usize = 256;
@@ -72,12 +72,16 @@ pub trait NodeIo {
     /// The next datagram from upstream, copied into `buf`, with its receive time; `None`
     /// when none waits.
     fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)>;
-    /// Sends one datagram upstream; `t` is the time it was made.
-    fn send_datagram(&mut self, t: Instant, datagram: &[u8]);
+    /// Sends one datagram upstream, to the peer or to the source of the datagram being
+    /// handled ([`To`]; a link with one peer ignores it); `t` is the time it was made.
+    fn send_datagram(&mut self, t: Instant, to: To, datagram: &[u8]);
     /// Is the e-stop input asserted at `now`?
     fn estop(&mut self, now: Instant) -> bool;
     /// Called before each datagram is handled.
     fn before_datagram(&mut self, _ctl: &Controller) {}
+    /// Called when the datagram just handled, received at `t`, opened a session: its
+    /// source is the peer from now on (a UDP transport moves its peer address there).
+    fn session_opened(&mut self, _t: Instant) {}
     /// Called after each datagram was handled, with its outcome.
     fn after_datagram(
         &mut self,
@@ -143,8 +147,11 @@ impl fmt::Debug for Node {
 }
 
 impl Node {
-    /// A node for `config` executing `method`, authenticating upstream with `key`, started
-    /// at `now`. The only call that allocates (the limiters' buffers).
+    /// A node for `config` executing `method`, on the upstream link key `key`, started at
+    /// `now`. `entropy` (the board's hardware random number generator; `getrandom` on
+    /// Linux) seeds the handshake's nonces and draws the first request id, so a session
+    /// recorded earlier and replayed into this run answers nothing. The only call that
+    /// allocates (the limiters' buffers).
     ///
     /// # Errors
     /// [`NodeError`] if the configuration does not fit the controller or the link.
@@ -154,9 +161,10 @@ impl Node {
         key: Key,
         uplink: UplinkConfig,
         now: Instant,
+        entropy: &mut (impl RngCore + CryptoRng),
     ) -> Result<Self, NodeError> {
-        let first_request_id = uplink.first_request_id;
-        let uplink = Uplink::new(key, &config, uplink).map_err(NodeError::Uplink)?;
+        let first_request_id = entropy.next_u32();
+        let uplink = Uplink::new(key, &config, uplink, entropy).map_err(NodeError::Uplink)?;
         let mut ctl = Controller::new(config, method, now).map_err(NodeError::Controller)?;
         ctl.set_next_request_id(first_request_id);
         Ok(Node {
@@ -186,8 +194,9 @@ impl Node {
         });
         io.leave(Call::Tick);
         io.enter(Call::Poll);
-        self.uplink
-            .poll(now, &mut self.ctl, &mut |d| io.send_datagram(now, d));
+        self.uplink.poll(now, &mut self.ctl, &mut |to, d| {
+            io.send_datagram(now, to, d)
+        });
         io.leave(Call::Poll);
         Outcome {
             state: self.ctl.state(),
@@ -211,11 +220,17 @@ impl Node {
             io.before_datagram(&self.ctl);
             let counters = self.uplink.counters();
             let chunks_before = counters.chunks + counters.chunks_invalid;
+            let sessions_before = counters.sessions;
             io.enter(Call::Datagram);
             let r = self
                 .uplink
-                .on_datagram(t, datagram, &mut self.ctl, &mut |d| io.send_datagram(t, d));
+                .on_datagram(t, datagram, &mut self.ctl, &mut |to, d| {
+                    io.send_datagram(t, to, d);
+                });
             let counters = self.uplink.counters();
+            if counters.sessions != sessions_before {
+                io.session_opened(t);
+            }
             io.leave(
                 if counters.chunks + counters.chunks_invalid == chunks_before {
                     Call::Datagram
@@ -266,11 +281,6 @@ impl Node {
     /// Sets the servo-overrun count reported upstream ([`Uplink::set_servo_overruns`]).
     pub fn set_servo_overruns(&mut self, overruns: u32) {
         self.uplink.set_servo_overruns(overruns);
-    }
-
-    /// Forgets the replay window of `sender` ([`Uplink::forget_sender`]).
-    pub fn forget_sender(&mut self, sender: u8) {
-        self.uplink.forget_sender(sender);
     }
 }
 
@@ -369,7 +379,7 @@ impl<B: CanBus, L: DatagramLink, E: EStop, const N: usize> NodeIo for HalIo<B, L
         }
     }
 
-    fn send_datagram(&mut self, _t: Instant, datagram: &[u8]) {
+    fn send_datagram(&mut self, _t: Instant, _to: To, datagram: &[u8]) {
         if self.link.send(datagram).is_err() {
             bump(&mut self.counters.send_errors);
         }
@@ -444,6 +454,9 @@ mod tests {
             Key::new([7; 32]),
             UplinkConfig::default(),
             Instant::from_millis(1),
+            &mut <rand_chacha::ChaCha20Rng as rand_chacha::rand_core::SeedableRng>::seed_from_u64(
+                1,
+            ),
         )
         .unwrap();
         let io = HalIo::new(
@@ -465,9 +478,35 @@ mod tests {
             io.buses.iter().all(|b| !b.tx.is_empty()),
             "a bus got nothing"
         );
-        // Status and Telemetry are due at the first poll.
-        assert_eq!(io.link.tx.len(), 2);
-        assert_eq!(node.uplink().counters().statuses_sent, 1);
+        // Status and Telemetry are due at the first poll, but no session is open: nothing
+        // goes upstream, and both are counted as not sent.
+        assert!(io.link.tx.is_empty());
+        assert_eq!(node.uplink().counters().no_session, 2);
+    }
+
+    #[test]
+    fn a_hello_on_the_link_is_answered_on_it() {
+        use seam_link_protocol::session::{hello_key, Role};
+        use seam_link_protocol::{Message, Sender, NO_SESSION};
+        let (mut node, mut io) = node();
+        let hello = seam_link_protocol::Hello {
+            nonce: [0x33; 16],
+            echo: NO_SESSION,
+            ..node.uplink().hello()
+        };
+        let mut buf = [0u8; MAX_DATAGRAM];
+        let n = Sender::new(hello_key(&Key::new([7; 32]), Role::Policy), 1, 0)
+            .encode(&Message::Hello(hello), &mut buf)
+            .unwrap();
+        io.link.rx.push_back(buf[..n].to_vec());
+        node.poll(Instant::from_millis(1), &mut io);
+        assert_eq!(
+            io.link.tx.len(),
+            1,
+            "the controller's Hello, and nothing else"
+        );
+        assert_eq!(io.link.tx[0][2], 1);
+        assert_eq!(node.uplink().counters().hellos, 1);
     }
 
     #[test]
@@ -501,8 +540,8 @@ mod tests {
         assert_eq!((can.rx, can.unrouted), (2, 1));
         let dropped: u64 = node.uplink().link_counters().dropped.iter().sum();
         assert_eq!(dropped, 2);
-        // Nothing from upstream was authenticated: no reply but the periodic ones.
-        assert_eq!(io.link.tx.len(), 2);
+        // Nothing from upstream was authenticated: no reply.
+        assert!(io.link.tx.is_empty());
     }
 
     #[test]

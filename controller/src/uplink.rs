@@ -3,29 +3,36 @@
 //!
 //! ```text
 //! datagram ──► Receiver (length, header, MAC, replay, reassembly, body, shape, limits)
-//!                 │ Hello            ──► the controller's Hello back
+//!                 │ Hello            ──► the controller's Hello: a session offered (or refused)
+//!                 │ first datagram under an offered key ──► that session is open
 //!                 │ TimeSyncRequest  ──► TimeSyncReply (t2 = t3 = controller time)
 //!                 │ Chunk            ──► Controller::on_chunk ──► Reject if refused
-//!                 │ any refusal      ──► counted; Reject if the MAC verified (rate-limited)
+//!                 │ any refusal      ──► counted; Reject if in the session (rate-limited)
 //! poll ──► Controller::take_request ──► InferenceRequest (fragmented) ; Status every period
 //! ```
 //!
-//! Every datagram that passes the MAC and the replay window keeps the upstream alive
-//! ([`Controller::on_upstream_alive`]); a replayed or forged datagram does not. Nothing that
-//! fails a check reaches the scheduler. Output goes through `tx`, one datagram per call; the
-//! transport (UDP socket, serial port with COBS) is the caller's.
+//! The handshake is [`Responder`]'s (`docs/protocol.md`, section 13). Every datagram that
+//! passes the open session's MAC and replay window keeps the upstream alive
+//! ([`Controller::on_upstream_alive`]); Hellos, replayed, forged and reflected datagrams do
+//! not. Nothing that fails a check reaches the scheduler. Output goes through `tx`, one
+//! datagram per call, with where it goes ([`To`]); the transport (UDP socket, serial port
+//! with COBS) is the caller's. Nothing is sent but Hellos while no session is open.
 //!
 //! [`Uplink`] allocates nothing and never panics: messages are built in place in fixed
 //! buffers owned by the uplink (about 24 KiB with the receiver's reassembly buffers).
 
 use core::fmt;
 
-use seam_hal::{Duration, Instant};
+use rand_chacha::rand_core::{RngCore, SeedableRng};
+use rand_chacha::ChaCha20Rng;
+use seam_hal::{CryptoRng, Duration, Instant};
 use seam_link_protocol::header::Kind;
+use seam_link_protocol::session::{hello_key, Answer, Responder, Role};
 use seam_link_protocol::{
     datagrams, Chunk, DecodeError, EncodeError, Hello, InferenceRequest, Key, LinkConfig,
     LinkCounters, Message, Receiver, Reject, RejectReason, RunState, Sender, Status,
-    StatusCounters, Telemetry, TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, REJECT_REASONS, VERSION,
+    StatusCounters, Telemetry, TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, NO_SESSION,
+    REJECT_REASONS, VERSION,
 };
 
 use crate::align::AlignError;
@@ -42,30 +49,21 @@ pub const TX_BUFFER: usize = MAX_FRAGMENTS * MAX_DATAGRAM;
 pub struct UplinkConfig {
     /// Sender id of the controller's datagrams (0 by convention; the policy uses 1).
     pub sender_id: u8,
-    /// Counter of the first datagram. Counters never repeat under one key: a board
-    /// without persistent storage starts each run at `boot_epoch << 32`.
-    pub first_counter: u64,
     /// Period of the [`Status`] messages.
     pub status_period: Duration,
     /// Period of the [`Telemetry`] messages (one frame at 10 Hz by default).
     pub telemetry_period: Duration,
     /// Smallest interval between two Rejects with the same reason.
     pub reject_interval: Duration,
-    /// Id of the first request ([`Controller::set_next_request_id`]). A board without
-    /// storage takes it from its random number generator at every start, so a session
-    /// recorded earlier and replayed into this one answers none of its requests.
-    pub first_request_id: u32,
 }
 
 impl Default for UplinkConfig {
     fn default() -> Self {
         UplinkConfig {
             sender_id: 0,
-            first_counter: 1,
             status_period: Duration::from_secs(1),
             telemetry_period: Duration::from_millis(100),
             reject_interval: Duration::from_millis(100),
-            first_request_id: 1,
         }
     }
 }
@@ -90,12 +88,24 @@ impl fmt::Display for SetupError {
 
 impl core::error::Error for SetupError {}
 
+/// Where a datagram the uplink sends goes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum To {
+    /// The peer: the source of the datagram that opened the session (or a configured
+    /// address; on a serial link, the other end).
+    Peer,
+    /// The source of the datagram being handled: the answer to it (a Hello, a time-sync
+    /// reply, a Reject).
+    Source,
+}
+
 /// What an accepted datagram was.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Event {
     /// An authenticated fragment of a message not yet complete.
     Fragment,
-    /// The policy's Hello; the controller's Hello was sent back.
+    /// The policy's Hello, answered with the controller's (a session offered, or the open
+    /// one confirmed).
     Hello(Hello),
     /// A time-sync request; the reply was sent.
     TimeSync,
@@ -115,11 +125,13 @@ pub enum Event {
 pub struct Dropped {
     /// Why.
     pub reason: RejectReason,
-    /// The MAC verified and the counter was fresh: the datagram comes from the peer, and
-    /// its source address may be taken as the reply address. `false` for unauthenticated,
-    /// replayed and duplicated datagrams.
+    /// The kind its header names.
+    pub kind: Option<Kind>,
+    /// The session's MAC verified and the counter was fresh: the datagram comes from the
+    /// peer. `false` for unauthenticated, replayed and duplicated datagrams, and Hellos.
     pub fresh: bool,
-    /// A [`Reject`] was sent (authenticated sender, not rate-limited).
+    /// It was answered: a [`Reject`] (in the session, not rate-limited) or, for a Hello,
+    /// the controller's Hello offering no session.
     pub answered: bool,
 }
 
@@ -136,8 +148,14 @@ impl fmt::Display for Dropped {
 /// Counters of the uplink, beyond the link's own [`LinkCounters`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct UplinkCounters {
-    /// Hellos received and answered.
+    /// Hellos received and answered with a session offered or confirmed.
     pub hellos: u32,
+    /// Hellos not answered: a new offer less than the offer interval after the last.
+    pub hellos_suppressed: u32,
+    /// Sessions opened (offers taken up).
+    pub sessions: u32,
+    /// Messages not sent because no session is open (requests, Status, Telemetry).
+    pub no_session: u32,
     /// Time-sync requests answered.
     pub time_syncs: u32,
     /// Chunk messages delivered by the link (accepted or refused by the scheduler).
@@ -171,7 +189,10 @@ pub struct UplinkCounters {
 /// The controller end of the upstream link.
 pub struct Uplink {
     config: UplinkConfig,
-    sender: Sender,
+    hello_key: seam_link_protocol::Key,
+    responder: Responder,
+    rng: ChaCha20Rng,
+    sender: Option<Sender>,
     receiver: Receiver,
     hello: Hello,
     peer_hello: Option<Hello>,
@@ -248,22 +269,30 @@ fn send(
     sender: &mut Sender,
     buf: &mut [u8],
     msg: &Message,
-    tx: &mut dyn FnMut(&[u8]),
+    to: To,
+    tx: &mut dyn FnMut(To, &[u8]),
 ) -> Result<(), EncodeError> {
     let used = sender.encode(msg, buf)?;
     for d in datagrams(buf.get(..used).unwrap_or(&[])) {
-        tx(d);
+        tx(to, d);
     }
     Ok(())
 }
 
 impl Uplink {
-    /// An uplink for `robot`, authenticating with `key`. Chunks are checked against the
-    /// robot's DoF, H and per-joint position limits (no margin: the scheduler's bounds).
+    /// An uplink for `robot` on the link key `key`, drawing its handshake nonces from a
+    /// generator seeded once from `entropy` (the board's hardware random number generator;
+    /// `getrandom` on Linux). Chunks are checked against the robot's DoF, H and per-joint
+    /// position limits (no margin: the scheduler's bounds).
     ///
     /// # Errors
     /// [`SetupError`] if the robot does not fit the protocol.
-    pub fn new(key: Key, robot: &RobotConfig, config: UplinkConfig) -> Result<Self, SetupError> {
+    pub fn new(
+        key: Key,
+        robot: &RobotConfig,
+        config: UplinkConfig,
+        entropy: &mut (impl RngCore + CryptoRng),
+    ) -> Result<Self, SetupError> {
         let dof = u8::try_from(robot.dof())
             .map_err(|_| SetupError::Link(seam_link_protocol::ConfigError::BadShape))?;
         let h = u8::try_from(robot.h)
@@ -292,10 +321,15 @@ impl Uplink {
         if frame_period_us == 0 || servo_period_us == 0 {
             return Err(SetupError::Timing);
         }
+        let mut seed = [0u8; 32];
+        entropy.fill_bytes(&mut seed);
         Ok(Uplink {
             config,
-            sender: Sender::new(key.clone(), config.sender_id, config.first_counter),
-            receiver: Receiver::new(key, link).refusing_own(config.sender_id),
+            hello_key: hello_key(&key, Role::Controller),
+            receiver: Receiver::new(hello_key(&key, Role::Policy), link),
+            responder: Responder::new(key),
+            rng: ChaCha20Rng::from_seed(seed),
+            sender: None,
             hello: Hello {
                 protocol_version: VERSION,
                 dof,
@@ -303,6 +337,8 @@ impl Uplink {
                 s,
                 frame_period_us,
                 servo_period_us,
+                nonce: NO_SESSION,
+                echo: NO_SESSION,
             },
             peer_hello: None,
             request: Message::InferenceRequest(InferenceRequest {
@@ -326,13 +362,19 @@ impl Uplink {
         })
     }
 
-    /// The controller's Hello.
+    /// The controller's Hello (its nonces are those of each answer).
     #[must_use]
     pub const fn hello(&self) -> Hello {
         self.hello
     }
 
-    /// The policy's Hello, once one was received.
+    /// `true` while a session is open.
+    #[must_use]
+    pub const fn has_session(&self) -> bool {
+        self.sender.is_some()
+    }
+
+    /// The policy's Hello of the open session (or of the latest offer).
     #[must_use]
     pub const fn peer_hello(&self) -> Option<Hello> {
         self.peer_hello
@@ -362,21 +404,16 @@ impl Uplink {
         out
     }
 
-    /// The counter the next datagram sent will carry.
+    /// The counter the next datagram sent in the session will carry (`None` with no
+    /// session).
     #[must_use]
-    pub const fn next_counter(&self) -> u64 {
-        self.sender.next_counter()
+    pub fn next_counter(&self) -> Option<u64> {
+        self.sender.as_ref().map(Sender::next_counter)
     }
 
     /// Sets the servo-overrun count carried by [`Status`] (the real-time loop measures it).
     pub fn set_servo_overruns(&mut self, overruns: u32) {
         self.servo_overruns = overruns;
-    }
-
-    /// Forgets the replay window of `sender` (operator-driven, after the peer restarted
-    /// with a smaller counter).
-    pub fn forget_sender(&mut self, sender: u8) {
-        self.receiver.forget_sender(sender);
     }
 
     /// Handles one datagram received at `now`. Replies go out through `tx`.
@@ -389,20 +426,31 @@ impl Uplink {
         now: Instant,
         datagram: &[u8],
         ctl: &mut Controller,
-        tx: &mut dyn FnMut(&[u8]),
+        tx: &mut dyn FnMut(To, &[u8]),
     ) -> Result<Event, Dropped> {
-        match self.receiver.receive(now, datagram) {
+        let result = self.receiver.receive(now, datagram);
+        if let Some(slot) = self.receiver.opened() {
+            if let Some(keys) = self.responder.take_up(slot) {
+                // Counters restart with every session: its key is new.
+                self.sender = Some(Sender::new(keys.tx, self.config.sender_id, 1));
+                bump(&mut self.counters.sessions);
+            }
+        }
+        let kind = datagram.get(2).and_then(|k| Kind::from_u8(*k));
+        match result {
             Ok(None) => {
                 ctl.on_upstream_alive(now);
                 Ok(Event::Fragment)
             }
             Ok(Some(rx)) => {
-                ctl.on_upstream_alive(now);
+                if rx.header.kind != Kind::Hello {
+                    ctl.on_upstream_alive(now);
+                }
                 let counter = rx.header.counter;
                 self.handle(now, counter, &rx.message, ctl, tx)
             }
             Err(e) => {
-                let fresh = is_fresh(e);
+                let fresh = is_fresh(e) && kind != Some(Kind::Hello);
                 if fresh {
                     ctl.on_upstream_alive(now);
                 }
@@ -415,11 +463,87 @@ impl Uplink {
                 };
                 Err(Dropped {
                     reason: e.reason(),
+                    kind,
                     fresh,
                     answered,
                 })
             }
         }
+    }
+
+    /// Answers a policy Hello: a session offered (or the open one confirmed) if it is this
+    /// robot's and this version, the controller's Hello with no session otherwise.
+    fn on_hello(
+        &mut self,
+        now: Instant,
+        theirs: &Hello,
+        tx: &mut dyn FnMut(To, &[u8]),
+    ) -> Result<Event, Dropped> {
+        let mine = self.hello;
+        let refusal = if theirs.protocol_version != VERSION {
+            Some(RejectReason::BadVersion)
+        } else if (theirs.dof, theirs.h, theirs.s) != (mine.dof, mine.h, mine.s)
+            || (theirs.frame_period_us, theirs.servo_period_us)
+                != (mine.frame_period_us, mine.servo_period_us)
+            || theirs.nonce == NO_SESSION
+        {
+            Some(RejectReason::WrongShape)
+        } else {
+            None
+        };
+        if let Some(reason) = refusal {
+            if let Some(c) = self.counters.refused.get_mut(reason as usize) {
+                bump(c);
+            }
+            let answered = self.send_hello(NO_SESSION, theirs.nonce, tx);
+            return Err(Dropped {
+                reason,
+                kind: Some(Kind::Hello),
+                fresh: false,
+                answered,
+            });
+        }
+        let rng = &mut self.rng;
+        let nonce = match self.responder.answer(now, &theirs.nonce, &mut || {
+            let mut n = NO_SESSION;
+            rng.fill_bytes(&mut n);
+            n
+        }) {
+            Answer::Open(n) | Answer::Repeat(n) => n,
+            Answer::New { slot, nonce, rx } => {
+                self.receiver.offer(slot, rx);
+                self.peer_hello = Some(*theirs);
+                nonce
+            }
+            Answer::Suppressed => {
+                bump(&mut self.counters.hellos_suppressed);
+                return Ok(Event::Hello(*theirs));
+            }
+        };
+        bump(&mut self.counters.hellos);
+        self.send_hello(nonce, theirs.nonce, tx);
+        Ok(Event::Hello(*theirs))
+    }
+
+    /// Sends the controller's Hello with `nonce`, answering the policy nonce `echo`, to
+    /// the Hello's source (under the hello key; a Hello carries counter 0).
+    fn send_hello(
+        &mut self,
+        nonce: [u8; 16],
+        echo: [u8; 16],
+        tx: &mut dyn FnMut(To, &[u8]),
+    ) -> bool {
+        let msg = Message::Hello(Hello {
+            nonce,
+            echo,
+            ..self.hello
+        });
+        let mut sender = Sender::new(self.hello_key.clone(), self.config.sender_id, 0);
+        let ok = send(&mut sender, &mut self.tx_buf, &msg, To::Source, tx).is_ok();
+        if !ok {
+            bump(&mut self.counters.send_errors);
+        }
+        ok
     }
 
     fn handle(
@@ -428,25 +552,10 @@ impl Uplink {
         counter: u64,
         msg: &Message,
         ctl: &mut Controller,
-        tx: &mut dyn FnMut(&[u8]),
+        tx: &mut dyn FnMut(To, &[u8]),
     ) -> Result<Event, Dropped> {
         match msg {
-            Message::Hello(h) => {
-                if h.protocol_version != VERSION {
-                    return Err(self.refuse(now, RejectReason::BadVersion, counter, 0, tx));
-                }
-                // dof and h were checked with the body; the periods and s must agree too.
-                let mine = self.hello;
-                if (h.frame_period_us, h.servo_period_us, h.s)
-                    != (mine.frame_period_us, mine.servo_period_us, mine.s)
-                {
-                    return Err(self.refuse(now, RejectReason::WrongShape, counter, 0, tx));
-                }
-                self.peer_hello = Some(*h);
-                bump(&mut self.counters.hellos);
-                self.emit(&Message::Hello(self.hello), tx);
-                Ok(Event::Hello(*h))
-            }
+            Message::Hello(h) => self.on_hello(now, h, tx),
             Message::TimeSyncRequest(r) => {
                 bump(&mut self.counters.time_syncs);
                 let t = now.as_micros();
@@ -455,7 +564,7 @@ impl Uplink {
                     t2_us: t,
                     t3_us: t,
                 });
-                self.emit(&reply, tx);
+                self.emit(&reply, To::Source, tx);
                 Ok(Event::TimeSync)
             }
             Message::Chunk(c) => {
@@ -487,7 +596,7 @@ impl Uplink {
         reason: RejectReason,
         counter: u64,
         request_id: u32,
-        tx: &mut dyn FnMut(&[u8]),
+        tx: &mut dyn FnMut(To, &[u8]),
     ) -> Dropped {
         if let Some(c) = self.counters.refused.get_mut(reason as usize) {
             bump(c);
@@ -499,6 +608,7 @@ impl Uplink {
         };
         Dropped {
             reason,
+            kind: Some(Kind::Chunk),
             fresh: true,
             answered: self.send_reject(now, reject, tx),
         }
@@ -506,7 +616,7 @@ impl Uplink {
 
     /// Sends `r` unless a Reject with the same reason went out less than the reject
     /// interval ago.
-    fn send_reject(&mut self, now: Instant, r: Reject, tx: &mut dyn FnMut(&[u8])) -> bool {
+    fn send_reject(&mut self, now: Instant, r: Reject, tx: &mut dyn FnMut(To, &[u8])) -> bool {
         let interval = self.config.reject_interval;
         let Some(last) = self.last_reject.get_mut(r.reason as usize) else {
             return false;
@@ -516,7 +626,7 @@ impl Uplink {
             return false;
         }
         *last = Some(now);
-        if self.emit(&Message::Reject(r), tx) {
+        if self.emit(&Message::Reject(r), To::Source, tx) {
             bump(&mut self.counters.rejects_sent);
             true
         } else {
@@ -524,8 +634,14 @@ impl Uplink {
         }
     }
 
-    fn emit(&mut self, msg: &Message, tx: &mut dyn FnMut(&[u8])) -> bool {
-        let ok = send(&mut self.sender, &mut self.tx_buf, msg, tx).is_ok();
+    /// Sends `msg` in the session; `false` (counted) with no session or if it could not
+    /// be encoded.
+    fn emit(&mut self, msg: &Message, to: To, tx: &mut dyn FnMut(To, &[u8])) -> bool {
+        let Some(sender) = self.sender.as_mut() else {
+            bump(&mut self.counters.no_session);
+            return false;
+        };
+        let ok = send(sender, &mut self.tx_buf, msg, to, tx).is_ok();
         if !ok {
             bump(&mut self.counters.send_errors);
         }
@@ -535,7 +651,7 @@ impl Uplink {
     /// Call after every [`Controller::tick`]: sends the request the tick prepared, if any,
     /// and a [`Status`] when one is due (the first at the first call), and expires partly
     /// reassembled messages.
-    pub fn poll(&mut self, now: Instant, ctl: &mut Controller, tx: &mut dyn FnMut(&[u8])) {
+    pub fn poll(&mut self, now: Instant, ctl: &mut Controller, tx: &mut dyn FnMut(To, &[u8])) {
         self.receiver.poll(now);
         if let Some((view, state)) = ctl.take_request() {
             let filled = match &mut self.request {
@@ -555,17 +671,22 @@ impl Uplink {
                 }
                 _ => false,
             };
-            let sent =
-                filled && send(&mut self.sender, &mut self.tx_buf, &self.request, tx).is_ok();
-            if sent {
-                bump(&mut self.counters.requests_sent);
-            } else {
-                bump(&mut self.counters.send_errors);
+            match self.sender.as_mut() {
+                None => bump(&mut self.counters.no_session),
+                Some(sender) => {
+                    let sent = filled
+                        && send(sender, &mut self.tx_buf, &self.request, To::Peer, tx).is_ok();
+                    if sent {
+                        bump(&mut self.counters.requests_sent);
+                    } else {
+                        bump(&mut self.counters.send_errors);
+                    }
+                }
             }
         }
         if self.next_status.is_none_or(|t| now >= t) {
             let status = Message::Status(self.status(now, ctl));
-            if self.emit(&status, tx) {
+            if self.emit(&status, To::Peer, tx) {
                 bump(&mut self.counters.statuses_sent);
             }
             self.next_status = Some(now + self.config.status_period);
@@ -576,7 +697,7 @@ impl Uplink {
         }
         if self.next_telemetry.is_none_or(|t| now >= t) {
             let telemetry = Message::Telemetry(self.telemetry(now, ctl));
-            if self.emit(&telemetry, tx) {
+            if self.emit(&telemetry, To::Peer, tx) {
                 bump(&mut self.counters.telemetry_sent);
             }
             self.tracking_max = 0.0;
@@ -666,16 +787,20 @@ mod tests {
     use super::*;
     use crate::node::{Node, NodeIo};
     use crate::schedule::Method;
+    use rand_chacha::rand_core::SeedableRng;
     use seam_can_protocol::{
         Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, SdoResponse,
         SdoResponseOp, Tpdo1,
     };
     use seam_hal::CanFrame;
+    use seam_link_protocol::session::{Initiator, SessionKeys};
     use seam_link_protocol::{Received, TimeSyncRequest};
     use std::collections::VecDeque;
     use std::vec::Vec;
 
     const KEY: [u8; 32] = [0x5e; 32];
+    /// The policy's handshake nonce.
+    const NP: [u8; 16] = [0x51; 16];
 
     /// The node's devices in memory: frames from the fake drives, datagrams from the
     /// policy, and what the node sent.
@@ -686,6 +811,7 @@ mod tests {
         datagrams_in: VecDeque<Vec<u8>>,
         sent: Vec<Vec<u8>>,
         results: Vec<Result<Event, Dropped>>,
+        opened: u32,
     }
 
     impl NodeIo for RigIo {
@@ -702,11 +828,14 @@ mod tests {
             buf[..n].copy_from_slice(&d[..n]);
             Some((now, n))
         }
-        fn send_datagram(&mut self, _t: Instant, datagram: &[u8]) {
+        fn send_datagram(&mut self, _t: Instant, _to: To, datagram: &[u8]) {
             self.sent.push(datagram.to_vec());
         }
         fn estop(&mut self, _now: Instant) -> bool {
             false
+        }
+        fn session_opened(&mut self, _t: Instant) {
+            self.opened += 1;
         }
         fn after_datagram(
             &mut self,
@@ -724,26 +853,96 @@ mod tests {
     struct Rig {
         node: Node,
         io: RigIo,
+        /// The policy's sender: its hello key until the session is open, then its
+        /// session key.
         policy: Sender,
         policy_rx: Receiver,
+        /// The policy's session keys, once open.
+        keys: Option<SessionKeys>,
+        /// Every datagram delivered to the node, in order (a recording of the policy).
+        delivered: Vec<Vec<u8>>,
         now: Instant,
         nodes: Vec<(u8, u8)>,
     }
 
     impl Rig {
-        fn new(method: Method) -> Rig {
+        /// No session yet.
+        fn closed(method: Method) -> Rig {
+            Rig::closed_with(method, 7)
+        }
+
+        /// No session yet; the controller's entropy seeded with `seed` (another seed: another
+        /// run of the controller).
+        fn closed_with(method: Method, seed: u64) -> Rig {
             let cfg = RobotConfig::bimanual();
             let now = Instant::from_millis(1_000);
-            let node = Node::new(cfg, method, Key::new(KEY), UplinkConfig::default(), now).unwrap();
+            let node = Node::new(
+                cfg,
+                method,
+                Key::new(KEY),
+                UplinkConfig::default(),
+                now,
+                &mut ChaCha20Rng::seed_from_u64(seed),
+            )
+            .unwrap();
             let dof = cfg.dof() as u8;
+            let link = Key::new(KEY);
             Rig {
                 node,
                 io: RigIo::default(),
-                policy: Sender::new(Key::new(KEY), 1, 1),
-                policy_rx: Receiver::new(Key::new(KEY), LinkConfig::new(dof, cfg.h as u8).unwrap()),
+                policy: Sender::new(hello_key(&link, Role::Policy), 1, 0),
+                policy_rx: Receiver::new(
+                    hello_key(&link, Role::Controller),
+                    LinkConfig::new(dof, cfg.h as u8).unwrap(),
+                ),
+                keys: None,
+                delivered: Vec::new(),
                 now,
                 nodes: cfg.joints().map(|j| (j.group.bus, j.joint.node)).collect(),
             }
+        }
+
+        /// The policy's Hello under `nonce`.
+        fn hello(&self, nonce: [u8; 16]) -> Hello {
+            Hello {
+                nonce,
+                echo: NO_SESSION,
+                ..self.up().hello()
+            }
+        }
+
+        /// The policy's Hello, encoded (under the hello key, counter 0).
+        fn hello_datagram(&self, h: Hello) -> Vec<u8> {
+            let mut s = Sender::new(hello_key(&Key::new(KEY), Role::Policy), 1, 0);
+            encode_with(&mut s, &Message::Hello(h)).remove(0)
+        }
+
+        /// Handshake under `NP`, then the first datagram of the session (a time-sync
+        /// request, counter 1), which opens it at the controller.
+        fn new(method: Method) -> Rig {
+            let mut rig = Rig::closed(method);
+            let mut initiator = Initiator::new(Key::new(KEY), NP);
+            let d = rig.hello_datagram(rig.hello(NP));
+            assert!(matches!(rig.deliver(&d), Ok(Event::Hello(_))));
+            let answer = rig.replies();
+            let [Message::Hello(h)] = answer[..] else {
+                panic!("{answer:?}");
+            };
+            let keys = initiator.on_hello(&h.echo, &h.nonce).unwrap().unwrap();
+            rig.policy_rx.open(keys.rx.clone());
+            rig.policy = Sender::new(keys.tx.clone(), 1, 1);
+            rig.keys = Some(keys);
+            let d = rig.encode(&Message::TimeSyncRequest(TimeSyncRequest { t1_us: 1 }));
+            assert_eq!(rig.deliver(&d[0]), Ok(Event::TimeSync));
+            assert!(rig.up().has_session());
+            assert_eq!(rig.io.opened, 1);
+            let _ = rig.replies();
+            rig
+        }
+
+        /// The policy's session key (what it authenticates with).
+        fn tx_key(&self) -> Key {
+            self.keys.as_ref().unwrap().tx.clone()
         }
 
         fn ctl(&self) -> &Controller {
@@ -794,6 +993,7 @@ mod tests {
         }
 
         fn deliver(&mut self, d: &[u8]) -> Result<Event, Dropped> {
+            self.delivered.push(d.to_vec());
             self.io.datagrams_in.push_back(d.to_vec());
             assert_eq!(self.node.serve_link(self.now, &mut self.io), 1);
             self.io.results.pop().unwrap()
@@ -858,21 +1058,120 @@ mod tests {
     }
 
     #[test]
-    fn hello_and_time_sync_are_answered() {
-        let mut rig = Rig::new(Method::Async);
-        let hello = rig.up().hello();
-        assert_eq!(hello.protocol_version, VERSION);
-        assert_eq!((hello.dof, hello.h, hello.s), (20, 24, 4));
+    fn the_handshake_opens_a_session_and_refusals_say_why() {
+        let mut rig = Rig::closed(Method::Async);
+        let mine = rig.up().hello();
+        assert_eq!(mine.protocol_version, VERSION);
+        assert_eq!((mine.dof, mine.h, mine.s), (20, 24, 4));
         assert_eq!(
-            (hello.frame_period_us, hello.servo_period_us),
+            (mine.frame_period_us, mine.servo_period_us),
             (100_000, 4_000)
         );
-        let d = rig.encode(&Message::Hello(hello));
-        assert_eq!(rig.deliver(&d[0]), Ok(Event::Hello(hello)));
-        assert_eq!(rig.up().peer_hello(), Some(hello));
-        assert_eq!(rig.replies(), [Message::Hello(hello)]);
+        // No session: nothing goes out but Hellos; Status and Telemetry are counted unsent.
+        rig.tick();
+        assert!(rig.io.sent.is_empty());
+        assert!(rig.up().counters().no_session >= 2);
+        assert!(!rig.up().has_session());
+        // The policy's Hello: an offer, echoing its nonce, at the Hello's source.
+        let d = rig.hello_datagram(rig.hello(NP));
+        assert_eq!(rig.deliver(&d), Ok(Event::Hello(rig.hello(NP))));
+        let answer = rig.replies();
+        let [Message::Hello(offer)] = answer[..] else {
+            panic!("{answer:?}");
+        };
+        assert_eq!(offer.echo, NP);
+        assert_ne!(offer.nonce, NO_SESSION);
+        assert_eq!(
+            Hello {
+                nonce: NO_SESSION,
+                echo: NO_SESSION,
+                ..offer
+            },
+            mine
+        );
+        // Repeated (the policy missed the answer): the same offer.
+        rig.now += Duration::from_secs(1);
+        assert!(rig.deliver(&d).is_ok());
+        assert!(matches!(rig.replies()[..], [Message::Hello(h)] if h.nonce == offer.nonce));
+        // Another robot, version or a zero nonce: refused, counted, answered with no
+        // session offered; the offer stands.
+        let others = [
+            (
+                Hello {
+                    frame_period_us: 200_000,
+                    ..rig.hello([2; 16])
+                },
+                RejectReason::WrongShape,
+            ),
+            (
+                Hello {
+                    servo_period_us: 2_000,
+                    ..rig.hello([3; 16])
+                },
+                RejectReason::WrongShape,
+            ),
+            (
+                Hello {
+                    s: 5,
+                    ..rig.hello([4; 16])
+                },
+                RejectReason::WrongShape,
+            ),
+            (
+                Hello {
+                    dof: 19,
+                    ..rig.hello([5; 16])
+                },
+                RejectReason::WrongShape,
+            ),
+            (rig.hello(NO_SESSION), RejectReason::WrongShape),
+            (
+                Hello {
+                    protocol_version: 2,
+                    ..rig.hello([6; 16])
+                },
+                RejectReason::BadVersion,
+            ),
+        ];
+        for (other, reason) in others {
+            let e = rig.deliver(&rig.hello_datagram(other)).unwrap_err();
+            assert_eq!(e.reason, reason, "{other:?}");
+            assert!(e.answered && !e.fresh);
+            assert_eq!(
+                rig.replies(),
+                [Message::Hello(Hello {
+                    nonce: NO_SESSION,
+                    echo: other.nonce,
+                    ..mine
+                })]
+            );
+        }
+        assert_eq!(
+            rig.up().counters().refused[RejectReason::WrongShape as usize],
+            5
+        );
+        assert_eq!(
+            rig.up().counters().refused[RejectReason::BadVersion as usize],
+            1
+        );
+        // Two new offers 10 ms apart: the second Hello is not answered.
+        assert!(rig.deliver(&rig.hello_datagram(rig.hello([8; 16]))).is_ok());
+        rig.now += Duration::from_millis(10);
+        assert!(rig.deliver(&rig.hello_datagram(rig.hello([9; 16]))).is_ok());
+        assert_eq!(rig.replies().len(), 1);
+        assert_eq!(rig.up().counters().hellos_suppressed, 1);
+        // The policy takes the first offer up: the session opens with its first datagram.
+        let keys = Initiator::new(Key::new(KEY), NP)
+            .on_hello(&offer.echo, &offer.nonce)
+            .unwrap()
+            .unwrap();
+        rig.policy_rx.open(keys.rx.clone());
+        rig.policy = Sender::new(keys.tx.clone(), 1, 1);
+        assert_eq!(rig.io.opened, 0);
         let d = rig.encode(&Message::TimeSyncRequest(TimeSyncRequest { t1_us: 77 }));
         assert_eq!(rig.deliver(&d[0]), Ok(Event::TimeSync));
+        assert_eq!(rig.io.opened, 1);
+        assert!(rig.up().has_session());
         let t = rig.now.as_micros();
         assert_eq!(
             rig.replies(),
@@ -882,44 +1181,60 @@ mod tests {
                 t3_us: t
             })]
         );
-        assert_eq!(rig.up().counters().hellos, 1);
-        assert_eq!(rig.up().counters().time_syncs, 1);
-        // A Hello with another frame period, servo period, s or body version is refused
-        // and answered; the peer's Hello in force stays.
-        let others = [
-            (
-                Hello {
-                    frame_period_us: 200_000,
-                    ..hello
-                },
-                RejectReason::WrongShape,
-            ),
-            (
-                Hello {
-                    servo_period_us: 2_000,
-                    ..hello
-                },
-                RejectReason::WrongShape,
-            ),
-            (Hello { s: 5, ..hello }, RejectReason::WrongShape),
-            (
-                Hello {
-                    protocol_version: 1,
-                    ..hello
-                },
-                RejectReason::BadVersion,
-            ),
-        ];
-        for (other, reason) in others {
-            // One Reject per reason per 100 ms: let the interval pass.
-            rig.now += Duration::from_millis(200);
-            let d = rig.encode(&Message::Hello(other));
-            let e = rig.deliver(&d[0]).unwrap_err();
-            assert_eq!(e.reason, reason, "{other:?}");
-            assert!(e.answered && e.fresh);
-            assert_eq!(rejects(&rig.replies())[0].reason, reason);
-            assert_eq!(rig.up().peer_hello(), Some(hello));
+        assert_eq!(
+            rig.up().next_counter(),
+            Some(2),
+            "the session's counters start at 1"
+        );
+        let c = rig.up().counters();
+        assert_eq!((c.sessions, c.hellos, c.time_syncs), (1, 3, 1));
+        // The same Hello again, now the open session's: its nonce, nothing changes.
+        assert!(rig.deliver(&rig.hello_datagram(rig.hello(NP))).is_ok());
+        assert!(matches!(rig.replies()[..], [Message::Hello(h)] if h.nonce == offer.nonce));
+        assert_eq!(rig.up().counters().sessions, 1);
+    }
+
+    #[test]
+    fn reflected_datagrams_and_other_sessions_fail_the_mac() {
+        let mut rig = Rig::new(Method::Async);
+        let r = rig.next_request();
+        let c = rig.encode(&chunk_for(&r, |d| r.state[d]));
+        for d in &c {
+            assert!(rig.deliver(d).is_ok());
         }
+        assert_eq!(rig.ctl().scheduler().counters().executed, 1);
+        for _ in 0..260 {
+            rig.tick();
+        }
+        // Everything the controller sent, sent back to it: refused, never a sign of life,
+        // never answered.
+        let own = core::mem::take(&mut rig.io.sent);
+        assert!(own.len() > 5);
+        let mac_before = rig.up().link_counters().count(DecodeError::BadMac);
+        for d in &own {
+            let e = rig.deliver(d).unwrap_err();
+            assert_eq!(e.reason, RejectReason::BadMac);
+            assert!(!e.fresh && !e.answered);
+        }
+        assert!(rig.io.sent.is_empty());
+        assert_eq!(
+            rig.up().link_counters().count(DecodeError::BadMac) - mac_before,
+            own.len() as u64
+        );
+        // The policy's recording replayed into another run of the controller (same key,
+        // fresh entropy): its Hello gets an offer nobody takes up, the rest fails the MAC.
+        let recording = rig.delivered.clone();
+        let mut later = Rig::closed_with(Method::Async, 8);
+        for d in &recording {
+            match later.deliver(d) {
+                Ok(Event::Hello(_)) => {}
+                Err(e) => assert_eq!(e.reason, RejectReason::BadMac),
+                Ok(other) => panic!("replay accepted: {other:?}"),
+            }
+        }
+        assert_eq!(later.up().counters().sessions, 0);
+        assert_eq!(later.ctl().scheduler().counters().received, 0);
+        assert_eq!(later.io.opened, 0);
     }
 
     #[test]
@@ -947,8 +1262,9 @@ mod tests {
         let st = rig.up().status(rig.now, rig.ctl());
         assert_eq!(st.counters.requests_sent, 1);
         assert_eq!(st.counters.chunks_executed, 1);
-        assert_eq!(st.counters.messages, 1);
-        assert_eq!(st.counters.datagrams_accepted, 2);
+        // The handshake's Hello and time-sync request, then the chunk's two fragments.
+        assert_eq!(st.counters.messages, 3);
+        assert_eq!(st.counters.datagrams_accepted, 4);
         assert_eq!(st.t_us, rig.now.as_micros());
     }
 
@@ -1016,7 +1332,7 @@ mod tests {
         use RejectReason as R;
         let mut rig = Rig::new(Method::Async);
         let r = rig.next_request();
-        let key = Key::new(KEY);
+        let key = rig.tx_key();
         // A hand-built authenticated datagram: header, body, MAC.
         let signed = |sender: u8, counter: u64, kind: u8, body: &[u8]| {
             let mut d = std::vec![0x53, VERSION, kind, sender];
@@ -1028,8 +1344,9 @@ mod tests {
             d.extend_from_slice(&tag);
             d
         };
-        // Set-up: counter 1 from the policy, three more senders fill the receiver's four
-        // replay windows, and fragment 0 of a chunk with base counter 500.
+        // Set-up: counter 2 from the policy (1 opened the session), three more senders fill
+        // the receiver's four replay windows, and fragment 0 of a chunk with base counter
+        // 500.
         let good = rig.encode(&Message::TimeSyncRequest(TimeSyncRequest { t1_us: 1 }));
         let good = good[0].clone();
         assert_eq!(rig.deliver(&good), Ok(Event::TimeSync));
@@ -1040,11 +1357,11 @@ mod tests {
             );
         }
         let answer = chunk_for(&r, |d| r.state[d]);
-        let long = encode_with(&mut Sender::new(Key::new(KEY), 1, 500), &answer);
+        let long = encode_with(&mut Sender::new(rig.tx_key(), 1, 500), &answer);
         let mut longer = r.clone();
         longer.h = 30;
         let other = encode_with(
-            &mut Sender::new(Key::new(KEY), 1, 500),
+            &mut Sender::new(rig.tx_key(), 1, 500),
             &chunk_for(&longer, |d| r.state[d]),
         );
         assert_eq!(rig.deliver(&long[0]), Ok(Event::Fragment));
@@ -1071,7 +1388,7 @@ mod tests {
         cases.push((R::TooManySenders, std::vec![], signed(9, 1, 4, &[1]), true));
         cases.push((R::FragmentMismatch, std::vec![], other[1].clone(), true));
         cases.push((R::Malformed, std::vec![], signed(1, 600, 4, &[0x80]), true));
-        let mut s = Sender::new(Key::new(KEY), 1, 700);
+        let mut s = Sender::new(rig.tx_key(), 1, 700);
         let mut chunk_case = |reason, m: &Message| {
             let d = encode_with(&mut s, m);
             assert_eq!(d.len(), 2);
@@ -1144,7 +1461,7 @@ mod tests {
     #[test]
     fn rejects_are_rate_limited_per_reason() {
         let mut rig = Rig::new(Method::Async);
-        let key = Key::new(KEY);
+        let key = rig.tx_key();
         let malformed = |counter: u64| {
             let mut d = std::vec![0x53, VERSION, 4, 1];
             d.extend_from_slice(&counter.to_le_bytes());
@@ -1153,12 +1470,12 @@ mod tests {
             d.extend_from_slice(&tag);
             d
         };
-        assert!(rig.deliver(&malformed(1)).unwrap_err().answered);
+        assert!(rig.deliver(&malformed(11)).unwrap_err().answered);
         rig.now += Duration::from_millis(50);
-        let e = rig.deliver(&malformed(2)).unwrap_err();
+        let e = rig.deliver(&malformed(12)).unwrap_err();
         assert!(!e.answered && e.fresh);
         rig.now += Duration::from_millis(60);
-        assert!(rig.deliver(&malformed(3)).unwrap_err().answered);
+        assert!(rig.deliver(&malformed(13)).unwrap_err().answered);
         let c = rig.up().counters();
         assert_eq!((c.rejects_sent, c.rejects_suppressed), (2, 1));
         assert_eq!(

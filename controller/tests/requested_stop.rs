@@ -6,6 +6,7 @@
 //!
 //! `cargo test -p seam-controller --test requested_stop -- --nocapture` prints the stop.
 
+use rand_chacha::rand_core::SeedableRng;
 use seam_can_protocol::{
     Controlword, Direction, Heartbeat, Message, NmtState, NodeId, PowerState, SdoResponse,
     SdoResponseOp, Tpdo1,
@@ -13,12 +14,14 @@ use seam_can_protocol::{
 use seam_controller::config::RobotConfig;
 use seam_controller::node::{Node, NodeIo};
 use seam_controller::safety::{SafetyState, StopReason};
-use seam_controller::uplink::{Dropped, Event};
+use seam_controller::uplink::{Dropped, Event, To};
 use seam_controller::{Controller, Method, UplinkConfig};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::JointLimits;
+use seam_link_protocol::session::{hello_key, Initiator, Role};
 use seam_link_protocol::{
-    datagrams, Chunk, Key, LinkConfig, Message as Link, Receiver, RejectReason, Sender,
+    datagrams, Chunk, Hello, Key, LinkConfig, Message as Link, Receiver, RejectReason, Sender,
+    TimeSyncRequest, NO_SESSION,
 };
 use std::collections::VecDeque;
 
@@ -48,7 +51,7 @@ impl NodeIo for RigIo {
         buf[..d.len()].copy_from_slice(&d);
         Some((now, d.len()))
     }
-    fn send_datagram(&mut self, _t: Instant, datagram: &[u8]) {
+    fn send_datagram(&mut self, _t: Instant, _to: To, datagram: &[u8]) {
         self.sent.push(datagram.to_vec());
     }
     fn estop(&mut self, _now: Instant) -> bool {
@@ -148,6 +151,58 @@ struct Rig {
     answer: bool,
 }
 
+/// The policy's half of the handshake with `node` (`docs/protocol.md`, section 13): its
+/// Hello, the controller's answer, then the first datagram of the session, which opens it.
+/// Returns the policy's sender and receiver in the session.
+fn open_session(
+    node: &mut Node,
+    io: &mut RigIo,
+    now: Instant,
+    link: LinkConfig,
+) -> (Sender, Receiver) {
+    let key = Key::new(KEY);
+    let mut initiator = Initiator::new(key.clone(), [0x77; 16]);
+    let hello = Link::Hello(Hello {
+        nonce: initiator.nonce(),
+        echo: NO_SESSION,
+        ..node.uplink().hello()
+    });
+    let mut buf = vec![0u8; 8 * seam_link_protocol::MAX_DATAGRAM];
+    let n = Sender::new(hello_key(&key, Role::Policy), 1, 0)
+        .encode(&hello, &mut buf)
+        .unwrap();
+    io.datagrams_in.push_back(buf[..n].to_vec());
+    node.serve_link(now, io);
+    let mut rx = Receiver::new(hello_key(&key, Role::Controller), link);
+    let answer = std::mem::take(&mut io.sent)
+        .iter()
+        .find_map(|d| match rx.receive(now, d) {
+            Ok(Some(r)) => match r.message {
+                Link::Hello(h) => Some(h),
+                _ => None,
+            },
+            _ => None,
+        })
+        .expect("the controller answers the Hello");
+    let keys = initiator
+        .on_hello(&answer.echo, &answer.nonce)
+        .unwrap()
+        .unwrap();
+    rx.open(keys.rx);
+    let mut tx = Sender::new(keys.tx, 1, 1);
+    let n = tx
+        .encode(
+            &Link::TimeSyncRequest(TimeSyncRequest { t1_us: 0 }),
+            &mut buf,
+        )
+        .unwrap();
+    io.datagrams_in.push_back(buf[..n].to_vec());
+    node.serve_link(now, io);
+    assert!(node.uplink().has_session());
+    io.sent.clear();
+    (tx, rx)
+}
+
 /// Chunk latency: two frames.
 const DELAY: Duration = Duration::from_millis(200);
 
@@ -155,15 +210,18 @@ impl Rig {
     fn new() -> Rig {
         let cfg = RobotConfig::bimanual();
         let now = Instant::from_millis(1_000);
-        let node = Node::new(
+        let mut node = Node::new(
             cfg,
             Method::Async,
             Key::new(KEY),
             UplinkConfig::default(),
             now,
+            &mut rand_chacha::ChaCha20Rng::seed_from_u64(5),
         )
         .unwrap();
         let link = LinkConfig::new(cfg.dof() as u8, cfg.h as u8).unwrap();
+        let mut io = RigIo::default();
+        let (policy, policy_rx) = open_session(&mut node, &mut io, now, link);
         let drives = cfg
             .joints()
             .map(|j| FakeDrive {
@@ -192,9 +250,9 @@ impl Rig {
             .collect();
         Rig {
             node,
-            io: RigIo::default(),
-            policy: Sender::new(Key::new(KEY), 1, 1),
-            policy_rx: Receiver::new(Key::new(KEY), link),
+            io,
+            policy,
+            policy_rx,
             cfg,
             drives,
             waves,

@@ -339,6 +339,7 @@ pub fn main(args: Args) -> Result<(), String> {
 mod tests {
     use super::*;
     use seam_controller::node::{Node, NodeIo};
+    use seam_controller::uplink::To;
     use seam_controller::{Method, SafetyState, UplinkConfig};
     use seam_hal::{CanFrame, Duration};
     use seam_link_protocol::Key;
@@ -360,7 +361,7 @@ mod tests {
         fn receive_datagram(&mut self, _now: Instant, _buf: &mut [u8]) -> Option<(Instant, usize)> {
             None
         }
-        fn send_datagram(&mut self, _t: Instant, _datagram: &[u8]) {}
+        fn send_datagram(&mut self, _t: Instant, _to: To, _datagram: &[u8]) {}
         fn estop(&mut self, _now: Instant) -> bool {
             false
         }
@@ -385,8 +386,17 @@ mod tests {
         let start = Instant::from_millis(1_000);
         let mut hosted = Hosted::new(&config, &names, start);
         let key = Key::new([0; 32]);
-        let mut node =
-            Node::new(config, Method::Async, key, UplinkConfig::default(), start).unwrap();
+        let mut entropy =
+            <rand_chacha::ChaCha20Rng as rand_chacha::rand_core::SeedableRng>::seed_from_u64(3);
+        let mut node = Node::new(
+            config,
+            Method::Async,
+            key,
+            UplinkConfig::default(),
+            start,
+            &mut entropy,
+        )
+        .unwrap();
         let servo = Duration::from_micros(config.servo_period_us() as i64);
         let step = Duration::from_micros(500);
         let mut t = start;

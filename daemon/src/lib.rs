@@ -55,11 +55,11 @@ use limits::LimitCheck;
 use rtt::RttTracker;
 use seam_controller::config::RobotConfig;
 use seam_controller::node::{Node, NodeIo};
-use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
+use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, Method, SafetyState};
 use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanFrame, Clock, Duration, EStop, Instant};
-use seam_link_protocol::{Key, Kind, RejectReason, MAX_DATAGRAM, REJECT_REASONS};
+use seam_link_protocol::{Key, RejectReason, REJECT_REASONS};
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -182,24 +182,18 @@ pub fn flush_logging() {
     logwriter::drain();
 }
 
-/// Counter of the first datagram: seconds of the wall clock, shifted 32 bits (counters
-/// grow across restarts without storage, as `docs/protocol.md` asks).
-fn first_counter() -> u64 {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(1, |d| d.as_secs().max(1));
-    secs << 32
-}
-
-/// Four bytes of the kernel's random number generator: the first request id of a run, so
-/// that a session recorded earlier and replayed into this one answers none of its requests.
-fn random_u32() -> Result<u32, String> {
-    use std::io::Read;
-    let mut b = [0u8; 4];
-    std::fs::File::open("/dev/urandom")
-        .and_then(|mut f| f.read_exact(&mut b))
-        .map_err(|e| format!("/dev/urandom: {e}"))?;
-    Ok(u32::from_le_bytes(b))
+/// A generator seeded from the kernel's (`getrandom`): the entropy of the handshake's
+/// nonces and of the first request id.
+///
+/// # Errors
+/// A message if the kernel gives no randomness.
+pub fn os_entropy() -> Result<rand_chacha::ChaCha20Rng, String> {
+    use rand_chacha::rand_core::{RngCore, SeedableRng};
+    let mut seed = [0u8; 32];
+    seam_hal::OsRng
+        .try_fill_bytes(&mut seed)
+        .map_err(|e| format!("no randomness from the kernel: {e}"))?;
+    Ok(rand_chacha::ChaCha20Rng::from_seed(seed))
 }
 
 /// The SIGINT/SIGTERM flag.
@@ -245,6 +239,9 @@ fn link_summary(up: &Uplink, transport: &Upstream) -> LinkSummary {
     LinkSummary {
         peer: transport.peer().map(|p| p.to_string()),
         hellos: c.hellos,
+        hellos_suppressed: c.hellos_suppressed,
+        sessions: c.sessions,
+        no_session: c.no_session,
         time_syncs: c.time_syncs,
         chunks: c.chunks,
         requests_sent: c.requests_sent,
@@ -304,11 +301,6 @@ struct DaemonIo<'c> {
     estop: Option<FileEStop>,
     can_log: Option<CanLog>,
     rtt: RttTracker,
-    /// Replies made while a datagram is handled, sent once it is known whether that
-    /// datagram moves the peer address (capacity reserved up front).
-    replies: Vec<u8>,
-    reply_ends: Vec<usize>,
-    in_datagram: bool,
 }
 
 impl DaemonIo<'_> {
@@ -347,18 +339,20 @@ impl NodeIo for DaemonIo<'_> {
         Some((self.clock.now(), n))
     }
 
-    fn send_datagram(&mut self, t: Instant, datagram: &[u8]) {
+    fn send_datagram(&mut self, t: Instant, to: To, datagram: &[u8]) {
         self.rtt.on_sent(t, datagram);
-        if self.in_datagram {
-            self.replies.extend_from_slice(datagram);
-            self.reply_ends.push(self.replies.len());
-        } else {
-            self.upstream.send(datagram);
+        match to {
+            To::Peer => self.upstream.send(datagram),
+            To::Source => self.upstream.send_to_source(datagram),
         }
     }
 
-    fn before_datagram(&mut self, _ctl: &Controller) {
-        self.in_datagram = true;
+    fn session_opened(&mut self, _t: Instant) {
+        // The peer address moves only with a session opened (a fresh handshake), never
+        // with a data datagram from a new address.
+        if let Some(p) = self.upstream.accept_source() {
+            info!(peer = %p, "upstream session open");
+        }
     }
 
     fn estop(&mut self, _now: Instant) -> bool {
@@ -379,40 +373,12 @@ impl NodeIo for DaemonIo<'_> {
         if fresh {
             self.rtt.on_authenticated(d);
         }
-        // The peer address moves only with the policy's Hello, never with a data datagram
-        // from a new address; the Hello's own reply then goes to it. A refused Hello (of
-        // another shape) is answered at its source without moving the peer.
-        let hello = d.get(2) == Some(&(Kind::Hello as u8));
-        let to_source = match r {
-            Ok(Event::Hello(_)) => {
-                if let Some(p) = self.upstream.accept_source() {
-                    info!(peer = %p, "upstream peer");
-                }
-                false
-            }
-            Err(e) => hello && e.fresh,
-            Ok(_) => false,
-        };
-        self.in_datagram = false;
-        let mut start = 0;
-        for &end in &self.reply_ends {
-            if let Some(x) = self.replies.get(start..end) {
-                if to_source {
-                    self.upstream.send_to_source(x);
-                } else {
-                    self.upstream.send(x);
-                }
-            }
-            start = end;
-        }
-        self.replies.clear();
-        self.reply_ends.clear();
         match r {
             Ok(Event::Chunk(a)) => {
                 self.rtt.on_chunk_complete(t, d);
                 debug!(k = a.k, delay_frames = a.delay_frames, "chunk accepted");
             }
-            Ok(Event::Hello(h)) => info!(?h, "hello from the policy"),
+            Ok(Event::Hello(h)) => debug!(?h, "hello from the policy"),
             Ok(Event::Reject(r)) => debug!(?r, "reject from the policy"),
             Ok(_) => {}
             Err(e) => {
@@ -473,11 +439,8 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         ),
         None => None,
     };
-    let uplink_config = UplinkConfig {
-        first_counter: first_counter(),
-        first_request_id: random_u32()?,
-        ..UplinkConfig::default()
-    };
+    let uplink_config = UplinkConfig::default();
+    let mut entropy = os_entropy()?;
     let can_log = match &args.can_log {
         Some(p) => {
             let names = bus_counters.iter().map(|b| b.name.clone()).collect();
@@ -494,9 +457,6 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         estop,
         can_log,
         rtt: RttTracker::new(Duration::from_secs(60)),
-        replies: Vec::with_capacity(8 * MAX_DATAGRAM),
-        reply_ends: Vec::with_capacity(8),
-        in_datagram: false,
     };
     let period = Duration::from_micros(config.servo_period_us() as i64);
     let vmax: Vec<f64> = config.joints().map(|j| j.joint.limits.vmax).collect();
@@ -546,8 +506,8 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     };
 
     let start = clock.now();
-    let mut node =
-        Node::new(config, method, key, uplink_config, start).map_err(|e| e.to_string())?;
+    let mut node = Node::new(config, method, key, uplink_config, start, &mut entropy)
+        .map_err(|e| e.to_string())?;
     let mut pacer = Pacer::new(start + period, period);
     let end = args
         .duration
@@ -780,9 +740,10 @@ mod tests {
     }
 
     #[test]
-    fn first_counter_grows_with_the_wall_clock() {
-        let c = first_counter();
-        assert_eq!(c & 0xFFFF_FFFF, 0);
-        assert!(c >> 32 > 1_600_000_000);
+    fn every_run_draws_other_entropy() {
+        use rand_chacha::rand_core::RngCore;
+        let a = os_entropy().unwrap().next_u64();
+        let b = os_entropy().unwrap().next_u64();
+        assert_ne!(a, b, "two runs would share nonces");
     }
 }

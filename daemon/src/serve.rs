@@ -22,7 +22,7 @@ use seam_policy::server::{
     chunk_request, serve_udp, wire_chunk, EndpointConfig, EndpointError, PolicyEndpoint,
     PolicyEvent, ServeOptions,
 };
-use tracing::{debug, info, warn};
+use tracing::{debug, error, info, warn};
 
 use seam_world::config_file;
 use seam_world::linked::{robot_hello, robot_link};
@@ -107,16 +107,13 @@ pub fn main(args: Args) -> Result<(), String> {
     let mut model = ReferenceChunks::new(&robot, args.seed, args.steps)?;
     let hello = robot_hello(&robot).ok_or("robot does not fit the link protocol")?;
     let link_cfg = robot_link(&robot).ok_or("robot does not fit the link protocol")?;
-    // Counters must grow across restarts under one key: start at unix seconds << 32.
-    let epoch = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_err(|e| e.to_string())?
-        .as_secs();
-    let cfg = EndpointConfig {
-        first_counter: epoch << 32,
-        ..EndpointConfig::default()
-    };
-    let mut endpoint = PolicyEndpoint::new(key, link_cfg, hello, cfg);
+    let mut endpoint = PolicyEndpoint::new(
+        key,
+        link_cfg,
+        hello,
+        EndpointConfig::default(),
+        &mut crate::os_entropy()?,
+    );
     let mut link = UdpLink::bind(args.bind.as_str(), daemon)
         .map_err(|e| format!("cannot bind {}: {e}", args.bind))?;
     let stop = Arc::new(AtomicBool::new(false));
@@ -177,8 +174,9 @@ pub fn main(args: Args) -> Result<(), String> {
         Err(EndpointError::Decode(DecodeError::WrongShape)) => {
             shape_error("the controller's messages are of another shape (DoF or H)")
         }
-        Err(EndpointError::HelloMismatch) => {
-            shape_error("the controller's Hello names another frame period or version")
+        Err(e @ EndpointError::HelloMismatch(_)) => {
+            error!("{e}");
+            shape_error("the controller's robot is of another shape (its Hello says so)")
         }
         Ok(PolicyEvent::Reject(j)) => {
             warn!(reason = %j.reason, id = j.request_id, "rejected by the controller")

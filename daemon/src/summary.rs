@@ -148,8 +148,14 @@ pub struct ControllerSummary {
 pub struct LinkSummary {
     /// The reply address at the end.
     pub peer: Option<String>,
-    /// Hellos answered.
+    /// Policy Hellos answered with a session offered or confirmed.
     pub hellos: u32,
+    /// Hellos not answered: a new offer too soon after the last.
+    pub hellos_suppressed: u32,
+    /// Sessions opened (the policy took an offer up).
+    pub sessions: u32,
+    /// Messages not sent for want of a session (requests, Status, Telemetry).
+    pub no_session: u32,
     /// Time syncs answered.
     pub time_syncs: u32,
     /// Chunk messages delivered by the link.
@@ -279,8 +285,9 @@ impl Summary {
         let k = &self.link;
         let _ = writeln!(
             s,
-            "link:          peer {} hellos {} time-syncs {} chunks {} requests {} statuses {} accepted {} messages {} incomplete {}",
+            "link:          peer {} sessions {} hellos {} time-syncs {} chunks {} requests {} statuses {} accepted {} messages {} incomplete {}",
             k.peer.as_deref().unwrap_or("-"),
+            k.sessions,
             k.hellos,
             k.time_syncs,
             k.chunks,

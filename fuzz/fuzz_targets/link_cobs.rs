@@ -12,7 +12,7 @@ fuzz_target!(|data: &[u8]| {
     let Ok(cfg) = LinkConfig::new(4, 6) else {
         return;
     };
-    let mut r = Receiver::new(Key::new([0x5a; 32]), cfg);
+    let mut r = Receiver::new(Key::new([0x5a; 32]), cfg).with_session(Key::new([0x5a; 32]));
     let mut dec: FrameDecoder<MAX_ENCODED> = FrameDecoder::new();
     let piece = usize::from(data.first().copied().unwrap_or(1)).max(1);
     for chunk in data.chunks(piece) {

@@ -16,4 +16,9 @@ pub use embedded_can;
 pub use estop::EStop;
 pub use link::DatagramLink;
 pub use nb;
+#[cfg(feature = "std")]
+pub use rand_core::OsRng;
+/// Entropy: a board's hardware random number generator implements these (as embassy's
+/// and the STM32 HALs' do); on Linux, [`OsRng`] draws from the kernel (`getrandom`).
+pub use rand_core::{CryptoRng, RngCore};
 pub use time::{Clock, Duration, Instant};

@@ -43,7 +43,7 @@ fn main() {
         let n = s.encode(&chunk, &mut buf).unwrap_or(0);
         all.push(buf[..n].to_vec());
     }
-    let mut r = Receiver::new(key, cfg);
+    let mut r = Receiver::new(key.clone(), cfg).with_session(key);
     let t = WallClock::now();
     for e in &all {
         for d in datagrams(e) {

@@ -90,6 +90,14 @@ impl<const SLOTS: usize> Reassembler<SLOTS> {
         self.dropped
     }
 
+    /// Drops every message in progress (counted as dropped).
+    pub fn clear(&mut self) {
+        for slot in self.slots.iter_mut().filter(|s| s.active) {
+            slot.active = false;
+            self.dropped = self.dropped.saturating_add(1);
+        }
+    }
+
     /// Drops messages whose first fragment arrived more than `timeout` before `now`.
     pub fn expire(&mut self, now: Instant, timeout: Duration) {
         for slot in self.slots.iter_mut().filter(|s| s.active) {

@@ -19,7 +19,7 @@ use crate::{MAX_BODY, MAX_FRAGMENTS, MAX_FRAGMENT_PAYLOAD};
 /// First byte of every datagram.
 pub const MAGIC: u8 = 0x53;
 /// Protocol version carried in byte 1 of every datagram and in [`crate::Hello`].
-pub const VERSION: u8 = 2;
+pub const VERSION: u8 = 3;
 /// Length of the header in bytes.
 pub const HEADER_LEN: usize = 16;
 
@@ -217,7 +217,7 @@ mod tests {
     use super::*;
 
     const HEADER_BYTES: [u8; 16] = [
-        0x53, 0x02, 0x03, 0x02, 0x10, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x01, 0x02, 0xa0,
+        0x53, 0x03, 0x03, 0x02, 0x10, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x01, 0x02, 0xa0,
         0x07,
     ];
 

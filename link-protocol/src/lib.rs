@@ -22,6 +22,7 @@ pub mod receiver;
 pub mod replay;
 pub mod sender;
 pub mod serial;
+pub mod session;
 pub mod timesync;
 pub mod validate;
 
@@ -34,6 +35,7 @@ pub use message::{
 pub use method::{Schedule, UnknownSchedule};
 pub use receiver::{DecodeError, LinkCounters, Received, Receiver};
 pub use sender::{datagrams, encoded_len, EncodeError, Sender};
+pub use session::{Nonce, Role, SessionKeys, NONCE_LEN, NO_SESSION};
 pub use validate::{ConfigError, LinkConfig, ValidationError};
 
 /// Largest degrees of freedom a message carries.

@@ -1,4 +1,5 @@
-//! Datagram authentication: HMAC-SHA256 over header and payload, truncated to 16 bytes.
+//! Datagram authentication: HMAC-SHA256 over header and payload, truncated to 16 bytes, and
+//! key derivation with HKDF-SHA256 (`docs/protocol.md`, section 4).
 
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
@@ -44,6 +45,22 @@ impl Key {
             }
         }
         Ok(Key(k))
+    }
+
+    /// The 32-byte key HKDF-SHA256 (RFC 5869) derives from this one with `salt` and
+    /// `info`: `PRK = HMAC(salt, self)`, `key = HMAC(PRK, info ‖ 0x01)`.
+    #[must_use]
+    pub fn derive(&self, salt: &[u8], info: &[u8]) -> Key {
+        let mut okm = [0u8; KEY_LEN];
+        // 32 bytes is one block of SHA-256 output, well inside HKDF's 255-block limit, so
+        // expansion cannot fail.
+        if hkdf::Hkdf::<Sha256>::new(Some(salt), &self.0)
+            .expand(info, &mut okm)
+            .is_err()
+        {
+            okm = [0; KEY_LEN];
+        }
+        Key(okm)
     }
 
     fn hmac(&self) -> HmacSha256 {
@@ -123,6 +140,33 @@ mod tests {
         ));
         let bad = text.replace('A', "g");
         assert!(matches!(Key::from_hex(&bad), Err(KeyError::NotHex)));
+    }
+
+    #[test]
+    fn derive_is_hkdf_extract_then_expand() {
+        // RFC 5869 with one output block, written out with HMAC: PRK = HMAC(salt, IKM),
+        // OKM = HMAC(PRK, info ‖ 0x01). (A 13-byte HMAC key is the same key zero-padded.)
+        let mut ikm = [0u8; 32];
+        ikm[..22].fill(0x0b);
+        let salt: [u8; 13] = core::array::from_fn(|i| i as u8);
+        let info: [u8; 10] = core::array::from_fn(|i| 0xf0 + i as u8);
+        let k = Key::new(ikm).derive(&salt, &info);
+        let prk = Key::new({
+            let t = Key::new({
+                let mut s = [0u8; 32];
+                s[..13].copy_from_slice(&salt);
+                s
+            });
+            // HMAC(salt, IKM) as a full 32-byte tag.
+            let mut mac = t.hmac();
+            mac.update(&ikm);
+            mac.finalize().into_bytes().into()
+        });
+        let mut mac = prk.hmac();
+        mac.update(&info);
+        mac.update(&[1]);
+        let expected: [u8; 32] = mac.finalize().into_bytes().into();
+        assert_eq!(k.0, expected);
     }
 
     #[test]

@@ -11,7 +11,9 @@ use crate::header::Kind;
 pub use crate::method::Method;
 use crate::{MAX_DOF, MAX_H, MAX_PLAN};
 
-/// Version and robot configuration, sent by each side when it starts.
+/// The handshake: version, robot configuration and the two nonces (`docs/protocol.md`,
+/// section 13). Authenticated with the static hello key of its direction; never replay
+/// checked, its freshness is the nonces'.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Hello {
     /// Protocol version of the sender ([`crate::VERSION`]).
@@ -26,6 +28,11 @@ pub struct Hello {
     pub frame_period_us: u32,
     /// Servo period δ in µs.
     pub servo_period_us: u32,
+    /// The sender's handshake nonce: the policy's for this attempt, or the controller's
+    /// for the session it offers ([`crate::session::NO_SESSION`] if it offers none).
+    pub nonce: crate::session::Nonce,
+    /// The controller's Hello: the policy nonce it answers. The policy's: zeros.
+    pub echo: crate::session::Nonce,
 }
 
 /// Controller → policy: predict a chunk from this observation.
@@ -492,16 +499,21 @@ mod tests {
     #[test]
     fn hello_bytes() {
         let m = Message::Hello(Hello {
-            protocol_version: 2,
+            protocol_version: 3,
             dof: 20,
             h: 24,
             s: 4,
             frame_period_us: 100_000,
             servo_period_us: 4_000,
+            nonce: [0xa5; 16],
+            echo: [0x5a; 16],
         });
-        // 100000 = 0x186a0 → a0 8d 06; 4000 = 0xfa0 → a0 1f.
+        // 100000 = 0x186a0 → a0 8d 06; 4000 = 0xfa0 → a0 1f; the nonces raw, no count.
         let b = body(&m);
-        assert_eq!(b, [2, 20, 24, 4, 0xa0, 0x8d, 0x06, 0xa0, 0x1f]);
+        let mut expected = vec![3, 20, 24, 4, 0xa0, 0x8d, 0x06, 0xa0, 0x1f];
+        expected.extend([0xa5; 16]);
+        expected.extend([0x5a; 16]);
+        assert_eq!(b, expected);
         assert_eq!(Message::decode_body(Kind::Hello, &b), Ok(m));
     }
 

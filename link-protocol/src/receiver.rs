@@ -5,6 +5,12 @@
 //! (constant time) → replay window → reassembly → body (postcard) → shape → values.
 //! The replay window advances only once the MAC verified, so forged datagrams cannot
 //! move it.
+//!
+//! A Hello is verified with the static hello key of the peer's direction and skips the
+//! replay window (its freshness is its nonce); every other kind with the key of the open
+//! session, or of a session offered to the peer ([`Receiver::offer`]): the first datagram
+//! that verifies under an offered key opens that session ([`Receiver::opened`]), with
+//! fresh replay windows and reassembly buffers.
 
 use core::fmt;
 
@@ -15,6 +21,7 @@ use crate::header::{Header, HeaderError, Kind, HEADER_LEN};
 use crate::mac::{Key, MAC_LEN};
 use crate::message::{BodyError, Message, Reject, RejectReason};
 use crate::replay::{ReplayError, ReplayTable};
+use crate::session::CANDIDATES;
 use crate::validate::{LinkConfig, ValidationError};
 use crate::MAX_DATAGRAM;
 
@@ -38,12 +45,9 @@ pub enum DecodeError {
     UnknownKind,
     /// Fragment index, count and body length are inconsistent.
     BadFragment,
-    /// The MAC did not verify.
+    /// The MAC did not verify (under the hello key for a Hello; under the open or an
+    /// offered session's key otherwise).
     BadMac,
-    /// The MAC verified but the sender id is the receiver's own: a datagram it sent,
-    /// reflected back. Not the peer's, so told as [`RejectReason::BadMac`] and never
-    /// answered.
-    Reflected,
     /// Authenticated, but the counter was already accepted (duplicate or replay inside
     /// the window).
     Duplicate,
@@ -66,7 +70,7 @@ pub enum DecodeError {
 
 impl DecodeError {
     /// All variants, in check order.
-    pub const ALL: [DecodeError; 16] = [
+    pub const ALL: [DecodeError; 15] = [
         DecodeError::Truncated,
         DecodeError::Oversized,
         DecodeError::BadMagic,
@@ -74,7 +78,6 @@ impl DecodeError {
         DecodeError::UnknownKind,
         DecodeError::BadFragment,
         DecodeError::BadMac,
-        DecodeError::Reflected,
         DecodeError::Duplicate,
         DecodeError::TooOld,
         DecodeError::TooManySenders,
@@ -95,7 +98,7 @@ impl DecodeError {
             DecodeError::BadVersion => RejectReason::BadVersion,
             DecodeError::UnknownKind => RejectReason::UnknownKind,
             DecodeError::BadFragment => RejectReason::BadFragment,
-            DecodeError::BadMac | DecodeError::Reflected => RejectReason::BadMac,
+            DecodeError::BadMac => RejectReason::BadMac,
             DecodeError::Duplicate => RejectReason::Duplicate,
             DecodeError::TooOld => RejectReason::TooOld,
             DecodeError::TooManySenders => RejectReason::TooManySenders,
@@ -118,7 +121,6 @@ impl fmt::Display for DecodeError {
             DecodeError::UnknownKind => "unknown message kind",
             DecodeError::BadFragment => "inconsistent fragment fields",
             DecodeError::BadMac => "MAC did not verify",
-            DecodeError::Reflected => "the receiver's own sender id (reflected)",
             DecodeError::Duplicate => "duplicate counter",
             DecodeError::TooOld => "counter older than the replay window",
             DecodeError::TooManySenders => "too many senders",
@@ -187,7 +189,7 @@ pub struct LinkCounters {
     /// Fragmented messages dropped incomplete (timeout or eviction).
     pub incomplete_dropped: u64,
     /// Drops per [`DecodeError`], indexed as [`DecodeError::ALL`].
-    pub dropped: [u64; 16],
+    pub dropped: [u64; 15],
 }
 
 impl LinkCounters {
@@ -233,9 +235,12 @@ pub struct Received {
     pub message: Message,
 }
 
-/// The receiving side: key, replay windows, reassembly, configuration and counters.
+/// The receiving side: keys, replay windows, reassembly, configuration and counters.
 pub struct Receiver {
-    key: Key,
+    hello_key: Key,
+    session: Option<Key>,
+    offers: [Option<Key>; CANDIDATES],
+    opened: Option<usize>,
     config: LinkConfig,
     replay: ReplayTable<MAX_SENDERS>,
     reassembly: Reassembler<REASSEMBLY_SLOTS>,
@@ -243,15 +248,18 @@ pub struct Receiver {
     last_reject: Option<Reject>,
     pending_request_id: Option<u32>,
     refused_kind: Option<Kind>,
-    own_sender: Option<u8>,
 }
 
 impl Receiver {
-    /// A receiver checking against `config`.
+    /// A receiver checking against `config` that verifies Hellos with `hello_key` (the
+    /// peer's, [`crate::session::hello_key`]); no session is open yet.
     #[must_use]
-    pub fn new(key: Key, config: LinkConfig) -> Self {
+    pub fn new(hello_key: Key, config: LinkConfig) -> Self {
         Receiver {
-            key,
+            hello_key,
+            session: None,
+            offers: [None, None, None, None],
+            opened: None,
             config,
             replay: ReplayTable::new(),
             reassembly: Reassembler::new(),
@@ -259,17 +267,52 @@ impl Receiver {
             last_reject: None,
             pending_request_id: None,
             refused_kind: None,
-            own_sender: None,
         }
     }
 
-    /// Refuses every datagram carrying `sender`, the id this side sends with: its own
-    /// datagrams reflected back to it (by anyone, no key needed) are then dropped as
-    /// [`DecodeError::Reflected`] instead of being taken for the peer's.
+    /// This receiver with a session open under `key` (the peer's session key).
     #[must_use]
-    pub const fn refusing_own(mut self, sender: u8) -> Self {
-        self.own_sender = Some(sender);
+    pub fn with_session(mut self, key: Key) -> Self {
+        self.open(key);
         self
+    }
+
+    /// Opens a session under `key` (the peer's session key): offers are withdrawn, the
+    /// replay windows and the reassembly buffers start afresh (counters restart per
+    /// session; a message in progress is dropped, counted as incomplete).
+    pub fn open(&mut self, key: Key) {
+        self.session = Some(key);
+        self.offers = [None, None, None, None];
+        self.replay = ReplayTable::new();
+        self.reassembly.clear();
+        self.counters.incomplete_dropped = self.reassembly.dropped();
+    }
+
+    /// Closes the session: until another opens, only Hellos verify.
+    pub fn close(&mut self) {
+        self.session = None;
+        self.offers = [None, None, None, None];
+    }
+
+    /// Offers a session in `slot` (`< CANDIDATES`): datagrams the open session's key does
+    /// not verify are tried under `key`, and the first that verifies opens it.
+    pub fn offer(&mut self, slot: usize, key: Key) {
+        if let Some(o) = self.offers.get_mut(slot) {
+            *o = Some(key);
+        }
+    }
+
+    /// `true` while a session is open.
+    #[must_use]
+    pub const fn has_session(&self) -> bool {
+        self.session.is_some()
+    }
+
+    /// The slot of the offer the last datagram opened, if it opened one (whatever became
+    /// of its message afterwards).
+    #[must_use]
+    pub const fn opened(&self) -> Option<usize> {
+        self.opened
     }
 
     /// Counters so far.
@@ -299,11 +342,6 @@ impl Receiver {
         self.refused_kind
     }
 
-    /// Forgets the replay window of `sender` (operator-driven, after a peer re-keyed).
-    pub fn forget_sender(&mut self, sender: u8) {
-        self.replay.forget(sender);
-    }
-
     /// Drops partly reassembled messages older than the reassembly timeout.
     pub fn poll(&mut self, now: Instant) {
         self.reassembly.expire(now, self.config.reassembly_timeout);
@@ -321,6 +359,7 @@ impl Receiver {
         self.last_reject = None;
         self.pending_request_id = None;
         self.refused_kind = None;
+        self.opened = None;
         let mut authenticated: Option<Header> = None;
         let result = self.receive_inner(now, datagram, &mut authenticated);
         self.counters.incomplete_dropped = self.reassembly.dropped();
@@ -363,16 +402,31 @@ impl Receiver {
             return Err(DecodeError::Oversized);
         }
         let (signed, tag) = datagram.split_at(HEADER_LEN + payload_len);
-        if !self.key.verify(signed, tag) {
-            return Err(DecodeError::BadMac);
+        let payload = signed.get(HEADER_LEN..).unwrap_or(&[]);
+        if header.kind == Kind::Hello {
+            return self.hello(header, signed, tag, payload).map(Some);
         }
-        if self.own_sender == Some(header.sender) {
-            return Err(DecodeError::Reflected);
+        if !self.session.as_ref().is_some_and(|k| k.verify(signed, tag)) {
+            let slot = self
+                .offers
+                .iter()
+                .position(|o| o.as_ref().is_some_and(|k| k.verify(signed, tag)));
+            match slot.and_then(|i| {
+                self.offers
+                    .get_mut(i)
+                    .and_then(Option::take)
+                    .map(|k| (i, k))
+            }) {
+                Some((i, key)) => {
+                    self.open(key);
+                    self.opened = Some(i);
+                }
+                None => return Err(DecodeError::BadMac),
+            }
         }
         *authenticated = Some(header);
         self.replay.accept(header.sender, header.counter)?;
         self.counters.datagrams_accepted = self.counters.datagrams_accepted.saturating_add(1);
-        let payload = signed.get(HEADER_LEN..).unwrap_or(&[]);
         let message = if header.fragment_count == 1 {
             Message::decode_body(header.kind, payload)?
         } else {
@@ -381,11 +435,36 @@ impl Receiver {
                 Some((kind, body)) => Message::decode_body(kind, body)?,
             }
         };
-        if let Err(e) = self.config.validate(&message) {
+        self.check(&message)?;
+        Ok(Some(Received { header, message }))
+    }
+
+    /// A Hello: one fragment, the hello key, no replay window (its nonces make it fresh),
+    /// never answered with a Reject (it is outside any session).
+    fn hello(
+        &mut self,
+        header: Header,
+        signed: &[u8],
+        tag: &[u8],
+        payload: &[u8],
+    ) -> Result<Received, DecodeError> {
+        if header.fragment_count != 1 {
+            return Err(DecodeError::BadFragment);
+        }
+        if !self.hello_key.verify(signed, tag) {
+            return Err(DecodeError::BadMac);
+        }
+        self.counters.datagrams_accepted = self.counters.datagrams_accepted.saturating_add(1);
+        let message = Message::decode_body(Kind::Hello, payload)?;
+        self.check(&message)?;
+        Ok(Received { header, message })
+    }
+
+    fn check(&mut self, message: &Message) -> Result<(), DecodeError> {
+        self.config.validate(message).map_err(|e| {
             self.pending_request_id = message.request_id();
             self.refused_kind = Some(message.kind());
-            return Err(e.into());
-        }
-        Ok(Some(Received { header, message }))
+            e.into()
+        })
     }
 }

@@ -16,6 +16,8 @@ pub enum EncodeError {
     BodyTooLarge,
     /// The counter would pass `u64::MAX`.
     CounterExhausted,
+    /// No session is open to send in (only Hellos go out before the handshake).
+    NoSession,
 }
 
 impl fmt::Display for EncodeError {
@@ -24,6 +26,7 @@ impl fmt::Display for EncodeError {
             EncodeError::BufferTooSmall => "output buffer too small",
             EncodeError::BodyTooLarge => "message body too large",
             EncodeError::CounterExhausted => "datagram counter exhausted",
+            EncodeError::NoSession => "no session open",
         })
     }
 }
@@ -51,10 +54,9 @@ pub const fn encoded_len(body_len: usize) -> usize {
 }
 
 impl Sender {
-    /// A sender with id `id` whose first datagram carries `first_counter`.
-    ///
-    /// Counters must never repeat under one key: a sender without persistent storage
-    /// should start from a value that grows across restarts (see `docs/protocol.md`).
+    /// A sender with id `id` whose first datagram carries `first_counter`, authenticating
+    /// with `key` (a session key: counters start at 1 with every session; a hello key:
+    /// every Hello carries counter 0).
     #[must_use]
     pub const fn new(key: Key, id: u8, first_counter: u64) -> Self {
         Sender {
@@ -159,7 +161,7 @@ mod tests {
         assert_eq!(n, 16 + 1 + 16);
         assert_eq!(
             &out[..17],
-            &[0x53, 2, 4, 1, 5, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0, 1]
+            &[0x53, 3, 4, 1, 5, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0, 1]
         );
         assert_eq!(&out[17..33], &Key::new([7; 32]).tag(&out[..17]));
         assert_eq!(s.next_counter(), 6);

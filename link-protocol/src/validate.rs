@@ -132,7 +132,9 @@ impl LinkConfig {
     }
 
     fn hello(&self, m: &Hello) -> Result<(), ValidationError> {
-        if m.dof != self.dof || m.h != self.h || m.s == 0 || m.s > m.h {
+        // Whether it is this robot's (DoF, H, s, periods) is the handshake's to judge: a
+        // Hello of another robot is answered with one that says so.
+        if m.dof == 0 || m.h == 0 || m.s == 0 || m.s > m.h {
             return Err(ValidationError::WrongShape);
         }
         if m.servo_period_us == 0

@@ -16,8 +16,10 @@ fn config() -> LinkConfig {
         .unwrap()
 }
 
+/// A receiver whose hello key and session key are both `KEY` (the derivation is
+/// `session`'s; here one key stands for both).
 fn receiver() -> Receiver {
-    Receiver::new(Key::new(KEY), config())
+    Receiver::new(Key::new(KEY), config()).with_session(Key::new(KEY))
 }
 
 fn sender(first: u64) -> Sender {
@@ -72,6 +74,8 @@ fn all_messages() -> Vec<Message> {
             s: 4,
             frame_period_us: 100_000,
             servo_period_us: 4_000,
+            nonce: [1; 16],
+            echo: NO_SESSION,
         }),
         request(),
         chunk(|j, i| (j as f32 - i as f32) / 16.0),
@@ -158,7 +162,7 @@ fn default_chunk_needs_two_fragments_max_chunk_three() {
     assert_eq!(dgs[1].len(), 16 + (1928 - 1440) + 16);
 
     let cfg = LinkConfig::new(32, 32).unwrap();
-    let mut r = Receiver::new(Key::new(KEY), cfg);
+    let mut r = Receiver::new(Key::new(KEY), cfg).with_session(Key::new(KEY));
     let big = Message::Chunk(Chunk {
         request_id: 1,
         t_obs_us: 2,
@@ -310,8 +314,70 @@ fn too_many_senders() {
     }
     let d = one(&mut Sender::new(Key::new(KEY), 4, 1), &sync_req());
     expect(&mut r, &d, DecodeError::TooManySenders);
-    r.forget_sender(0);
+    // A new session starts with empty windows.
+    r.open(Key::new(KEY));
     assert!(r.receive(Instant::ZERO, &d).unwrap().is_some());
+}
+
+#[test]
+fn hellos_skip_the_replay_window_and_are_one_fragment() {
+    let mut r = receiver();
+    let hello = all_messages().remove(0);
+    let d = one(&mut Sender::new(Key::new(KEY), 1, 0), &hello);
+    for _ in 0..3 {
+        assert!(r.receive(Instant::ZERO, &d).unwrap().is_some());
+    }
+    assert_eq!(r.last_reject(), None);
+    // A Hello claiming two fragments is refused before the MAC.
+    let mut two = d.clone();
+    two[13] = 2;
+    expect(&mut r, &two, DecodeError::BadFragment);
+    // Nor is it ever answered when refused.
+    let mut bad = d.clone();
+    let last = bad.len() - 1;
+    bad[last] ^= 1;
+    expect(&mut r, &bad, DecodeError::BadMac);
+    assert_eq!(r.last_reject(), None);
+}
+
+#[test]
+fn an_offered_session_opens_with_its_first_datagram() {
+    let hello = Key::new([1; 32]);
+    let (old, new) = (Key::new([2; 32]), Key::new([3; 32]));
+    let mut r = Receiver::new(hello.clone(), config());
+    // No session: data datagrams fail the MAC, Hellos pass.
+    let d_old = one(&mut Sender::new(old.clone(), 1, 1), &sync_req());
+    expect(&mut r, &d_old, DecodeError::BadMac);
+    assert!(r
+        .receive(
+            Instant::ZERO,
+            &one(&mut Sender::new(hello, 1, 0), &all_messages()[0])
+        )
+        .unwrap()
+        .is_some());
+    r.open(old.clone());
+    assert!(r.receive(Instant::ZERO, &d_old).unwrap().is_some());
+    // A session offered in slot 2: the open one goes on until a datagram verifies under
+    // the offer, which then is the session, with fresh windows (counter 1 again).
+    r.offer(2, new.clone());
+    let d_old2 = one(&mut Sender::new(old.clone(), 1, 2), &sync_req());
+    assert!(r.receive(Instant::ZERO, &d_old2).unwrap().is_some());
+    assert_eq!(r.opened(), None);
+    let d_new = one(&mut Sender::new(new.clone(), 1, 1), &sync_req());
+    assert!(r.receive(Instant::ZERO, &d_new).unwrap().is_some());
+    assert_eq!(r.opened(), Some(2));
+    assert!(r.has_session());
+    // The old session's datagrams no longer verify; the offer is gone.
+    let d_old3 = one(&mut Sender::new(old, 1, 3), &sync_req());
+    expect(&mut r, &d_old3, DecodeError::BadMac);
+    expect(&mut r, &d_new, DecodeError::Duplicate);
+    assert_eq!(r.opened(), None);
+    r.close();
+    expect(
+        &mut r,
+        &one(&mut Sender::new(new, 1, 2), &sync_req()),
+        DecodeError::BadMac,
+    );
 }
 
 #[test]
@@ -383,16 +449,28 @@ fn shape_non_finite_and_limits() {
     let dgs = encode(&mut s, &Message::InferenceRequest(q));
     assert_eq!(r.receive(Instant::ZERO, &dgs[0]), Ok(None));
     expect(&mut r, &dgs[1], DecodeError::OutOfLimits);
-    // A Hello for another robot.
-    let hello = Message::Hello(Hello {
-        protocol_version: VERSION,
-        dof: 7,
-        h: 24,
-        s: 4,
-        frame_period_us: 100_000,
-        servo_period_us: 4_000,
-    });
-    expect(&mut r, &one(&mut s, &hello), DecodeError::WrongShape);
+    // A Hello of another robot passes (the handshake judges it), one with s > h does not.
+    let hello = |dof, s| {
+        Message::Hello(Hello {
+            protocol_version: VERSION,
+            dof,
+            h: 24,
+            s,
+            frame_period_us: 100_000,
+            servo_period_us: 4_000,
+            nonce: [1; 16],
+            echo: NO_SESSION,
+        })
+    };
+    assert!(r
+        .receive(Instant::ZERO, &one(&mut s, &hello(7, 4)))
+        .unwrap()
+        .is_some());
+    expect(
+        &mut r,
+        &one(&mut s, &hello(20, 25)),
+        DecodeError::WrongShape,
+    );
 }
 
 #[test]

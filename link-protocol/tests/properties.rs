@@ -12,7 +12,7 @@ use seam_link_protocol::*;
 const KEY: [u8; 32] = [0x5a; 32];
 
 fn receiver() -> Receiver {
-    Receiver::new(Key::new(KEY), LinkConfig::new(4, 6).unwrap())
+    Receiver::new(Key::new(KEY), LinkConfig::new(4, 6).unwrap()).with_session(Key::new(KEY))
 }
 
 fn valid_datagrams() -> Vec<Vec<u8>> {
@@ -130,7 +130,7 @@ proptest! {
         let bad = apply(&dgs[k], &m);
         prop_assume!(bad != dgs[k]);
         dgs[k] = bad;
-        let mut r = Receiver::new(Key::new(KEY), cfg);
+        let mut r = Receiver::new(Key::new(KEY), cfg).with_session(Key::new(KEY));
         for d in &dgs {
             prop_assert!(!matches!(r.receive(Instant::ZERO, d), Ok(Some(_))));
         }

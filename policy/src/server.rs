@@ -5,9 +5,13 @@
 //! [`PolicyEndpoint::on_datagram`], datagrams out through a `tx` callback, time passed in on
 //! the policy host's own clock. It
 //!
-//! - sends its [`Hello`] until the controller answers with its own, and a
-//!   [`TimeSyncRequest`] every sync period; the replies feed a [`ClockSync`] that maps the
-//!   host's clock to the controller's (the controller is the time master);
+//! - opens a session ([`Initiator`]): sends its [`Hello`] with a fresh nonce until the
+//!   controller's Hello answers it, then sends every message under the session's keys,
+//!   and starts a new handshake when the controller has been silent for the session
+//!   timeout (it restarted, or the link broke);
+//! - sends a [`TimeSyncRequest`] every sync period in the session; the replies feed a
+//!   [`ClockSync`] that maps the host's clock to the controller's (the controller is the
+//!   time master);
 //! - decodes and checks every datagram with a [`Receiver`] (MAC, replay window, shape,
 //!   values), handing up [`InferenceRequest`]s, the controller's [`Status`] and [`Reject`]s;
 //! - encodes [`Chunk`]s, fragmented as needed.
@@ -19,15 +23,19 @@
 use core::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use rand_chacha::rand_core::{RngCore, SeedableRng};
+use rand_chacha::ChaCha20Rng;
 use seam_hal::time::{Clock, SystemClock};
 use seam_hal::udp::UdpLink;
+use seam_hal::CryptoRng;
 use seam_hal::{Duration, Instant};
 use seam_link_protocol::header::Kind;
+use seam_link_protocol::session::{hello_key, HandshakeError, Initiator, Role};
 use seam_link_protocol::timesync::{ClockSync, Sample, SyncError};
 use seam_link_protocol::{
     datagrams, Chunk, DecodeError, EncodeError, Hello, InferenceRequest, Key, LinkConfig,
     LinkCounters, Message, Receiver, Reject, Sender, Status, TimeSyncRequest, MAX_DATAGRAM,
-    MAX_FRAGMENTS, MAX_PLAN,
+    MAX_FRAGMENTS, MAX_PLAN, NO_SESSION,
 };
 
 use crate::chunk::{ChunkRequest, DenoiseMethod};
@@ -44,11 +52,12 @@ const OUTSTANDING: usize = 16;
 pub struct EndpointConfig {
     /// Sender id of the policy's datagrams (1 by convention; the controller uses 0).
     pub sender_id: u8,
-    /// Counter of the first datagram; must grow across restarts under one key (for
-    /// example `unix_seconds << 32`).
-    pub first_counter: u64,
     /// How often the Hello is repeated until the controller's Hello arrives.
     pub hello_period: Duration,
+    /// A session the controller has been silent in for this long is closed and a new
+    /// handshake begins (the controller sends Telemetry every 100 ms and Status every
+    /// second).
+    pub session_timeout: Duration,
     /// Period of the time-sync requests.
     pub sync_period: Duration,
 }
@@ -57,8 +66,8 @@ impl Default for EndpointConfig {
     fn default() -> Self {
         EndpointConfig {
             sender_id: 1,
-            first_counter: 1,
             hello_period: Duration::from_secs(1),
+            session_timeout: Duration::from_secs(3),
             sync_period: Duration::from_millis(500),
         }
     }
@@ -69,7 +78,7 @@ impl Default for EndpointConfig {
 pub enum PolicyEvent {
     /// An authenticated fragment of a message not yet complete.
     Fragment,
-    /// The controller's Hello.
+    /// The controller's Hello: the session is open.
     Hello(Hello),
     /// A request to answer with a chunk.
     Request(Box<InferenceRequest>),
@@ -92,8 +101,12 @@ pub enum EndpointError {
     UnsolicitedSync,
     /// A time-sync reply with inconsistent timestamps.
     Sync(SyncError),
-    /// The controller's Hello names another frame period or protocol version.
-    HelloMismatch,
+    /// The controller's Hello names another robot (DoF, H, s, periods) or version: the
+    /// controller refused ours, or would.
+    HelloMismatch(Hello),
+    /// A controller Hello that opened no session (it answers another handshake, or the
+    /// controller refused without saying why).
+    Handshake(HandshakeError),
 }
 
 impl fmt::Display for EndpointError {
@@ -102,9 +115,12 @@ impl fmt::Display for EndpointError {
             EndpointError::Decode(e) => write!(f, "link: {e}"),
             EndpointError::UnsolicitedSync => f.write_str("time-sync reply to no request"),
             EndpointError::Sync(e) => write!(f, "time sync: {e}"),
-            EndpointError::HelloMismatch => {
-                f.write_str("controller Hello with another frame period or version")
-            }
+            EndpointError::HelloMismatch(h) => write!(
+                f,
+                "the controller is another robot: protocol {}, dof {}, h {}, s {}, frame period {} us, servo period {} us",
+                h.protocol_version, h.dof, h.h, h.s, h.frame_period_us, h.servo_period_us
+            ),
+            EndpointError::Handshake(e) => write!(f, "handshake: {e}"),
         }
     }
 }
@@ -122,6 +138,10 @@ impl From<DecodeError> for EndpointError {
 pub struct EndpointCounters {
     /// Hellos sent.
     pub hellos_sent: u64,
+    /// Sessions opened.
+    pub sessions: u64,
+    /// Sessions closed because the controller fell silent.
+    pub sessions_lost: u64,
     /// Time-sync requests sent.
     pub syncs_sent: u64,
     /// Time-sync replies folded into the clock estimate.
@@ -143,7 +163,11 @@ pub struct EndpointCounters {
 /// The policy end of the upstream link.
 pub struct PolicyEndpoint {
     config: EndpointConfig,
-    sender: Sender,
+    initiator: Initiator,
+    hello_key: Key,
+    rng: ChaCha20Rng,
+    sender: Option<Sender>,
+    last_heard: Option<Instant>,
     receiver: Receiver,
     hello: Hello,
     peer_hello: Option<Hello>,
@@ -169,14 +193,29 @@ impl fmt::Debug for PolicyEndpoint {
 }
 
 impl PolicyEndpoint {
-    /// An endpoint that checks the controller's messages against `link` and introduces
-    /// itself with `hello`.
+    /// An endpoint on the link key `key` that checks the controller's messages against
+    /// `link` and introduces itself with `hello` (its nonces are the handshake's). Its
+    /// handshake nonces come from a generator seeded from `entropy` (`OsRng` on a host).
     #[must_use]
-    pub fn new(key: Key, link: LinkConfig, hello: Hello, config: EndpointConfig) -> Self {
+    pub fn new(
+        key: Key,
+        link: LinkConfig,
+        hello: Hello,
+        config: EndpointConfig,
+        entropy: &mut (impl RngCore + CryptoRng),
+    ) -> Self {
+        let mut seed = [0u8; 32];
+        entropy.fill_bytes(&mut seed);
+        let mut rng = ChaCha20Rng::from_seed(seed);
+        let nonce = fresh_nonce(&mut rng);
         PolicyEndpoint {
             config,
-            sender: Sender::new(key.clone(), config.sender_id, config.first_counter),
-            receiver: Receiver::new(key, link).refusing_own(config.sender_id),
+            hello_key: hello_key(&key, Role::Policy),
+            receiver: Receiver::new(hello_key(&key, Role::Controller), link),
+            initiator: Initiator::new(key, nonce),
+            rng,
+            sender: None,
+            last_heard: None,
             hello,
             peer_hello: None,
             sync: ClockSync::new(SYNC_BEST),
@@ -191,10 +230,16 @@ impl PolicyEndpoint {
         }
     }
 
-    /// The controller's Hello, once received.
+    /// The controller's Hello of the open session.
     #[must_use]
     pub fn peer_hello(&self) -> Option<Hello> {
         self.peer_hello
+    }
+
+    /// `true` while a session is open.
+    #[must_use]
+    pub fn has_session(&self) -> bool {
+        self.sender.is_some()
     }
 
     /// The latest Status from the controller.
@@ -239,17 +284,39 @@ impl PolicyEndpoint {
         self.sync.to_local(controller_us)
     }
 
-    /// Sends what is due at local time `now`: the Hello (until the controller's arrived)
-    /// and a time-sync request. Call often (every few milliseconds).
+    /// Sends what is due at local time `now`: the Hello (until a session is open), and
+    /// in the session a time-sync request; closes a session the controller has been silent
+    /// in for the session timeout. Call often (every few milliseconds).
     ///
     /// # Errors
     /// [`EncodeError`] if a message could not be encoded (the counter ran out).
     pub fn poll(&mut self, now: Instant, tx: &mut dyn FnMut(&[u8])) -> Result<(), EncodeError> {
         self.receiver.poll(now);
-        if self.peer_hello.is_none() && self.next_hello.is_none_or(|t| now >= t) {
-            self.send(&Message::Hello(self.hello), tx)?;
-            self.counters.hellos_sent += 1;
-            self.next_hello = Some(now + self.config.hello_period);
+        let silent = self
+            .last_heard
+            .is_some_and(|t| now.signed_since(t) > self.config.session_timeout);
+        if self.sender.is_some() && silent {
+            self.sender = None;
+            self.receiver.close();
+            self.peer_hello = None;
+            self.last_heard = None;
+            self.initiator.restart(fresh_nonce(&mut self.rng));
+            self.next_hello = None;
+            self.counters.sessions_lost += 1;
+        }
+        if self.sender.is_none() {
+            if self.next_hello.is_none_or(|t| now >= t) {
+                let hello = Message::Hello(Hello {
+                    nonce: self.initiator.nonce(),
+                    echo: NO_SESSION,
+                    ..self.hello
+                });
+                let mut sender = Sender::new(self.hello_key.clone(), self.config.sender_id, 0);
+                self.emit(&mut sender, &hello, tx)?;
+                self.counters.hellos_sent += 1;
+                self.next_hello = Some(now + self.config.hello_period);
+            }
+            return Ok(());
         }
         if self.next_sync.is_none_or(|t| now >= t) {
             let t1 = now.as_micros();
@@ -279,16 +346,46 @@ impl PolicyEndpoint {
         datagram: &[u8],
     ) -> Result<PolicyEvent, EndpointError> {
         let Some(rx) = self.receiver.receive(now, datagram)? else {
+            self.last_heard = Some(now);
             return Ok(PolicyEvent::Fragment);
         };
+        if rx.header.kind != Kind::Hello {
+            self.last_heard = Some(now);
+        }
         Ok(match rx.message {
             Message::Hello(h) => {
-                if h.frame_period_us != self.hello.frame_period_us
-                    || h.protocol_version != self.hello.protocol_version
-                {
-                    return Err(EndpointError::HelloMismatch);
+                let mine = self.hello;
+                let same = |x: &Hello| {
+                    (
+                        x.protocol_version,
+                        x.dof,
+                        x.h,
+                        x.s,
+                        x.frame_period_us,
+                        x.servo_period_us,
+                    )
+                };
+                if same(&h) != same(&mine) {
+                    // Only an answer to this attempt says the controller is another robot;
+                    // an old Hello of another configuration, replayed, says nothing.
+                    if h.echo == self.initiator.nonce() {
+                        return Err(EndpointError::HelloMismatch(h));
+                    }
+                    return Err(EndpointError::Handshake(HandshakeError::Unsolicited));
                 }
-                self.peer_hello = Some(h);
+                match self.initiator.on_hello(&h.echo, &h.nonce) {
+                    Ok(Some(keys)) => {
+                        self.receiver.open(keys.rx);
+                        self.sender = Some(Sender::new(keys.tx, self.config.sender_id, 1));
+                        self.last_heard = Some(now);
+                        self.peer_hello = Some(h);
+                        self.outstanding = [None; OUTSTANDING];
+                        self.next_sync = None;
+                        self.counters.sessions += 1;
+                    }
+                    Ok(None) => {}
+                    Err(e) => return Err(EndpointError::Handshake(e)),
+                }
                 PolicyEvent::Hello(h)
             }
             Message::InferenceRequest(r) => {
@@ -348,7 +445,22 @@ impl PolicyEndpoint {
     /// # Errors
     /// [`EncodeError`] if it could not be encoded.
     pub fn send(&mut self, msg: &Message, tx: &mut dyn FnMut(&[u8])) -> Result<usize, EncodeError> {
-        let used = match self.sender.encode(msg, &mut self.buf) {
+        let Some(mut sender) = self.sender.take() else {
+            self.counters.send_errors += 1;
+            return Err(EncodeError::NoSession);
+        };
+        let r = self.emit(&mut sender, msg, tx);
+        self.sender = Some(sender);
+        r
+    }
+
+    fn emit(
+        &mut self,
+        sender: &mut Sender,
+        msg: &Message,
+        tx: &mut dyn FnMut(&[u8]),
+    ) -> Result<usize, EncodeError> {
+        let used = match sender.encode(msg, &mut self.buf) {
             Ok(n) => n,
             Err(e) => {
                 self.counters.send_errors += 1;
@@ -362,6 +474,14 @@ impl PolicyEndpoint {
         }
         Ok(n)
     }
+}
+
+fn fresh_nonce(rng: &mut ChaCha20Rng) -> [u8; 16] {
+    let mut n = NO_SESSION;
+    while n == NO_SESSION {
+        rng.fill_bytes(&mut n);
+    }
+    n
 }
 
 /// The policy's request for a wire request (`beta` for `infer`).
@@ -544,6 +664,8 @@ fn send_one(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand_chacha::rand_core::SeedableRng;
+    use seam_link_protocol::session::{Answer, Responder};
     use seam_link_protocol::{Method, TimeSyncReply, VERSION};
 
     const KEY: [u8; 32] = [0x42; 32];
@@ -558,6 +680,8 @@ mod tests {
             s: 2,
             frame_period_us: 100_000,
             servo_period_us: 4_000,
+            nonce: NO_SESSION,
+            echo: NO_SESSION,
         }
     }
 
@@ -567,13 +691,24 @@ mod tests {
             LinkConfig::new(DOF, H).unwrap(),
             hello(),
             EndpointConfig::default(),
+            &mut ChaCha20Rng::seed_from_u64(1),
         )
     }
 
-    /// The controller's end, built from the codec alone.
+    fn polled(ep: &mut PolicyEndpoint, ms: u64) -> Vec<Vec<u8>> {
+        let mut out = Vec::new();
+        ep.poll(Instant::from_millis(ms), &mut |d| out.push(d.to_vec()))
+            .unwrap();
+        out
+    }
+
+    /// The controller's end, built from the link crate alone (its handshake responder).
     struct Controller {
-        tx: Sender,
+        responder: Responder,
+        hello_tx: Key,
+        tx: Option<Sender>,
         rx: Receiver,
+        next_nonce: u8,
     }
 
     impl Controller {
@@ -583,53 +718,120 @@ mod tests {
                 .with_limits(&[-1.0; 3], &[1.0; 3], 0.0)
                 .unwrap();
             Controller {
-                tx: Sender::new(Key::new(KEY), 0, 1),
-                rx: Receiver::new(Key::new(KEY), link),
+                responder: Responder::new(Key::new(KEY)),
+                hello_tx: hello_key(&Key::new(KEY), Role::Controller),
+                tx: None,
+                rx: Receiver::new(hello_key(&Key::new(KEY), Role::Policy), link),
+                next_nonce: 0x70,
             }
         }
         fn encode(&mut self, m: &Message) -> Vec<Vec<u8>> {
             let mut buf = vec![0u8; MAX_FRAGMENTS * MAX_DATAGRAM];
-            let n = self.tx.encode(m, &mut buf).unwrap();
+            let n = self.tx.as_mut().unwrap().encode(m, &mut buf).unwrap();
             datagrams(&buf[..n]).map(<[u8]>::to_vec).collect()
         }
+        /// The controller's Hello with `nonce`, answering `echo`.
+        fn hello(&self, nonce: [u8; 16], echo: [u8; 16]) -> Vec<u8> {
+            let mut buf = vec![0u8; MAX_DATAGRAM];
+            let m = Message::Hello(Hello {
+                nonce,
+                echo,
+                ..hello()
+            });
+            let n = Sender::new(self.hello_tx.clone(), 0, 0)
+                .encode(&m, &mut buf)
+                .unwrap();
+            buf[..n].to_vec()
+        }
+        /// Decodes `ds`: a policy Hello is answered with an offer (into `replies`), the
+        /// first datagram under an offered key opens the session.
+        fn receive(&mut self, ds: &[Vec<u8>], replies: &mut Vec<Vec<u8>>) -> Vec<Message> {
+            let mut got = Vec::new();
+            for d in ds {
+                let r = self.rx.receive(Instant::ZERO, d);
+                if let Some(slot) = self.rx.opened() {
+                    let keys = self.responder.take_up(slot).unwrap();
+                    self.tx = Some(Sender::new(keys.tx, 0, 1));
+                }
+                let Ok(Some(r)) = r else { continue };
+                if let Message::Hello(h) = r.message {
+                    let n = self.next_nonce;
+                    let answer = self
+                        .responder
+                        .answer(Instant::ZERO, &h.nonce, &mut || [n; 16]);
+                    let nonce = match answer {
+                        Answer::New { slot, nonce, rx } => {
+                            self.rx.offer(slot, rx);
+                            self.next_nonce += 1;
+                            Some(nonce)
+                        }
+                        Answer::Open(n) | Answer::Repeat(n) => Some(n),
+                        Answer::Suppressed => None,
+                    };
+                    if let Some(nonce) = nonce {
+                        replies.push(self.hello(nonce, h.nonce));
+                    }
+                }
+                got.push(r.message);
+            }
+            got
+        }
         fn decode(&mut self, ds: &[Vec<u8>]) -> Vec<Message> {
-            ds.iter()
-                .filter_map(|d| self.rx.receive(Instant::ZERO, d).unwrap())
-                .map(|r| r.message)
-                .collect()
+            self.receive(ds, &mut Vec::new())
         }
     }
 
-    fn request(id: u32) -> InferenceRequest {
-        InferenceRequest {
-            request_id: id,
-            t_obs_us: 7_000_000,
-            d_est: 2,
-            s: 2,
-            h: H,
-            method: Method::Infer,
-            state: seam_link_protocol::heapless::Vec::from_slice(&[0.1, -0.2, 0.3]).unwrap(),
-            plan: seam_link_protocol::heapless::Vec::from_slice(&[0.1, -0.2, 0.3, 0.2, -0.1, 0.3])
-                .unwrap(),
-            weights: seam_link_protocol::heapless::Vec::from_slice(&[1.0, 1.0, 0.5, 0.0, 0.0, 0.0])
-                .unwrap(),
+    /// Runs the handshake at `ms`: Hello, the controller's answer, the first time-sync
+    /// request in the session (which opens it at the controller).
+    fn open(ep: &mut PolicyEndpoint, ctl: &mut Controller, ms: u64) {
+        let mut replies = Vec::new();
+        let sent = ctl.receive(&polled(ep, ms), &mut replies);
+        assert!(matches!(sent[..], [Message::Hello(_)]), "{sent:?}");
+        for d in &replies {
+            assert!(matches!(
+                ep.on_datagram(Instant::from_millis(ms), d),
+                Ok(PolicyEvent::Hello(_))
+            ));
         }
+        assert!(ep.has_session());
+        let sent = ctl.decode(&polled(ep, ms));
+        assert!(
+            matches!(sent[..], [Message::TimeSyncRequest(_)]),
+            "{sent:?}"
+        );
+        assert!(ctl.tx.is_some(), "the session opened at the controller");
     }
 
     #[test]
     fn hello_until_answered_then_clock_sync() {
         let mut ep = endpoint();
         let mut ctl = Controller::new();
-        let mut out = Vec::new();
-        ep.poll(Instant::from_millis(0), &mut |d| out.push(d.to_vec()))
-            .unwrap();
-        let sent = ctl.decode(&out);
-        assert_eq!(sent.len(), 2);
-        assert_eq!(sent[0], Message::Hello(hello()));
-        let Message::TimeSyncRequest(req) = sent[1] else {
-            panic!("{:?}", sent[1]);
+        // No session: the Hello alone, repeated every second with the same nonce.
+        let first = ctl.decode(&polled(&mut ep, 0));
+        let [Message::Hello(h0)] = first[..] else {
+            panic!("{first:?}");
         };
-        assert_eq!(req.t1_us, 0);
+        assert_ne!(h0.nonce, NO_SESSION);
+        assert_eq!(
+            Hello {
+                nonce: NO_SESSION,
+                ..h0
+            },
+            hello()
+        );
+        assert!(polled(&mut ep, 600).is_empty());
+        let again = ctl.decode(&polled(&mut ep, 1_000));
+        assert!(matches!(again[..], [Message::Hello(h)] if h.nonce == h0.nonce));
+        // A controller Hello answering another nonce opens nothing.
+        let stray = ctl.hello([9; 16], [1; 16]);
+        assert_eq!(
+            ep.on_datagram(Instant::from_millis(1_000), &stray),
+            Err(EndpointError::Handshake(HandshakeError::Unsolicited))
+        );
+        assert!(!ep.has_session());
+        let mut ep = endpoint();
+        let mut ctl = Controller::new();
+        open(&mut ep, &mut ctl, 0);
         // The controller's clock runs 5 s ahead; 2 ms each way, 0.1 ms turnaround.
         let reply = TimeSyncReply {
             t1_us: 0,
@@ -650,42 +852,102 @@ mod tests {
             ep.on_datagram(Instant::from_micros(4_200), &d[0]),
             Err(EndpointError::UnsolicitedSync)
         );
-        // Before the controller's Hello the Hello is repeated every second.
-        out.clear();
-        ep.poll(Instant::from_millis(600), &mut |d| out.push(d.to_vec()))
-            .unwrap();
+        // In the session: time sync every 0.5 s, no Hello.
         assert!(matches!(
-            ctl.decode(&out)[..],
+            ctl.decode(&polled(&mut ep, 600))[..],
             [Message::TimeSyncRequest(_)]
         ));
-        out.clear();
-        ep.poll(Instant::from_millis(1_000), &mut |d| out.push(d.to_vec()))
-            .unwrap();
-        assert!(
-            matches!(ctl.decode(&out)[..], [Message::Hello(_)]),
-            "the next sync is due at 1.1 s"
-        );
-        let d = ctl.encode(&Message::Hello(hello()));
-        assert_eq!(
-            ep.on_datagram(Instant::from_millis(1_001), &d[0]),
-            Ok(PolicyEvent::Hello(hello()))
-        );
-        out.clear();
-        ep.poll(Instant::from_millis(2_000), &mut |d| out.push(d.to_vec()))
-            .unwrap();
-        assert!(matches!(
-            ctl.decode(&out)[..],
-            [Message::TimeSyncRequest(_)]
-        ));
-        assert_eq!(ep.counters().hellos_sent, 2);
+        assert_eq!(ep.counters().hellos_sent, 1);
         assert_eq!(ep.counters().syncs_used, 1);
         assert_eq!(ep.counters().syncs_refused, 1);
+    }
+
+    #[test]
+    fn a_silent_controller_closes_the_session() {
+        let mut ep = endpoint();
+        let mut ctl = Controller::new();
+        open(&mut ep, &mut ctl, 0);
+        let first = ctl.rx.counters().messages;
+        let late = ctl.encode(&Message::TimeSyncReply(TimeSyncReply {
+            t1_us: 0,
+            t2_us: 1,
+            t3_us: 1,
+        }));
+        // 3 s of silence: the next poll starts a new handshake under a new nonce.
+        let sent = ctl.decode(&polled(&mut ep, 3_001));
+        let [Message::Hello(h)] = sent[..] else {
+            panic!("{sent:?}");
+        };
+        assert!(!ep.has_session());
+        assert_eq!(ep.counters().sessions_lost, 1);
+        assert_ne!(h.nonce, NO_SESSION);
+        // Datagrams of the closed session no longer verify.
+        assert_eq!(
+            ep.on_datagram(Instant::from_millis(3_002), &late[0]),
+            Err(EndpointError::Decode(DecodeError::BadMac))
+        );
+        assert!(ctl.rx.counters().messages > first);
+    }
+
+    #[test]
+    fn a_controller_of_another_robot_is_reported() {
+        let mut ep = endpoint();
+        let ctl = Controller::new();
+        let mine = polled(&mut ep, 0);
+        let nonce = match Message::decode_body(Kind::Hello, &mine[0][16..mine[0].len() - 16]) {
+            Ok(Message::Hello(h)) => h.nonce,
+            other => panic!("{other:?}"),
+        };
+        let other = Hello {
+            s: 3,
+            nonce: NO_SESSION,
+            echo: nonce,
+            ..hello()
+        };
+        let mut buf = vec![0u8; MAX_DATAGRAM];
+        let n = Sender::new(ctl.hello_tx.clone(), 0, 0)
+            .encode(&Message::Hello(other), &mut buf)
+            .unwrap();
+        assert_eq!(
+            ep.on_datagram(Instant::from_millis(1), &buf[..n]),
+            Err(EndpointError::HelloMismatch(other))
+        );
+        // The same Hello answering another attempt says nothing about this one.
+        let stale = Hello {
+            echo: [3; 16],
+            ..other
+        };
+        let n = Sender::new(ctl.hello_tx.clone(), 0, 0)
+            .encode(&Message::Hello(stale), &mut buf)
+            .unwrap();
+        assert_eq!(
+            ep.on_datagram(Instant::from_millis(1), &buf[..n]),
+            Err(EndpointError::Handshake(HandshakeError::Unsolicited))
+        );
+        assert!(!ep.has_session());
+    }
+
+    fn request(id: u32) -> InferenceRequest {
+        InferenceRequest {
+            request_id: id,
+            t_obs_us: 7_000_000,
+            d_est: 2,
+            s: 2,
+            h: H,
+            method: Method::Infer,
+            state: seam_link_protocol::heapless::Vec::from_slice(&[0.1, -0.2, 0.3]).unwrap(),
+            plan: seam_link_protocol::heapless::Vec::from_slice(&[0.1, -0.2, 0.3, 0.2, -0.1, 0.3])
+                .unwrap(),
+            weights: seam_link_protocol::heapless::Vec::from_slice(&[1.0, 1.0, 0.5, 0.0, 0.0, 0.0])
+                .unwrap(),
+        }
     }
 
     #[test]
     fn request_in_chunk_out() {
         let mut ep = endpoint();
         let mut ctl = Controller::new();
+        open(&mut ep, &mut ctl, 0);
         let d = ctl.encode(&Message::InferenceRequest(request(9)));
         let ev = ep.on_datagram(Instant::from_millis(1), &d[0]).unwrap();
         let PolicyEvent::Request(r) = ev else {
@@ -720,6 +982,13 @@ mod tests {
     fn forged_and_foreign_datagrams_are_refused() {
         let mut ep = endpoint();
         let mut ctl = Controller::new();
+        open(&mut ep, &mut ctl, 0);
+        // Its own datagrams reflected back: the other direction's key.
+        let own = polled(&mut ep, 500);
+        assert_eq!(
+            ep.on_datagram(Instant::from_millis(500), &own[0]),
+            Err(EndpointError::Decode(DecodeError::BadMac))
+        );
         let mut d = ctl.encode(&Message::InferenceRequest(request(1))).remove(0);
         let last = d.len() - 1;
         d[last] ^= 1;
@@ -744,7 +1013,7 @@ mod tests {
             Err(EndpointError::Decode(DecodeError::WrongShape))
         );
         assert_eq!(ep.counters().requests, 0);
-        assert_eq!(ep.link_counters().total_dropped(), 3);
+        assert_eq!(ep.link_counters().total_dropped(), 4);
     }
 
     /// The UDP loop on loopback: Hello and time sync reach the "daemon", a request is
@@ -792,17 +1061,20 @@ mod tests {
                 continue;
             };
             daemon.set_peer(daemon.last_source().unwrap());
-            for m in ctl.decode(&[buf[..n].to_vec()]) {
+            let mut replies = Vec::new();
+            for m in ctl.receive(&[buf[..n].to_vec()], &mut replies) {
                 match m {
-                    Message::Hello(_) if !got_hello => {
+                    Message::TimeSyncRequest(_) if !got_hello => {
+                        // The first datagram of the session: it is open.
                         got_hello = true;
-                        for d in ctl.encode(&Message::InferenceRequest(request(5))) {
-                            assert!(daemon.try_send(&d).unwrap());
-                        }
+                        replies.extend(ctl.encode(&Message::InferenceRequest(request(5))));
                     }
                     Message::Chunk(c) => chunk = Some(c),
                     _ => {}
                 }
+            }
+            for d in replies {
+                assert!(daemon.try_send(&d).unwrap());
             }
         }
         let report = server.join().unwrap().unwrap();

@@ -24,7 +24,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
 use seam_hal::{Duration, Instant};
-use seam_link_protocol::{Chunk, Hello, InferenceRequest, Key, LinkConfig, VERSION};
+use seam_link_protocol::{Chunk, Hello, InferenceRequest, Key, LinkConfig, NO_SESSION, VERSION};
 use seam_policy::server::{EndpointConfig, PolicyEndpoint, PolicyEvent};
 use seam_policy::DelayConfig;
 use serde::Serialize;
@@ -254,6 +254,8 @@ pub fn robot_hello(config: &RobotConfig) -> Option<Hello> {
         s: u8::try_from(config.s).ok()?,
         frame_period_us: u32::try_from(config.frame_period_us()).ok()?,
         servo_period_us: u32::try_from(config.servo_period_us()).ok()?,
+        nonce: NO_SESSION,
+        echo: NO_SESSION,
     })
 }
 
@@ -288,8 +290,9 @@ pub struct PolicyHost {
 }
 
 impl PolicyHost {
-    /// A host for `config` with the link key `key`; `start` is the controller time at which
-    /// the host's clock offset is `net.clock_offset_us`.
+    /// A host for `config` with the link key `key`, its handshake nonces seeded from
+    /// `entropy`; `start` is the controller time at which the host's clock offset is
+    /// `net.clock_offset_us`.
     ///
     /// # Errors
     /// A message if the robot does not fit the protocol.
@@ -298,16 +301,12 @@ impl PolicyHost {
         key: Key,
         net: &NetConfig,
         start: Instant,
-        first_counter: u64,
+        entropy: &mut (impl rand::RngCore + rand::CryptoRng),
     ) -> Result<Self, String> {
         let hello = robot_hello(config).ok_or("robot does not fit the link protocol")?;
         let link = robot_link(config).ok_or("robot does not fit the link protocol")?;
-        let cfg = EndpointConfig {
-            first_counter,
-            ..EndpointConfig::default()
-        };
         Ok(PolicyHost {
-            endpoint: PolicyEndpoint::new(key, link, hello, cfg),
+            endpoint: PolicyEndpoint::new(key, link, hello, EndpointConfig::default(), entropy),
             clock: HostClock::new(net, start),
             running: Vec::new(),
             seq: 0,

@@ -20,12 +20,14 @@
 //! themselves would measure quantisation noise (one count at 250 Hz is a jerk step of
 //! 1/(cpu·δ³)), so the CAN-side check allows exactly that quantisation bound.
 
+use rand_chacha::rand_core::SeedableRng;
+use rand_chacha::ChaCha20Rng;
 use rsruckig::prelude::{InputParameter, Ruckig, ThrowErrorHandler, Trajectory};
 use seam_can_protocol::{Direction, Message};
 use seam_controller::config::{JointConfig, RobotConfig, Unit, MAX_DOF};
 use seam_controller::node::{Node, NodeIo};
 use seam_controller::schedule::{Method, RequestView};
-use seam_controller::uplink::{Dropped, Event, Uplink, UplinkConfig};
+use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{JointLimits, State};
@@ -502,7 +504,8 @@ impl NodeIo for SimIo<'_> {
         Some((t, n))
     }
 
-    fn send_datagram(&mut self, t: Instant, datagram: &[u8]) {
+    fn send_datagram(&mut self, t: Instant, _to: To, datagram: &[u8]) {
+        // One policy host: the peer and every source are the same.
         self.outbox.push(t, datagram);
     }
 
@@ -599,17 +602,22 @@ pub fn run_observed(
             can_log: None,
         }
     };
-    // The link: one key per run, counters starting at "boot epoch" 1 on both sides.
+    // The link: one key per run; each side's entropy (handshake nonces, the first request
+    // id) seeded from the run's seed, so the run stays a function of it.
     let key = sim_key(opts.seed);
-    let uplink_cfg = UplinkConfig {
-        first_counter: 1 << 32,
-        ..UplinkConfig::default()
-    };
-    let mut node = match Node::new(*config, opts.method, key.clone(), uplink_cfg, start) {
+    let entropy = |side: u64| ChaCha20Rng::seed_from_u64(opts.seed ^ side);
+    let mut node = match Node::new(
+        *config,
+        opts.method,
+        key.clone(),
+        UplinkConfig::default(),
+        start,
+        &mut entropy(0x0063_746c),
+    ) {
         Ok(n) => n,
         Err(e) => return fail(e.to_string()),
     };
-    let mut host = match PolicyHost::new(config, key, &opts.net, start, 1 << 32) {
+    let mut host = match PolicyHost::new(config, key, &opts.net, start, &mut entropy(0x0070_6f6c)) {
         Ok(h) => h,
         Err(e) => return fail(e),
     };
