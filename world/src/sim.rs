@@ -294,6 +294,12 @@ pub struct LinkReport {
     pub rejects_sent: u32,
     /// Status messages the controller sent.
     pub statuses_sent: u32,
+    /// Sessions the controller opened (one unless the link broke for longer than the
+    /// policy's session timeout).
+    pub sessions: u32,
+    /// Controller messages not sent before the first session opened (requests, Status,
+    /// Telemetry).
+    pub no_session: u32,
     /// The policy host.
     pub host: HostStats,
     /// Error of the host's estimate of the controller's clock at the end, µs.
@@ -901,6 +907,8 @@ fn link_report(uplink: &Uplink, host: &PolicyHost, net: &Network, end: Instant) 
         incomplete: lc.incomplete_dropped,
         rejects_sent: uplink.counters().rejects_sent,
         statuses_sent: uplink.counters().statuses_sent,
+        sessions: uplink.counters().sessions,
+        no_session: uplink.counters().no_session,
         host: host.stats(),
         clock_error_us: host.clock_error_us(end),
     }

@@ -204,6 +204,33 @@ fn upstream_timeout_stops_within_limits() {
 }
 
 #[test]
+fn a_link_back_after_the_session_timeout_opens_a_new_session_and_runs_again() {
+    // Down from 3 s to 7 s: the controller holds (upstream timeout); the policy, silent
+    // for 3 s, closes its session and handshakes again once the link is back.
+    let mut c = cfg();
+    c.upstream_timeout_ms = 600;
+    let mut o = SimOptions::new(Method::AsyncBlend, 14.0, 6);
+    o.link_down = Some((3.0, 7.0));
+    let before = run(
+        &c,
+        &SimOptions::new(Method::AsyncBlend, 3.0, 6),
+        &mut ScriptedChunks::new(&c, 6),
+    )
+    .report
+    .chunks_executed;
+    let r = run(&c, &o, &mut ScriptedChunks::new(&c, 6)).report;
+    assert_eq!(r.timeouts, 1, "{r:#?}");
+    assert_eq!(r.link.sessions, 2, "{:#?}", r.link);
+    // Chunks ran again after the second session opened (about 5 s of running).
+    assert!(
+        r.chunks_executed >= before + 8,
+        "{} vs {before} by 3 s",
+        r.chunks_executed
+    );
+    assert_eq!(r.final_state, "running", "{}", r.final_state);
+}
+
+#[test]
 fn drive_fault_stops_all_groups_and_latches() {
     for fault in [
         InjectedFault::OverTemperature,

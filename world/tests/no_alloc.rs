@@ -115,7 +115,7 @@ impl ChunkSource for Silent {
 fn control_path_allocates_nothing() {
     let mut ticks = 0u64;
     let mut paths = 0;
-    let (mut incomplete, mut rejects, mut timeouts) = (0u64, 0u64, 0u64);
+    let (mut incomplete, mut rejects, mut timeouts, mut reopened) = (0u64, 0u64, 0u64, 0u64);
     for m in Method::ALL {
         let mut c = RobotConfig::bimanual();
         c.upstream_timeout_ms = 600;
@@ -150,7 +150,8 @@ fn control_path_allocates_nothing() {
         assert_eq!(r.estops, 1, "{m}: {r:#?}");
         ticks += r.ticks;
         // A lossy link (incomplete reassemblies), refused chunks (Rejects), then the link
-        // goes down: upstream timeout.
+        // goes down for longer than the policy's session timeout: upstream timeout, and a
+        // new handshake (keys derived on the control path) once it is back.
         let mut c = RobotConfig::bimanual();
         c.upstream_timeout_ms = 600;
         let mut o = SimOptions::new(m, 12.0, 24);
@@ -159,7 +160,7 @@ fn control_path_allocates_nothing() {
             loss: 0.1,
             ..NetConfig::default()
         };
-        o.link_down = Some((8.0, 20.0));
+        o.link_down = Some((5.0, 9.0));
         let mut src = Broken {
             inner: ScriptedChunks::new(&c, 24),
             n: 0,
@@ -168,6 +169,7 @@ fn control_path_allocates_nothing() {
         incomplete += r.link.incomplete;
         rejects += u64::from(r.link.rejects_sent);
         timeouts += u64::from(r.timeouts);
+        reopened += u64::from(r.link.sessions >= 2);
         ticks += r.ticks;
         paths += 4;
     }
@@ -176,8 +178,8 @@ fn control_path_allocates_nothing() {
     // The lossy, refusing runs took the paths they are there for. (`sync` waits for its one
     // request in flight, so a lost chunk ends its run early: counted over all methods.)
     assert!(
-        incomplete >= 1 && rejects >= 6 && timeouts >= 1,
-        "{incomplete} incomplete, {rejects} rejects, {timeouts} timeouts"
+        incomplete >= 1 && rejects >= 6 && timeouts >= 1 && reopened >= 1,
+        "{incomplete} incomplete, {rejects} rejects, {timeouts} timeouts, {reopened} reopened"
     );
     let [frames, datagrams, chunks, tick_calls, polls] = CALLS.with(Cell::get);
     assert_eq!(tick_calls, ticks);
