@@ -393,6 +393,9 @@ impl Receiver {
             return Err(DecodeError::Oversized);
         }
         let header = Header::parse(datagram)?;
+        if header.kind == Kind::Hello && header.fragment_count != 1 {
+            return Err(DecodeError::BadFragment);
+        }
         let payload_len = datagram.len() - HEADER_LEN - MAC_LEN;
         let expected = header.payload_len();
         if payload_len < expected {
@@ -448,9 +451,6 @@ impl Receiver {
         tag: &[u8],
         payload: &[u8],
     ) -> Result<Received, DecodeError> {
-        if header.fragment_count != 1 {
-            return Err(DecodeError::BadFragment);
-        }
         if !self.hello_key.verify(signed, tag) {
             return Err(DecodeError::BadMac);
         }

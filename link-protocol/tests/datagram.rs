@@ -332,6 +332,13 @@ fn hellos_skip_the_replay_window_and_are_one_fragment() {
     let mut two = d.clone();
     two[13] = 2;
     expect(&mut r, &two, DecodeError::BadFragment);
+    // Even when the fragment fields are consistent and the datagram is short of them:
+    // fragment 0 of 2 of a 1,441-byte body in 100 bytes is refused as a Hello that is not
+    // one fragment, before its length is looked at.
+    let mut d2 = vec![0x53, VERSION, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2];
+    d2.extend_from_slice(&1441u16.to_le_bytes());
+    d2.resize(100, 0);
+    expect(&mut r, &d2, DecodeError::BadFragment);
     // Nor is it ever answered when refused.
     let mut bad = d.clone();
     let last = bad.len() - 1;

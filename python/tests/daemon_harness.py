@@ -96,13 +96,14 @@ class Daemon:
         method: str = "async-blend",
         extra: Optional[list[str]] = None,
         key: Optional[bytes] = None,
+        port: Optional[int] = None,
     ) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="seam-daemon-"))
         self.key = key if key is not None else secrets.token_bytes(32)
         self.key_file = self.dir / "link.key"
         self.key_file.write_text(self.key.hex() + "\n")
         self.can_log = self.dir / "can.log"
-        self.port = free_udp_port()
+        self.port = free_udp_port() if port is None else port
         self.addr = ("127.0.0.1", self.port)
         self.cmd = [
             binary, "run", "--can", "sim", "--method", method,
@@ -159,10 +160,11 @@ def udp_bound(port: int) -> bool:
         return any(line.split()[1].endswith(want) for line in f.readlines()[1:])
 
 
-def connect(client, port: int, timeout_s: float = 10.0) -> int:
-    """Connects a client to a daemon that may still be starting: waits until the daemon's
-    port is bound (so nothing is sent into the void), then connects, retrying until a
-    time-sync reply arrives; returns the number of exchanges that succeeded."""
+def connect(client, port: int, timeout_s: float = 10.0, sync_samples: int = 32) -> int:
+    """Opens a session with a daemon that may still be starting: waits until the daemon's
+    port is bound (so the Hello is not sent into the void), then connects (the Hello is
+    repeated every second until answered), retrying until a time-sync reply arrives;
+    returns the number of exchanges that succeeded."""
     deadline = time.monotonic() + timeout_s
     while not udp_bound(port):
         if time.monotonic() > deadline:
@@ -170,10 +172,17 @@ def connect(client, port: int, timeout_s: float = 10.0) -> int:
         time.sleep(0.01)
     while True:
         try:
-            return client.connect(sync_samples=32, timeout=0.5)
+            return client.connect(sync_samples=sync_samples, timeout=0.5, handshake_timeout=max(0.1, deadline - time.monotonic()))
         except TimeoutError:
             if time.monotonic() > deadline:
                 raise
+
+
+def robot_shape(robot: Robot):
+    """The :class:`seam_client.RobotShape` of ``robot`` (what the daemon's Hello names)."""
+    from seam_client import RobotShape
+
+    return RobotShape(robot.dof, robot.h, robot.s, 1_000_000 // robot.frame_hz, 1_000_000 // robot.servo_hz)
 
 
 def rpdo1_targets(log: Path, robot: Robot) -> dict[int, np.ndarray]:
@@ -226,3 +235,32 @@ def quantile(values: list[float], q: float) -> float:
     """The ``q`` quantile (nearest rank) of ``values``."""
     s = sorted(values)
     return s[min(len(s) - 1, max(0, int(np.ceil(q * len(s))) - 1))]
+
+
+class OneDaemonCase(unittest.TestCase):
+    """A test class around one daemon run: ``setUpClass`` starts ``seam run`` for
+    ``DURATION_S`` (with ``EXTRA`` arguments) and calls ``_run(robot, daemon)`` once, the
+    daemon is closed whatever happens; the tests then read what ``_run`` kept."""
+
+    DURATION_S = 9.0
+    EXTRA: list = []
+
+    @classmethod
+    def setUpClass(cls) -> None:
+        binary = seam_bin()
+        cls.robot = r = robot_config(binary)
+        cls.daemon = d = Daemon(binary, cls.DURATION_S, extra=list(cls.EXTRA))
+        try:
+            cls._run(r, d)
+        except BaseException:
+            d.close()
+            raise
+
+    @classmethod
+    def tearDownClass(cls) -> None:
+        cls.daemon.close()
+
+    @classmethod
+    def _run(cls, robot: Robot, daemon: Daemon) -> None:
+        raise NotImplementedError
+

@@ -1,4 +1,4 @@
-"""Shared helpers for the tests: the golden vectors and small builders."""
+"""Shared helpers for the tests: the golden vectors, their keys and small builders."""
 
 from __future__ import annotations
 
@@ -9,13 +9,23 @@ from pathlib import Path
 import numpy as np
 
 from seam_client import Chunk, InferenceRequest, LinkConfig, Method, Receiver, Sender
+from seam_client.mac import mac
+from seam_client.session import Role, hello_key, session_key
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
 VECTORS = Path(os.environ.get("SEAM_LINK_VECTORS", REPO / "link-protocol/tests/vectors/link_vectors.json"))
 
 KEY = bytes(range(32))
-"""The golden vectors' key: 00 01 .. 1f."""
+"""The golden vectors' link key: 00 01 .. 1f."""
+NP = bytes(range(0xA0, 0xB0))
+"""The golden vectors' policy nonce."""
+NC = bytes(range(0xB0, 0xC0))
+"""The golden vectors' controller nonce."""
+SESSION_C2P = session_key(KEY, Role.CONTROLLER, NP, NC)
+"""The golden session's key of the controller's datagrams."""
+SESSION_P2C = session_key(KEY, Role.POLICY, NP, NC)
+"""The golden session's key of the policy's datagrams."""
 
 
 def load_vectors() -> dict:
@@ -26,9 +36,10 @@ def load_vectors() -> dict:
         return json.load(f)
 
 
-def receiver(dof: int = 2, h: int = 4, **kw) -> Receiver:
-    """A receiver for the golden vectors' configuration."""
-    return Receiver(KEY, LinkConfig(dof, h, **kw))
+def receiver(dof: int = 2, h: int = 4, *, peer: Role = Role.CONTROLLER, **kw) -> Receiver:
+    """A receiver for the golden vectors' configuration, in the golden session, of what
+    ``peer`` sends (the controller's datagrams by default: the policy's receiver)."""
+    return Receiver(hello_key(KEY, peer), LinkConfig(dof, h, **kw), session_key=session_key(KEY, peer, NP, NC))
 
 
 def chunk(dof: int = 2, h: int = 4, request_id: int = 42, t_obs: int = 2_000_000, fill: float = 0.25) -> Chunk:
@@ -42,6 +53,12 @@ def request(dof: int = 2, h: int = 4, request_id: int = 7) -> InferenceRequest:
     return InferenceRequest(request_id, 123_456, 1, 1, h, Method.AsyncBlend, np.zeros(dof), np.ones(dof) * 0.5, w)
 
 
-def sender(sender_id: int = 2, counter: int = 1) -> Sender:
-    """A sender with the golden key."""
-    return Sender(KEY, sender_id, counter)
+def sender(sender_id: int = 2, counter: int = 1, *, role: Role = Role.CONTROLLER) -> Sender:
+    """A sender in the golden session, with ``role``'s session key (the controller's by
+    default: what :func:`receiver` verifies)."""
+    return Sender(session_key(KEY, role, NP, NC), sender_id, counter)
+
+
+def resign(d: bytes, key: bytes = SESSION_C2P) -> bytes:
+    """``d`` with its MAC recomputed over the (modified) header and payload."""
+    return d[:-16] + mac(key, d[:-16])

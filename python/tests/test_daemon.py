@@ -73,7 +73,11 @@ class ClosedLoop(unittest.TestCase):
 
     def test_connect_and_sync(self) -> None:
         self.assertGreaterEqual(self.connect_ok, 24)
-        self.assertEqual(self.client.peer_hello, self.shape.hello())
+        self.assertEqual(self.client.peer_hello.shape(), self.shape.hello().shape())
+        self.assertEqual(self.client.peer_hello.echo, self.client.nonce)
+        self.assertEqual((self.client.stats.sessions, self.client.stats.sessions_lost), (1, 0))
+        link = self.summary["link"]
+        self.assertEqual((link["sessions"], link["hellos"], link["hellos_suppressed"]), (1, 1, 0), link)
         self.assertTrue(self.client.is_synced())
 
     def test_chunks_executed_none_rejected(self) -> None:

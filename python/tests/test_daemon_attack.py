@@ -1,12 +1,19 @@
 """Hostile input against a running `seam run --can sim`.
 
-A legitimate client holds the robot still (every chunk is the first request's state); from
-the same socket (so the daemon's reply address never moves) 10^5 hostile datagrams are
-sent, flow-controlled so that the daemon's socket buffer never overflows: random bytes, bit flips, truncations, oversize, bad MACs, wrong
+A legitimate client opens a session and holds the robot still (every chunk is the first
+request's state); from the same socket (so the daemon's reply address never moves) 10^5
+hostile datagrams are sent, flow-controlled so that the daemon's socket buffer never
+overflows: random bytes, bit flips, truncations, oversize, bad MACs, wrong
 version/kind/fragment fields with a valid MAC, replays of the legitimate datagrams,
 malformed bodies, wrong shapes, NaN/Inf and out-of-limit chunks with a valid MAC, chunks
 from the future, chunks whose t_obs is not their request's, chunks for unknown requests, reordered, duplicated,
-mismatched and lost fragments, and too many sender ids. Every datagram's expected
+mismatched and lost fragments, too many sender ids, and Hellos (with the key): replays of
+the legitimate one (answered with the open session's nonce, nothing changes), floods of
+new ones (offers nobody takes up, rate-limited), and Hellos of another shape or version or
+with a zero nonce (answered with a zero-nonce Hello, counted under WrongShape/BadVersion)
+or out of range (refused by the link, unanswered). The attacker's authenticated data
+datagrams use the legitimate session's key (it holds the link key and the session's
+nonces, which travel in clear) under a sender id of its own. Every datagram's expected
 refusal is tallied as it is sent (the pre-MAC ones by an oracle: this package's own
 receiver); then the daemon's summary must match count for count, every legitimate chunk
 must have been executed (or its loss explained to the datagram: see ``victims``), the
@@ -31,6 +38,7 @@ from seam_client import (
     Chunk,
     Client,
     DropReason,
+    Hello,
     LinkConfig,
     LinkError,
     Receiver,
@@ -42,12 +50,14 @@ from seam_client import (
     StatusCounters,
     TimeSyncRequest,
     UdpTransport,
+    encode_datagrams,
 )
-from seam_client.constants import MAX_DATAGRAM, Kind
+from seam_client.constants import MAX_DATAGRAM, NO_SESSION, Kind
 from seam_client.header import Header
 from seam_client.mac import mac
+from seam_client.session import Role, fresh_nonce, hello_key, session_key
 
-from .daemon_harness import Daemon, connect, robot_config, rpdo1_targets, seam_bin
+from .daemon_harness import Daemon, connect, robot_config, robot_shape, rpdo1_targets, seam_bin
 
 ATTACK_DATAGRAMS = 100_000
 BATCH = 40
@@ -75,16 +85,28 @@ client."""
 
 
 class RecordingUdp(UdpTransport):
-    """A UDP transport that keeps every datagram it sends and can send raw bytes."""
+    """A UDP transport that keeps every datagram it sends (its Hellos apart) and the
+    controller Hellos it receives, and can send raw bytes."""
 
     def __init__(self, peer: tuple[str, int]) -> None:
         super().__init__(peer, ("127.0.0.1", 0))
         self.sent_legit: list[bytes] = []
+        self.sent_data: list[bytes] = []
+        """Of which the datagrams of the session (every one but the Hellos)."""
+        self.sent_hellos: list[bytes] = []
+        self.hellos_received: list[bytes] = []
         self.raw_sent = 0
 
     def send(self, datagram: bytes) -> None:
         super().send(datagram)
         self.sent_legit.append(datagram)
+        (self.sent_hellos if datagram[2] == Kind.HELLO else self.sent_data).append(datagram)
+
+    def recv(self, timeout: float) -> Optional[bytes]:
+        d = super().recv(timeout)
+        if d is not None and len(d) > 2 and d[2] == Kind.HELLO:
+            self.hellos_received.append(d)
+        return d
 
     def send_raw(self, datagram: bytes) -> None:
         self.sock.sendto(datagram, self.peer)
@@ -99,16 +121,23 @@ def resign(key: bytes, d: bytes) -> bytes:
 class Attack:
     """Builds hostile datagrams and tallies what the daemon must count for each."""
 
-    def __init__(self, key: bytes, robot, hold: np.ndarray, client: Client, transport: RecordingUdp, seed: int) -> None:
-        self.key = key
+    def __init__(self, link_key: bytes, robot, hold: np.ndarray, client: Client, transport: RecordingUdp, seed: int) -> None:
+        nonces = client.session_nonces
+        assert nonces is not None, "no session open"
+        self.session_np = nonces[0]
+        self.key = session_key(link_key, Role.POLICY, *nonces)
+        """The key the daemon verifies the policy's session datagrams with."""
+        self.hello_key = hello_key(link_key, Role.POLICY)
         self.robot = robot
         self.hold = hold.astype(np.float32)
         self.client = client
         self.tx = transport
         self.rng = random.Random(seed)
-        self.sender = Sender(key, ATTACKER_ID, (int(time.time()) << 32) + (1 << 31))
-        self.oracle = Receiver(key, LinkConfig(robot.dof, robot.h))
-        self.expect: Counter = Counter()  # RejectReason → count
+        self.sender = Sender(self.key, ATTACKER_ID, 1)
+        self.oracle = Receiver(self.hello_key, LinkConfig(robot.dof, robot.h), session_key=self.key)
+        self.expect: Counter = Counter()  # RejectReason (or a category of Hello) → count
+        self.hello_refused: Counter = Counter()  # Hellos refused after their MAC, by reason: never answered by a Reject
+        self.hello_nonces: set[bytes] = set()  # of the attacker's Hellos
         self.split: Counter = Counter()  # of which messages sent as two fragments
         self.slow: Counter = Counter()  # of which the sender stalled between the fragments
         self.max_gap = 0.0
@@ -163,7 +192,7 @@ class Attack:
         if n and self.rng.random() < 0.5:
             d[0] = 0x53  # get past the magic byte now and then
             if n > 1 and self.rng.random() < 0.5:
-                d[1] = 2
+                d[1] = 3
         self._unauth(bytes(d), "random")
 
     def bit_flips(self) -> None:
@@ -188,7 +217,7 @@ class Attack:
 
     def wrong_version(self) -> None:
         d = bytearray(self.sender.encode(TimeSyncRequest(self.rng.randrange(1 << 40)))[0])
-        d[1] = self.rng.choice([0, 1] + list(range(3, 256)))
+        d[1] = self.rng.choice([0, 1, 2] + list(range(4, 256)))
         self._unauth(resign(self.key, bytes(d)), "version")
 
     def wrong_kind(self) -> None:
@@ -204,8 +233,59 @@ class Attack:
         self._unauth(resign(self.key, bytes(d)), "fragment")
 
     def replay(self) -> None:
-        self._raw(self.legit_sample(), "replay")
+        self._raw(self.rng.choice(self.tx.sent_data), "replay")
         self.expect["replay"] += 1  # Duplicate or TooOld, by where the legit window is
+
+    # ---------------------------------------------------------------- Hellos
+
+    def _hello(self, hello: Hello, category: str) -> None:
+        """A Hello under the policy's hello key (counter 0): it passes the MAC."""
+        self._raw(encode_datagrams(self.hello_key, hello, ATTACKER_ID, 0)[0], category)
+        self.accepted += 1
+
+    def _nonce(self) -> bytes:
+        n = fresh_nonce()
+        self.hello_nonces.add(n)
+        return n
+
+    def hello_replay(self) -> None:
+        # The legitimate Hello again: answered with the open session's nonce, to its source
+        # (the client's socket); nothing changes.
+        self._raw(self.rng.choice(self.tx.sent_hellos), "hello-replay")
+        self.accepted += 1
+        self.expect["hello-replay"] += 1
+
+    def hello_flood(self) -> None:
+        # A new policy nonce of this robot: a new offer, or none within 25 ms of the last.
+        self._hello(robot_shape(self.robot).hello(self._nonce()), "hello-flood")
+        self.expect["hello-offer"] += 1
+
+    def bad_hello(self) -> None:
+        r = self.robot
+        base = robot_shape(r).hello(self._nonce()).shape()
+        v, dof, h, s, frame, servo = base
+        case = self.rng.randrange(6)
+        if case == 0:  # another robot, in range: the handshake refuses it
+            other = self.rng.choice([(v, dof - 1, h, s, frame, servo), (v, dof, h - 1, s, frame, servo),
+                                     (v, dof, h, s + 1, frame, servo), (v, dof, h, s, 2 * frame, servo),
+                                     (v, dof, h, s, frame, servo // 2)])
+            hello, reason, answered = Hello(*other, self._nonce()), RejectReason.WrongShape, True
+        elif case == 1:  # another version in the body (the datagram's is 3)
+            hello, reason, answered = Hello(self.rng.choice([0, 1, 2, 4, 255]), *base[1:], self._nonce()), RejectReason.BadVersion, True
+        elif case == 2:  # a zero nonce
+            hello, reason, answered = Hello(*base, NO_SESSION), RejectReason.WrongShape, True
+        elif case == 3:  # out of range: s > h, or a zero DoF, H or s
+            bad = self.rng.choice([(v, dof, h, h + 1, frame, servo), (v, 0, h, s, frame, servo),
+                                   (v, dof, 0, s, frame, servo), (v, dof, h, 0, frame, servo)])
+            hello, reason, answered = Hello(*bad, self._nonce()), RejectReason.WrongShape, False
+        else:  # periods: δ zero, or not dividing Δ
+            bad = self.rng.choice([(v, dof, h, s, frame, 0), (v, dof, h, s, frame, frame - 1), (v, dof, h, s, 0, servo)])
+            hello, reason, answered = Hello(*bad, self._nonce()), RejectReason.OutOfLimits, False
+        self._hello(hello, "hello-bad")
+        self.expect[reason] += 1
+        self.hello_refused[reason] += 1
+        if answered:
+            self.expect["hello-refusal-answered"] += 1
 
     def _auth_refused(
         self, datagrams: list[bytes], reason: RejectReason, category: str, offered: bool = False,
@@ -313,7 +393,7 @@ class Attack:
         (random_bytes, 10), (bit_flips, 15), (truncation, 7), (oversize, 6), (bad_mac, 7),
         (wrong_version, 4), (wrong_kind, 4), (bad_fragment, 3), (replay, 12), (malformed, 4),
         (wrong_shape, 3), (non_finite, 5), (out_of_limits, 5), (future, 3), (unknown_request, 3),
-        (fragments, 7), (senders, 2),
+        (fragments, 7), (senders, 2), (hello_replay, 1), (hello_flood, 2), (bad_hello, 2),
     ]
 
     def one(self) -> None:
@@ -341,7 +421,7 @@ class HostileInput(unittest.TestCase):
     def setUpClass(cls) -> None:
         binary = seam_bin()
         cls.robot = r = robot_config(binary)
-        shape = RobotShape(r.dof, r.h, r.s, 1_000_000 // r.frame_hz, 1_000_000 // r.servo_hz)
+        shape = robot_shape(r)
         # Stopped with SIGTERM once done; --duration only bounds a run gone wrong. --rt asks
         # for SCHED_FIFO (granted to root; a refusal is a warning and the loop-period check
         # then relies on the daemon's CPU time alone).
@@ -378,6 +458,7 @@ class HostileInput(unittest.TestCase):
         cls.legit_chunks = 0
         cls.legit_slow = 0
         attack = Attack(d.key, r, hold, client, tx, seed=20240601)
+        cls.tx = tx
         cls.attack = attack
 
         def answer(rq) -> None:
@@ -507,22 +588,55 @@ class HostileInput(unittest.TestCase):
         self.assertGreaterEqual(self.refused(RejectReason.Duplicate), a.expect["dup-fragments"])
         # Every attack datagram is refused before the replay window is updated (checks 1–9),
         # or passes it (and may still be refused later: reassembly, body, shape, values,
-        # scheduler).
+        # scheduler); a Hello passes its MAC and skips the window, its refusals (BadVersion
+        # of the body's version among them) come after.
         before_window = sum(self.refused(r) for r in RejectReason if r <= RejectReason.TooManySenders)
-        self.assertEqual(before_window + a.accepted, a.datagrams)
+        self.assertEqual(before_window - a.hello_refused[RejectReason.BadVersion] + a.accepted, a.datagrams)
 
     def test_link_counters_add_up(self) -> None:
         link, a = self.summary["link"], self.attack
         self.victims()  # incomplete_dropped
         self.assertEqual(link["datagrams_accepted"], self.legit_datagrams + a.accepted)
         self.assertEqual(link["statuses_received"], a.expect["status-accepted"])
-        authenticated_refusals = sum(
-            self.refused(r) for r in RejectReason
-            if r not in (RejectReason.Truncated, RejectReason.Oversized, RejectReason.BadMagic, RejectReason.BadVersion,
-                         RejectReason.UnknownKind, RejectReason.BadFragment, RejectReason.BadMac)
-        )
-        self.assertEqual(link["rejects_sent"] + link["rejects_suppressed"], authenticated_refusals)
+        pre_mac = (RejectReason.Truncated, RejectReason.Oversized, RejectReason.BadMagic, RejectReason.BadVersion,
+                   RejectReason.UnknownKind, RejectReason.BadFragment, RejectReason.BadMac)
+        authenticated_refusals = sum(self.refused(r) for r in RejectReason if r not in pre_mac)
+        # Every refusal of a datagram of the session is answered by a Reject (or suppressed
+        # by the rate limit); no Hello is ever answered with one.
+        hello_refusals = sum(n for r, n in a.hello_refused.items() if r not in pre_mac)
+        self.assertEqual(link["rejects_sent"] + link["rejects_suppressed"], authenticated_refusals - hello_refusals)
         self.assertEqual(sum(self.client.stats.rejects_received.values()), link["rejects_sent"])
+
+    def test_hellos_answered_as_section_13_says(self) -> None:
+        link, a, st = self.summary["link"], self.attack, self.client.stats
+        print(f"\n  hellos: answered {link['hellos']} (1 legitimate, {a.expect['hello-replay']} replays of it, "
+              f"the rest of {a.expect['hello-offer']} flood offers), suppressed {link['hellos_suppressed']}, "
+              f"refusals answered {a.expect['hello-refusal-answered']}; sessions {link['sessions']}; "
+              f"client: received {st.hellos_received}, unsolicited {st.hellos_unsolicited}", end=" ")
+        self.assertGreater(min(a.expect["hello-replay"], a.expect["hello-offer"], a.expect["hello-refusal-answered"]), 100)
+        # The legitimate Hello, its replays and the flood were answered with an offer (or
+        # the open session's nonce), except the new offers within 25 ms of another.
+        self.assertEqual(link["hellos"] + link["hellos_suppressed"], 1 + a.expect["hello-replay"] + a.expect["hello-offer"])
+        self.assertGreater(link["hellos_suppressed"], 0)
+        self.assertEqual(link["sessions"], 1)
+        self.assertEqual((st.sessions, st.sessions_lost, st.hellos_refused), (1, 0, 0))
+        self.assertIsNone(self.client.refusal)
+        # Every answer went to the Hello's source (the client's socket).
+        self.assertEqual(st.hellos_received, link["hellos"] + a.expect["hello-refusal-answered"])
+        self.assertEqual(len(self.tx.hellos_received), st.hellos_received)
+        r = Receiver(hello_key(self.daemon.key, Role.CONTROLLER), LinkConfig(self.robot.dof, self.robot.h))
+        answers = [r.receive(0, d).message for d in self.tx.hellos_received]
+        np_, nc = self.client.session_nonces
+        zero = [h for h in answers if h.nonce == NO_SESSION]
+        self.assertEqual(len(zero), a.expect["hello-refusal-answered"])
+        self.assertTrue(all(h.echo in a.hello_nonces or h.echo == NO_SESSION for h in zero))
+        to_session = [h for h in answers if h.echo == np_]
+        self.assertEqual(len(to_session), 1 + a.expect["hello-replay"])
+        self.assertEqual({h.nonce for h in to_session}, {nc}, "the replays were answered with the open session's nonce")
+        offers = [h for h in answers if h.nonce not in (NO_SESSION, nc)]
+        self.assertEqual(len(offers), link["hellos"] - 1 - a.expect["hello-replay"])
+        self.assertTrue(all(h.echo in a.hello_nonces for h in offers))
+        self.assertEqual(st.hellos_unsolicited, st.hellos_received - len(to_session))
 
     def test_legit_chunks_all_executed(self) -> None:
         c = self.summary["controller"]

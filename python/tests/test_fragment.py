@@ -11,7 +11,7 @@ from seam_client.fragment import Reassembler
 from seam_client.header import Header
 from seam_client.constants import Kind
 
-from .support import KEY, receiver, sender
+from .support import SESSION_C2P, receiver, sender
 
 
 def big_chunk(request_id: int = 1, dof: int = 20, h: int = 24) -> Chunk:
@@ -45,7 +45,7 @@ class Fragmentation(unittest.TestCase):
     def test_body_over_max_refused_on_send(self) -> None:
         # A 32 × 32 request plus plan is the largest; an oversize list cannot be encoded.
         with self.assertRaises(ValueError):
-            encode_datagrams(KEY, Chunk(1, 1, 32, 33, np.zeros(32 * 33)), 1, 1)
+            encode_datagrams(SESSION_C2P, Chunk(1, 1, 32, 33, np.zeros(32 * 33)), 1, 1)
 
     def test_lost_fragment_times_out_and_next_message_passes(self) -> None:
         r = receiver(20, 24)
@@ -100,16 +100,27 @@ class Fragmentation(unittest.TestCase):
         # Two authenticated fragments with the same (sender, base) but different body
         # lengths: the second is refused as FragmentMismatch and counted.
         r = receiver(20, 24)
-        a = encode_datagrams(KEY, big_chunk(), 2, 10)
+        a = encode_datagrams(SESSION_C2P, big_chunk(), 2, 10)
         other = Chunk(1, 5_000_000, 20, 24, np.zeros(480, np.float32))
         other.request_id = 300  # one byte longer body (varint 300 takes 2 bytes)
-        b = encode_datagrams(KEY, other, 2, 10)
+        b = encode_datagrams(SESSION_C2P, other, 2, 10)
         r.receive(0, a[0])
         with self.assertRaises(LinkError) as cm:
             r.receive(0, b[1])
         self.assertEqual(cm.exception.reason, DropReason.FragmentMismatch)
         self.assertTrue(cm.exception.authenticated)
         self.assertEqual(r.counters.dropped[DropReason.FragmentMismatch], 1)
+
+    def test_a_new_session_empties_the_buffers(self) -> None:
+        # Counters restart with every session: a fragment of the old one must not complete
+        # a message of the new one (section 5), and is dropped, counted as incomplete.
+        r = receiver(20, 24)
+        old = sender(2, 10).encode(big_chunk(1))
+        self.assertIsNone(r.receive(0, old[0]))
+        r.open(SESSION_C2P)
+        self.assertEqual((r.reassembly.in_progress(), r.counters.incomplete_dropped), (0, 1))
+        self.assertIsNone(r.receive(1, old[0]))  # the replay window started afresh as well
+        self.assertEqual(r.receive(2, old[1]).message, big_chunk(1))
 
 
 if __name__ == "__main__":

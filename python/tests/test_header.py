@@ -8,7 +8,7 @@ from seam_client import DropReason, Header, Kind, LinkError
 from seam_client.header import fragment_count_for, fragment_payload_len
 
 # The reference crate's header test bytes: chunk, sender 2, counter 16, fragment 1 of 2, 1952 B.
-HEADER_BYTES = bytes([0x53, 0x02, 0x03, 0x02, 0x10, 0, 0, 0, 0, 0, 0, 0, 0x01, 0x02, 0xA0, 0x07])
+HEADER_BYTES = bytes([0x53, 0x03, 0x03, 0x02, 0x10, 0, 0, 0, 0, 0, 0, 0, 0x01, 0x02, 0xA0, 0x07])
 
 
 class HeaderTests(unittest.TestCase):
@@ -32,6 +32,8 @@ class HeaderTests(unittest.TestCase):
         b[0] = 0x53
         self.assertEqual(self.reason(bytes(b)), DropReason.BadVersion)  # version 1 is refused
         b[1] = 2
+        self.assertEqual(self.reason(bytes(b)), DropReason.BadVersion)  # and version 2
+        b[1] = 3
         for kind in (0, 9, 255):
             b[2] = kind
             self.assertEqual(self.reason(bytes(b)), DropReason.UnknownKind)
@@ -53,6 +55,15 @@ class HeaderTests(unittest.TestCase):
         self.assertEqual(self.reason(raw(0, 0, 0, 0)), DropReason.BadFragment)  # count 0
         self.assertEqual(self.reason(raw(0, 1, 2, 1441)), DropReason.BadFragment)  # counter < index
         self.assertEqual(self.reason(raw(5, 0, 2, 1440)), DropReason.BadFragment)  # 1440 B needs 1
+
+    def test_a_hello_is_one_fragment(self) -> None:
+        # Section 10, step 6: a Hello of two (otherwise consistent) fragments is BadFragment,
+        # before the length check of step 7.
+        Header.parse(Header(Kind.HELLO, 1, 0, 0, 1, 41).emit())
+        for index in (0, 1):
+            d = Header(Kind.HELLO, 1, 1, index, 2, 1441).emit()
+            self.assertEqual(self.reason(d), DropReason.BadFragment)
+            Header.parse(Header(Kind.CHUNK, 1, 1, index, 2, 1441).emit())
 
     def test_fragment_arithmetic(self) -> None:
         self.assertEqual(fragment_count_for(0), 1)

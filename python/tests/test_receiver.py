@@ -15,19 +15,91 @@ from seam_client import (
     InferenceRequest,
     LinkError,
     Method,
+    Receiver,
     Telemetry,
     TimeSyncRequest,
     encode_datagrams,
 )
-from seam_client.constants import HEADER_LEN
-from seam_client.mac import mac
+from seam_client.constants import CANDIDATES, HEADER_LEN
+from seam_client.session import Role, hello_key, session_key
 
-from .support import KEY, chunk, receiver, request, sender
+from .support import KEY, NC, NP, SESSION_C2P, SESSION_P2C, chunk, receiver, request, resign, sender
 
 
-def resign(d: bytes) -> bytes:
-    """``d`` with its MAC recomputed over the (modified) header and payload."""
-    return d[:-16] + mac(KEY, d[:-16])
+def controller_hello(hello: Hello, key: bytes = hello_key(KEY, Role.CONTROLLER)) -> bytes:
+    """``hello`` as the controller sends it: counter 0, hello key c2p."""
+    return encode_datagrams(key, hello, 0, 0)[0]
+
+
+class Keys(unittest.TestCase):
+    """Section 4: a Hello under the peer's hello key, everything else under the open
+    session's key of the peer's direction (or, at the controller, an offer's)."""
+
+    def reason(self, r, d: bytes) -> DropReason:
+        with self.assertRaises(LinkError) as cm:
+            r.receive(0, d)
+        self.assertFalse(cm.exception.authenticated)
+        return cm.exception.reason
+
+    def test_hello_only_under_the_peers_hello_key(self) -> None:
+        r = receiver()  # the policy's: verifies what the controller sends
+        hello = Hello(3, 2, 4, 1, 100_000, 4_000, NC, NP)
+        self.assertEqual(r.receive(0, controller_hello(hello)).message, hello)
+        for key in (hello_key(KEY, Role.POLICY), SESSION_C2P, SESSION_P2C, KEY):
+            self.assertEqual(self.reason(r, controller_hello(hello, key)), DropReason.BadMac)
+
+    def test_hellos_skip_the_replay_window(self) -> None:
+        r = receiver()
+        d = controller_hello(Hello(3, 2, 4, 1, 100_000, 4_000, NC, NP))
+        for _ in range(3):  # counter 0 every time, never Duplicate
+            r.receive(0, d)
+        self.assertEqual((r.counters.messages, r.counters.total_dropped()), (3, 0))
+        self.assertIsNone(r.replay.highest(0))
+
+    def test_data_only_under_the_session_key_of_the_peers_direction(self) -> None:
+        r = receiver()
+        r.receive(0, sender(0, 1).encode(TimeSyncRequest(1))[0])
+        # Reflected (the policy's own direction), another session, the link key, the hello key.
+        other = session_key(KEY, Role.CONTROLLER, NP, bytes(range(0xC0, 0xD0)))
+        for key in (SESSION_P2C, other, KEY, hello_key(KEY, Role.CONTROLLER)):
+            d = encode_datagrams(key, TimeSyncRequest(2), 0, 2)[0]
+            self.assertEqual(self.reason(r, d), DropReason.BadMac)
+        self.assertEqual(r.replay.highest(0), 1, "forged datagrams do not move the window")
+
+    def test_no_session_no_data(self) -> None:
+        r = receiver()
+        r.close()
+        self.assertFalse(r.has_session)
+        self.assertEqual(self.reason(r, sender(0, 1).encode(TimeSyncRequest(1))[0]), DropReason.BadMac)
+        r.receive(0, controller_hello(Hello(3, 2, 4, 1, 100_000, 4_000, NC, NP)))  # Hellos still verify
+
+    def test_the_first_datagram_under_an_offer_opens_its_session(self) -> None:
+        # The controller's receiver: it verifies the policy's datagrams.
+        r = Receiver(hello_key(KEY, Role.POLICY), receiver().config)
+        keys = [session_key(KEY, Role.POLICY, bytes([i + 1]) * 16, NC) for i in range(CANDIDATES)]
+        for slot, k in enumerate(keys):
+            r.offer(slot, k)
+        self.assertFalse(r.has_session)
+        with self.assertRaises(LinkError):
+            r.receive(0, encode_datagrams(SESSION_C2P, TimeSyncRequest(1), 1, 1)[0])
+        self.assertIsNone(r.opened)
+        got = r.receive(0, encode_datagrams(keys[2], TimeSyncRequest(1), 1, 1)[0])
+        self.assertIsInstance(got.message, TimeSyncRequest)
+        self.assertEqual((r.opened, r.session_key, r.offers), (2, keys[2], [None] * CANDIDATES))
+        # The other offers were withdrawn; the next datagram opens nothing.
+        with self.assertRaises(LinkError):
+            r.receive(0, encode_datagrams(keys[1], TimeSyncRequest(2), 1, 2)[0])
+        r.receive(0, encode_datagrams(keys[2], TimeSyncRequest(2), 1, 2)[0])
+        self.assertIsNone(r.opened)
+
+    def test_a_datagram_opens_its_session_whatever_its_body(self) -> None:
+        r = Receiver(hello_key(KEY, Role.POLICY), receiver().config)
+        r.offer(0, SESSION_P2C)
+        with self.assertRaises(LinkError) as cm:
+            r.receive(0, encode_datagrams(SESSION_P2C, Chunk(1, 0, 3, 3, [0.0] * 9), 1, 1)[0])
+        self.assertEqual(cm.exception.reason, DropReason.WrongShape)
+        self.assertTrue(cm.exception.authenticated)
+        self.assertEqual((r.opened, r.session_key), (0, SESSION_P2C))
 
 
 class CheckOrder(unittest.TestCase):
@@ -54,7 +126,9 @@ class CheckOrder(unittest.TestCase):
         e = self.reason(r, bytes(d))
         self.assertEqual(e.reason, DropReason.BadVersion)
         self.assertFalse(e.authenticated)
-        d[1], d[2] = 2, 42
+        d[1] = 2  # version 2, re-signed: still BadVersion, no cryptography spent on it
+        self.assertEqual(self.reason(r, resign(bytes(d))).reason, DropReason.BadVersion)
+        d[1], d[2] = 3, 42
         self.assertEqual(self.reason(r, bytes(d)).reason, DropReason.UnknownKind)
         # Wrong version with a valid MAC is still BadVersion.
         d[2] = 4
@@ -69,9 +143,6 @@ class CheckOrder(unittest.TestCase):
             (Chunk(1, 0, 2, 4, np.zeros(7)), DropReason.WrongShape),
             (Chunk(1, 0, 2, 4, [0, 0, 0, float("nan"), 0, 0, 0, 0]), DropReason.NonFinite),
             (Chunk(1, 0, 2, 4, [0, 0, 0, float("inf"), 0, 0, 0, 0]), DropReason.NonFinite),
-            (Hello(2, 2, 4, 5, 100_000, 4_000), DropReason.WrongShape),
-            (Hello(2, 2, 4, 1, 100_000, 3_000), DropReason.OutOfLimits),
-            (Hello(2, 2, 4, 1, 100_000, 0), DropReason.OutOfLimits),
             (Telemetry(1, 8, float("nan"), 1.0, 0.0, 0), DropReason.NonFinite),
         ]
         for msg, want in cases:
@@ -82,6 +153,28 @@ class CheckOrder(unittest.TestCase):
         # A chunk's request id is reported for the Reject.
         e = self.reason(r, s.encode(Chunk(99, 0, 2, 4, np.full(8, np.nan)))[0])
         self.assertEqual((e.reason, e.request_id), (DropReason.NonFinite, 99))
+
+    def test_hello_checks_after_mac(self) -> None:
+        # A Hello is checked for consistency only (its robot is the handshake's to judge),
+        # and its refusals are never authenticated: no Reject answers a Hello.
+        r = receiver()
+        nonce = bytes(range(1, 17))
+        cases = [
+            (Hello(3, 2, 4, 5, 100_000, 4_000, nonce), DropReason.WrongShape),  # s > h
+            (Hello(3, 0, 4, 1, 100_000, 4_000, nonce), DropReason.WrongShape),  # dof 0
+            (Hello(3, 2, 0, 1, 100_000, 4_000, nonce), DropReason.WrongShape),  # h 0
+            (Hello(3, 2, 4, 1, 100_000, 3_000, nonce), DropReason.OutOfLimits),  # δ does not divide Δ
+            (Hello(3, 2, 4, 1, 100_000, 0, nonce), DropReason.OutOfLimits),
+        ]
+        for msg, want in cases:
+            with self.subTest(msg=msg):
+                e = self.reason(r, controller_hello(msg))
+                self.assertEqual(e.reason, want)
+                self.assertFalse(e.authenticated)
+        # Another robot's Hello, another version in the body, a zero nonce: all pass the link.
+        for other in (Hello(3, 7, 9, 3, 50_000, 5_000, nonce), Hello(2, 2, 4, 1, 100_000, 4_000), Hello(3, 32, 32, 32, 1, 1)):
+            self.assertEqual(r.receive(0, controller_hello(other)).message, other)
+        self.assertEqual(r.counters.messages, 3)
 
     def test_malformed_body_with_valid_mac(self) -> None:
         r = receiver()
@@ -146,7 +239,7 @@ class CheckOrder(unittest.TestCase):
     def test_fragment_counter_below_index(self) -> None:
         # counter < index is BadFragment even with a valid MAC (no base underflow).
         c = Chunk(1, 0, 20, 24, np.zeros(480))
-        d = bytearray(encode_datagrams(KEY, c, 2, 0)[1])
+        d = bytearray(encode_datagrams(SESSION_C2P, c, 2, 0)[1])
         struct.pack_into("<Q", d, 4, 0)
         with self.assertRaises(LinkError) as cm:
             receiver(20, 24).receive(0, resign(bytes(d)))

@@ -7,7 +7,7 @@ import unittest
 from seam_client import DropReason, LinkError, TimeSyncRequest
 from seam_client.replay import ReplayTable, ReplayWindow
 
-from .support import receiver, sender
+from .support import SESSION_C2P, receiver, sender
 
 
 class Window(unittest.TestCase):
@@ -54,9 +54,9 @@ class Window(unittest.TestCase):
         with self.assertRaises(LinkError) as cm:
             t.accept(3, 5)
         self.assertEqual(cm.exception.reason, DropReason.TooManySenders)
-        t.forget(2)
-        t.accept(3, 5)
-        self.assertEqual(t.highest(3), 5)
+        self.assertIsNone(t.highest(3))
+        t.accept(2, 6)  # the senders already known go on
+        self.assertEqual(t.highest(2), 6)
 
 
 class WithMac(unittest.TestCase):
@@ -91,6 +91,18 @@ class WithMac(unittest.TestCase):
         self.assertEqual(r.counters.dropped[DropReason.Duplicate], 64)
         self.assertEqual(r.counters.dropped[DropReason.TooOld], 36)
         self.assertEqual(r.counters.messages, 100)
+
+    def test_a_new_session_starts_every_window_afresh(self) -> None:
+        # Counters restart at 1 with every session's keys (section 5).
+        r = receiver()
+        s = sender(0, 1)
+        for i in range(3):
+            r.receive(0, s.encode(TimeSyncRequest(i))[0])
+        self.assertEqual(r.replay.highest(0), 3)
+        r.open(SESSION_C2P)  # (a new session has a new key; the windows restart regardless)
+        self.assertIsNone(r.replay.highest(0))
+        r.receive(0, sender(0, 1).encode(TimeSyncRequest(9))[0])
+        self.assertEqual(r.replay.highest(0), 1)
 
     def test_counter_consumed_even_if_body_fails(self) -> None:
         from seam_client import Chunk

@@ -6,7 +6,7 @@ import enum
 
 MAGIC = 0x53
 """Byte 0 of every datagram (``'S'``)."""
-VERSION = 2
+VERSION = 3
 """Byte 1 of every datagram and ``Hello.protocol_version``."""
 HEADER_LEN = 16
 """Header bytes."""
@@ -28,6 +28,19 @@ MAX_PLAN = MAX_DOF * MAX_H
 """Largest number of positions in a chunk or plan (1,024)."""
 WINDOW = 64
 """Replay window width in counters."""
+NONCE_LEN = 16
+"""Bytes of a handshake nonce."""
+NO_SESSION = bytes(NONCE_LEN)
+"""The nonce of a controller Hello that offers no session (the policy's Hello was
+refused), and the ``echo`` of a policy Hello."""
+CANDIDATES = 4
+"""Session offers a controller keeps open at once."""
+OFFER_INTERVAL_US = 25_000
+"""Shortest interval between two new offers of a controller, µs."""
+SESSION_TIMEOUT_US = 3_000_000
+"""A policy that hears nothing valid in its session for this long starts a new handshake, µs."""
+HELLO_PERIOD_US = 1_000_000
+"""The policy repeats its Hello this often until a session is open, µs."""
 MAX_SENDERS = 4
 """Sender ids a receiver keeps replay windows for."""
 REASSEMBLY_SLOTS = 2

@@ -42,6 +42,14 @@ class Reassembler:
         """Messages being reassembled."""
         return sum(s is not None for s in self._slots)
 
+    def clear(self) -> None:
+        """Drops every message in progress (counted in :attr:`dropped`): a new session
+        starts with empty buffers."""
+        for i, s in enumerate(self._slots):
+            if s is not None:
+                self._slots[i] = None
+                self.dropped += 1
+
     def expire(self, now_us: int, timeout_us: int) -> None:
         """Drops messages whose first fragment arrived more than ``timeout_us`` ago."""
         for i, s in enumerate(self._slots):

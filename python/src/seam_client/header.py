@@ -3,10 +3,10 @@
 ```text
 off len field
   0   1 magic 0x53
-  1   1 version 1
+  1   1 version 3
   2   1 kind
   3   1 sender id
-  4   8 counter, u64 LE
+  4   8 counter, u64 LE: from 1 in a session, 0 in a Hello
  12   1 fragment index
  13   1 fragment count, 1..=4, minimal for the body length
  14   2 body length of the whole message, u16 LE
@@ -72,7 +72,8 @@ class Header:
     @classmethod
     def parse(cls, data: bytes) -> "Header":
         """Checks, in order, magic, version, kind and the fragment fields of the header at
-        the start of ``data``; raises :class:`LinkError`. The MAC is not checked here."""
+        the start of ``data`` (a Hello is one fragment, section 10 step 6); raises
+        :class:`LinkError`. The MAC is not checked here."""
         if len(data) < HEADER_LEN:
             raise LinkError(DropReason.Truncated, "header truncated")
         magic, version, kind, sender, counter, index, count, body_len = _LAYOUT.unpack_from(data)
@@ -88,6 +89,7 @@ class Header:
             and body_len <= MAX_BODY
             and fragment_count_for(body_len) == count
             and counter >= index
+            and (kind != Kind.HELLO or count == 1)
         )
         if not consistent:
             raise LinkError(

@@ -1,4 +1,5 @@
-"""The link key and the datagram MAC: HMAC-SHA256 truncated to 16 bytes (section 4)."""
+"""The link key, key derivation (HKDF-SHA256) and the datagram MAC: HMAC-SHA256 truncated
+to 16 bytes (section 4)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,14 @@ def load_key(source: KeySource) -> bytes:
         return bytes(source)
     with open(source, encoding="ascii") as f:
         return parse_key_text(f.read())
+
+
+def hkdf(link_key: bytes, salt: bytes, info: bytes) -> bytes:
+    """HKDF-SHA256 (RFC 5869) with one 32-byte output block:
+    ``HMAC(PRK, info ‖ 0x01)`` where ``PRK = HMAC(salt, link_key)`` (an empty salt is the
+    same as 32 zero bytes)."""
+    prk = hmac.new(salt, link_key, hashlib.sha256).digest()
+    return hmac.new(prk, info + b"\x01", hashlib.sha256).digest()
 
 
 def mac(key: bytes, signed: bytes) -> bytes:

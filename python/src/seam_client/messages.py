@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Union
 
 import numpy as np
 
-from .constants import MAX_DOF, MAX_H, MAX_PLAN, Kind
+from .constants import MAX_DOF, MAX_H, MAX_PLAN, NO_SESSION, NONCE_LEN, Kind
 from .postcard import F32, BodyDecodeError, Reader, Writer
 
 
@@ -99,7 +99,11 @@ class _Body:
 
 @dataclass(eq=False)
 class Hello(_Body):
-    """Version and robot configuration, sent by each side when it starts."""
+    """The handshake (section 13): version, robot configuration and two nonces.
+
+    The policy's Hello carries its nonce ``Np`` for this attempt and a zero ``echo``; the
+    controller's answer carries the nonce ``Nc`` of the session it offers (all zero if it
+    refused the policy's Hello) and, in ``echo``, the ``Np`` it answers."""
 
     KIND: ClassVar[Kind] = Kind.HELLO
     protocol_version: int
@@ -108,6 +112,20 @@ class Hello(_Body):
     s: int
     frame_period_us: int
     servo_period_us: int
+    nonce: bytes = NO_SESSION
+    """The sender's handshake nonce (16 bytes)."""
+    echo: bytes = NO_SESSION
+    """The controller's: the policy nonce it answers. The policy's: 16 zero bytes."""
+
+    def __post_init__(self) -> None:
+        self.nonce = bytes(self.nonce)
+        self.echo = bytes(self.echo)
+        if len(self.nonce) != NONCE_LEN or len(self.echo) != NONCE_LEN:
+            raise ValueError(f"nonce and echo must be {NONCE_LEN} bytes")
+
+    def shape(self) -> tuple[int, int, int, int, int, int]:
+        """(version, DoF, H, s, Δ µs, δ µs): what both ends of a session must agree on."""
+        return (self.protocol_version, self.dof, self.h, self.s, self.frame_period_us, self.servo_period_us)
 
     def _write(self, w: Writer) -> None:
         w.u8(self.protocol_version)
@@ -116,10 +134,15 @@ class Hello(_Body):
         w.u8(self.s)
         w.uint(self.frame_period_us, 32)
         w.uint(self.servo_period_us, 32)
+        w.byte_array(self.nonce, NONCE_LEN)
+        w.byte_array(self.echo, NONCE_LEN)
 
     @classmethod
     def _read(cls, r: Reader) -> "Hello":
-        return cls(r.u8(), r.u8(), r.u8(), r.u8(), r.uint(32), r.uint(32))
+        return cls(
+            r.u8(), r.u8(), r.u8(), r.u8(), r.uint(32), r.uint(32),
+            r.byte_array(NONCE_LEN), r.byte_array(NONCE_LEN),
+        )
 
 
 @dataclass(eq=False)

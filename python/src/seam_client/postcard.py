@@ -85,6 +85,12 @@ class Writer:
         self._out += encode_varint(arr.size)
         self._out += arr.tobytes()
 
+    def byte_array(self, value: bytes, length: int) -> None:
+        """A fixed-length ``[u8; length]`` array: the bytes as they are, no count."""
+        if len(value) != length:
+            raise ValueError(f"{len(value)} bytes for an array of {length}")
+        self._out += value
+
     def bytes(self) -> bytes:
         """Everything written so far."""
         return bytes(self._out)
@@ -140,6 +146,10 @@ class Reader:
             raise BodyDecodeError(f"list of {count} exceeds the capacity {capacity}")
         raw = self._take(4 * count)
         return np.frombuffer(bytes(raw), dtype=F32).copy()
+
+    def byte_array(self, length: int) -> bytes:
+        """A fixed-length ``[u8; length]`` array (no count)."""
+        return bytes(self._take(length))
 
     def enum(self, size: int) -> int:
         """A unit-variant enum index below ``size``."""

@@ -1,4 +1,5 @@
-"""Replay protection: a sliding 64-counter window per sender id (section 5)."""
+"""Replay protection: a sliding 64-counter window per sender id (section 5). A receiver
+starts a fresh table with every session (counters restart with the session's keys)."""
 
 from __future__ import annotations
 
@@ -65,7 +66,3 @@ class ReplayTable:
         """The highest counter accepted from ``sender``, if any."""
         window = self._windows.get(sender)
         return None if window is None else window.highest
-
-    def forget(self, sender: int) -> None:
-        """Forgets ``sender`` (after an operator-driven re-key or peer restart)."""
-        self._windows.pop(sender, None)

@@ -9,6 +9,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .client import Client, Request
+from .errors import NoSession
 
 PolicyFn = Callable[[Request], np.ndarray]
 """Maps a request to an (H × DoF) chunk (frame j is the target for t_obs + j·Δ)."""
@@ -22,6 +23,9 @@ class ServeStats:
     chunks_sent: int = 0
     policy_errors: int = 0
     """Requests left unanswered because ``policy_fn`` raised or returned a bad chunk."""
+    no_session: int = 0
+    """Chunks not sent because the session had closed meanwhile (the controller fell
+    silent; the client is handshaking again)."""
     wait_us: list[int] = field(default_factory=list)
     """Per answered request: local time from reading it off the transport to handing it
     to ``policy_fn`` (it may have been queued while the client was busy)."""
@@ -46,7 +50,9 @@ def serve(
     started every ``resync_interval_s`` (its reply is handled while waiting for requests).
     A ``policy_fn`` that raises ``ValueError`` (or returns a chunk of the wrong shape or
     with non-finite values) is counted and the request left unanswered; the controller
-    then holds or stops on its own rules."""
+    then holds or stops on its own rules. While no session is open (the controller
+    restarted, or the link broke) the client handshakes again on its own and serving goes
+    on once a new session opens."""
     stats = ServeStats()
     start = time.monotonic()
     next_sync = start + resync_interval_s
@@ -59,7 +65,8 @@ def serve(
         if stop is not None and stop():
             break
         if resync_interval_s > 0 and now >= next_sync:
-            client.send_sync_request()
+            if client.has_session:
+                client.send_sync_request()
             next_sync = now + resync_interval_s
         wait = 0.05 if duration_s is None else max(0.0, min(0.05, duration_s - (now - start)))
         if resync_interval_s > 0:
@@ -72,6 +79,9 @@ def serve(
         try:
             frames = policy_fn(req)
             client.send_chunk(req.request_id, req.t_obs_us, frames)
+        except NoSession:
+            stats.no_session += 1
+            continue
         except ValueError:
             stats.policy_errors += 1
             continue

@@ -57,7 +57,8 @@ class LinkConfig:
             raise
 
     def _hello(self, m: Hello) -> None:
-        if m.dof != self.dof or m.h != self.h or not 1 <= m.s <= m.h:
+        # In range only: whether it is this robot's is the handshake's to judge (section 8).
+        if m.dof == 0 or m.h == 0 or not 1 <= m.s <= m.h:
             raise LinkError(DropReason.WrongShape, f"hello dof {m.dof} h {m.h} s {m.s}")
         if m.servo_period_us == 0 or m.frame_period_us == 0 or m.frame_period_us % m.servo_period_us:
             raise LinkError(DropReason.OutOfLimits, "hello periods")
