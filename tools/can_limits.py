@@ -31,6 +31,14 @@ documents; larger m make the jerk check tight, since one count at 250 Hz is a je
 1/(cpu delta^3)). A relative tolerance of 1e-6 covers float rounding. Positions must lie
 within [min, max] widened by half a count.
 
+On the wire, with the frames' own timestamps: on every bus no two SYNCs closer than
+--min-sync-fraction (default 0.9) of the servo period (a missed deadline must be skipped,
+never caught up), and each target's speed over the real interval since the previous one,
+|Δp|/Δt, within vmax/0.9 (the 0.9-period spacing) plus half a count's worth, q/Δt. The
+acceleration and jerk at the frames' times are reported, not checked: across a skipped
+period the interval doubles while the increment stays one period's, so they are not
+bounded by the period's limits.
+
 Also checked: every configured node's RPDO1 is in the DBC and on the bus, every node reached
 "operation enabled" (TPDO1 statusword), at most --max-gaps cycles without a node's RPDO1,
 and that motion happened: at least --min-moving DoFs (default: all) moved their targets by at
@@ -142,7 +150,33 @@ class Diffs:
                 self.violations += 1
 
 
-def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0, out=print):
+def by_frame_time(xs, ts, q, lim, spacing):
+    """Speed, acceleration and jerk ratios of one run over its frames' real intervals (s);
+    returns (max ratios [v, a, j], samples whose speed exceeds vmax/spacing + q/Δt)."""
+    ratio, beyond = [0.0, 0.0, 0.0], 0
+    v_prev = a_prev = None
+    for k in range(1, len(xs)):
+        dt = (ts[k] - ts[k - 1]) * 1e-6
+        if dt <= 0:
+            v_prev = a_prev = None
+            continue
+        v = (xs[k] - xs[k - 1]) / dt
+        ratio[0] = max(ratio[0], abs(v) / lim[0])
+        if abs(v) > lim[0] / spacing * (1 + REL_TOL) + q / dt:
+            beyond += 1
+        if v_prev is not None:
+            da = (ts[k] - ts[k - 2]) * 0.5e-6
+            a = (v - v_prev[0]) / da
+            ratio[1] = max(ratio[1], abs(a) / lim[1])
+            if a_prev is not None:
+                dj = (ts[k] + ts[k - 1] - ts[k - 2] - ts[k - 3]) * 0.25e-6
+                ratio[2] = max(ratio[2], abs(a - a_prev) / dj / lim[2])
+            a_prev = a
+        v_prev = (v,)
+    return ratio, beyond
+
+
+def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0, out=print, min_sync_fraction=0.9):
     """Runs every check; returns (ok, summary dict)."""
     servo_hz, buses, dofs = load_config(cfg)
     dt = 1.0 / servo_hz
@@ -252,6 +286,7 @@ def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0
         fig = {"frames": per_bus_frames[b], "sync": len(st)}
         if iv:
             fig.update({
+                "sync_interval_us_min": iv[0],
                 "sync_interval_us_median": iv[len(iv) // 2],
                 "sync_interval_us_p99": iv[min(len(iv) - 1, (len(iv) * 99) // 100)],
                 "sync_interval_us_max": iv[-1],
@@ -260,14 +295,19 @@ def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0
         bus_figs[b] = fig
         out(f"[limits] bus {b} ({', '.join(k for k, v in iface_bus.items() if v == b) or 'no interface'}): "
             f"{fig['frames']} frames, {fig['sync']} SYNC"
-            + (f", SYNC interval median {fig['sync_interval_us_median']} us, p99 {fig['sync_interval_us_p99']} us, "
-               f"max {fig['sync_interval_us_max']} us, {fig['rate_hz']:.1f} Hz" if iv else ""))
+            + (f", SYNC interval min {fig['sync_interval_us_min']} us, median {fig['sync_interval_us_median']} us, "
+               f"p99 {fig['sync_interval_us_p99']} us, max {fig['sync_interval_us_max']} us, {fig['rate_hz']:.1f} Hz"
+               if iv else ""))
+        if iv and iv[0] < min_sync_fraction * dt * 1e6:
+            failures.append(f"bus {b}: two SYNCs {iv[0]} us apart, less than {min_sync_fraction} of the "
+                            f"{dt * 1e6:.0f} us period")
     if unknown_ids:
         top = sorted(unknown_ids.items(), key=lambda kv: -kv[1])[:8]
         out("[limits] frames not checked (NMT, SDO, heartbeat, EMCY, TPDO2, other nodes): "
             + ", ".join(f"{k:03X} x{v}" for k, v in top) + (" ..." if len(unknown_ids) > 8 else ""))
 
     worst = {"v": (0.0, None), "a": (0.0, None), "j": (0.0, None)}
+    wire = {"v": 0.0, "a": 0.0, "j": 0.0, "speed_beyond": 0}
     tight = {"a": (-math.inf, None), "j": (-math.inf, None)}
     violations_total = 0
     moving = 0
@@ -276,9 +316,17 @@ def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0
         q = 1.0 / d["counts_per_unit"]
         lim = (d["vmax"], d["amax"], d["jmax"])
         stencils = [Diffs(m, dt, q, lim) for m in SPACINGS]
+        wire_beyond = 0
         for xs, ts in runs[i]:
             for s in stencils:
                 s.run(xs, ts)
+            r, b = by_frame_time(xs, ts, q, lim, min_sync_fraction)
+            for k, name in enumerate("vaj"):
+                wire[name] = max(wire[name], r[k])
+            wire_beyond += b
+        wire["speed_beyond"] += wire_beyond
+        if wire_beyond:
+            failures.append(f"{d['name']}: {wire_beyond} targets faster than vmax/{min_sync_fraction} by frame time")
         viol = sum(s.violations for s in stencils) + pos_bad[i]
         violations_total += viol
         s1 = stencils[0]
@@ -328,12 +376,15 @@ def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0
         "violations": violations_total,
         "max_ratio_m1": {k: v[0] for k, v in worst.items()},
         "max_excess": {"a": tight["a"][0], "j": tight["j"][0]},
+        "by_frame_time": wire,
         "failures": failures,
     }
     out(f"[limits] max |v|/vmax {worst['v'][0]:.4f} ({worst['v'][1]}), per-cycle |a|/amax {worst['a'][0]:.4f} "
         f"({worst['a'][1]}), per-cycle |j|/jmax {worst['j'][0]:.4f} ({worst['j'][1]}) (these include quantisation)")
     out(f"[limits] beyond the quantisation allowance, over spacings {SPACINGS}: |a|/amax {tight['a'][0]:.4f} "
         f"({tight['a'][1]}), |j|/jmax {tight['j'][0]:.4f} ({tight['j'][1]})")
+    out(f"[limits] by the frames' own times: max |v|/vmax {wire['v']:.4f} (checked against 1/{min_sync_fraction}, "
+        f"{wire['speed_beyond']} beyond), |a|/amax {wire['a']:.4f}, |j|/jmax {wire['j']:.4f} (reported)")
     for f in failures:
         out(f"[limits] FAIL: {f}")
     ok = not failures
@@ -386,10 +437,11 @@ def self_test(dbc):
             return 0.5 * math.sin(w * t) * (2.0 / w) * 0.5
         return 0.25 + 0.05 * math.sin(1.0 * t)
 
-    def log(n=750, edit=None, cw=0x000F, sw=0x0037, iface="vcan0"):
+    def log(n=750, edit=None, cw=0x000F, sw=0x0037, iface="vcan0", shift=lambda k: 0):
         lines, t0 = [], 1_000_000_000
         for k in range(n):
             t = k * dt
+            t0 = 1_000_000_000 + shift(k)
             for node in (1, 2):
                 d = cfg["dofs"][node - 1]
                 x = traj(node - 1, t)
@@ -421,6 +473,20 @@ def self_test(dbc):
     for name, edit in cases.items():
         ok, s = run(log(edit=edit))
         assert not ok and s["violations"] > 0, (name, s["failures"])
+    # On the wire: one cycle sent 1 ms early (two SYNCs 3 ms apart at a 4 ms period) fails
+    # the spacing; 0.3 ms early passes it. A ramp at 0.99 vmax sent with one interval of
+    # 0.7 period moves 1.41 vmax by frame time: beyond vmax/0.9 as well.
+    ok, s = run(log(shift=lambda k: -1000 if k == 400 else 0))
+    assert not ok and any("SYNCs" in f for f in s["failures"]), s["failures"]
+    assert s["violations"] == 0
+    ok, s = run(log(shift=lambda k: -300 if k == 400 else 0))
+    assert ok, s["failures"]
+    ramp = lambda d, k, x: (0.99 * 2.0 * k * dt if d == 0 else x)  # noqa: E731
+    ok, s = run(log(edit=ramp, n=300), min_sync_fraction=0.9)
+    assert ok, s["failures"]
+    ok, s = run(log(edit=ramp, n=300, shift=lambda k: -1200 if k == 150 else 0))
+    assert not ok and s["by_frame_time"]["speed_beyond"] >= 1, s["failures"]
+    assert abs(s["by_frame_time"]["v"] - 0.99 / 0.7) < 0.01, s["by_frame_time"]
     # A jerk pulse of +-1.5 jmax for 40 ms each (v and a stay inside their limits): hidden
     # in the quantisation allowance at m = 1 (4 counts/delta^3 is 7.5 jmax here), seen at
     # larger spacings. The same pulse at 0.9 jmax passes.
@@ -477,6 +543,8 @@ def main(argv):
     p.add_argument("--min-moving", type=int, help="DoFs that must move (default: all)")
     p.add_argument("--min-travel", type=float, default=0.01, help="fraction of a joint's range (default 0.01)")
     p.add_argument("--max-gaps", type=int, default=0, help="cycles a node's RPDO1 may miss (default 0)")
+    p.add_argument("--min-sync-fraction", type=float, default=0.9,
+                   help="shortest SYNC interval allowed, as a fraction of the period (default 0.9)")
     p.add_argument("--json", help="write the figures to this file")
     p.add_argument("--self-test", action="store_true")
     p.add_argument("log", nargs="?")
@@ -492,7 +560,8 @@ def main(argv):
             frames = read_log(f, a.log)
         if not frames:
             raise InputError(f"{a.log}: no frames")
-        ok, summary = check(frames, cfg, load_dbc(a.dbc), parse_mapping(a.bus), a.min_moving, a.min_travel, a.max_gaps)
+        ok, summary = check(frames, cfg, load_dbc(a.dbc), parse_mapping(a.bus), a.min_moving, a.min_travel,
+                            a.max_gaps, min_sync_fraction=a.min_sync_fraction)
         if a.json:
             with open(a.json, "w", encoding="utf-8") as f:
                 json.dump(summary, f, indent=1, default=str)

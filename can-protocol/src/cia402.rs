@@ -167,6 +167,18 @@ pub const fn next_command(state: PowerState, last: Controlword) -> Controlword {
     }
 }
 
+/// The next controlword of an orderly switch-off from `state`: shutdown (transition 8 from
+/// operation enabled, 6 from switched on) to ready to switch on, then disable voltage
+/// (transition 7) to switch-on disabled, where the drive stays. In fault it stays too: no
+/// fault reset is sent.
+#[must_use]
+pub const fn disable_command(state: PowerState) -> Controlword {
+    match state {
+        PowerState::OperationEnabled | PowerState::SwitchedOn => Controlword::SHUTDOWN,
+        _ => Controlword::DISABLE_VOLTAGE,
+    }
+}
+
 /// The controlword that stops a drive in `state`: quick stop, except disable voltage in
 /// fault and fault reaction, where the drive ignores motion commands and a quick stop
 /// would prepare nothing.
@@ -252,6 +264,31 @@ mod tests {
             (QuickStopActive, 0x00) => SwitchOnDisabled,
             (OperationEnabled, 0x02) => QuickStopActive,
             (s, _) => s,
+        }
+    }
+
+    #[test]
+    fn disable_command_walks_every_state_to_switch_on_disabled() {
+        for (_, _, start) in STATES {
+            let mut state = start;
+            for _ in 0..3 {
+                state = match (state, disable_command(state)) {
+                    (
+                        PowerState::OperationEnabled | PowerState::SwitchedOn,
+                        Controlword::SHUTDOWN,
+                    ) => PowerState::ReadyToSwitchOn,
+                    (PowerState::Fault, Controlword::DISABLE_VOLTAGE) => PowerState::Fault,
+                    (_, Controlword::DISABLE_VOLTAGE) => PowerState::SwitchOnDisabled,
+                    (s, c) => panic!("{s:?}: {c:?}"),
+                };
+            }
+            let end = if start == PowerState::Fault {
+                PowerState::Fault
+            } else {
+                PowerState::SwitchOnDisabled
+            };
+            assert_eq!(state, end, "from {start:?}");
+            assert!(!disable_command(state).fault_reset());
         }
     }
 

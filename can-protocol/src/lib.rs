@@ -26,7 +26,8 @@ pub mod wire;
 
 pub use busload::{BusConfig, BusLoad, BusLoadError, BusName, CycleFrames, DEFAULT_MAX_LOAD};
 pub use cia402::{
-    next_command, quick_stop, Controlword, PowerState, Statusword, UnknownStatusword,
+    disable_command, next_command, quick_stop, Controlword, PowerState, Statusword,
+    UnknownStatusword,
 };
 pub use emcy::Emcy;
 pub use id::{ClassifyError, CobId, Function, NodeId};

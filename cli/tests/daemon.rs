@@ -102,18 +102,28 @@ fn check_loop_and_stop(s: &Value, seconds: Option<f64>, reason: &str) {
             "ran {elapsed} s, expected about {seconds} s"
         );
     }
-    // Absolute deadlines: every deadline of the grid from the start to the last wake-up
-    // was either run or skipped (and counted), and every period ticked once. The run's
-    // length exceeds the last deadline by that wake-up's latency, at most the largest.
+    // Deadlines: one period apart, re-phased only to keep two periods (two SYNCs on a bus)
+    // at least 0.9 of a period apart. So no more periods than the time allows, and an
+    // interval longer than a period only where the deadlines re-phased (at most half a
+    // period more than the periods it skipped).
     let skipped = u(s, "/timing/skipped") as f64;
+    let rephased = u(s, "/timing/rephased") as f64;
     let period_s = 1.0 / hz;
-    let behind = elapsed - (periods + skipped) * period_s;
     let max_latency_s = u(s, "/timing/wake_latency_us/max") as f64 * 1e-6;
+    assert!(periods <= elapsed / period_s + 1.0, "{}", s["timing"]);
     assert!(
-        behind > -1e-4 && behind < max_latency_s + 1e-4,
-        "{periods} periods + {skipped} skipped in {elapsed} s at {hz} Hz\n{}",
+        elapsed <= (periods + skipped + 0.5 * rephased + 1.0) * period_s + max_latency_s,
+        "{periods} periods, {skipped} skipped, {rephased} re-phased in {elapsed} s at {hz} Hz\n{}",
         s["timing"]
     );
+    for b in s["can_buses"].as_array().unwrap() {
+        let shortest = b["sync_interval_min_us"].as_u64().unwrap() as f64 * 1e-6;
+        assert!(
+            shortest >= 0.9 * period_s,
+            "two SYNCs {shortest} s apart: {b}"
+        );
+        assert_eq!(b["syncs"].as_u64().unwrap() as f64, periods, "{b}");
+    }
     assert_eq!(u(s, "/controller/ticks"), u(s, "/timing/periods"));
     assert_eq!(u(s, "/timing/wake_latency_us/count") as f64, periods);
     // Overruns depend on the machine: other processes (and, in a VM, the host taking the
@@ -141,12 +151,15 @@ fn check_loop_and_stop(s: &Value, seconds: Option<f64>, reason: &str) {
         "{}",
         s["stop"]
     );
-    // The stop was the requested one: held, drives enabled, nothing latched.
+    // The stop was the requested one: held, then the drives switched off in order (the
+    // default `--on-exit disable`), nothing latched.
     assert_eq!(
         s["stop"]["final_state"], "holding (Requested)",
         "{}",
         s["stop"]
     );
+    assert_eq!(s["stop"]["drives_disabled"], true, "{}", s["stop"]);
+    assert!(f(s, "/stop/disable_ms") < 200.0, "{}", s["stop"]);
     assert_eq!(u(s, "/controller/stops_requested"), 1);
     assert_eq!(u(s, "/controller/estops"), 0);
     assert_eq!(u(s, "/controller/faults"), 0);

@@ -290,6 +290,34 @@ impl Controller {
         true
     }
 
+    /// Switches every drive off in order (CiA 402 shutdown, then disable voltage), for the
+    /// end of a run: only once the robot holds at rest (a requested or any other stop, or a
+    /// latched fault), since a drive switched off no longer holds its axis. Returns `true` if
+    /// the drives were asked to switch off.
+    pub fn disable_drives(&mut self) -> bool {
+        let at_rest = self
+            .groups
+            .iter()
+            .all(|g| matches!(g.limiter.mode(), Mode::Holding));
+        let holding = matches!(
+            self.supervisor.state(),
+            SafetyState::Holding(_) | SafetyState::Fault(_) | SafetyState::Enabling
+        );
+        if !(at_rest && holding) {
+            return false;
+        }
+        for d in self.drives.iter_mut() {
+            d.master.disable();
+        }
+        true
+    }
+
+    /// `true` once every drive asked to switch off reports switch-on disabled (or a fault).
+    #[must_use]
+    pub fn drives_disabled(&self) -> bool {
+        self.drives.iter().all(|d| d.master.is_disabled())
+    }
+
     /// `true` while a requested stop stands.
     #[must_use]
     pub const fn stop_requested(&self) -> bool {

@@ -105,6 +105,7 @@ pub struct DriveMaster {
     fault: Option<DriveFault>,
     last_emcy: Option<Emcy>,
     heartbeat_timeout: Duration,
+    disabling: bool,
     counters: DriveCounters,
 }
 
@@ -141,6 +142,7 @@ impl DriveMaster {
             fault: None,
             last_emcy: None,
             heartbeat_timeout,
+            disabling: false,
             counters: DriveCounters::default(),
         }
     }
@@ -196,7 +198,24 @@ impl DriveMaster {
     /// `true` when the drive follows targets.
     #[must_use]
     pub fn is_enabled(&self) -> bool {
-        self.stage == Stage::Enabled && self.fault.is_none()
+        self.stage == Stage::Enabled && self.fault.is_none() && !self.disabling
+    }
+
+    /// Switches the drive off in order from the next RPDO1 on: shutdown, then disable
+    /// voltage, to switch-on disabled (`docs/design.md`, CiA 402), where it stays.
+    pub fn disable(&mut self) {
+        self.disabling = true;
+    }
+
+    /// `true` once a drive asked to switch off reports switch-on disabled (or a fault), or
+    /// never got as far as a power state.
+    #[must_use]
+    pub fn is_disabled(&self) -> bool {
+        self.disabling
+            && matches!(
+                self.power,
+                None | Some(PowerState::SwitchOnDisabled | PowerState::Fault)
+            )
     }
 
     /// `true` when this drive needs an NMT start (at boot, or after it rebooted).
@@ -245,9 +264,12 @@ impl DriveMaster {
                         if state.is_fault() && self.stage == Stage::Enabled {
                             self.latch(DriveFault::PowerFault);
                         }
-                        if self.stage == Stage::Enabled && state != PowerState::OperationEnabled {
+                        if self.stage == Stage::Enabled
+                            && state != PowerState::OperationEnabled
+                            && !self.disabling
+                        {
                             // Left operation enabled without a fault (quick stop by the
-                            // drive, disable): it no longer follows targets.
+                            // drive, disable) unasked: it no longer follows targets.
                             self.latch(DriveFault::PowerFault);
                         }
                     }
@@ -373,7 +395,9 @@ impl DriveMaster {
         {
             return None;
         }
-        let cw = if quick_stop {
+        let cw = if self.disabling {
+            seam_can_protocol::disable_command(self.power.unwrap_or(PowerState::SwitchOnDisabled))
+        } else if quick_stop {
             seam_can_protocol::quick_stop(self.power.unwrap_or(PowerState::SwitchOnDisabled))
         } else if self.fault.is_some() && self.stage == Stage::Enabled {
             // Latched fault on an enabled drive: keep holding the (stopping) target.

@@ -267,6 +267,12 @@ impl Node {
         self.ctl.request_stop(now)
     }
 
+    /// Switches every drive off in order once the robot holds at rest
+    /// ([`Controller::disable_drives`]).
+    pub fn disable_drives(&mut self) -> bool {
+        self.ctl.disable_drives()
+    }
+
     /// Clears a requested stop ([`Controller::resume`]).
     pub fn resume(&mut self, now: Instant) -> bool {
         self.ctl.resume(now)

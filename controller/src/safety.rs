@@ -200,7 +200,9 @@ impl Supervisor {
 
     /// Requests an orderly stop: from the next [`Supervisor::update`] on, a moving robot
     /// stops under jerk limits and holds, and no chunk becomes the plan until
-    /// [`Supervisor::resume`]. A fault stays latched. Returns `true` if the request is new.
+    /// [`Supervisor::resume`]. A fault stays latched; a stop already under way (an upstream
+    /// timeout, an underrun) keeps its reason, so the final state says why the robot
+    /// stopped first. Returns `true` if the request is new.
     pub fn request_stop(&mut self) -> bool {
         if self.stop_requested {
             return false;
@@ -208,10 +210,10 @@ impl Supervisor {
         self.stop_requested = true;
         self.counters.stops_requested = self.counters.stops_requested.saturating_add(1);
         self.state = match self.state {
-            SafetyState::Running | SafetyState::Stopping(_) => {
-                SafetyState::Stopping(StopReason::Requested)
+            SafetyState::Running => SafetyState::Stopping(StopReason::Requested),
+            SafetyState::Holding(StopReason::Startup) => {
+                SafetyState::Holding(StopReason::Requested)
             }
-            SafetyState::Holding(_) => SafetyState::Holding(StopReason::Requested),
             s => s,
         };
         true
@@ -252,9 +254,10 @@ impl Supervisor {
         if self.stop_requested {
             self.state = match self.state {
                 S::Enabling if o.drives_enabled => S::Holding(StopReason::Requested),
-                S::Running | S::Stopping(_) if o.at_rest => S::Holding(StopReason::Requested),
-                S::Running | S::Stopping(_) => S::Stopping(StopReason::Requested),
-                S::Holding(_) => S::Holding(StopReason::Requested),
+                S::Running if o.at_rest => S::Holding(StopReason::Requested),
+                S::Running => S::Stopping(StopReason::Requested),
+                S::Stopping(r) if o.at_rest => S::Holding(r),
+                S::Holding(StopReason::Startup) => S::Holding(StopReason::Requested),
                 s => s,
             };
             return self.state;
@@ -309,6 +312,59 @@ mod tests {
         assert_eq!(s.update(&obs()), SafetyState::Holding(StopReason::Underrun));
         assert_eq!(s.update(&run), SafetyState::Running);
         assert_eq!(s.counters().underruns, 1);
+    }
+
+    #[test]
+    fn a_requested_stop_keeps_the_reason_of_a_stop_under_way() {
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        assert!(s.request_stop());
+        assert_eq!(
+            s.state(),
+            SafetyState::Holding(StopReason::Requested),
+            "from startup"
+        );
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        s.update(&Observations {
+            new_plan: true,
+            ..obs()
+        });
+        let silent = Observations {
+            upstream_silent: true,
+            at_rest: false,
+            ..obs()
+        };
+        assert_eq!(
+            s.update(&silent),
+            SafetyState::Stopping(StopReason::UpstreamTimeout)
+        );
+        assert!(s.request_stop());
+        assert_eq!(
+            s.update(&silent),
+            SafetyState::Stopping(StopReason::UpstreamTimeout)
+        );
+        assert_eq!(
+            s.update(&obs()),
+            SafetyState::Holding(StopReason::UpstreamTimeout)
+        );
+        assert_eq!(
+            s.update(&Observations {
+                new_plan: true,
+                ..obs()
+            }),
+            SafetyState::Holding(StopReason::UpstreamTimeout),
+            "no chunk runs while the stop stands"
+        );
+        // A moving robot stops for the request itself.
+        let mut s = Supervisor::new();
+        s.update(&obs());
+        s.update(&Observations {
+            new_plan: true,
+            ..obs()
+        });
+        assert!(s.request_stop());
+        assert_eq!(s.state(), SafetyState::Stopping(StopReason::Requested));
     }
 
     #[test]

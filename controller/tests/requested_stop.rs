@@ -587,6 +587,61 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
 }
 
 #[test]
+fn after_a_stop_the_drives_are_switched_off_in_order() {
+    let mut rig = running(2.0);
+    // Not while moving: a drive switched off no longer holds its axis.
+    assert!(!rig.node.disable_drives());
+    assert!(rig.node.request_stop(rig.now));
+    rig.until(2_500, |r| {
+        r.ctl().state() == SafetyState::Holding(StopReason::Requested)
+    });
+    // The controlwords of a tick are recorded as the next tick reads its frames.
+    let at = rig.controlwords.len() + 1;
+    assert!(rig.node.disable_drives());
+    let ticks = rig.until(100, |r| r.ctl().drives_disabled());
+    println!("switched off {ticks} ticks after the request");
+    assert!(rig
+        .drives
+        .iter()
+        .all(|d| d.power == PowerState::SwitchOnDisabled));
+    // Shutdown, then disable voltage, on every drive; never a fault reset, no fault.
+    for cws in &rig.controlwords[at..] {
+        assert!(
+            cws.iter()
+                .all(|c| *c == Controlword::SHUTDOWN || *c == Controlword::DISABLE_VOLTAGE),
+            "{cws:?}"
+        );
+    }
+    assert!(rig.controlwords[at]
+        .iter()
+        .all(|c| *c == Controlword::SHUTDOWN));
+    assert!(rig
+        .controlwords
+        .last()
+        .unwrap()
+        .iter()
+        .all(|c| *c == Controlword::DISABLE_VOLTAGE));
+    assert!(rig
+        .ctl()
+        .drives()
+        .all(|d| d.fault().is_none() && !d.is_enabled()));
+    assert_eq!(
+        rig.ctl().state(),
+        SafetyState::Holding(StopReason::Requested)
+    );
+    assert_eq!(rig.ctl().supervisor().counters().faults, 0);
+    // And they stay off.
+    for _ in 0..50 {
+        rig.tick();
+    }
+    assert!(rig.ctl().drives_disabled());
+    assert_eq!(
+        rig.ctl().state(),
+        SafetyState::Holding(StopReason::Requested)
+    );
+}
+
+#[test]
 fn chunks_are_refused_from_the_request_on_even_before_rest() {
     let mut rig = running(2.0);
     rig.until(250, |r| !r.in_flight.is_empty());

@@ -81,6 +81,28 @@ pub struct BusCounters {
     pub rx_errors: u64,
     /// Periods that hit [`MAX_RX_PER_PERIOD`].
     pub rx_capped: u64,
+    /// SYNC frames sent.
+    pub syncs: u64,
+    /// Shortest interval between two SYNCs sent, µs (by the clock when each was sent).
+    pub sync_interval_min_us: Option<u64>,
+    /// Longest.
+    pub sync_interval_max_us: Option<u64>,
+    /// When the last SYNC was sent, µs.
+    #[serde(skip)]
+    pub last_sync_us: Option<u64>,
+}
+
+impl BusCounters {
+    /// Counts a SYNC sent at `t_us`, with the interval since the last.
+    pub fn on_sync(&mut self, t_us: u64) {
+        self.syncs += 1;
+        if let Some(last) = self.last_sync_us {
+            let gap = t_us.saturating_sub(last);
+            self.sync_interval_min_us = Some(self.sync_interval_min_us.map_or(gap, |m| m.min(gap)));
+            self.sync_interval_max_us = Some(self.sync_interval_max_us.map_or(gap, |m| m.max(gap)));
+        }
+        self.last_sync_us = Some(t_us);
+    }
 }
 
 /// The in-process simulated drives.

@@ -53,10 +53,12 @@ use can::CanBackend;
 use canlog::CanLog;
 use limits::LimitCheck;
 use rtt::RttTracker;
+use seam_can_protocol::Function;
 use seam_controller::config::RobotConfig;
 use seam_controller::node::{Node, NodeIo};
 use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, Method, SafetyState};
+use seam_hal::embedded_can::Frame as _;
 use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanFrame, Clock, Duration, EStop, Instant};
 use seam_link_protocol::{Key, RejectReason, REJECT_REASONS};
@@ -121,6 +123,11 @@ pub struct Args {
     /// Which level of `--estop` asserts the e-stop.
     #[arg(long, value_enum, default_value_t = EstopActive::High)]
     pub estop_active: EstopActive,
+    /// What the drives do once the robot is at rest after the stop: `disable` switches
+    /// them off in order (CiA 402 shutdown, then disable voltage; brakes engage on drives
+    /// that have them), `hold` leaves them enabled, holding position.
+    #[arg(long, value_enum, default_value_t = OnExit::Disable)]
+    pub on_exit: OnExit,
     /// Seed of the simulated buses' fault injector (`--can sim`).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -131,8 +138,21 @@ const REST_SPEED: f64 = 0.005;
 /// The idle wait for datagrams ends this long before the next deadline; the loop then
 /// sleeps to the deadline itself.
 const IDLE_GUARD: Duration = Duration::from_micros(200);
+
+/// The longest the drives are given to report switch-on disabled once asked.
+const DISABLE_TIMEOUT: Duration = Duration::from_secs(1);
 /// Histogram ceiling, µs.
 const HIST_CEILING_US: usize = 100_000;
+
+/// Which level of the e-stop input asserts it.
+/// What `seam run` leaves the drives in when it exits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnExit {
+    /// Switched off (switch-on disabled).
+    Disable,
+    /// Enabled, holding position.
+    Hold,
+}
 
 /// Which level of the e-stop input asserts it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -301,6 +321,8 @@ struct DaemonIo<'c> {
     estop: Option<FileEStop>,
     can_log: Option<CanLog>,
     rtt: RttTracker,
+    /// When the latest SYNC of the current period went out (any bus).
+    last_sync: Option<Instant>,
 }
 
 impl DaemonIo<'_> {
@@ -325,10 +347,20 @@ impl NodeIo for DaemonIo<'_> {
         self.rx.pop_front()
     }
 
-    fn transmit_frame(&mut self, now: Instant, bus: u8, frame: &CanFrame) {
+    fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
         if self.bus.transmit(bus, frame, &mut self.bus_counters) {
+            // When it really went out (the log and the SYNC spacing use this, as a candump
+            // of the bus would).
+            let sent = self.clock.now();
+            if frame.raw_id() == u32::from(Function::Sync.base()) && !frame.is_extended() {
+                // The next period keeps its distance from the latest SYNC.
+                self.last_sync = Some(self.last_sync.map_or(sent, |t| t.max(sent)));
+                if let Some(c) = self.bus_counters.get_mut(usize::from(bus)) {
+                    c.on_sync(sent.as_micros());
+                }
+            }
             if let Some(log) = self.can_log.as_mut() {
-                log.record(now, bus, frame);
+                log.record(sent, bus, frame);
             }
         }
     }
@@ -457,6 +489,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         estop,
         can_log,
         rtt: RttTracker::new(Duration::from_secs(60)),
+        last_sync: None,
     };
     let period = Duration::from_micros(config.servo_period_us() as i64);
     let vmax: Vec<f64> = config.joints().map(|j| j.joint.limits.vmax).collect();
@@ -517,6 +550,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let mut next_status = start + status_every;
     let mut stop_at: Option<(Instant, StopReason)> = None;
     let mut rest_at: Option<Instant> = None;
+    let mut disabled_at: Option<Instant> = None;
     let mut last_wake: Option<Instant> = None;
     let mut last_state = node.state();
     let mut running_ticks = 0u64;
@@ -562,7 +596,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         if state == SafetyState::Running {
             running_ticks += 1;
         }
-        limits.push(ctl.command(), state);
+        limits.push(now, ctl.command(), state);
         if state != last_state {
             info!(from = %last_state, to = %state, "controller state");
             last_state = state;
@@ -596,11 +630,28 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
 
         if let Some((t0, _)) = stop_at {
-            if at_rest(ctl, &vmax) {
+            if rest_at.is_none() && at_rest(ctl, &vmax) {
                 rest_at = Some(now);
-                break;
+                if args.on_exit == OnExit::Hold {
+                    break;
+                }
+                info!("at rest: switching the drives off");
+                if !node.disable_drives() {
+                    warn!(state = %node.state(), "the drives cannot be switched off in this state");
+                    break;
+                }
             }
-            if now - t0 > stop_timeout {
+            if let Some(r) = rest_at {
+                if node.controller().drives_disabled() {
+                    disabled_at = Some(now);
+                    info!(ms = (now - r).as_secs_f64() * 1e3, "drives switched off");
+                    break;
+                }
+                if now - r > DISABLE_TIMEOUT {
+                    warn!("not every drive reported switch-on disabled in time");
+                    break;
+                }
+            } else if now - t0 > stop_timeout {
                 warn!(
                     timeout_s = args.stop_timeout,
                     "not at rest at the stop timeout"
@@ -610,7 +661,9 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
         let done = clock.now();
         work_hist.record((done - now).as_micros().max(0).unsigned_abs());
-        pacer.finish(done);
+        // The next period starts no sooner than 0.9 of a period after this one's last SYNC
+        // went out, and on the grid.
+        pacer.finish(io.last_sync.take().unwrap_or(now), done);
 
         // Idle until shortly before the next deadline, serving datagrams as they arrive:
         // chunks are taken at their arrival time and time-sync requests answered at once.
@@ -654,6 +707,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
             work_us: work_hist.summary(),
             overruns: pacer.overruns,
             skipped: pacer.skipped,
+            rephased: pacer.rephased,
         },
         stop: StopSummary {
             reason: match reason {
@@ -665,6 +719,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
             at_rest: rest_at.is_some(),
             stop_ms: (rest_at.unwrap_or(now) - t_stop).as_secs_f64() * 1e3,
             final_state: ctl.state().to_string(),
+            drives_disabled: disabled_at.is_some(),
+            disable_ms: disabled_at
+                .zip(rest_at)
+                .map(|(d, r)| (d - r).as_secs_f64() * 1e3),
             final_command_speed_ratio: limits.last_speed_ratio,
             final_drive_speed_ratio: sim.map(can::SimBackend::speed_ratio),
         },

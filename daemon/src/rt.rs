@@ -104,8 +104,12 @@ pub struct Pacer {
     next: Instant,
     /// Periods whose work ended after the next deadline.
     pub overruns: u64,
-    /// Deadlines skipped because of overruns (the loop resumes on the grid, not behind it).
+    /// Periods the drives went without a SYNC: each interval between two periods' SYNCs
+    /// counts the whole periods it spans (rounded) less one.
     pub skipped: u64,
+    /// Times the deadlines re-phased (a late wake or an overrun).
+    pub rephased: u64,
+    last_sent: Option<Instant>,
     /// Periods started.
     pub periods: u64,
 }
@@ -119,6 +123,8 @@ impl Pacer {
             next: first,
             overruns: 0,
             skipped: 0,
+            rephased: 0,
+            last_sent: None,
             periods: 0,
         }
     }
@@ -148,24 +154,40 @@ impl Pacer {
         })
     }
 
-    /// Ends the period whose work finished at `done`; the next deadline is one period on.
-    /// If `done` is already at or past it, the period overran: the next period starts at
-    /// once, late, and the deadlines that have gone by in whole beyond that one are skipped,
-    /// so the loop catches up on its grid instead of running a burst of ticks. Returns
-    /// `true` on an overrun.
-    pub fn finish(&mut self, done: Instant) -> bool {
+    /// Ends the period whose last SYNC went out at `sent` and whose work finished at `done`.
+    /// The next deadline is one period on, unless that is before `done` or less than
+    /// [`MIN_INTERVAL`] of a period after `sent`: then the deadlines re-phase to the first
+    /// instant that is neither (a late wake stretches one period a little; an overrun drops
+    /// the periods it spoiled and starts the next when it ends). Two periods, two SYNCs on
+    /// every bus, are thus never closer than 0.9 of a period and never come in a burst.
+    /// Returns `true` on an overrun (the work ended at or past the next deadline).
+    pub fn finish(&mut self, sent: Instant, done: Instant) -> bool {
         self.next += self.period;
-        if done < self.next {
-            return false;
-        }
-        self.overruns += 1;
         let period = self.period.as_micros().max(1);
-        let skip = (done - self.next).as_micros() / period;
-        self.skipped += skip.unsigned_abs();
-        self.next += Duration::from_micros(skip * period);
-        true
+        let overrun = done >= self.next;
+        if overrun {
+            self.overruns += 1;
+        }
+        let spacing = Duration::from_micros(period * MIN_INTERVAL.0 / MIN_INTERVAL.1);
+        let earliest = done.max(sent + spacing);
+        if earliest > self.next {
+            self.next = earliest;
+            self.rephased += 1;
+        }
+        // Whole periods the drives went without a SYNC since the last (a late wake, an
+        // overrun, the loop descheduled).
+        if let Some(last) = self.last_sent {
+            let gap = (sent - last).as_micros();
+            self.skipped += ((gap + period / 2) / period - 1).max(0).unsigned_abs();
+        }
+        self.last_sent = Some(sent);
+        overrun
     }
 }
+
+/// The shortest interval between two periods' SYNCs, as a fraction of the period
+/// (numerator, denominator): 0.9.
+pub const MIN_INTERVAL: (i64, i64) = (9, 10);
 
 /// What `--rt` obtained.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -314,23 +336,69 @@ mod tests {
     }
 
     #[test]
-    fn pacer_keeps_its_grid_through_an_overrun() {
-        let start = Instant::from_millis(1_000);
-        let mut p = Pacer::new(start, Duration::from_millis(4));
+    fn pacer_rephases_after_a_late_wake_or_an_overrun() {
+        let us = |x: u64| Instant::from_micros(1_000_000 + x);
+        let mut p = Pacer::new(us(0), Duration::from_millis(4));
         // On time.
-        assert!(!p.finish(start + Duration::from_micros(500)));
-        assert_eq!(p.next_deadline(), start + Duration::from_millis(4));
-        // Work of the 4 ms period ends at 13 ms: the 8 ms deadline is gone in whole, the
-        // 12 ms one runs late, at once.
-        assert!(p.finish(start + Duration::from_millis(13)));
-        assert_eq!(p.next_deadline(), start + Duration::from_millis(12));
-        assert_eq!((p.overruns, p.skipped), (1, 1));
-        // Ending exactly on the next deadline is an overrun that skips nothing.
-        assert!(p.finish(start + Duration::from_millis(16)));
-        assert_eq!(p.next_deadline(), start + Duration::from_millis(16));
-        assert_eq!((p.overruns, p.skipped), (2, 1));
-        assert!(!p.finish(start + Duration::from_millis(17)));
-        assert_eq!(p.next_deadline(), start + Duration::from_millis(20));
+        assert!(!p.finish(us(100), us(500)));
+        assert_eq!(p.next_deadline(), us(4_000));
+        // Work of the 4 ms period ends at 13 ms: the 8 and 12 ms deadlines are gone; the
+        // next period starts when the work ends (8.9 ms after the SYNC), no burst.
+        assert!(p.finish(us(4_100), us(13_000)));
+        assert_eq!(p.next_deadline(), us(13_000));
+        assert_eq!((p.overruns, p.rephased), (1, 1));
+        // Then one period on; the 8.95 ms between the two SYNCs count one period skipped.
+        assert!(!p.finish(us(13_050), us(13_400)));
+        assert_eq!(p.next_deadline(), us(17_000));
+        assert_eq!(p.skipped, 1);
+        // A wake 0.5 ms late, SYNC out at 17.6 ms: 21 ms would be 3.4 ms on, less than 0.9
+        // of a period: the next starts at 21.2 ms, a period stretched, nothing skipped.
+        assert!(!p.finish(us(17_600), us(17_700)));
+        assert_eq!(p.next_deadline(), us(21_200));
+        assert_eq!((p.overruns, p.skipped, p.rephased), (1, 1, 2));
+        // 0.3 ms late keeps the grid.
+        assert!(!p.finish(us(21_500), us(21_700)));
+        assert_eq!(p.next_deadline(), us(25_200));
+    }
+
+    #[test]
+    fn no_two_periods_closer_than_nine_tenths_whatever_the_lateness() {
+        use rand::{Rng, SeedableRng};
+        let period = 4_000u64;
+        for seed in 0..8u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let start = Instant::from_millis(1_000);
+            let mut p = Pacer::new(start, Duration::from_micros(period as i64));
+            let mut last: Option<Instant> = None;
+            let (mut shortest, mut late_total) = (u64::MAX, 0u64);
+            for _ in 0..20_000 {
+                // Wake-ups late by up to 3 periods (rarely), work up to 2 periods.
+                let late = if rng.gen_bool(0.02) {
+                    rng.gen_range(0..3 * period)
+                } else {
+                    rng.gen_range(0..200)
+                };
+                let work = if rng.gen_bool(0.01) {
+                    rng.gen_range(0..2 * period)
+                } else {
+                    rng.gen_range(50..900)
+                };
+                let wake = p.next_deadline() + Duration::from_micros(late as i64);
+                if let Some(l) = last {
+                    let gap = (wake - l).as_micros().unsigned_abs();
+                    shortest = shortest.min(gap);
+                }
+                last = Some(wake);
+                late_total += late;
+                p.finish(wake, wake + Duration::from_micros(work as i64));
+                assert!(p.next_deadline() > wake, "seed {seed}");
+            }
+            assert!(shortest * 10 >= period * 9, "seed {seed}: {shortest} µs");
+            assert!(
+                p.skipped > 0 && p.overruns > 0 && late_total > 0,
+                "seed {seed}"
+            );
+        }
     }
 
     #[test]

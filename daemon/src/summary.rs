@@ -77,8 +77,10 @@ pub struct TimingSummary {
     pub work_us: Quantiles,
     /// Periods whose work ended after the next deadline.
     pub overruns: u64,
-    /// Deadlines skipped after overruns.
+    /// Periods the drives went without a SYNC (overruns, very late wakes).
     pub skipped: u64,
+    /// Times the deadlines re-phased to keep 0.9 of a period between two SYNCs.
+    pub rephased: u64,
 }
 
 /// How the run ended.
@@ -94,6 +96,10 @@ pub struct StopSummary {
     pub stop_ms: f64,
     /// Supervisor state at the end.
     pub final_state: String,
+    /// Every drive reported switch-on disabled at the end (`--on-exit disable`).
+    pub drives_disabled: bool,
+    /// From rest to the drives switched off, ms.
+    pub disable_ms: Option<f64>,
     /// Largest |v|/vmax of the commanded positions in the last tick.
     pub final_command_speed_ratio: f64,
     /// Simulated drives: their true largest |v|/vmax at the end.
@@ -229,18 +235,22 @@ impl Summary {
         let _ = writeln!(s, "work:          {}", quantiles_text(&t.work_us));
         let _ = writeln!(
             s,
-            "periods:       {} of {} µs, overruns {}, skipped {}",
-            t.periods, t.period_us, t.overruns, t.skipped
+            "periods:       {} of {} µs, overruns {}, skipped {}, re-phased {}",
+            t.periods, t.period_us, t.overruns, t.skipped, t.rephased
         );
         let st = &self.stop;
         let _ = writeln!(
             s,
-            "stop:          {} at {:.3} s, {} after {:.1} ms, state {}, command |v|/vmax {:.4}{}",
+            "stop:          {} at {:.3} s, {} after {:.1} ms, state {}, drives {}, command |v|/vmax {:.4}{}",
             st.reason,
             st.requested_at_s,
             if st.at_rest { "at rest" } else { "NOT at rest" },
             st.stop_ms,
             st.final_state,
+            match st.disable_ms {
+                Some(ms) if st.drives_disabled => format!("switched off {ms:.1} ms later"),
+                _ => "left enabled".to_string(),
+            },
             st.final_command_speed_ratio,
             st.final_drive_speed_ratio
                 .map(|r| format!(", drives |v|/vmax {r:.4}"))
@@ -278,8 +288,16 @@ impl Summary {
         let l = &self.limits;
         let _ = writeln!(
             s,
-            "limits:        violations {} in {} samples, max |v|/vmax {:.3} |a|/amax {:.3} |j|/jmax {:.3}",
-            l.violations, l.samples, l.max_v_ratio, l.max_a_ratio, l.max_j_ratio
+            "limits:        violations {} in {} samples, max |v|/vmax {:.3} |a|/amax {:.3} |j|/jmax {:.3} at the period; by send time {:.3} {:.3} {:.3}, {} faster than vmax/0.9",
+            l.violations,
+            l.samples,
+            l.max_v_ratio,
+            l.max_a_ratio,
+            l.max_j_ratio,
+            l.by_send_time.max_v_ratio,
+            l.by_send_time.max_a_ratio,
+            l.by_send_time.max_j_ratio,
+            l.by_send_time.speed_beyond
         );
         let _ = writeln!(s, "rtt:           {}", quantiles_text(&self.rtt_us));
         let k = &self.link;
@@ -336,8 +354,17 @@ impl Summary {
         for b in &self.can_buses {
             let _ = writeln!(
                 s,
-                "  {:<10}   rx {} tx {} tx dropped {} tx errors {} rx errors {} rx capped {}",
-                b.name, b.rx, b.tx, b.tx_dropped, b.tx_errors, b.rx_errors, b.rx_capped
+                "  {:<10}   rx {} tx {} tx dropped {} tx errors {} rx errors {} rx capped {}; {} SYNCs, interval {}–{} µs",
+                b.name,
+                b.rx,
+                b.tx,
+                b.tx_dropped,
+                b.tx_errors,
+                b.rx_errors,
+                b.rx_capped,
+                b.syncs,
+                b.sync_interval_min_us.map_or("-".into(), |x| x.to_string()),
+                b.sync_interval_max_us.map_or("-".into(), |x| x.to_string()),
             );
         }
         if let Some(log) = &self.can_log {

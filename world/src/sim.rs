@@ -271,6 +271,9 @@ pub struct SimReport {
     pub bus_utilisation_max: f64,
     /// Final supervisor state.
     pub final_state: String,
+    /// From the stop requested at the end of the run to rest, ms (`None`: not at rest
+    /// within the limit).
+    pub stop_ms: Option<f64>,
     /// Ticks in the running state.
     pub running_ticks: u64,
     /// Ticks.
@@ -429,6 +432,9 @@ impl Outbox {
 
 /// Relative tolerance for float rounding in the strict limit check.
 const REL_TOL: f64 = 1e-6;
+
+/// The longest a run goes on after its end to come to rest.
+const STOP_LIMIT: Duration = Duration::from_secs(5);
 
 /// What the loop looks like after one servo tick, for observers (task evaluation, plots).
 #[derive(Clone, Copy, Debug)]
@@ -686,7 +692,29 @@ pub fn run_observed(
     let mut last_speed = 0.0f64;
     let mut held = [0.0f64; MAX_DOF];
     let mut actual = vec![0.0f64; dof];
-    while now < end {
+    // At `end` the run is asked to stop, as the daemon is at the end of `--duration`: the
+    // targets come to rest under the jerk limiter, then the run ends (at most STOP_LIMIT
+    // later).
+    let mut stop_requested_at: Option<Instant> = None;
+    let mut rest_at: Option<Instant> = None;
+    loop {
+        if now >= end {
+            let t0 = *stop_requested_at.get_or_insert_with(|| {
+                node.request_stop(now);
+                now
+            });
+            let resting = !matches!(
+                node.state(),
+                SafetyState::Running | SafetyState::Stopping(_)
+            ) && last_speed == 0.0;
+            if resting {
+                rest_at = Some(now);
+                break;
+            }
+            if now - t0 >= STOP_LIMIT {
+                break;
+            }
+        }
         world.run_until(now);
         if let Some((t, d, fault)) = opts.drive_fault {
             if !fault_done && (now - start).as_secs_f64() >= t {
@@ -882,6 +910,9 @@ pub fn run_observed(
         can_frames,
         bus_utilisation_max: util_max,
         final_state: ctl.state().to_string(),
+        stop_ms: rest_at
+            .zip(stop_requested_at)
+            .map(|(r, t)| (r - t).as_secs_f64() * 1e3),
         running_ticks,
         ticks,
         link: link_report(uplink, &host, &io.net, now),
@@ -958,6 +989,7 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         can_frames: 0,
         bus_utilisation_max: 0.0,
         final_state: String::new(),
+        stop_ms: None,
         running_ticks: 0,
         ticks: 0,
         link: LinkReport::default(),

@@ -76,18 +76,20 @@ fn every_method_runs_within_limits() {
         assert_link_carried_everything(&r);
         assert!(r.chunks_executed >= 5, "{m}: {r:#?}");
         assert!(r.running_ticks > 1_000, "{m}: {r:#?}");
-        assert_eq!(r.chunks_rejected, 0, "{m}");
+        // Only the chunks in flight when the end asked for a stop are refused (their
+        // requests were given up).
+        assert!(r.chunks_rejected <= 2, "{m}: {}", r.chunks_rejected);
         assert_eq!(
             r.chunks_received,
             r.chunks_executed + r.chunks_stale + r.chunks_skipped + r.chunks_rejected,
             "{m}: every chunk accounted for"
         );
+        // The run ends with the requested stop, at rest.
+        assert_eq!(r.final_state, "holding (Requested)", "{m}");
         assert!(
-            r.final_state.starts_with("running")
-                || r.final_state.starts_with("stopping")
-                || r.final_state.starts_with("holding"),
-            "{m}: {}",
-            r.final_state
+            r.stop_ms.is_some_and(|ms| ms < 2_000.0),
+            "{m}: {:?}",
+            r.stop_ms
         );
     }
 }
@@ -227,7 +229,8 @@ fn a_link_back_after_the_session_timeout_opens_a_new_session_and_runs_again() {
         "{} vs {before} by 3 s",
         r.chunks_executed
     );
-    assert_eq!(r.final_state, "running", "{}", r.final_state);
+    assert_eq!(r.final_state, "holding (Requested)", "{}", r.final_state);
+    assert!(r.stop_ms.is_some_and(|ms| ms < 2_000.0), "{:?}", r.stop_ms);
 }
 
 #[test]
@@ -405,11 +408,11 @@ fn broken_chunks_are_refused_at_the_link() {
         by("WrongShape") >= 5 && by("NonFinite") >= 5 && by("OutOfLimits") >= 5,
         "{l:#?}"
     );
-    assert_eq!(
-        u64::from(r.chunks_rejected),
-        by("WrongShape") + by("NonFinite") + by("OutOfLimits"),
-        "{r:#?}"
-    );
+    // Every refusal of the link is a rejected chunk; beyond them, only the chunks still in
+    // flight when the run's end asked for a stop (their requests were given up).
+    let at_link = by("WrongShape") + by("NonFinite") + by("OutOfLimits");
+    let beyond = u64::from(r.chunks_rejected) - at_link;
+    assert!(beyond <= 2, "{beyond} rejected beyond the link's: {r:#?}");
     assert!(l.host.rejects >= 15, "every refusal answered: {l:#?}");
     assert!(
         r.chunks_executed >= 5,
