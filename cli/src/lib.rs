@@ -5,5 +5,6 @@
 pub mod analyze;
 pub mod demo;
 pub mod eval;
+pub mod faults;
 pub mod figure;
 pub mod report;

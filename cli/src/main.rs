@@ -55,6 +55,12 @@ enum Command {
         /// Probability that the simulated network loses a datagram, each direction.
         #[arg(long, default_value_t = 0.0)]
         loss: f64,
+        /// A fault with the controller in the loop, `KIND@SECONDS[:ARG...]` (repeatable):
+        /// bus-off@T:BUS, frame-loss@T:BUS:P, frame-corrupt@T:BUS:P, babble@T:BUS,
+        /// heartbeat-stop@T:JOINT, drive-fault@T:JOINT:over-temperature|encoder-loss|silent,
+        /// estop@T, policy-crash@T, link-down@T:SECONDS, clock-step@T:MS.
+        #[arg(long)]
+        fault: Vec<String>,
     },
     /// The daemon: the controller in a real-time loop (SocketCAN or simulated drives).
     Run(seam_daemon::Args),
@@ -68,6 +74,9 @@ enum Command {
     Eval(seam_cli::eval::Args),
     /// The default robot, one task, all six methods: a table and figures.
     Demo(seam_cli::demo::Args),
+    /// Every fault kind once with the controller in the loop: reaction, time to rest,
+    /// violations.
+    Faults(seam_cli::faults::Args),
 }
 
 #[derive(Subcommand)]
@@ -128,6 +137,7 @@ fn main() -> ExitCode {
             can_log,
             source,
             loss,
+            fault,
         } => (|| {
             let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
             let ms = methods(&method)?;
@@ -139,11 +149,20 @@ fn main() -> ExitCode {
             if !(0.0..=1.0).contains(&loss) {
                 return Err("--loss must be within [0, 1]".to_string());
             }
+            let faults = fault
+                .iter()
+                .map(|f| {
+                    f.parse::<seam_world::faults::FaultSpec>()
+                        .and_then(|s| s.resolve(&c))
+                        .map_err(|e| format!("--fault {f}: {e}"))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
             let mut reports = Vec::new();
             for m in &ms {
                 let mut opts = SimOptions::new(*m, seconds, seed);
                 opts.can_log = can_log.is_some();
                 opts.net.loss = loss;
+                opts.faults.clone_from(&faults);
                 let mut source: Box<dyn seam_world::sim::ChunkSource> = match kind {
                     seam_world::source::SourceKind::Scripted => {
                         Box::new(ScriptedChunks::new(&c, seed))
@@ -179,6 +198,7 @@ fn main() -> ExitCode {
         Command::Analyze(a) => seam_cli::analyze::main(a),
         Command::Eval(a) => seam_cli::eval::main(a),
         Command::Demo(a) => seam_cli::demo::main(a),
+        Command::Faults(a) => seam_cli::faults::main(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -9,6 +9,7 @@
 pub mod config_file;
 pub mod drives;
 pub mod eval;
+pub mod faults;
 pub mod linked;
 pub mod pairs;
 pub mod sim;

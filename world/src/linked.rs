@@ -189,6 +189,7 @@ pub struct HostClock {
     origin_us: u64,
     offset_us: i64,
     rate: f64,
+    step_us: i64,
 }
 
 impl HostClock {
@@ -199,14 +200,20 @@ impl HostClock {
             origin_us: origin.as_micros(),
             offset_us: config.clock_offset_us,
             rate: config.clock_drift_ppm * 1e-6,
+            step_us: 0,
         }
+    }
+
+    /// The clock jumps by `us` (a host whose time was set).
+    pub fn step(&mut self, us: i64) {
+        self.step_us = self.step_us.saturating_add(us);
     }
 
     /// The host's reading at controller time `t`.
     #[must_use]
     pub fn local(&self, t: Instant) -> Instant {
         let since = t.as_micros() as f64 - self.origin_us as f64;
-        let v = t.as_micros() as f64 + self.offset_us as f64 + self.rate * since;
+        let v = t.as_micros() as f64 + (self.offset_us + self.step_us) as f64 + self.rate * since;
         Instant::from_micros(v.round().max(0.0) as u64)
     }
 }
@@ -287,6 +294,7 @@ pub struct PolicyHost {
     dof: u8,
     h: u8,
     stats: HostStats,
+    crashed: bool,
 }
 
 impl PolicyHost {
@@ -314,7 +322,20 @@ impl PolicyHost {
             dof: hello.dof,
             h: hello.h,
             stats: HostStats::default(),
+            crashed: false,
         })
+    }
+
+    /// The host stops for good: it neither reads nor sends (its chunks in progress are
+    /// lost).
+    pub fn crash(&mut self) {
+        self.crashed = true;
+        self.running.clear();
+    }
+
+    /// The host's clock jumps by `ms` milliseconds.
+    pub fn step_clock(&mut self, ms: i64) {
+        self.clock.step(ms.saturating_mul(1000));
     }
 
     /// Counters.
@@ -343,6 +364,11 @@ impl PolicyHost {
     /// inference on requests, sends the chunks whose inference is done, and whatever the
     /// endpoint has due (Hello, time sync).
     pub fn advance(&mut self, now: Instant, net: &mut Network, source: &mut dyn ChunkSource) {
+        if self.crashed {
+            // Nobody reads: what arrives is lost.
+            while net.receive(Toward::Policy, now).is_some() {}
+            return;
+        }
         while let Some((t, d)) = net.receive(Toward::Policy, now) {
             match self.endpoint.on_datagram(self.clock.local(t), &d) {
                 Ok(PolicyEvent::Request(r)) => {

@@ -32,11 +32,13 @@ use seam_controller::{Controller, SafetyState};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{JointLimits, State};
 use seam_sim_bus::drive::{Cia402Drive, InjectedFault};
+use seam_sim_bus::fault::FaultConfig;
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
 use serde::Serialize;
 
 use crate::drives::drive_config;
+use crate::faults::{Fault, FaultKind};
 use crate::linked::{sim_key, HostStats, NetConfig, NetStats, Network, PolicyHost, Toward};
 
 pub use seam_controller::node::Call;
@@ -146,6 +148,8 @@ pub struct SimOptions {
     /// Lose every datagram in this window (virtual seconds from start): the policy host
     /// goes silent.
     pub link_down: Option<(f64, f64)>,
+    /// Faults to inject, each at its time ([`crate::faults`]).
+    pub faults: Vec<Fault>,
 }
 
 impl SimOptions {
@@ -162,6 +166,7 @@ impl SimOptions {
             control_scope: None,
             net: NetConfig::default(),
             link_down: None,
+            faults: Vec::new(),
         }
     }
 }
@@ -697,7 +702,61 @@ pub fn run_observed(
     // later).
     let mut stop_requested_at: Option<Instant> = None;
     let mut rest_at: Option<Instant> = None;
+    let mut faults = opts.faults.clone();
+    faults.sort_by(|a, b| a.at.total_cmp(&b.at));
+    let mut faults = faults.into_iter().peekable();
+    let mut bus_faults = vec![FaultConfig::NONE; buses.len()];
+    let forever = Instant::from_micros(u64::MAX / 2);
     loop {
+        while let Some(f) = faults.next_if(|f| (now - start).as_secs_f64() >= f.at) {
+            match f.kind {
+                FaultKind::BusOff { bus } => {
+                    if let Some(p) = io.ports.get(bus) {
+                        world.bus_off_port(p, now, forever);
+                    }
+                }
+                FaultKind::FrameLoss { bus, p } | FaultKind::FrameCorrupt { bus, p } => {
+                    if let (Some(c), Some(b)) = (bus_faults.get_mut(bus), buses.get(bus)) {
+                        if matches!(f.kind, FaultKind::FrameLoss { .. }) {
+                            c.drop_probability = p;
+                        } else {
+                            c.corrupt_probability = p;
+                        }
+                        world.set_faults(*b, *c);
+                    }
+                }
+                FaultKind::Babble { bus } => {
+                    if let (Some(b), Some(frame)) =
+                        (buses.get(bus), CanFrame::new_standard(0x001, &[0xFF; 8]))
+                    {
+                        world.add_babbler(*b, frame, now, forever);
+                    }
+                }
+                FaultKind::HeartbeatStop { joint } => {
+                    if let Some(d) = handles
+                        .get(joint)
+                        .and_then(|h| world.node_mut::<Cia402Drive>(*h))
+                    {
+                        d.inject(now, InjectedFault::HeartbeatStop);
+                    }
+                }
+                FaultKind::DriveFault { joint, fault } => {
+                    if let Some(d) = handles
+                        .get(joint)
+                        .and_then(|h| world.node_mut::<Cia402Drive>(*h))
+                    {
+                        d.inject(now, fault);
+                    }
+                }
+                FaultKind::EStop => io.estop = Some((f.at, f64::INFINITY)),
+                FaultKind::PolicyCrash => host.crash(),
+                FaultKind::LinkDown { seconds } => {
+                    io.net
+                        .set_down(now, now + Duration::from_micros((seconds * 1e6) as i64));
+                }
+                FaultKind::ClockStep { ms } => host.step_clock(ms),
+            }
+        }
         if now >= end {
             let t0 = *stop_requested_at.get_or_insert_with(|| {
                 node.request_stop(now);
