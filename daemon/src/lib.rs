@@ -60,7 +60,7 @@ use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, Method, SafetyState};
 use seam_hal::embedded_can::Frame as _;
 use seam_hal::estop::{ActiveLevel, FileEStop};
-use seam_hal::{CanFrame, Clock, Duration, EStop, Instant};
+use seam_hal::{CanEStop, CanFrame, Clock, Duration, EStop, Instant};
 use seam_link_protocol::{Key, RejectReason, REJECT_REASONS};
 use std::collections::VecDeque;
 use std::net::SocketAddr;
@@ -115,11 +115,15 @@ pub struct Args {
     /// Seconds between status lines in the log.
     #[arg(long, default_value_t = 1.0)]
     pub status_interval: f64,
-    /// The e-stop input: a file whose first character is `1` or `0`, such as a sysfs GPIO
-    /// value file (`/sys/class/gpio/gpioN/value`), read every period; a read that fails
-    /// counts as asserted. Without it the daemon has no e-stop input.
+    /// The e-stop input, read every period; without it the daemon has none.
+    /// `can:BUS:ID:TIMEOUT_MS`: a safety frame with standard id ID (hex with 0x, or
+    /// decimal) on bus BUS (a configured bus's name or index) whose byte 0 is 0x00 while
+    /// released; any other content, or no frame for TIMEOUT_MS, is the stop.
+    /// `file:PATH` (or a bare PATH): a file whose first character is `1` or `0`, such as a
+    /// sysfs GPIO value file (`/sys/class/gpio/gpioN/value`); a read that fails counts as
+    /// asserted.
     #[arg(long)]
-    pub estop: Option<PathBuf>,
+    pub estop: Option<String>,
     /// Which level of `--estop` asserts the e-stop.
     #[arg(long, value_enum, default_value_t = EstopActive::High)]
     pub estop_active: EstopActive,
@@ -214,6 +218,85 @@ pub fn os_entropy() -> Result<rand_chacha::ChaCha20Rng, String> {
         .try_fill_bytes(&mut seed)
         .map_err(|e| format!("no randomness from the kernel: {e}"))?;
     Ok(rand_chacha::ChaCha20Rng::from_seed(seed))
+}
+
+/// The daemon's e-stop input.
+#[derive(Debug)]
+enum EStopInput {
+    None,
+    File(FileEStop),
+    Can { bus: u8, watch: CanEStop },
+}
+
+impl EStopInput {
+    /// The input `spec` names (see `--estop`), on `config`'s buses.
+    fn open(
+        spec: &str,
+        active: ActiveLevel,
+        config: &RobotConfig,
+        now: Instant,
+    ) -> Result<Self, String> {
+        if let Some(rest) = spec.strip_prefix("can:") {
+            let parts: Vec<&str> = rest.split(':').collect();
+            let [bus, id, timeout] = parts[..] else {
+                return Err(format!("--estop {spec}: expected can:BUS:ID:TIMEOUT_MS"));
+            };
+            let buses = config.buses();
+            let bus = buses
+                .iter()
+                .position(|b| b.name.as_str() == bus)
+                .or_else(|| bus.parse().ok().filter(|i: &usize| *i < buses.len()))
+                .ok_or_else(|| format!("--estop {spec}: no bus {bus:?}"))?;
+            let id = match id.strip_prefix("0x").or_else(|| id.strip_prefix("0X")) {
+                Some(hex) => u16::from_str_radix(hex, 16).ok(),
+                None => id.parse().ok(),
+            }
+            .filter(|id| *id <= 0x7FF)
+            .ok_or_else(|| format!("--estop {spec}: the id must be a standard id, 0..=0x7FF"))?;
+            let ms: i64 =
+                timeout.parse().ok().filter(|ms| *ms > 0).ok_or_else(|| {
+                    format!("--estop {spec}: the timeout must be milliseconds > 0")
+                })?;
+            return Ok(EStopInput::Can {
+                bus: u8::try_from(bus).unwrap_or(u8::MAX),
+                watch: CanEStop::new(id, Duration::from_millis(ms), now),
+            });
+        }
+        let path = Path::new(spec.strip_prefix("file:").unwrap_or(spec));
+        FileEStop::open(path, active)
+            .map(EStopInput::File)
+            .map_err(|e| format!("--estop {}: {e}", path.display()))
+    }
+
+    /// Takes `frame` from bus `bus` at `t` if it is the safety frame.
+    fn on_frame(&mut self, bus: u8, t: Instant, frame: &CanFrame) -> bool {
+        match self {
+            EStopInput::Can { bus: b, watch } if *b == bus => watch.on_frame(t, frame),
+            _ => false,
+        }
+    }
+
+    fn summary(&self) -> summary::EStopSummary {
+        let (input, frames, pressed_frames) = match self {
+            EStopInput::None => ("none", 0, 0),
+            EStopInput::File(_) => ("file", 0, 0),
+            EStopInput::Can { watch, .. } => ("can", watch.frames, watch.pressed_frames),
+        };
+        summary::EStopSummary {
+            input: input.to_string(),
+            frames,
+            pressed_frames,
+            first_asserted_s: None,
+        }
+    }
+
+    fn asserted(&mut self, now: Instant) -> bool {
+        match self {
+            EStopInput::None => false,
+            EStopInput::File(f) => f.is_asserted(),
+            EStopInput::Can { watch, .. } => watch.asserted(now),
+        }
+    }
 }
 
 /// The SIGINT/SIGTERM flag.
@@ -318,25 +401,28 @@ struct DaemonIo<'c> {
     /// Frames read from the buses for this period (capacity reserved up front).
     rx: VecDeque<(u8, Instant, CanFrame)>,
     upstream: Upstream,
-    estop: Option<FileEStop>,
+    estop: EStopInput,
     can_log: Option<CanLog>,
     rtt: RttTracker,
     /// When the latest SYNC of the current period went out (any bus).
     last_sync: Option<Instant>,
+    /// When the e-stop input first read asserted.
+    estop_first: Option<Instant>,
 }
 
 impl DaemonIo<'_> {
     /// Reads every waiting frame of every bus (logged as it is read).
     fn read_buses(&mut self, now: Instant) {
         self.bus.advance(now);
-        let (rx, log) = (&mut self.rx, &mut self.can_log);
+        let (rx, log, estop) = (&mut self.rx, &mut self.can_log, &mut self.estop);
         self.bus
             .receive(now, &mut self.bus_counters, &mut |b, t, f| {
-                if rx.len() < rx.capacity() {
-                    rx.push_back((b, t, *f));
-                }
                 if let Some(log) = log.as_mut() {
                     log.record(t, b, f);
+                }
+                // The safety frame is the daemon's, not the drives'.
+                if !estop.on_frame(b, t, f) && rx.len() < rx.capacity() {
+                    rx.push_back((b, t, *f));
                 }
             });
     }
@@ -387,8 +473,12 @@ impl NodeIo for DaemonIo<'_> {
         }
     }
 
-    fn estop(&mut self, _now: Instant) -> bool {
-        self.estop.as_mut().is_some_and(EStop::is_asserted)
+    fn estop(&mut self, now: Instant) -> bool {
+        let asserted = self.estop.asserted(now);
+        if asserted && self.estop_first.is_none() {
+            self.estop_first = Some(now);
+        }
+        asserted
     }
 
     fn after_datagram(
@@ -465,11 +555,8 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let (bus, bus_counters) = CanBackend::open(&can_spec, &config, args.seed)?;
     let upstream = Upstream::open(&up_spec, args.peer)?;
     let estop = match &args.estop {
-        Some(p) => Some(
-            FileEStop::open(p, args.estop_active.level())
-                .map_err(|e| format!("--estop {}: {e}", p.display()))?,
-        ),
-        None => None,
+        Some(spec) => EStopInput::open(spec, args.estop_active.level(), &config, clock.now())?,
+        None => EStopInput::None,
     };
     let uplink_config = UplinkConfig::default();
     let mut entropy = os_entropy()?;
@@ -490,6 +577,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         can_log,
         rtt: RttTracker::new(Duration::from_secs(60)),
         last_sync: None,
+        estop_first: None,
     };
     let period = Duration::from_micros(config.servo_period_us() as i64);
     let vmax: Vec<f64> = config.joints().map(|j| j.joint.limits.vmax).collect();
@@ -731,6 +819,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         link: link_summary(node.uplink(), &io.upstream),
         rtt_us: io.rtt.summary(),
         can_buses: io.bus_counters.clone(),
+        estop: summary::EStopSummary {
+            first_asserted_s: io.estop_first.map(|t| (t - start).as_secs_f64()),
+            ..io.estop.summary()
+        },
         sim_bus_utilisation_max: sim.map(can::SimBackend::utilisation_max),
         can_log,
     };
@@ -795,6 +887,46 @@ mod tests {
             "whitespace around the digits is ignored"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn estop_specs_parse_and_a_can_estop_takes_its_frames() {
+        let c = RobotConfig::bimanual();
+        let bus1 = c.buses()[1].name.as_str().to_string();
+        let t = Instant::from_millis;
+        let mut e = EStopInput::open(
+            &format!("can:{bus1}:0x0F0:200"),
+            ActiveLevel::High,
+            &c,
+            t(0),
+        )
+        .unwrap();
+        let f = |data: &[u8]| CanFrame::new_standard(0x0F0, data).unwrap();
+        assert!(
+            !e.asserted(t(100)),
+            "the relay has the timeout to speak first"
+        );
+        assert!(!e.on_frame(0, t(1), &f(&[0])), "another bus");
+        assert!(e.on_frame(1, t(1), &f(&[0])));
+        assert!(!e.on_frame(1, t(1), &CanFrame::new_standard(0x0F1, &[0]).unwrap()));
+        assert!(!e.asserted(t(150)));
+        assert!(e.asserted(t(202)), "no frame for 200 ms");
+        assert!(e.on_frame(1, t(210), &f(&[1])));
+        assert!(e.asserted(t(211)), "pressed");
+        assert!(matches!(
+            EStopInput::open("can:2:2047:5", ActiveLevel::High, &c, t(0)),
+            Ok(EStopInput::Can { bus: 2, .. })
+        ));
+        for bad in [
+            "can:9:0x0F0:100",
+            "can:0:0x800:100",
+            "can:0:0x0F0:0",
+            "can:0:0x0F0",
+            "file:/nonexistent/estop",
+        ] {
+            let err = EStopInput::open(bad, ActiveLevel::High, &c, t(0)).unwrap_err();
+            assert!(err.contains("--estop"), "{bad}: {err}");
+        }
     }
 
     #[test]

@@ -41,6 +41,8 @@ pub struct Summary {
     pub rtt_us: Quantiles,
     /// Per bus.
     pub can_buses: Vec<BusCounters>,
+    /// The e-stop input.
+    pub estop: EStopSummary,
     /// Simulated drives: highest bus utilisation (fraction).
     pub sim_bus_utilisation_max: Option<f64>,
     /// `--can-log`.
@@ -147,6 +149,19 @@ pub struct ControllerSummary {
     pub can_unrouted: u32,
     /// CAN frames emitted.
     pub can_tx: u32,
+}
+
+/// The e-stop input and what it saw.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct EStopSummary {
+    /// `none`, `file` or `can`.
+    pub input: String,
+    /// CAN: safety frames taken.
+    pub frames: u32,
+    /// CAN: of those, frames that asserted the stop by their content.
+    pub pressed_frames: u32,
+    /// Seconds from the start to the first period the input read asserted.
+    pub first_asserted_s: Option<f64>,
 }
 
 /// The link's counters.

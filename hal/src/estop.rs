@@ -1,6 +1,10 @@
 //! The emergency-stop input.
 
+use embedded_can::{Frame as _, Id};
 use embedded_hal::digital::InputPin;
+
+use crate::can::CanFrame;
+use crate::time::{Duration, Instant};
 
 /// An emergency-stop input. Any error reading it counts as pressed: a broken wire stops the
 /// robot.
@@ -98,6 +102,63 @@ impl EStop for FileEStop {
     }
 }
 
+/// An e-stop carried on a CAN bus: a safety relay or PLC broadcasts a frame with standard
+/// id `id` at least every `timeout` (`docs/design.md`, CAN). Data byte 0 is `0x00` while the
+/// stop is released; any other value, a frame without data, an extended or remote frame with
+/// that id, or no frame for longer than `timeout` (counted from when watching began, for the
+/// first) is the stop asserted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CanEStop {
+    id: u16,
+    timeout: Duration,
+    last: Option<Instant>,
+    pressed: bool,
+    /// Safety frames taken.
+    pub frames: u32,
+    /// Of those, frames that asserted the stop by their content (pressed or malformed).
+    pub pressed_frames: u32,
+}
+
+impl CanEStop {
+    /// Watches for standard id `id` (0..=0x7FF) from `since` on, asserted after `timeout`
+    /// without a frame.
+    #[must_use]
+    pub const fn new(id: u16, timeout: Duration, since: Instant) -> Self {
+        CanEStop {
+            id,
+            timeout,
+            last: Some(since),
+            pressed: false,
+            frames: 0,
+            pressed_frames: 0,
+        }
+    }
+
+    /// Takes `frame`, received at `now`, if it is the safety frame: `true` then (the caller
+    /// need not route it further).
+    pub fn on_frame(&mut self, now: Instant, frame: &CanFrame) -> bool {
+        if frame.raw_id() != u32::from(self.id) {
+            return false;
+        }
+        let standard = matches!(frame.id(), Id::Standard(_));
+        let released = standard && !frame.is_remote_frame() && frame.data().first() == Some(&0);
+        self.frames = self.frames.saturating_add(1);
+        if !released {
+            self.pressed_frames = self.pressed_frames.saturating_add(1);
+        }
+        self.pressed = !released;
+        self.last = Some(now);
+        true
+    }
+
+    /// Is the stop asserted at `now`?
+    #[must_use]
+    pub fn asserted(&self, now: Instant) -> bool {
+        self.pressed || self.last.is_none_or(|t| now.signed_since(t) > self.timeout)
+        // (`last` starts at the time watching began: a relay gets `timeout` to speak.)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,6 +185,42 @@ mod tests {
     }
     #[allow(dead_code)]
     fn _infallible(_: Infallible) {}
+
+    #[test]
+    fn a_can_estop_is_released_only_by_fresh_released_frames() {
+        let ms = Instant::from_millis;
+        let f = |id: u16, data: &[u8]| CanFrame::new_standard(id, data).unwrap();
+        let mut e = CanEStop::new(0x0F0, Duration::from_millis(100), ms(0));
+        assert!(!e.asserted(ms(5)), "no frame yet, within the timeout");
+        assert!(
+            CanEStop::new(0x0F0, Duration::from_millis(100), ms(0)).asserted(ms(101)),
+            "none at all"
+        );
+        assert!(!e.on_frame(ms(1), &f(0x0F1, &[0])), "another id");
+        assert!(e.on_frame(ms(10), &f(0x0F0, &[0])));
+        assert!(!e.asserted(ms(50)));
+        assert!(!e.asserted(ms(110)));
+        assert!(e.asserted(ms(111)), "no frame for longer than the timeout");
+        assert!(e.on_frame(ms(120), &f(0x0F0, &[0])));
+        assert!(!e.asserted(ms(121)));
+        for pressed in [&[1u8][..], &[0x80], &[]] {
+            assert!(e.on_frame(ms(130), &f(0x0F0, pressed)));
+            assert!(e.asserted(ms(131)), "{pressed:?}");
+            e.on_frame(ms(140), &f(0x0F0, &[0]));
+            assert!(!e.asserted(ms(141)));
+        }
+        let ext = <CanFrame as embedded_can::Frame>::new(
+            embedded_can::ExtendedId::new(0x0F0).unwrap(),
+            &[0],
+        )
+        .unwrap();
+        assert!(e.on_frame(ms(150), &ext));
+        assert!(
+            e.asserted(ms(151)),
+            "an extended frame with the id is not the relay's"
+        );
+        assert_eq!((e.frames, e.pressed_frames), (9, 4));
+    }
 
     #[test]
     fn active_low_loop() {

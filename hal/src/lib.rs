@@ -13,7 +13,7 @@ pub mod udp;
 
 pub use can::{BusError, CanBus, CanFrame};
 pub use embedded_can;
-pub use estop::EStop;
+pub use estop::{CanEStop, EStop};
 pub use link::DatagramLink;
 pub use nb;
 #[cfg(feature = "std")]

@@ -101,13 +101,40 @@ motion() {
 	kill $policy_pid 2>/dev/null
 	wait $policy_pid
 	local policy_rc=$?
-	kill -TERM $drives_pid 2>/dev/null
-	wait $drives_pid
-	local drives_rc=$?
 	sleep 0.5
 	kill $candump_pid
 	wait $candump_pid
 	cp /log/motion.log "/host$O/motion-candump.log" || { echo "VCAN MOTION: copying the candump log failed"; return 1; }
+
+	# The CAN e-stop (--estop can:0:0x0F0:600), with the drives still up and no policy: a
+	# safety relay sends 0x0F0 with byte 0 = 0x00 (released) as fast as cansend goes (every
+	# 0.1-0.2 s under emulation) for 4 s of uptime; then it reports pressed (0x01), or falls
+	# silent. Either is the e-stop, some 4 s into the run.
+	local first="${MOTION_IFACES%% *}" estop_case relay_pid
+	for estop_case in press silent; do
+		(
+			until_s=$(awk '{print $1 + 4}' /proc/uptime)
+			while [ "$(awk -v e="$until_s" '{print ($1 < e)}' /proc/uptime)" = 1 ]; do
+				cansend "$first" 0F0#00
+				sleep 0.05
+			done
+			if [ "$estop_case" = press ]; then
+				while :; do cansend "$first" 0F0#01; sleep 0.05; done
+			fi
+		) &
+		relay_pid=$!
+		timeout 90 chroot /host $H "$MOTION_SEAM" run --config "$MOTION_CONFIG" --method "$MOTION_METHOD" \
+			--can "$MOTION_CAN" --upstream "udp:127.0.0.1:$((MOTION_PORT + 1))" --key "$MOTION_KEY" \
+			--duration 8 --estop can:0:0x0F0:600 --json \
+			>"/host$O/estop-$estop_case.json" 2>"/host$O/estop-$estop_case.log"
+		echo "VCAN MOTION: e-stop run ($estop_case) exited with $? at $(up) s"
+		kill $relay_pid 2>/dev/null
+		wait $relay_pid 2>/dev/null
+	done
+
+	kill -TERM $drives_pid 2>/dev/null
+	wait $drives_pid
+	local drives_rc=$?
 	echo "VCAN MOTION: policy exited with $policy_rc, seam drives with $drives_rc," \
 		"candump logged $(wc -l </log/motion.log) frames; done at $(up) s ($(echo "$(up) $t0" | awk '{printf "%.1f", $1 - $2}') s)"
 	sync

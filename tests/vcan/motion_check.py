@@ -5,8 +5,12 @@ Usage: motion_check.py OUT_DIR
        motion_check.py --self-test
 
 OUT_DIR holds what the VM wrote: run.json (`seam run --json`), drives.json (`seam drives
---json`), policy.json (tests/vcan/policy.py) and, from the host, limits.json
-(tools/can_limits.py). Checks that the daemon ran chunks from the client (at least
+--json`), policy.json (tests/vcan/policy.py), estop-press.json and estop-silent.json (two
+short `seam run --estop can:0:0x0F0:600` runs: the safety relay's frame, released for 4 s,
+then reports pressed, or stops coming) and, from the host, limits.json (tools/can_limits.py).
+Each e-stop run must take released frames first (the input not asserted before 2.5 s), then
+count one e-stop, end in "fault (e-stop)" at rest, with no limit violation; the pressed run
+must have taken pressed frames, the silent one none. Checks that the daemon ran chunks from the client (at least
 MIN_EXECUTED executed, at least MIN_RUNNING_S seconds in the running state), saw no fault,
 no upstream timeout and no limit violation on its commands, and came to rest after the stop
 in a state that is not a fault (the requested stop ends holding, drives enabled); that no
@@ -109,6 +113,39 @@ def check(run, drives, policy, limits):
     return fail, figs
 
 
+ESTOP_CASES = ("press", "silent")
+
+
+def check_estop(runs):
+    """The CAN e-stop runs, by case: returns (failures, figures)."""
+    fail, figs = [], []
+    for case in ESTOP_CASES:
+        r = runs.get(case)
+        if r is None:
+            fail.append(f"no summary from the e-stop run ({case})")
+            continue
+        c, st, lim = r.get("controller", {}), r.get("stop", {}), r.get("limits", {})
+        es = r.get("estop", {})
+        figs.append(f"e-stop ({case}): input {es.get('input')}, {es.get('frames')} safety frames "
+                    f"({es.get('pressed_frames')} pressed), estops {c.get('estops')}, final state "
+                    f"{st.get('final_state')}, at rest {st.get('at_rest')}, violations {lim.get('violations')}")
+        first = es.get("first_asserted_s")
+        if not isinstance(first, (int, float)) or first < 2.5:
+            fail.append(f"the e-stop run ({case}) read the input asserted at {first} s (need ≥ 2.5 s: released first)")
+        pressed = es.get("pressed_frames") or 0
+        if (case == "press") != (pressed > 0):
+            fail.append(f"the e-stop run ({case}) took {pressed} pressed frames")
+        if c.get("estops") != 1:
+            fail.append(f"the e-stop run ({case}) counted {c.get('estops')} e-stops (need 1)")
+        if st.get("final_state") != "fault (e-stop)":
+            fail.append(f"the e-stop run ({case}) ended in {st.get('final_state')!r}")
+        if not st.get("at_rest"):
+            fail.append(f"the e-stop run ({case}) did not come to rest")
+        if lim.get("violations") != 0:
+            fail.append(f"the e-stop run ({case}) counted {lim.get('violations')} limit violations")
+    return fail, figs
+
+
 def main(out):
     run, e1 = load(os.path.join(out, "run.json"))
     drives, e2 = load(os.path.join(out, "drives.json"))
@@ -118,6 +155,16 @@ def main(out):
         if e:
             print(f"[motion] cannot read {e}")
     fail, figs = check(run, drives, policy, limits)
+    estops = {}
+    for case in ESTOP_CASES:
+        r, e = load(os.path.join(out, f"estop-{case}.json"))
+        if e:
+            print(f"[motion] cannot read {e}")
+        if r is not None:
+            estops[case] = r
+    f2, g2 = check_estop(estops)
+    fail += f2
+    figs += g2
     for f in figs:
         print(f"[motion] {f}")
     for f in fail:
@@ -156,6 +203,18 @@ def self_test():
     for i, args in enumerate(bad):
         fail, _ = check(*args)
         assert fail, f"case {i} passed"
+    good = {"controller": {"estops": 1}, "stop": {"final_state": "fault (e-stop)", "at_rest": True},
+            "limits": {"violations": 0}, "estop": {"frames": 30, "pressed_frames": 0, "first_asserted_s": 4.2}}
+    pressed = {**good, "estop": {**good["estop"], "pressed_frames": 5}}
+    fail, _ = check_estop({"press": pressed, "silent": good})
+    assert not fail, fail
+    for broken in ({"press": pressed}, {"press": pressed, "silent": {**good, "controller": {"estops": 0}}},
+                   {"press": {**pressed, "stop": {"final_state": "holding (Requested)", "at_rest": True}},
+                    "silent": good},
+                   {"press": good, "silent": good},
+                   {"press": pressed, "silent": {**good, "estop": {**good["estop"], "first_asserted_s": 0.1}}}):
+        fail, _ = check_estop(broken)
+        assert fail, broken
     print("[motion] self-test passed")
     return 0
 
