@@ -83,7 +83,12 @@ fn every_method_in_every_task_stays_within_limits() {
         assert_eq!(r.limits.violations, 0, "{what}: command violations");
         assert!(r.can_quantisation_counts <= 0.5 + 1e-6, "{what}");
         assert_eq!(t.policy_errors, 0, "{what}: policy errors");
-        assert_eq!(r.chunks_rejected, 0, "{what}: rejected chunks");
+        // Only chunks in flight at the end's requested stop are refused.
+        assert!(
+            r.chunks_rejected <= 2,
+            "{what}: {} rejected chunks",
+            r.chunks_rejected
+        );
         // Sync waits out every chunk's delay; the others switch every s frames.
         let least = if t.spec.method == Method::Sync { 1 } else { 5 };
         assert!(

@@ -295,6 +295,7 @@ pub struct PolicyHost {
     h: u8,
     stats: HostStats,
     crashed: bool,
+    first_id: Option<u32>,
 }
 
 impl PolicyHost {
@@ -323,6 +324,7 @@ impl PolicyHost {
             h: hello.h,
             stats: HostStats::default(),
             crashed: false,
+            first_id: None,
         })
     }
 
@@ -397,7 +399,13 @@ impl PolicyHost {
     }
 
     fn start(&mut self, arrived: Instant, r: &InferenceRequest, source: &mut dyn ChunkSource) {
-        let req = Request::from_wire(r);
+        // Request ids are opaque (the controller starts each run at a random one); the
+        // source sees them numbered from 1 in the order they come, so what it draws per
+        // request (its noise, its delay, "requests 20–29" of the spike) is a function of the
+        // run's seed alone.
+        let first = *self.first_id.get_or_insert(r.request_id);
+        let mut req = Request::from_wire(r);
+        req.id = r.request_id.wrapping_sub(first).wrapping_add(1);
         let Some(resp) = source.respond(&req) else {
             self.stats.unanswered += 1;
             return;
@@ -414,7 +422,12 @@ impl PolicyHost {
             done,
             seq: self.seq,
             chunk: Chunk {
-                request_id: resp.request_id,
+                // Back to the wire's numbering (a source that answers another id keeps the
+                // difference).
+                request_id: resp
+                    .request_id
+                    .wrapping_sub(req.id)
+                    .wrapping_add(r.request_id),
                 t_obs_us: resp.t_obs_us,
                 dof: self.dof,
                 h: self.h,

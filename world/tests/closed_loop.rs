@@ -340,7 +340,8 @@ fn reference_policy_runs_within_limits_over_the_link() {
         assert_within_limits(&r);
         assert_link_carried_everything(&r);
         assert!(r.chunks_executed >= 5, "{m}: {r:#?}");
-        assert_eq!(r.chunks_rejected, 0, "{m}: {r:#?}");
+        // Only chunks in flight at the end's requested stop are refused.
+        assert!(r.chunks_rejected <= 2, "{m}: {r:#?}");
         assert_eq!(src.refused, 0, "{m}");
     }
 }
@@ -418,4 +419,37 @@ fn broken_chunks_are_refused_at_the_link() {
         r.chunks_executed >= 5,
         "the good quarter still runs: {r:#?}"
     );
+}
+
+/// A source that notes the ids it is asked for.
+struct Numbered {
+    inner: ScriptedChunks,
+    ids: Vec<u32>,
+}
+
+impl ChunkSource for Numbered {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        self.ids.push(req.id);
+        self.inner.respond(req)
+    }
+}
+
+#[test]
+fn the_source_sees_requests_numbered_from_one_whatever_the_wire_ids() {
+    // The controller starts each run at a random request id; the policy host numbers the
+    // requests it answers 1, 2, 3, ... so that a source's draws follow the run's seed.
+    let c = cfg();
+    for seed in [3, 4] {
+        let mut src = Numbered {
+            inner: ScriptedChunks::new(&c, seed),
+            ids: Vec::new(),
+        };
+        let r = run(&c, &SimOptions::new(Method::Async, 5.0, seed), &mut src).report;
+        assert!(src.ids.len() >= 10, "{}", src.ids.len());
+        let expected: Vec<u32> = (1..=src.ids.len() as u32).collect();
+        assert_eq!(src.ids, expected);
+        // And the chunks went back under the wire's ids: executed, none unknown.
+        assert!(r.chunks_executed >= 8, "{r:#?}");
+        assert!(r.chunks_rejected <= 2, "{r:#?}");
+    }
 }
