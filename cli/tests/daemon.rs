@@ -567,6 +567,49 @@ fn the_estop_input_latches_the_fault() {
     assert_eq!(u(&s, "/limits/violations"), 0, "{s}");
 }
 
+/// A latched e-stop is cleared only by a reset (SIGUSR1) once released: refused while still
+/// asserted, then the drives are walked up again and the run ends as a requested stop.
+#[test]
+fn a_released_estop_is_reset_by_sigusr1() {
+    let scratch = Scratch::new("estop-reset");
+    let estop = scratch.0.join("estop");
+    std::fs::write(&estop, "1\n").unwrap();
+    let child = seam_run_logging(
+        &scratch,
+        "udp:127.0.0.1:0",
+        &[
+            "--duration",
+            "5",
+            "--estop",
+            &format!("file:{}", estop.display()),
+        ],
+        "info",
+    );
+    let usr1 = |pid: u32| {
+        let ok = Command::new("kill")
+            .args(["-USR1", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill -USR1");
+    };
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    usr1(child.id()); // still asserted: refused
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    std::fs::write(&estop, "0\n").unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    usr1(child.id()); // released: reset
+    let out = child.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&out.stderr).into_owned();
+    let s = summary(&out);
+    assert_eq!(u(&s, "/controller/estops"), 1, "{s}");
+    assert!(log.contains("fault reset refused"), "{log}");
+    assert!(log.contains("faults reset"), "{log}");
+    assert_eq!(s["stop"]["final_state"], "holding (Requested)", "{s}");
+    assert_eq!(s["stop"]["drives_disabled"], true, "{s}");
+    assert_eq!(u(&s, "/limits/violations"), 0, "{s}");
+}
+
 /// `seam serve` against a robot of another shape (the daemon runs the 8-DoF single arm, the
 /// server the default 20-DoF robot) stops with a clear error instead of refusing the robot's
 /// datagrams forever: the daemon answers the refused Hello at its source with its own, which

@@ -626,6 +626,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
     };
 
+    // SIGUSR1 asks for a fault reset (an operator's reset button, through a supervisor).
+    let reset = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGUSR1, Arc::clone(&reset))
+        .map_err(|e| format!("cannot install the SIGUSR1 handler: {e}"))?;
     let start = clock.now();
     let mut node = Node::new(config, method, key, uplink_config, start, &mut entropy)
         .map_err(|e| e.to_string())?;
@@ -656,6 +660,16 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
             period_hist.record(err);
         }
         last_wake = Some(now);
+
+        // A fault reset asked for (SIGUSR1): refused while the e-stop is asserted.
+        if reset.swap(false, Ordering::Relaxed) {
+            let asserted = io.estop.asserted(now);
+            if node.reset_faults(now, asserted) {
+                info!("faults reset: the drives are walked to operation enabled again");
+            } else {
+                warn!(state = %node.state(), estop = asserted, "fault reset refused (nothing latched, or the e-stop is asserted)");
+            }
+        }
 
         // Stop requests.
         if stop_at.is_none() {
