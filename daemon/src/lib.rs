@@ -63,6 +63,7 @@ use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanEStop, CanFrame, Clock, Duration, EStop, Instant};
 use seam_link_protocol::{Key, RejectReason, REJECT_REASONS};
 use std::collections::VecDeque;
+use std::fmt;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -119,6 +120,8 @@ pub struct Args {
     /// `can:BUS:ID:TIMEOUT_MS`: a safety frame with standard id ID (hex with 0x, or
     /// decimal) on bus BUS (a configured bus's name or index) whose byte 0 is 0x00 while
     /// released; any other content, or no frame for TIMEOUT_MS, is the stop.
+    /// `gpio:CHIP:LINE[:active-low]`: a GPIO line (chip `gpiochip0` or a path) through the
+    /// character device, active = the stop.
     /// `file:PATH` (or a bare PATH): a file whose first character is `1` or `0`, such as a
     /// sysfs GPIO value file (`/sys/class/gpio/gpioN/value`); a read that fails counts as
     /// asserted.
@@ -220,11 +223,37 @@ pub fn os_entropy() -> Result<rand_chacha::ChaCha20Rng, String> {
     Ok(rand_chacha::ChaCha20Rng::from_seed(seed))
 }
 
-/// The daemon's e-stop input.
+/// An e-stop on a GPIO line, through the Linux GPIO character device (`gpiocdev`): the
+/// line active is the stop (`active-low` for a normally-closed loop pulled up); a read that
+/// fails counts as asserted.
+struct GpioEStop {
+    request: gpiocdev::Request,
+    line: u32,
+}
+
+impl fmt::Debug for GpioEStop {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("GpioEStop")
+            .field("line", &self.line)
+            .finish_non_exhaustive()
+    }
+}
+
+impl EStop for GpioEStop {
+    fn is_asserted(&mut self) -> bool {
+        !matches!(
+            self.request.value(self.line),
+            Ok(gpiocdev::line::Value::Inactive)
+        )
+    }
+}
+
+/// The daemon's e-stop input, behind hal's [`EStop`] (the CAN one also takes frames).
 #[derive(Debug)]
 enum EStopInput {
     None,
     File(FileEStop),
+    Gpio(GpioEStop),
     Can { bus: u8, watch: CanEStop },
 }
 
@@ -262,6 +291,38 @@ impl EStopInput {
                 watch: CanEStop::new(id, Duration::from_millis(ms), now),
             });
         }
+        if let Some(rest) = spec.strip_prefix("gpio:") {
+            let parts: Vec<&str> = rest.split(':').collect();
+            let (chip, line, low) = match parts[..] {
+                [chip, line] => (chip, line, false),
+                [chip, line, "active-low"] => (chip, line, true),
+                _ => {
+                    return Err(format!(
+                        "--estop {spec}: expected gpio:CHIP:LINE[:active-low]"
+                    ))
+                }
+            };
+            let line: u32 = line
+                .parse()
+                .map_err(|_| format!("--estop {spec}: the line must be an offset"))?;
+            let chip = if chip.starts_with('/') {
+                chip.to_string()
+            } else {
+                format!("/dev/{chip}")
+            };
+            let mut b = gpiocdev::Request::builder();
+            b.on_chip(chip.as_str())
+                .with_consumer("seam e-stop")
+                .with_line(line)
+                .as_input();
+            if low {
+                b.as_active_low();
+            }
+            let request = b
+                .request()
+                .map_err(|e| format!("--estop {spec}: {chip} line {line}: {e}"))?;
+            return Ok(EStopInput::Gpio(GpioEStop { request, line }));
+        }
         let path = Path::new(spec.strip_prefix("file:").unwrap_or(spec));
         FileEStop::open(path, active)
             .map(EStopInput::File)
@@ -280,6 +341,7 @@ impl EStopInput {
         let (input, frames, pressed_frames) = match self {
             EStopInput::None => ("none", 0, 0),
             EStopInput::File(_) => ("file", 0, 0),
+            EStopInput::Gpio(_) => ("gpio", 0, 0),
             EStopInput::Can { watch, .. } => ("can", watch.frames, watch.pressed_frames),
         };
         summary::EStopSummary {
@@ -294,6 +356,7 @@ impl EStopInput {
         match self {
             EStopInput::None => false,
             EStopInput::File(f) => f.is_asserted(),
+            EStopInput::Gpio(g) => g.is_asserted(),
             EStopInput::Can { watch, .. } => watch.asserted(now),
         }
     }
@@ -937,6 +1000,11 @@ mod tests {
             "can:0:0x0F0:0",
             "can:0:0x0F0",
             "file:/nonexistent/estop",
+            "gpio:gpiochip0",
+            "gpio:gpiochip0:x",
+            "gpio:gpiochip0:3:active-high",
+            // No such chip here (nor any GPIO chip on the test kernels).
+            "gpio:/nonexistent/gpiochip9:3",
         ] {
             let err = EStopInput::open(bad, ActiveLevel::High, &c, t(0)).unwrap_err();
             assert!(err.contains("--estop"), "{bad}: {err}");
