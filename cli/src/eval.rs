@@ -68,6 +68,10 @@ pub struct Args {
     /// jerk against s (s_sweep.svg and .json in --out).
     #[arg(long)]
     pub sweep_s: bool,
+    /// A fault injected into every trial with the controller in the loop,
+    /// `KIND@SECONDS[:ARG...]` as `seam sim --fault` takes it (repeatable).
+    #[arg(long)]
+    pub fault: Vec<String>,
 }
 
 /// A progress bar on stderr for `n` trials (hidden when stderr is not a terminal).
@@ -155,9 +159,19 @@ pub fn main(args: Args) -> Result<(), String> {
         infer_cost: args.infer_cost,
         offset_frames: 0,
     };
+    let faults = args
+        .fault
+        .iter()
+        .map(|f| {
+            f.parse::<seam_world::faults::FaultSpec>()
+                .and_then(|s| s.resolve(&config))
+                .map_err(|e| format!("--fault {f}: {e}"))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let mut all = all;
     for s in &mut all {
         s.latency = latency;
+        s.faults.clone_from(&faults);
         s.adaptive_d_est = adaptive;
     }
     let started = std::time::Instant::now();

@@ -65,3 +65,40 @@ fn the_fault_table_has_every_kind_and_no_violation() {
         assert_eq!(r["report"]["can_violations"], 0, "{}", r["spec"]);
     }
 }
+
+#[test]
+fn a_fault_reaches_every_eval_trial() {
+    fn args(fault: Option<&'static str>) -> Vec<&'static str> {
+        let mut a = vec![
+            "eval",
+            "--task",
+            "conveyor",
+            "--method",
+            "async-blend",
+            "--trials",
+            "2",
+            "--json",
+        ];
+        if let Some(f) = fault {
+            a.extend(["--fault", f]);
+        }
+        a
+    }
+    let score = |out: &str| -> (f64, u64) {
+        let v: Value = serde_json::from_str(out).unwrap();
+        let s = &v["summaries"][0];
+        let viol =
+            s["violations_command"].as_u64().unwrap() + s["violations_can"].as_u64().unwrap();
+        (
+            s["score"]["mean"].as_f64().or(s["score"].as_f64()).unwrap(),
+            viol,
+        )
+    };
+    let (ok, plain, err) = seam(&args(None));
+    assert!(ok, "{err}");
+    let (ok, stopped, err) = seam(&args(Some("estop@3")));
+    assert!(ok, "{err}");
+    let ((a, va), (b, vb)) = (score(&plain), score(&stopped));
+    assert_eq!((va, vb), (0, 0));
+    assert!(b < a, "an e-stop 3 s in scores {b} against {a}");
+}

@@ -142,6 +142,8 @@ pub struct TrialSpec {
     pub adaptive_d_est: Option<bool>,
     /// The execution horizon s, frames, instead of the configuration's.
     pub horizon: Option<usize>,
+    /// Faults injected with the controller in the loop ([`crate::faults`]).
+    pub faults: Vec<crate::faults::Fault>,
 }
 
 /// What the latency model charges a trial.
@@ -193,6 +195,7 @@ impl TrialSpec {
             // As on a robot: d_est follows the measured delay.
             adaptive_d_est: Some(true),
             horizon: None,
+            faults: Vec::new(),
         }
     }
 }
@@ -420,7 +423,8 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         dof,
         ..Trace::default()
     });
-    let opts = SimOptions::new(spec.method, spec.seconds, spec.seed);
+    let mut opts = SimOptions::new(spec.method, spec.seconds, spec.seed);
+    opts.faults.clone_from(&spec.faults);
     let observer_world = Rc::clone(&world);
     let arms = *body.arms();
     let (lo, hi) = spec.task.workspace();
