@@ -105,7 +105,8 @@ pub enum Event {
     /// An authenticated fragment of a message not yet complete.
     Fragment,
     /// The policy's Hello, answered with the controller's (a session offered, or the open
-    /// one confirmed).
+    /// one confirmed), or left unanswered because a new offer came too soon after the last
+    /// (counted as `hellos_suppressed`).
     Hello(Hello),
     /// A time-sync request; the reply was sent.
     TimeSync,

@@ -111,7 +111,8 @@ impl EStop for FileEStop {
 pub struct CanEStop {
     id: u16,
     timeout: Duration,
-    last: Option<Instant>,
+    /// The last safety frame, or when watching began: a relay gets `timeout` to speak.
+    last: Instant,
     pressed: bool,
     /// Safety frames taken.
     pub frames: u32,
@@ -127,7 +128,7 @@ impl CanEStop {
         CanEStop {
             id,
             timeout,
-            last: Some(since),
+            last: since,
             pressed: false,
             frames: 0,
             pressed_frames: 0,
@@ -147,15 +148,14 @@ impl CanEStop {
             self.pressed_frames = self.pressed_frames.saturating_add(1);
         }
         self.pressed = !released;
-        self.last = Some(now);
+        self.last = now;
         true
     }
 
     /// Is the stop asserted at `now`?
     #[must_use]
     pub fn asserted(&self, now: Instant) -> bool {
-        self.pressed || self.last.is_none_or(|t| now.signed_since(t) > self.timeout)
-        // (`last` starts at the time watching began: a relay gets `timeout` to speak.)
+        self.pressed || now.signed_since(self.last) > self.timeout
     }
 }
 

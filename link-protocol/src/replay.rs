@@ -131,11 +131,6 @@ impl<const N: usize> ReplayTable<N> {
             None => Ok(()),
         }
     }
-
-    /// Forgets `sender` (for an operator-driven re-key or peer restart).
-    pub fn forget(&mut self, sender: u8) {
-        self.entries.retain(|(s, _)| *s != sender);
-    }
 }
 
 #[cfg(test)]
@@ -179,7 +174,5 @@ mod tests {
         assert_eq!(t.accept(2, 5), Ok(()));
         assert_eq!(t.accept(3, 5), Err(ReplayError::TooManySenders));
         assert_eq!(t.check(3, 5), Err(ReplayError::TooManySenders));
-        t.forget(2);
-        assert_eq!(t.accept(3, 5), Ok(()));
     }
 }
