@@ -12,6 +12,7 @@
 
 pub mod busload;
 pub mod cia402;
+pub mod commission;
 pub mod emcy;
 pub mod id;
 pub mod message;
@@ -29,6 +30,7 @@ pub use cia402::{
     disable_command, next_command, quick_stop, Controlword, PowerState, Statusword,
     UnknownStatusword,
 };
+pub use commission::{abort_text, accepting_answer, LayoutError, MapEntry, PdoLayout, PdoMapping};
 pub use emcy::Emcy;
 pub use id::{ClassifyError, CobId, Function, NodeId};
 pub use message::{Direction, Message};

@@ -58,7 +58,7 @@ impl fmt::Display for ParseError {
 impl core::error::Error for ParseError {}
 
 /// The COB-ID and data of a classic data frame with an 11-bit id.
-pub(crate) fn standard(frame: &CanFrame) -> Result<(CobId, &[u8]), ParseError> {
+pub fn standard(frame: &CanFrame) -> Result<(CobId, &[u8]), ParseError> {
     if frame.is_extended() {
         return Err(ParseError::ExtendedFrame);
     }
