@@ -1,17 +1,24 @@
 //! A simulated CiA 402 servo drive in cyclic synchronous position mode.
 //!
-//! The drive speaks the default seam mapping (see the crate README): NMT, SYNC, heartbeat,
-//! EMCY, expedited SDO, RPDO1 (controlword + target position), TPDO1 (statusword + position
-//! actual) and TPDO2 (velocity actual). It runs outside a [`crate::SimWorld`] as well: feed
-//! it frames with [`Cia402Drive::handle`], call [`Cia402Drive::poll`] at
-//! [`Cia402Drive::next_deadline`], and put what it hands to `tx` on any bus.
+//! The drive speaks NMT, SYNC, heartbeat (producer 0x1017 and one consumer 0x1016), EMCY,
+//! expedited SDO and three PDOs whose mapping a master may change as CiA 301 prescribes:
+//! RPDO1 (0x1400 / 0x1600, on `0x200 + node`), TPDO1 (0x1800 / 0x1A00, `0x180 + node`) and
+//! TPDO2 (0x1801 / 0x1A01, `0x280 + node`). Out of the box (and after an NMT reset node or
+//! reset communication) they carry what [`DriveConfig::pdo_defaults`] says, seam's default
+//! layout unless a test ships another: RPDO1 = controlword + target position, TPDO1 =
+//! statusword + position actual, TPDO2 = velocity actual. It runs outside a
+//! [`crate::SimWorld`] as well: feed it frames with [`Cia402Drive::handle`], call
+//! [`Cia402Drive::poll`] at [`Cia402Drive::next_deadline`], and put what it hands to `tx` on
+//! any bus.
 //!
 //! **An independent oracle.** The drive encodes and decodes its frames by hand, from the
 //! COB-IDs and byte layouts of `docs/design.md` §4 (`0x180 + node`, `0x600 + node`, the
-//! statusword bits), and does not use `seam-can-protocol`, the master's codecs: a mistake in
-//! those codecs shows up as a drive that does not follow, instead of being made twice and
-//! cancelling out. The DBC cross-check (`tools/dbc_check.py`) is a third reading of the same
-//! layouts.
+//! statusword bits) and the object dictionary rules of CiA 301 (PDO mapping, consumer
+//! heartbeat), and does not use `seam-can-protocol`, the master's codecs and its
+//! commissioning plan: a mistake in those shows up as a drive that refuses or does not
+//! follow, instead of being made twice and cancelling out. [`PdoMap`] therefore holds raw
+//! CiA 301 mapping values, not the master's `PdoMapping`. The DBC cross-check
+//! (`tools/dbc_check.py`) is a third reading of the same layouts.
 
 use embedded_can::Frame;
 use seam_hal::can::CanFrame;
@@ -27,8 +34,14 @@ pub const EMCY_FOLLOWING_ERROR: u16 = 0x8611;
 pub const EMCY_OVER_TEMPERATURE: u16 = 0x4310;
 /// EMCY error code: position encoder lost.
 pub const EMCY_ENCODER_LOSS: u16 = 0x7305;
-/// CiA 301 device type of a CiA 402 servo drive (0x1000).
+/// EMCY error code: heartbeat consumer timed out (CiA 301 "life guard error or heartbeat
+/// error").
+pub const EMCY_HEARTBEAT: u16 = 0x8130;
+/// CiA 301 device type of a CiA 402 servo drive (0x1000): profile 402, servo drive.
 pub const DEVICE_TYPE: u32 = 0x0002_0192;
+/// Supported drive modes (0x6502) of the simulated drive: cyclic synchronous position
+/// (bit 7) only, the one mode 0x6060 accepts.
+pub const SUPPORTED_DRIVE_MODES: u32 = 1 << 7;
 
 /// SDO abort: command specifier not valid or unknown.
 pub const ABORT_COMMAND: u32 = 0x0504_0001;
@@ -40,8 +53,46 @@ pub const ABORT_NO_SUBINDEX: u32 = 0x0609_0011;
 pub const ABORT_READ_ONLY: u32 = 0x0601_0002;
 /// SDO abort: data type length does not match.
 pub const ABORT_LENGTH: u32 = 0x0607_0010;
-/// SDO abort: value range exceeded.
+/// SDO abort: value range exceeded (also: a PDO COB-ID other than the drive's own).
 pub const ABORT_VALUE_RANGE: u32 = 0x0609_0030;
+/// SDO abort: the object cannot be mapped to the PDO (unknown to the drive's PDOs, the
+/// wrong direction, or a length other than the object's).
+pub const ABORT_NOT_MAPPABLE: u32 = 0x0604_0041;
+/// SDO abort: the number and length of the mapped objects would exceed the PDO length.
+pub const ABORT_PDO_LENGTH: u32 = 0x0604_0042;
+/// SDO abort: general parameter incompatibility (a mapping entry written while the mapping's
+/// count, sub 0, is not zero).
+pub const ABORT_INCOMPATIBLE: u32 = 0x0604_0043;
+/// SDO abort: data cannot be stored because of the present device state (a mapping written
+/// while its PDO is valid, COB-ID bit 31 clear).
+pub const ABORT_DEVICE_STATE: u32 = 0x0800_0022;
+
+/// Mapping value (`index << 16 | subindex << 8 | bits`) of the controlword, 16 bits.
+pub const MAP_CONTROLWORD: u32 = 0x6040_0010;
+/// Mapping value of the target position, 32 bits.
+pub const MAP_TARGET_POSITION: u32 = 0x607A_0020;
+/// Mapping value of the velocity offset, 32 bits.
+pub const MAP_VELOCITY_OFFSET: u32 = 0x60B1_0020;
+/// Mapping value of the torque offset, 16 bits.
+pub const MAP_TORQUE_OFFSET: u32 = 0x60B2_0010;
+/// Mapping value of the statusword, 16 bits.
+pub const MAP_STATUSWORD: u32 = 0x6041_0010;
+/// Mapping value of the position actual value, 32 bits.
+pub const MAP_POSITION_ACTUAL: u32 = 0x6064_0020;
+/// Mapping value of the velocity actual value, 32 bits.
+pub const MAP_VELOCITY_ACTUAL: u32 = 0x606C_0020;
+/// Mapping value of the modes of operation display, 8 bits.
+pub const MAP_MODE_DISPLAY: u32 = 0x6061_0008;
+
+/// Entries a PDO mapping holds (subs 1–8).
+pub const MAX_MAPPED: usize = 8;
+
+/// Bit 31 of a PDO COB-ID: the PDO is not valid.
+const COB_INVALID: u32 = 1 << 31;
+/// Bit 30 of a TPDO COB-ID: no remote request answered (this drive answers none).
+const COB_NO_RTR: u32 = 1 << 30;
+/// Bit 29 of a PDO COB-ID: 29-bit identifier (not supported).
+const COB_EXTENDED: u32 = 1 << 29;
 
 /// Interval of the drive's internal monitoring (following error, quick-stop ramp) while the
 /// power stage is on.
@@ -108,6 +159,144 @@ impl PowerState {
     }
 }
 
+/// One PDO's mapping parameter as the drive stores it (0x1600, 0x1A00, 0x1A01): the number
+/// of mapped objects (sub 0) and eight entries (subs 1–8), each a CiA 301 mapping value
+/// `index << 16 | subindex << 8 | length in bits` (e.g. [`MAP_STATUSWORD`]).
+///
+/// The mapped entries are always 8, 16 or 32 bits long and 8 bytes at most in all: [`PdoMap::new`]
+/// checks that, and so does a write of sub 0. Which objects the drive can carry is checked
+/// when a master maps them; a shipped mapping with an object the drive does not know sends
+/// zeros for it and ignores it on reception.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PdoMap {
+    entries: [u32; MAX_MAPPED],
+    count: u8,
+}
+
+impl PdoMap {
+    /// Nothing mapped.
+    pub const EMPTY: Self = PdoMap {
+        entries: [0; MAX_MAPPED],
+        count: 0,
+    };
+
+    /// The mapping of `entries` (CiA 301 mapping values), or `None` for more than eight, an
+    /// entry not 8, 16 or 32 bits long, or more than 8 bytes.
+    #[must_use]
+    pub fn new(entries: &[u32]) -> Option<Self> {
+        if entries.len() > MAX_MAPPED {
+            return None;
+        }
+        let mut map = Self::EMPTY;
+        for (slot, &e) in map.entries.iter_mut().zip(entries) {
+            *slot = e;
+        }
+        map.count = u8::try_from(entries.len()).ok()?;
+        map.checked_len(map.count).ok()?;
+        Some(map)
+    }
+
+    /// A mapping known to be valid, for the defaults.
+    const fn fixed<const N: usize>(list: [u32; N]) -> Self {
+        let mut entries = [0; MAX_MAPPED];
+        let mut i = 0;
+        while i < N && i < MAX_MAPPED {
+            entries[i] = list[i];
+            i += 1;
+        }
+        PdoMap {
+            entries,
+            count: i as u8,
+        }
+    }
+
+    /// The mapped entries (subs 1 up to the count).
+    #[must_use]
+    pub fn entries(&self) -> &[u32] {
+        self.entries.get(..usize::from(self.count)).unwrap_or(&[])
+    }
+
+    /// `true` when nothing is mapped.
+    #[must_use]
+    pub const fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+
+    /// The data length of the PDO in bytes.
+    #[must_use]
+    pub fn byte_len(&self) -> usize {
+        self.entries().iter().map(|&e| entry_bytes(e)).sum()
+    }
+
+    /// The data length the first `count` entries would have, or the abort code of a write of
+    /// `count` to sub 0 that CiA 301 refuses: more than eight entries or bytes
+    /// ([`ABORT_PDO_LENGTH`]), an entry that is not whole bytes ([`ABORT_NOT_MAPPABLE`]).
+    fn checked_len(&self, count: u8) -> Result<usize, u32> {
+        let entries = self
+            .entries
+            .get(..usize::from(count))
+            .ok_or(ABORT_PDO_LENGTH)?;
+        let mut bytes = 0;
+        for &e in entries {
+            if !matches!(e & 0xFF, 8 | 16 | 32) {
+                return Err(ABORT_NOT_MAPPABLE);
+            }
+            bytes += entry_bytes(e);
+        }
+        if bytes > 8 {
+            return Err(ABORT_PDO_LENGTH);
+        }
+        Ok(bytes)
+    }
+}
+
+/// The object index and subindex of a mapping value.
+const fn entry_object(e: u32) -> (u16, u8) {
+    ((e >> 16) as u16, (e >> 8) as u8)
+}
+
+/// The length in bytes of a mapping value's object.
+const fn entry_bytes(e: u32) -> usize {
+    (e & 0xFF) as usize / 8
+}
+
+/// The length in bits of an object the drive maps into RPDO1 (`receive`) or its TPDOs.
+const fn mappable_bits(index: u16, sub: u8, receive: bool) -> Option<u8> {
+    if sub != 0 {
+        return None;
+    }
+    match (index, receive) {
+        (0x6040 | 0x60B2, true) | (0x6041, false) => Some(16),
+        (0x607A | 0x60B1, true) | (0x6064 | 0x606C, false) => Some(32),
+        (0x6061, false) => Some(8),
+        _ => None,
+    }
+}
+
+/// The PDO mappings a drive ships with, which NMT reset node and reset communication
+/// restore.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PdoDefaults {
+    /// RPDO1 (0x1600), received on `0x200 + node`.
+    pub rpdo1: PdoMap,
+    /// TPDO1 (0x1A00), sent on `0x180 + node`.
+    pub tpdo1: PdoMap,
+    /// TPDO2 (0x1A01), sent on `0x280 + node`.
+    pub tpdo2: PdoMap,
+}
+
+impl Default for PdoDefaults {
+    /// seam's default layout: RPDO1 = controlword + target position; TPDO1 = statusword +
+    /// position actual; TPDO2 = velocity actual.
+    fn default() -> Self {
+        PdoDefaults {
+            rpdo1: PdoMap::fixed([MAP_CONTROLWORD, MAP_TARGET_POSITION]),
+            tpdo1: PdoMap::fixed([MAP_STATUSWORD, MAP_POSITION_ACTUAL]),
+            tpdo2: PdoMap::fixed([MAP_VELOCITY_ACTUAL]),
+        }
+    }
+}
+
 /// Configuration of one simulated drive.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DriveConfig {
@@ -134,12 +323,22 @@ pub struct DriveConfig {
     pub quick_stop_deceleration: f64,
     /// Position of the axis at power-up (unit).
     pub initial_position: f64,
+    /// Device type (0x1000).
+    pub device_type: u32,
+    /// Supported drive modes (0x6502).
+    pub supported_drive_modes: u32,
+    /// The PDO mappings at power-up and after an NMT reset.
+    pub pdo_defaults: PdoDefaults,
+    /// Whether RPDO1, TPDO1 and TPDO2 are valid (COB-ID bit 31 clear) at power-up and after
+    /// an NMT reset; if not, a master must enable them before they are exchanged.
+    pub pdos_valid_at_boot: bool,
 }
 
 impl DriveConfig {
     /// Defaults for node `node_id`: 10,000 counts per unit, the default plant and cascade,
     /// following-error window 0.1 unit, heartbeat 100 ms, boot at time zero, SYNC → TPDO
-    /// 50 µs, 100 µs plant step, quick stop at 50 unit/s².
+    /// 50 µs, 100 µs plant step, quick stop at 50 unit/s², device type [`DEVICE_TYPE`],
+    /// supported modes [`SUPPORTED_DRIVE_MODES`], seam's default PDO layout, valid at boot.
     #[must_use]
     pub fn new(node_id: u8) -> Self {
         DriveConfig {
@@ -154,6 +353,10 @@ impl DriveConfig {
             step: Duration::from_micros(100),
             quick_stop_deceleration: 50.0,
             initial_position: 0.0,
+            device_type: DEVICE_TYPE,
+            supported_drive_modes: SUPPORTED_DRIVE_MODES,
+            pdo_defaults: PdoDefaults::default(),
+            pdos_valid_at_boot: true,
         }
     }
 }
@@ -170,7 +373,9 @@ pub enum InjectedFault {
     /// hung): only a heartbeat consumer notices. Only restoring it ends this.
     HeartbeatStop,
     /// The node goes silent: it neither sends nor receives (no heartbeat, no PDO, no SDO),
-    /// while its power stage keeps doing what it did. Only restoring it ends this.
+    /// while its power stage keeps doing what it did (its heartbeat consumer does not time
+    /// out meanwhile; it starts again with the first heartbeat after). Only restoring it
+    /// ends this.
     Silent,
 }
 
@@ -205,6 +410,135 @@ impl Segment {
     }
 }
 
+/// Where a PDO lives: its communication and mapping parameters, its default COB-ID base and
+/// its direction.
+#[derive(Clone, Copy, Debug)]
+struct PdoSlot {
+    communication: u16,
+    mapping: u16,
+    base: u16,
+    receive: bool,
+}
+
+/// RPDO1, TPDO1 and TPDO2, in the order of [`Cia402Drive::pdos`].
+const SLOTS: [PdoSlot; 3] = [
+    PdoSlot {
+        communication: 0x1400,
+        mapping: 0x1600,
+        base: 0x200,
+        receive: true,
+    },
+    PdoSlot {
+        communication: 0x1800,
+        mapping: 0x1A00,
+        base: 0x180,
+        receive: false,
+    },
+    PdoSlot {
+        communication: 0x1801,
+        mapping: 0x1A01,
+        base: 0x280,
+        receive: false,
+    },
+];
+const RPDO1: usize = 0;
+
+/// The PDO (its position in [`SLOTS`]) whose communication (`false`) or mapping (`true`)
+/// parameter is `index`.
+fn pdo_object(index: u16) -> Option<(usize, bool)> {
+    SLOTS.iter().enumerate().find_map(|(i, s)| {
+        if s.communication == index {
+            Some((i, false))
+        } else if s.mapping == index {
+            Some((i, true))
+        } else {
+            None
+        }
+    })
+}
+
+/// A PDO's communication parameter and mapping.
+#[derive(Clone, Copy, Debug)]
+struct PdoState {
+    /// 0x14xx/0x18xx sub 1.
+    cob_id: u32,
+    /// Sub 2: 0–240 synchronous (an RPDO applies at the next SYNC; a TPDO goes out every
+    /// n-th SYNC).
+    transmission: u8,
+    /// SYNCs counted towards the next transmission of a TPDO.
+    syncs: u8,
+    map: PdoMap,
+}
+
+impl PdoState {
+    fn valid(&self) -> bool {
+        self.cob_id & COB_INVALID == 0
+    }
+
+    /// Valid and carrying something.
+    fn active(&self) -> bool {
+        self.valid() && !self.map.is_empty()
+    }
+}
+
+/// The PDOs of a drive as it ships.
+fn shipped_pdos(cfg: &DriveConfig) -> [PdoState; 3] {
+    let d = &cfg.pdo_defaults;
+    let mut pdos = [d.rpdo1, d.tpdo1, d.tpdo2].map(|map| PdoState {
+        cob_id: 0,
+        transmission: 1,
+        syncs: 0,
+        map,
+    });
+    for (p, slot) in pdos.iter_mut().zip(SLOTS) {
+        p.cob_id = u32::from(slot.base + u16::from(cfg.node_id));
+        if !slot.receive {
+            p.cob_id |= COB_NO_RTR;
+        }
+        if !cfg.pdos_valid_at_boot {
+            p.cob_id |= COB_INVALID;
+        }
+    }
+    pdos
+}
+
+/// What the TPDOs of one SYNC report, sampled at the SYNC.
+#[derive(Clone, Copy, Debug)]
+struct Sample {
+    statusword: u16,
+    position: i32,
+    velocity: i32,
+    mode: i8,
+}
+
+impl Sample {
+    /// The value of a TPDO-mapped object, zero for one the drive does not know.
+    fn value(&self, entry: u32) -> u32 {
+        match entry_object(entry) {
+            (0x6041, 0) => u32::from(self.statusword),
+            (0x6064, 0) => self.position as u32,
+            (0x606C, 0) => self.velocity as u32,
+            (0x6061, 0) => u32::from(self.mode as u8),
+            _ => 0,
+        }
+    }
+}
+
+/// The data of a TPDO: each entry's value, its low bytes little-endian.
+fn pack(map: &PdoMap, sample: &Sample) -> ([u8; 8], usize) {
+    let mut out = [0u8; 8];
+    let mut at = 0;
+    for &e in map.entries() {
+        let n = entry_bytes(e);
+        let bytes = sample.value(e).to_le_bytes();
+        if let (Some(dst), Some(src)) = (out.get_mut(at..at + n), bytes.get(..n)) {
+            dst.copy_from_slice(src);
+        }
+        at += n;
+    }
+    (out, at.min(8))
+}
+
 /// A simulated CiA 402 drive (CSP) with its plant.
 #[derive(Clone, Debug)]
 pub struct Cia402Drive {
@@ -227,7 +561,22 @@ pub struct Cia402Drive {
     heartbeat_period: Duration,
     next_heartbeat: Option<Instant>,
     next_monitor: Option<Instant>,
-    tpdo_due: Option<(Instant, u16, i32, i32)>,
+    /// TPDO1 and TPDO2 due at the instant, with the values sampled at the SYNC.
+    tpdo_due: Option<(Instant, Sample, [bool; 2])>,
+    /// RPDO1, TPDO1, TPDO2.
+    pdos: [PdoState; 3],
+    /// Velocity offset (0x60B1, counts/s) and torque offset (0x60B2), stored.
+    velocity_offset: i32,
+    torque_offset: i16,
+    latched_velocity_offset: Option<i32>,
+    latched_torque_offset: Option<i16>,
+    rpdo_length_errors: u64,
+    /// Consumer heartbeat time (0x1016:01): producer node << 16 | ms.
+    consumer: u32,
+    /// When the consumed heartbeat is overdue; armed by each heartbeat received.
+    consumer_deadline: Option<Instant>,
+    /// The consumed heartbeat timed out and has not come back.
+    heartbeat_lost: bool,
     fault_code: Option<u16>,
     over_temperature: bool,
     encoder_lost: Option<f64>,
@@ -263,6 +612,15 @@ impl Cia402Drive {
             next_heartbeat: None,
             next_monitor: None,
             tpdo_due: None,
+            pdos: shipped_pdos(&cfg),
+            velocity_offset: 0,
+            torque_offset: 0,
+            latched_velocity_offset: None,
+            latched_torque_offset: None,
+            rpdo_length_errors: 0,
+            consumer: 0,
+            consumer_deadline: None,
+            heartbeat_lost: false,
             fault_code: None,
             over_temperature: false,
             encoder_lost: None,
@@ -324,6 +682,25 @@ impl Cia402Drive {
     #[must_use]
     pub fn fault_code(&self) -> Option<u16> {
         self.fault_code
+    }
+
+    /// Velocity offset (0x60B1) in counts per second, as last received. The drive stores it
+    /// and does not add it to its own feed-forward (the interpolated target's slope).
+    #[must_use]
+    pub fn velocity_offset(&self) -> i32 {
+        self.velocity_offset
+    }
+
+    /// Torque offset (0x60B2) as last received; stored, not applied.
+    #[must_use]
+    pub fn torque_offset(&self) -> i16 {
+        self.torque_offset
+    }
+
+    /// RPDO1 frames ignored because their length was not the mapping's.
+    #[must_use]
+    pub fn rpdo_length_errors(&self) -> u64 {
+        self.rpdo_length_errors
     }
 
     /// The position the loop is tracking right now (unit).
@@ -408,6 +785,9 @@ impl Cia402Drive {
             InjectedFault::Silent | InjectedFault::HeartbeatStop => {
                 if fault == InjectedFault::Silent {
                     self.silent = false;
+                    // Heartbeats missed while silent are not held against the producer:
+                    // monitoring starts again with the next one.
+                    self.consumer_deadline = None;
                 } else {
                     self.heartbeat_stopped = false;
                 }
@@ -443,16 +823,26 @@ impl Cia402Drive {
         self.flush(tx);
     }
 
-    /// Does what is due at `now` (boot-up, heartbeat, delayed TPDOs, monitoring).
+    /// Does what is due at `now` (boot-up, heartbeat, delayed TPDOs, heartbeat consumer,
+    /// monitoring).
     pub fn poll(&mut self, now: Instant, tx: &mut dyn FnMut(CanFrame)) {
         self.advance(now);
         if self.nmt == NmtState::Initialising && now >= self.cfg.boot_time {
             self.boot(now);
         }
-        if let Some((t, sw, pos, vel)) = self.tpdo_due {
+        if let Some((t, sample, due)) = self.tpdo_due {
             if t <= now {
                 self.tpdo_due = None;
-                self.send_tpdos(sw, pos, vel);
+                self.send_tpdos(&sample, due);
+            }
+        }
+        if !self.silent && self.consumer_deadline.is_some_and(|t| t <= now) {
+            self.consumer_deadline = None;
+            self.heartbeat_lost = true;
+            if self.power_stage_on() {
+                self.enter_fault(EMCY_HEARTBEAT);
+            } else {
+                self.emcy(EMCY_HEARTBEAT);
             }
         }
         if let Some(t) = self.next_heartbeat {
@@ -496,9 +886,13 @@ impl Cia402Drive {
             None
         };
         let comm = if self.silent {
-            [None, None]
+            [None, None, None]
         } else {
-            [self.next_heartbeat, self.tpdo_due.map(|d| d.0)]
+            [
+                self.next_heartbeat,
+                self.tpdo_due.map(|d| d.0),
+                self.consumer_deadline,
+            ]
         };
         comm.into_iter().chain([monitor]).flatten().min()
     }
@@ -550,6 +944,12 @@ impl Cia402Drive {
         self.tpdo_due = None;
         self.latched_target = None;
         self.latched_controlword = None;
+        self.latched_velocity_offset = None;
+        self.latched_torque_offset = None;
+        self.consumer_deadline = None;
+        for p in &mut self.pdos {
+            p.syncs = 0;
+        }
         let id = 0x700 + u16::from(self.cfg.node_id);
         self.send(id, &[0x00]);
         self.next_heartbeat =
@@ -633,6 +1033,7 @@ impl Cia402Drive {
             0 => 0x00,
             EMCY_OVER_TEMPERATURE => 0x09,
             EMCY_FOLLOWING_ERROR => 0x21,
+            EMCY_HEARTBEAT => 0x11, // generic + communication error
             _ => 0x01,
         };
         let [lo, hi] = code.to_le_bytes();
@@ -645,16 +1046,8 @@ impl Cia402Drive {
         match id {
             0x000 => self.nmt_command(now, data),
             0x080 => self.sync(now),
-            _ if id == 0x200 + node && self.nmt == NmtState::Operational => {
-                if let (Some(&[c0, c1]), Some(&[t0, t1, t2, t3])) = (
-                    data.get(0..2).and_then(|s| <&[u8; 2]>::try_from(s).ok()),
-                    data.get(2..6).and_then(|s| <&[u8; 4]>::try_from(s).ok()),
-                ) {
-                    // Synchronous RPDO: applied at the next SYNC.
-                    self.latched_controlword = Some(u16::from_le_bytes([c0, c1]));
-                    self.latched_target = Some(i32::from_le_bytes([t0, t1, t2, t3]));
-                }
-            }
+            _ if id == 0x200 + node && self.nmt == NmtState::Operational => self.rpdo1(data),
+            0x701..=0x77F => self.heartbeat_received(now, id - 0x700),
             _ if id == 0x600 + node
                 && matches!(self.nmt, NmtState::PreOperational | NmtState::Operational) =>
             {
@@ -662,6 +1055,75 @@ impl Cia402Drive {
             }
             _ => {}
         }
+    }
+
+    /// RPDO1 as mapped: its values are latched and applied at the next SYNC.
+    fn rpdo1(&mut self, data: &[u8]) {
+        let Some(pdo) = self.pdos.get(RPDO1).copied() else {
+            return;
+        };
+        if !pdo.active() {
+            return;
+        }
+        if data.len() != pdo.map.byte_len() {
+            self.rpdo_length_errors += 1;
+            return;
+        }
+        let mut at = 0;
+        for &e in pdo.map.entries() {
+            let n = entry_bytes(e);
+            let mut raw = [0u8; 4];
+            if let (Some(dst), Some(src)) = (raw.get_mut(..n), data.get(at..at + n)) {
+                dst.copy_from_slice(src);
+            }
+            at += n;
+            // Sign-extended from the mapped length.
+            let shift = 32u32.saturating_sub(8 * n as u32).min(31);
+            let v = (u32::from_le_bytes(raw) << shift) as i32 >> shift;
+            match entry_object(e) {
+                (0x6040, 0) => self.latched_controlword = Some(v as u16),
+                (0x607A, 0) => self.latched_target = Some(v),
+                (0x60B1, 0) => self.latched_velocity_offset = Some(v),
+                (0x60B2, 0) => self.latched_torque_offset = Some(v as i16),
+                _ => {}
+            }
+        }
+    }
+
+    /// The producer and time of the heartbeat consumer, if it is on.
+    fn consumed(&self) -> Option<(u16, Duration)> {
+        let node = (self.consumer >> 16) & 0xFF;
+        let ms = self.consumer & 0xFFFF;
+        (ms > 0 && (1..=127).contains(&node))
+            .then(|| (node as u16, Duration::from_millis(i64::from(ms))))
+    }
+
+    /// A heartbeat (or boot-up) of node `producer`: the consumer's timer starts again, and
+    /// a lost heartbeat is back.
+    fn heartbeat_received(&mut self, now: Instant, producer: u16) {
+        let Some((node, time)) = self.consumed() else {
+            return;
+        };
+        if producer != node {
+            return;
+        }
+        self.consumer_deadline = Some(now + time);
+        if self.heartbeat_lost {
+            self.heartbeat_lost = false;
+            if self.power != PowerState::Fault {
+                self.emcy(0); // error reset; a fault waits for the fault reset
+            }
+        }
+    }
+
+    /// Communication objects (0x1000–0x1FFF) back to their power-on values: PDOs, producer
+    /// and consumer heartbeat.
+    fn reset_communication(&mut self) {
+        self.pdos = shipped_pdos(&self.cfg);
+        self.heartbeat_period = self.cfg.heartbeat_period;
+        self.consumer = 0;
+        self.consumer_deadline = None;
+        self.heartbeat_lost = false;
     }
 
     fn nmt_command(&mut self, now: Instant, data: &[u8]) {
@@ -677,6 +1139,7 @@ impl Cia402Drive {
             128 => self.nmt = NmtState::PreOperational,
             129 => {
                 // Reset application: the power stage and the objects come back to defaults.
+                self.reset_communication();
                 self.power = if self.over_temperature || self.encoder_lost.is_some() {
                     PowerState::Fault
                 } else {
@@ -686,11 +1149,15 @@ impl Cia402Drive {
                 self.controlword = 0;
                 self.mode = 0;
                 self.interpolation = None;
-                self.heartbeat_period = self.cfg.heartbeat_period;
+                self.velocity_offset = 0;
+                self.torque_offset = 0;
                 self.ramp = None;
                 self.boot(now);
             }
-            130 => self.boot(now),
+            130 => {
+                self.reset_communication();
+                self.boot(now);
+            }
             _ => {}
         }
     }
@@ -709,6 +1176,12 @@ impl Cia402Drive {
         if let Some(cw) = self.latched_controlword.take() {
             self.apply_controlword(now, cw);
         }
+        if let Some(v) = self.latched_velocity_offset.take() {
+            self.velocity_offset = v;
+        }
+        if let Some(t) = self.latched_torque_offset.take() {
+            self.torque_offset = t;
+        }
         let target = self.latched_target.take();
         if self.power == PowerState::OperationEnabled && self.mode == 8 {
             if let Some(target) = target {
@@ -721,20 +1194,29 @@ impl Cia402Drive {
                 };
             }
         }
-        let sample = (
-            self.statusword(),
-            self.position_actual(),
-            self.velocity_actual(),
-        );
+        let mut due = [false; 2]; // TPDO1, TPDO2
+        for (d, p) in due.iter_mut().zip(self.pdos.iter_mut().skip(1)) {
+            if p.active() {
+                p.syncs = p.syncs.saturating_add(1);
+                if p.syncs >= p.transmission.max(1) {
+                    p.syncs = 0;
+                    *d = true;
+                }
+            }
+        }
+        if due == [false; 2] {
+            return;
+        }
+        let sample = Sample {
+            statusword: self.statusword(),
+            position: self.position_actual(),
+            velocity: self.velocity_actual(),
+            mode: self.mode,
+        };
         if self.cfg.sync_response_delay.as_micros() <= 0 {
-            self.send_tpdos(sample.0, sample.1, sample.2);
+            self.send_tpdos(&sample, due);
         } else {
-            self.tpdo_due = Some((
-                now + self.cfg.sync_response_delay,
-                sample.0,
-                sample.1,
-                sample.2,
-            ));
+            self.tpdo_due = Some((now + self.cfg.sync_response_delay, sample, due));
         }
     }
 
@@ -748,15 +1230,21 @@ impl Cia402Drive {
         }
     }
 
-    fn send_tpdos(&mut self, sw: u16, pos: i32, vel: i32) {
+    /// TPDO1 and TPDO2 where `due`, packed from `sample` as they are mapped now.
+    fn send_tpdos(&mut self, sample: &Sample, due: [bool; 2]) {
         if self.nmt != NmtState::Operational {
             return;
         }
-        let node = u16::from(self.cfg.node_id);
-        let [s0, s1] = sw.to_le_bytes();
-        let [p0, p1, p2, p3] = pos.to_le_bytes();
-        self.send(0x180 + node, &[s0, s1, p0, p1, p2, p3]);
-        self.send(0x280 + node, &vel.to_le_bytes());
+        let pdos = self.pdos;
+        for (p, due) in pdos.iter().skip(1).zip(due) {
+            if !due || !p.active() {
+                continue;
+            }
+            let (data, n) = pack(&p.map, sample);
+            if let Some(bytes) = data.get(..n) {
+                self.send((p.cob_id & 0x7FF) as u16, bytes);
+            }
+        }
     }
 
     /// The CiA 402 device control state machine.
@@ -766,7 +1254,11 @@ impl Cia402Drive {
         let reset_edge = cw & 0x80 != 0 && previous & 0x80 == 0;
         use PowerState::*;
         if self.power == Fault {
-            if reset_edge && !self.over_temperature && self.encoder_lost.is_none() {
+            if reset_edge
+                && !self.over_temperature
+                && self.encoder_lost.is_none()
+                && !self.heartbeat_lost
+            {
                 self.power = SwitchOnDisabled;
                 self.fault_code = None;
                 self.emcy(0);
@@ -856,8 +1348,25 @@ impl Cia402Drive {
 
     /// Reads an object: (value as u32 little-endian bits, size in bytes).
     fn sdo_read(&self, index: u16, sub: u8) -> Result<(u32, usize), u32> {
+        if let Some((i, mapping)) = pdo_object(index) {
+            let pdo = self.pdos.get(i).ok_or(ABORT_NO_OBJECT)?;
+            return match (mapping, sub) {
+                (false, 0) => Ok((2, 1)),
+                (false, 1) => Ok((pdo.cob_id, 4)),
+                (false, 2) => Ok((u32::from(pdo.transmission), 1)),
+                (true, 0) => Ok((u32::from(pdo.map.count), 1)),
+                (true, s) => usize::from(s)
+                    .checked_sub(1)
+                    .and_then(|k| pdo.map.entries.get(k))
+                    .map(|&e| (e, 4))
+                    .ok_or(ABORT_NO_SUBINDEX),
+                _ => Err(ABORT_NO_SUBINDEX),
+            };
+        }
         let (value, size) = match (index, sub) {
-            (0x1000, 0) => (DEVICE_TYPE, 4),
+            (0x1000, 0) => (self.cfg.device_type, 4),
+            (0x1016, 0) => (1, 1),
+            (0x1016, 1) => (self.consumer, 4),
             (0x1017, 0) => {
                 let ms = self.heartbeat_period.as_micros() / 1000;
                 (u32::from(u16::try_from(ms).unwrap_or(u16::MAX)), 2)
@@ -875,9 +1384,12 @@ impl Cia402Drive {
             (0x60C2, 0) => (2, 1),
             (0x60C2, 1) => (u32::from(self.interpolation.map_or(0, |i| i.0)), 1),
             (0x60C2, 2) => (u32::from(self.interpolation.map_or(-3i8, |i| i.1) as u8), 1),
+            (0x60B1, 0) => (self.velocity_offset as u32, 4),
+            (0x60B2, 0) => (u32::from(self.torque_offset as u16), 2),
+            (0x6502, 0) => (self.cfg.supported_drive_modes, 4),
             (
-                0x1000 | 0x1017 | 0x6040 | 0x6041 | 0x6060 | 0x6061 | 0x6064 | 0x606C | 0x607A
-                | 0x6065 | 0x60C2,
+                0x1000 | 0x1016 | 0x1017 | 0x6040 | 0x6041 | 0x6060 | 0x6061 | 0x6064 | 0x606C
+                | 0x607A | 0x6065 | 0x60B1 | 0x60B2 | 0x60C2 | 0x6502,
                 _,
             ) => return Err(ABORT_NO_SUBINDEX),
             _ => return Err(ABORT_NO_OBJECT),
@@ -899,8 +1411,32 @@ impl Cia402Drive {
         }
         let [b0, b1, b2, b3] = payload;
         let u16v = u16::from_le_bytes([b0, b1]);
+        let u32v = u32::from_le_bytes(payload);
+        if let Some((i, mapping)) = pdo_object(index) {
+            let value = match expected {
+                1 => u32::from(b0),
+                2 => u32::from(u16v),
+                _ => u32v,
+            };
+            return if mapping {
+                self.write_mapping(i, sub, value)
+            } else {
+                self.write_communication(i, sub, value)
+            };
+        }
         match (index, sub) {
             (0x6040, 0) => self.apply_controlword(now, u16v),
+            (0x1016, 1) => {
+                if u32v >> 24 != 0 {
+                    return Err(ABORT_VALUE_RANGE);
+                }
+                // Monitoring starts with the next heartbeat of the producer.
+                self.consumer = u32v;
+                self.consumer_deadline = None;
+                self.heartbeat_lost = false;
+            }
+            (0x60B1, 0) => self.velocity_offset = i32::from_le_bytes(payload),
+            (0x60B2, 0) => self.torque_offset = i16::from_le_bytes([b0, b1]),
             (0x6060, 0) => {
                 if b0 as i8 != 8 {
                     return Err(ABORT_VALUE_RANGE);
@@ -932,6 +1468,82 @@ impl Cia402Drive {
             }
             _ => return Err(ABORT_READ_ONLY),
         }
+        Ok(())
+    }
+
+    /// A write of PDO `i`'s communication parameter: sub 1 the COB-ID, sub 2 the
+    /// transmission type.
+    fn write_communication(&mut self, i: usize, sub: u8, value: u32) -> Result<(), u32> {
+        let slot = SLOTS.get(i).ok_or(ABORT_NO_OBJECT)?;
+        let own = u32::from(slot.base + u16::from(self.cfg.node_id));
+        let pdo = self.pdos.get_mut(i).ok_or(ABORT_NO_OBJECT)?;
+        match sub {
+            1 => {
+                // Only the drive's own 11-bit COB-ID, valid or not; bit 30 (RTR) is kept.
+                if value & COB_EXTENDED != 0 || value & 0x1FFF_FFFF != own {
+                    return Err(ABORT_VALUE_RANGE);
+                }
+                if pdo.valid() != (value & COB_INVALID == 0) {
+                    pdo.syncs = 0;
+                }
+                pdo.cob_id = value;
+            }
+            2 => {
+                // Synchronous only: an RPDO applied at the next SYNC (0–240), a TPDO sent
+                // every n-th SYNC (1–240).
+                let ok = if slot.receive {
+                    value <= 240
+                } else {
+                    (1..=240).contains(&value)
+                };
+                if !ok {
+                    return Err(ABORT_VALUE_RANGE);
+                }
+                pdo.transmission = value as u8;
+                pdo.syncs = 0;
+            }
+            _ => return Err(ABORT_READ_ONLY),
+        }
+        Ok(())
+    }
+
+    /// A write of PDO `i`'s mapping, as CiA 301 prescribes: only while the PDO is not valid;
+    /// the entries only while the count (sub 0) is zero; the count only if every entry up to
+    /// it is an object the PDO can carry, with its length, and they fit in 8 bytes.
+    fn write_mapping(&mut self, i: usize, sub: u8, value: u32) -> Result<(), u32> {
+        let receive = SLOTS.get(i).ok_or(ABORT_NO_OBJECT)?.receive;
+        let pdo = self.pdos.get_mut(i).ok_or(ABORT_NO_OBJECT)?;
+        if pdo.valid() {
+            return Err(ABORT_DEVICE_STATE);
+        }
+        let check = |e: u32| {
+            let (index, sub) = entry_object(e);
+            if mappable_bits(index, sub, receive) == Some((e & 0xFF) as u8) {
+                Ok(())
+            } else {
+                Err(ABORT_NOT_MAPPABLE)
+            }
+        };
+        if sub == 0 {
+            let count = u8::try_from(value).map_err(|_| ABORT_PDO_LENGTH)?;
+            pdo.map.checked_len(count)?;
+            for &e in pdo.map.entries.iter().take(usize::from(count)) {
+                check(e)?;
+            }
+            pdo.map.count = count;
+            return Ok(());
+        }
+        if pdo.map.count != 0 {
+            return Err(ABORT_INCOMPATIBLE);
+        }
+        if value != 0 {
+            check(value)?;
+        }
+        let slot = usize::from(sub)
+            .checked_sub(1)
+            .and_then(|k| pdo.map.entries.get_mut(k))
+            .ok_or(ABORT_NO_SUBINDEX)?;
+        *slot = value;
         Ok(())
     }
 }
@@ -1230,5 +1842,457 @@ mod tests {
         assert_eq!(d.mode(), 0);
         assert_eq!(d.power_state(), PowerState::SwitchOnDisabled);
         assert_eq!(d.nmt_state(), NmtState::PreOperational);
+    }
+
+    /// A drive that ships another mapping: RPDO1 = controlword + target + torque offset,
+    /// TPDO1 = statusword + mode display, TPDO2 = position actual + velocity actual.
+    fn shipped_otherwise(node: u8) -> DriveConfig {
+        DriveConfig {
+            pdo_defaults: PdoDefaults {
+                rpdo1: PdoMap::new(&[MAP_CONTROLWORD, MAP_TARGET_POSITION, MAP_TORQUE_OFFSET])
+                    .unwrap(),
+                tpdo1: PdoMap::new(&[MAP_STATUSWORD, MAP_MODE_DISPLAY]).unwrap(),
+                tpdo2: PdoMap::new(&[MAP_POSITION_ACTUAL, MAP_VELOCITY_ACTUAL]).unwrap(),
+            },
+            initial_position: 0.5, // 5,000 counts = 0x1388
+            ..DriveConfig::new(node)
+        }
+    }
+
+    /// The download acknowledgement of an SDO request `6nn#cc iiii ss ...`.
+    fn ack(request: &str) -> String {
+        let id = u16::from_str_radix(&request[..3], 16).unwrap() - 0x80;
+        format!("{id:03X}#60{}00000000", &request[6..12])
+    }
+
+    /// seam's commissioning of node 3 (`/tmp/commission-spec.md`, the default layout, drive
+    /// heartbeat 100 ms, master 127 consumed at 350 ms, 4 ms period), each request with the
+    /// answer the master needs (`None`: the download acknowledgement).
+    const COMMISSIONING: [(&str, Option<&str>); 28] = [
+        ("603#4000100000000000", Some("583#4300100092010200")), // r 1000:00
+        ("603#4002650000000000", Some("583#4302650080000000")), // r 6502:00
+        ("603#2300140103020080", None),                         // w 1400:01=80000203
+        ("603#2F00160000000000", None),                         // w 1600:00=0
+        ("603#2300160110004060", None),                         // w 1600:01=60400010
+        ("603#2300160220007A60", None),                         // w 1600:02=607A0020
+        ("603#2F00160002000000", None),                         // w 1600:00=2
+        ("603#2F00140201000000", None),                         // w 1400:02=1
+        ("603#2300140103020000", None),                         // w 1400:01=203
+        ("603#23001801830100C0", None),                         // w 1800:01=C0000183
+        ("603#2F001A0000000000", None),                         // w 1A00:00=0
+        ("603#23001A0110004160", None),                         // w 1A00:01=60410010
+        ("603#23001A0220006460", None),                         // w 1A00:02=60640020
+        ("603#2F001A0002000000", None),                         // w 1A00:00=2
+        ("603#2F00180201000000", None),                         // w 1800:02=1
+        ("603#2300180183010040", None),                         // w 1800:01=40000183
+        ("603#23011801830200C0", None),                         // w 1801:01=C0000283
+        ("603#2F011A0000000000", None),                         // w 1A01:00=0
+        ("603#23011A0120006C60", None),                         // w 1A01:01=606C0020
+        ("603#2F011A0001000000", None),                         // w 1A01:00=1
+        ("603#2F01180201000000", None),                         // w 1801:02=1
+        ("603#2301180183020040", None),                         // w 1801:01=40000283
+        ("603#2B17100064000000", None),                         // w 1017:00=64
+        ("603#231610015E017F00", None),                         // w 1016:01=7F015E
+        ("603#2F60600008000000", None),                         // w 6060:00=8
+        ("603#2FC2600104000000", None),                         // w 60C2:01=4
+        ("603#2FC26002FD000000", None),                         // w 60C2:02=FD
+        ("603#4061600000000000", Some("583#4F61600008000000")), // r 6061:00
+    ];
+
+    #[test]
+    fn commissioning_remaps_a_drive_that_ships_another_layout() {
+        let mut d = Cia402Drive::new(shipped_otherwise(3));
+        assert_eq!(poll(&mut d, ms(0)), vec!["703#00"]);
+        // As shipped: TPDO1 = statusword 0x0240 + mode 0, TPDO2 = position 5,000 + velocity 0.
+        handle(&mut d, ms(1), "000#0103");
+        handle(&mut d, ms(1), "080#");
+        assert_eq!(
+            poll(&mut d, ms(2)),
+            vec!["183#400200", "283#8813000000000000"]
+        );
+        // seam's master: pre-operational, then the SDO sequence, one transfer at a time.
+        handle(&mut d, ms(3), "000#8003");
+        assert_eq!(d.nmt_state(), NmtState::PreOperational);
+        let mut t = 4;
+        for (request, answer) in COMMISSIONING {
+            let want = answer.map_or_else(|| ack(request), str::to_string);
+            assert_eq!(handle(&mut d, ms(t), request), vec![want], "{request}");
+            t += 1;
+        }
+        assert_eq!(
+            handle(&mut d, ms(t), "603#40001A0100000000"),
+            vec!["583#43001A0110004160"]
+        );
+        assert_eq!(
+            handle(&mut d, ms(t), "603#4001180100000000"),
+            vec!["583#4301180183020040"]
+        );
+        // Start, the master's heartbeat, then the controlword walk over the new RPDO1 (6
+        // bytes: the shipped 8-byte frame is no longer it) with one SYNC per period.
+        handle(&mut d, ms(t), "000#0103");
+        handle(&mut d, ms(t), "77F#05");
+        for (cw, sw) in [("06", "2102"), ("07", "3302"), ("0F", "3712")] {
+            t += 4;
+            handle(&mut d, ms(t), &format!("203#{cw}0088130000"));
+            assert!(handle(&mut d, ms(t), "080#").is_empty());
+            let out = poll(&mut d, ms(t) + Duration::from_micros(50));
+            assert_eq!(
+                out,
+                vec![format!("183#{sw}88130000"), "283#00000000".into()]
+            );
+        }
+        assert_eq!(d.power_state(), PowerState::OperationEnabled);
+        assert_eq!(d.rpdo_length_errors(), 0);
+        // The old 8-byte RPDO1 is now of the wrong length: ignored and counted.
+        handle(&mut d, ms(t + 1), "203#0600881300000000");
+        handle(&mut d, ms(t + 1), "080#");
+        assert_eq!(d.power_state(), PowerState::OperationEnabled);
+        assert_eq!(d.rpdo_length_errors(), 1);
+    }
+
+    #[test]
+    fn a_mapping_is_written_only_while_its_pdo_is_invalid_and_empty() {
+        let mut d = booted();
+        let t = ms(1);
+        // RPDO1 is valid at boot: entry and count refused (present device state).
+        assert_eq!(
+            handle(&mut d, t, "601#2300160120007A60"),
+            vec!["581#8000160122000008"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#2F00160000000000"),
+            vec!["581#8000160022000008"]
+        );
+        // Invalid now, but the count is still 2: entries refused (parameter incompatibility).
+        assert_eq!(
+            handle(&mut d, t, "601#2300140101020080"),
+            vec!["581#6000140100000000"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#2300160120007A60"),
+            vec!["581#8000160143000406"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#2F00160000000000"),
+            vec!["581#6000160000000000"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#230016022000B160"),
+            vec!["581#6000160200000000"]
+        );
+        // Sub 0 and the entries are 1 and 4 bytes; sub 9 does not exist.
+        assert_eq!(
+            handle(&mut d, t, "601#2B00160002000000"),
+            vec!["581#8000160010000706"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#2300160920007A60"),
+            vec!["581#8000160911000906"]
+        );
+        // Controlword + velocity offset; then valid again, and the mapping is locked.
+        assert_eq!(
+            handle(&mut d, t, "601#2F00160002000000"),
+            vec!["581#6000160000000000"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#2300140101020000"),
+            vec!["581#6000140100000000"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#2F00160000000000"),
+            vec!["581#8000160022000008"]
+        );
+        assert_eq!(
+            handle(&mut d, t, "601#4000160200000000"),
+            vec!["581#430016022000B160"]
+        );
+        // The new RPDO1 carries the velocity offset, applied at the SYNC.
+        handle(&mut d, t, "000#0101");
+        handle(&mut d, t, "201#0600E8030000");
+        assert_eq!(d.velocity_offset(), 0);
+        handle(&mut d, t, "080#");
+        assert_eq!(d.velocity_offset(), 1000);
+        assert_eq!(d.power_state(), PowerState::ReadyToSwitchOn);
+        assert_eq!(
+            handle(&mut d, t, "601#40B1600000000000"),
+            vec!["581#43B16000E8030000"]
+        );
+    }
+
+    #[test]
+    fn a_mapping_the_drive_cannot_carry_is_refused() {
+        let mut d = booted();
+        let t = ms(1);
+        for (request, answer) in [
+            // TPDO1 invalid, count 0.
+            ("601#23001801810100C0", "581#6000180100000000"),
+            ("601#2F001A0000000000", "581#60001A0000000000"),
+            // Position actual, velocity actual, statusword: 10 bytes.
+            ("601#23001A0120006460", "581#60001A0100000000"),
+            ("601#23001A0220006C60", "581#60001A0200000000"),
+            ("601#23001A0310004160", "581#60001A0300000000"),
+            // Refused at the count: exceeds the PDO length.
+            ("601#2F001A0003000000", "581#80001A0042000406"),
+            ("601#40001A0000000000", "581#4F001A0000000000"),
+            ("601#2F001A0009000000", "581#80001A0042000406"),
+            // Two of them fit.
+            ("601#2F001A0002000000", "581#60001A0000000000"),
+            ("601#2F001A0000000000", "581#60001A0000000000"),
+            // Not in a TPDO: the controlword; the statusword with 32 bits; an unknown object.
+            ("601#23001A0110004060", "581#80001A0141000406"),
+            ("601#23001A0120004160", "581#80001A0141000406"),
+            ("601#23001A0120000020", "581#80001A0141000406"),
+            // Not in an RPDO: the statusword.
+            ("601#2300140101020080", "581#6000140100000000"),
+            ("601#2F00160000000000", "581#6000160000000000"),
+            ("601#2300160110004160", "581#8000160141000406"),
+            // Another node's COB-ID, or a 29-bit one; a TPDO transmission type not synchronous.
+            ("601#2300180182010000", "581#8000180130000906"),
+            ("601#23001801810100A0", "581#8000180130000906"),
+            ("601#2F001802FF000000", "581#8000180230000906"),
+            ("601#2F00180200000000", "581#8000180230000906"),
+            // Read-only: device type, supported modes, the sub 0 of 0x1016 and 0x1800.
+            ("601#2300100000000000", "581#8000100002000106"),
+            ("601#2302650000000000", "581#8002650002000106"),
+            ("601#2F16100002000000", "581#8016100002000106"),
+            ("601#2F00180003000000", "581#8000180002000106"),
+            ("601#4000180000000000", "581#4F00180002000000"),
+        ] {
+            assert_eq!(handle(&mut d, t, request), vec![answer], "{request}");
+        }
+    }
+
+    #[test]
+    fn tpdo_transmission_type_counts_syncs() {
+        let mut d = booted();
+        let t = ms(1);
+        handle(&mut d, t, "601#2F00180202000000"); // TPDO1 every second SYNC
+        handle(&mut d, t, "601#2301180181020080"); // TPDO2 invalid
+        handle(&mut d, t, "000#0101");
+        let mut sent = Vec::new();
+        for k in 0..4 {
+            let now = ms(2 + 4 * k);
+            handle(&mut d, now, "080#");
+            sent.push(poll(&mut d, now + Duration::from_micros(50)));
+        }
+        let tpdo1 = "181#400200000000".to_string();
+        assert_eq!(sent, vec![vec![], vec![tpdo1.clone()], vec![], vec![tpdo1]]);
+    }
+
+    #[test]
+    fn invalid_pdos_are_neither_received_nor_sent() {
+        let mut d = Cia402Drive::new(DriveConfig {
+            pdos_valid_at_boot: false,
+            ..DriveConfig::new(1)
+        });
+        poll(&mut d, ms(0));
+        assert_eq!(
+            handle(&mut d, ms(1), "601#4000140100000000"),
+            vec!["581#4300140101020080"]
+        );
+        handle(&mut d, ms(1), "000#0101");
+        handle(&mut d, ms(2), "201#060000000000");
+        handle(&mut d, ms(2), "080#");
+        assert_eq!(d.power_state(), PowerState::SwitchOnDisabled);
+        assert!(poll(&mut d, ms(3)).is_empty());
+        assert_eq!(
+            d.next_deadline(),
+            Some(ms(100)),
+            "nothing due but the heartbeat"
+        );
+        // RPDO1 and TPDO2 enabled, TPDO1 left off.
+        handle(&mut d, ms(4), "601#2300140101020000");
+        handle(&mut d, ms(4), "601#2301180181020040");
+        handle(&mut d, ms(5), "201#060000000000");
+        handle(&mut d, ms(5), "080#");
+        assert_eq!(d.power_state(), PowerState::ReadyToSwitchOn);
+        assert_eq!(poll(&mut d, ms(6)), vec!["281#00000000"]);
+    }
+
+    #[test]
+    fn rpdo1_of_the_wrong_length_is_ignored() {
+        let mut d = booted();
+        handle(&mut d, ms(1), "000#0101");
+        for (k, frame) in ["201#0600000000", "201#0600000000000000", "201#"]
+            .into_iter()
+            .enumerate()
+        {
+            handle(&mut d, ms(2), frame);
+            handle(&mut d, ms(2), "080#");
+            assert_eq!(d.power_state(), PowerState::SwitchOnDisabled);
+            assert_eq!(d.rpdo_length_errors(), k as u64 + 1);
+        }
+        handle(&mut d, ms(3), "201#060000000000");
+        handle(&mut d, ms(3), "080#");
+        assert_eq!(d.power_state(), PowerState::ReadyToSwitchOn);
+    }
+
+    fn without_heartbeat() -> Cia402Drive {
+        let mut d = Cia402Drive::new(DriveConfig {
+            heartbeat_period: Duration::from_millis(0),
+            ..DriveConfig::new(1)
+        });
+        assert_eq!(poll(&mut d, ms(0)), vec!["701#00"]);
+        // Consume node 127's heartbeat with 350 ms.
+        assert_eq!(
+            handle(&mut d, ms(1), "601#231610015E017F00"),
+            vec!["581#6016100100000000"]
+        );
+        assert_eq!(
+            handle(&mut d, ms(1), "601#4016100100000000"),
+            vec!["581#431610015E017F00"]
+        );
+        assert_eq!(
+            handle(&mut d, ms(1), "601#4016100000000000"),
+            vec!["581#4F16100001000000"]
+        );
+        d
+    }
+
+    fn emcys(frames: Vec<String>) -> Vec<String> {
+        frames
+            .into_iter()
+            .filter(|f| f.starts_with("081#"))
+            .collect()
+    }
+
+    #[test]
+    fn lost_consumer_heartbeat_with_the_power_stage_off_sends_emcy() {
+        let mut d = without_heartbeat();
+        // Monitoring starts with the first heartbeat; another node's does not count.
+        assert_eq!(d.next_deadline(), None);
+        handle(&mut d, ms(10), "77E#05");
+        assert_eq!(d.next_deadline(), None);
+        handle(&mut d, ms(10), "77F#05");
+        assert_eq!(d.next_deadline(), Some(ms(360)));
+        handle(&mut d, ms(300), "77F#05");
+        assert_eq!(d.next_deadline(), Some(ms(650)));
+        assert!(poll(&mut d, ms(649)).is_empty());
+        assert_eq!(poll(&mut d, ms(650)), vec!["081#3081110000000000"]);
+        assert_eq!(d.power_state(), PowerState::SwitchOnDisabled);
+        assert_eq!(d.next_deadline(), None);
+        // Back: error reset.
+        assert_eq!(
+            handle(&mut d, ms(700), "77F#05"),
+            vec!["081#0000000000000000"]
+        );
+        // 0 ms switches the consumer off.
+        handle(&mut d, ms(701), "601#2316100100007F00");
+        handle(&mut d, ms(702), "77F#05");
+        assert_eq!(d.next_deadline(), None);
+    }
+
+    #[test]
+    fn lost_consumer_heartbeat_faults_an_enabled_drive() {
+        let mut d = without_heartbeat();
+        handle(&mut d, ms(2), "601#2F60600008000000");
+        handle(&mut d, ms(2), "000#0101");
+        let mut t = 2;
+        for cw in ["06", "07", "0F"] {
+            t += 4;
+            handle(&mut d, ms(t), "77F#05");
+            handle(&mut d, ms(t), &format!("201#{cw}0000000000"));
+            handle(&mut d, ms(t), "080#");
+        }
+        assert_eq!(d.power_state(), PowerState::OperationEnabled);
+        // The master's heartbeat stops at t; the drive keeps getting its RPDOs and SYNCs.
+        let mut out = Vec::new();
+        for step in t + 1..t + 400 {
+            let now = ms(step);
+            let mut frames = Vec::new();
+            if (step - t) % 4 == 0 {
+                frames.extend(handle(&mut d, now, "201#0F0000000000"));
+                frames.extend(handle(&mut d, now, "080#"));
+            }
+            if d.next_deadline().is_some_and(|n| n <= now) {
+                frames.extend(poll(&mut d, now));
+            }
+            out.extend(emcys(frames).into_iter().map(|f| (step, f)));
+        }
+        // 350 ms after the last heartbeat.
+        assert_eq!(out, vec![(t + 350, "081#3081110000000000".to_string())]);
+        assert_eq!(d.power_state(), PowerState::Fault);
+        assert_eq!(d.fault_code(), Some(EMCY_HEARTBEAT));
+        assert_eq!(d.statusword() & 0x4F, 0x08);
+        // No reset while the heartbeat is missing.
+        let t = t + 400;
+        handle(&mut d, ms(t), "201#800000000000");
+        handle(&mut d, ms(t), "080#");
+        assert_eq!(d.power_state(), PowerState::Fault);
+        // Back: the fault stays latched until a fault reset (rising edge of bit 7).
+        assert!(emcys(handle(&mut d, ms(t + 1), "77F#05")).is_empty());
+        handle(&mut d, ms(t + 4), "201#800000000000");
+        handle(&mut d, ms(t + 4), "080#");
+        assert_eq!(d.power_state(), PowerState::Fault);
+        handle(&mut d, ms(t + 8), "201#000000000000");
+        handle(&mut d, ms(t + 8), "080#");
+        handle(&mut d, ms(t + 12), "201#800000000000");
+        assert_eq!(
+            emcys(handle(&mut d, ms(t + 12), "080#")),
+            vec!["081#0000000000000000"]
+        );
+        assert_eq!(d.power_state(), PowerState::SwitchOnDisabled);
+        assert_eq!(d.fault_code(), None);
+    }
+
+    #[test]
+    fn nmt_resets_restore_the_shipped_mapping() {
+        let cfg = DriveConfig {
+            pdos_valid_at_boot: false,
+            ..shipped_otherwise(1)
+        };
+        for reset in ["000#8101", "000#8201"] {
+            let mut d = Cia402Drive::new(cfg);
+            poll(&mut d, ms(0));
+            // TPDO1 = position actual, valid; consumer on; heartbeat 20 ms.
+            for request in [
+                "601#2F001A0000000000",
+                "601#23001A0120006460",
+                "601#2F001A0001000000",
+                "601#2300180181010040",
+                "601#231610015E017F00",
+                "601#2B17100014000000",
+            ] {
+                assert_eq!(handle(&mut d, ms(1), request), vec![ack(request)]);
+            }
+            handle(&mut d, ms(2), "77F#05");
+            assert_eq!(handle(&mut d, ms(3), reset), vec!["701#00"], "{reset}");
+            for (request, answer) in [
+                ("601#4000180100000000", "581#43001801810100C0"),
+                ("601#40001A0000000000", "581#4F001A0002000000"),
+                ("601#40001A0100000000", "581#43001A0110004160"),
+                ("601#40001A0200000000", "581#43001A0208006160"),
+                ("601#4000160000000000", "581#4F00160003000000"),
+                ("601#4001180100000000", "581#43011801810200C0"),
+                ("601#4016100100000000", "581#4316100100000000"),
+                ("601#4017100000000000", "581#4B17100064000000"),
+            ] {
+                assert_eq!(
+                    handle(&mut d, ms(4), request),
+                    vec![answer],
+                    "{reset} {request}"
+                );
+            }
+            assert_eq!(d.next_deadline(), Some(ms(103)), "{reset}: heartbeat only");
+        }
+    }
+
+    #[test]
+    fn device_type_and_supported_modes_come_from_the_configuration() {
+        let mut d = Cia402Drive::new(DriveConfig {
+            device_type: 0x0042_0192,
+            supported_drive_modes: 0x0000_03A5,
+            ..DriveConfig::new(1)
+        });
+        poll(&mut d, ms(0));
+        assert_eq!(
+            handle(&mut d, ms(1), "601#4000100000000000"),
+            vec!["581#4300100092014200"]
+        );
+        assert_eq!(
+            handle(&mut d, ms(1), "601#4002650000000000"),
+            vec!["581#43026500A5030000"]
+        );
+        assert_eq!(DriveConfig::new(1).supported_drive_modes & (1 << 7), 1 << 7);
     }
 }
