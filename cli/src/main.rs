@@ -90,6 +90,21 @@ enum ConfigAction {
         #[arg(long)]
         json: bool,
     },
+    /// Print what the master reads and writes in every drive at start-up, in order.
+    Commissioning {
+        /// Robot configuration (TOML); the default robot when omitted.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Print a DBC database of the configured PDO layouts (for cantools and the like).
+    Dbc {
+        /// Robot configuration (TOML); the default robot when omitted.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Only this bus's drives (needed where a node id has two layouts on two buses).
+        #[arg(long)]
+        bus: Option<String>,
+    },
 }
 
 fn methods(name: &str) -> Result<Vec<Method>, String> {
@@ -128,6 +143,16 @@ fn main() -> ExitCode {
                 };
                 emit(&text)
             }),
+        Command::Config {
+            action: ConfigAction::Commissioning { config },
+        } => config_file::load(config.as_deref())
+            .map_err(|e| e.to_string())
+            .and_then(|c| emit(&seam_world::commissioning::text(&c).map_err(|e| e.to_string())?)),
+        Command::Config {
+            action: ConfigAction::Dbc { config, bus },
+        } => config_file::load(config.as_deref())
+            .map_err(|e| e.to_string())
+            .and_then(|c| emit(&seam_world::dbc::text(&c, bus.as_deref())?)),
         Command::Sim {
             method,
             seconds,

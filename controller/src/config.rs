@@ -8,7 +8,8 @@
 
 use core::fmt;
 use core::num::NonZeroU32;
-use seam_can_protocol::busload::{BusConfig as LoadConfig, BusLoad, BusName};
+use seam_can_protocol::busload::{BusConfig as LoadConfig, BusLoad, BusName, CycleFrames};
+use seam_can_protocol::{LayoutError, PdoLayout};
 use seam_limiter::JointLimits;
 
 /// Most degrees of freedom of one robot.
@@ -172,6 +173,8 @@ pub struct JointConfig {
     pub counts_per_unit: f64,
     /// Position, velocity, acceleration and jerk limits, in the joint's unit.
     pub limits: JointLimits,
+    /// What the drive's RPDO1, TPDO1 and TPDO2 carry; written to it at commissioning.
+    pub pdo: PdoLayout,
 }
 
 impl JointConfig {
@@ -187,6 +190,7 @@ impl JointConfig {
             amax: 1.0,
             jmax: 1.0,
         },
+        pdo: PdoLayout::CSP,
     };
 }
 
@@ -218,6 +222,7 @@ impl GroupConfig {
 
     /// Adds a joint; gives it back if the group is full.
     #[allow(clippy::indexing_slicing)] // const fn; the index is checked against the capacity first
+    #[allow(clippy::result_large_err)] // gives the joint back, as heapless::Vec::push does
     pub const fn push(&mut self, joint: JointConfig) -> Result<(), JointConfig> {
         if self.len as usize >= MAX_GROUP_DOF {
             return Err(joint);
@@ -282,8 +287,15 @@ pub struct RobotConfig {
     pub max_bus_load: f64,
     /// Upstream silence after which the robot is stopped, in milliseconds.
     pub upstream_timeout_ms: u32,
-    /// Heartbeat silence after which a drive counts as lost, in milliseconds.
+    /// Heartbeat silence after which a drive counts as lost, in milliseconds; also the
+    /// consumer time the drives are given for the master's heartbeat (0x1016).
     pub heartbeat_timeout_ms: u32,
+    /// The drives' heartbeat producer time (0x1017) in milliseconds.
+    pub drive_heartbeat_ms: u32,
+    /// The master's CANopen node id: its heartbeat is 0x700 + id on every bus.
+    pub master_node: u8,
+    /// The master's heartbeat period in milliseconds.
+    pub master_heartbeat_ms: u32,
     /// A chunk older than this (arrival − t_obs) is stale whatever its frame, in milliseconds.
     pub max_chunk_age_ms: u32,
     /// How far in the future a chunk's t_obs may lie (clock-sync tolerance), in milliseconds.
@@ -363,6 +375,21 @@ pub enum ConfigError {
     },
     /// More DoF than the controller holds.
     TooManyDof,
+    /// A joint's PDO layout is one the master cannot use.
+    BadPdo {
+        /// The joint.
+        joint: Name,
+        /// What is wrong.
+        error: LayoutError,
+    },
+    /// The drive or master heartbeat period is zero, beyond 65,535 ms, or not shorter than
+    /// the heartbeat timeout.
+    BadHeartbeat,
+    /// The master's node id is outside 1..=127 or a drive's.
+    BadMasterNode {
+        /// The id given.
+        node: u8,
+    },
 }
 
 impl fmt::Display for ConfigError {
@@ -402,6 +429,14 @@ impl fmt::Display for ConfigError {
                 max * 100.0
             ),
             ConfigError::TooManyDof => write!(f, "more than {MAX_DOF} joints"),
+            ConfigError::BadPdo { joint, error } => write!(f, "joint {joint}: PDO layout: {error}"),
+            ConfigError::BadHeartbeat => f.write_str(
+                "drive_heartbeat_ms and master_heartbeat_ms must be in 1..=65535 and below heartbeat_timeout_ms",
+            ),
+            ConfigError::BadMasterNode { node } => write!(
+                f,
+                "master_node {node} must be in 1..=127 and not a drive's node id"
+            ),
         }
     }
 }
@@ -438,6 +473,9 @@ impl RobotConfig {
             max_bus_load: 0.70,
             upstream_timeout_ms: 2_000,
             heartbeat_timeout_ms: 350,
+            drive_heartbeat_ms: 100,
+            master_node: 127,
+            master_heartbeat_ms: 100,
             max_chunk_age_ms: 3_000,
             future_tolerance_ms: 5,
         }
@@ -527,21 +565,35 @@ impl RobotConfig {
         }
     }
 
-    /// The worst-case load of bus `index` per servo cycle: one SYNC, and per node one RPDO1,
-    /// one TPDO1 and one TPDO2 (`None` for an unknown bus or zero rates).
+    /// The worst-case load of bus `index` per servo cycle: one SYNC, and per node its
+    /// RPDO1 and TPDOs, every node counted with the longest PDO lengths on the bus (`None`
+    /// for an unknown bus or zero rates). The master's heartbeat, one frame per
+    /// `master_heartbeat_ms`, is below a servo cycle's rounding and not counted.
     #[must_use]
     pub fn bus_load(&self, index: usize) -> Option<BusLoad> {
         let bus = self.buses().get(index)?;
-        let nodes = self
-            .joints()
-            .filter(|j| usize::from(j.group.bus) == index)
-            .count();
-        let cfg = LoadConfig::csp(
+        let mut nodes = 0usize;
+        let mut longest = [0u8; 3];
+        for j in self.joints().filter(|j| usize::from(j.group.bus) == index) {
+            nodes += 1;
+            for (l, (_, m)) in longest.iter_mut().zip(j.joint.pdo.pdos()) {
+                *l = (*l).max(m.byte_len() as u8);
+            }
+        }
+        let [rpdo, tpdo1, tpdo2] = longest;
+        let mut per_node: heapless::Vec<u8, 3> = heapless::Vec::new();
+        for (len, used) in [(rpdo, true), (tpdo1, tpdo1 > 0), (tpdo2, tpdo2 > 0)] {
+            if used {
+                per_node.push(len).ok()?;
+            }
+        }
+        let mut cfg = LoadConfig::csp(
             BusName::new(bus.name.as_str())?,
             NonZeroU32::new(bus.bitrate)?,
             NonZeroU32::new(u32::try_from(self.servo_period_us()).ok()?)?,
             u8::try_from(nodes).ok()?,
         );
+        cfg.frames = CycleFrames::new(Some(0), &per_node)?;
         Some(cfg.load())
     }
 
@@ -588,6 +640,12 @@ impl RobotConfig {
             if !c.is_finite() || c == 0.0 || !fits(joint.limits.min) || !fits(joint.limits.max) {
                 return Err(ConfigError::BadScale { joint: joint.name });
             }
+            if let Err(error) = joint.pdo.validate() {
+                return Err(ConfigError::BadPdo {
+                    joint: joint.name,
+                    error,
+                });
+            }
             if joint.node == 0 || joint.node > 127 {
                 return Err(ConfigError::BadNode {
                     joint: joint.name,
@@ -608,6 +666,18 @@ impl RobotConfig {
                     node: joint.node,
                 });
             }
+        }
+        let beat = |ms: u32| ms > 0 && ms <= u32::from(u16::MAX) && ms < self.heartbeat_timeout_ms;
+        if !beat(self.drive_heartbeat_ms) || !beat(self.master_heartbeat_ms) {
+            return Err(ConfigError::BadHeartbeat);
+        }
+        if self.master_node == 0
+            || self.master_node > 127
+            || self.joints().any(|j| j.joint.node == self.master_node)
+        {
+            return Err(ConfigError::BadMasterNode {
+                node: self.master_node,
+            });
         }
         for (i, bus) in self.buses().iter().enumerate() {
             let load = self.bus_load(i).map_or(f64::INFINITY, |l| l.fraction);
@@ -659,6 +729,7 @@ impl RobotConfig {
                 unit,
                 counts_per_unit: cpu,
                 limits: l,
+                pdo: PdoLayout::CSP,
             }
         }
         const fn name(s: &str) -> Name {
@@ -702,6 +773,7 @@ impl RobotConfig {
                 unit: Unit::Percent,
                 counts_per_unit: 100.0,
                 limits: lim(0.0, 100.0, 200.0, 2_000.0, 20_000.0),
+                pdo: PdoLayout::CSP,
             });
             g
         }
@@ -727,6 +799,7 @@ impl RobotConfig {
             unit: Unit::M,
             counts_per_unit: 1.0e6,
             limits: lim(0.0, 0.5, 0.2, 1.0, 10.0),
+            pdo: PdoLayout::CSP,
         });
         let _ = torso.push(JointConfig {
             name: name("torso_pitch"),
@@ -734,6 +807,7 @@ impl RobotConfig {
             unit: Unit::Rad,
             counts_per_unit: RAD_COUNTS,
             limits: lim(-0.5, 0.5, 0.5, 2.0, 20.0),
+            pdo: PdoLayout::CSP,
         });
         let _ = r.push_group(torso);
         let mut head = GroupConfig::new(name("head"), Component::Head, 2);
@@ -743,6 +817,7 @@ impl RobotConfig {
             unit: Unit::Rad,
             counts_per_unit: RAD_COUNTS,
             limits: lim(-1.5, 1.5, 2.0, 10.0, 100.0),
+            pdo: PdoLayout::CSP,
         });
         let _ = head.push(JointConfig {
             name: name("head_tilt"),
@@ -750,6 +825,7 @@ impl RobotConfig {
             unit: Unit::Rad,
             counts_per_unit: RAD_COUNTS,
             limits: lim(-1.0, 1.0, 2.0, 10.0, 100.0),
+            pdo: PdoLayout::CSP,
         });
         let _ = r.push_group(head);
         let _ = r.push_group(gripper("gripper_left", 5));

@@ -16,12 +16,12 @@
 //! e-stop input of [`TickInput`] (a latched fault; every drive in its own quick stop).
 
 use crate::config::{ConfigError, RobotConfig, MAX_DOF, MAX_GROUPS, MAX_GROUP_DOF};
-use crate::drives::{DriveMaster, Stage};
+use crate::drives::{DriveMaster, MasterSettings};
 use crate::safety::{FaultReason, Observations, SafetyState, Supervisor};
 use crate::schedule::{Accepted, ChunkError, ChunkIn, Method, PlanStatus, RequestView, Scheduler};
 use core::fmt;
 use heapless::Vec;
-use seam_can_protocol::{JointScale, Nmt, NmtCommand, NodeId, SyncFrame};
+use seam_can_protocol::{Heartbeat, JointScale, Nmt, NmtState, NodeId, SyncFrame};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{Limiter, LimiterError, Lookahead, Mode, State, Usage};
 
@@ -98,7 +98,9 @@ pub struct Controller {
     state_buf: [f32; MAX_DOF],
     last_upstream: Instant,
     executed_seen: u32,
-    nmt_broadcast_due: bool,
+    /// The master's node id, and when its next heartbeat is due.
+    master: NodeId,
+    next_heartbeat: Instant,
     can: CanCounters,
 }
 
@@ -121,7 +123,16 @@ impl Controller {
         let mut groups = Vec::new();
         let mut drives = Vec::new();
         let mut first = 0;
-        let heartbeat = Duration::from_millis(i64::from(config.heartbeat_timeout_ms));
+        let master = NodeId::new(config.master_node).ok_or(ConfigError::BadMasterNode {
+            node: config.master_node,
+        })?;
+        let settings = MasterSettings {
+            servo_us: config.servo_period_us() as u32,
+            heartbeat_timeout: Duration::from_millis(i64::from(config.heartbeat_timeout_ms)),
+            drive_heartbeat_ms: u16::try_from(config.drive_heartbeat_ms)
+                .map_err(|_| ConfigError::BadHeartbeat)?,
+            master,
+        };
         for g in config.groups() {
             let mut limits: Vec<seam_limiter::JointLimits, MAX_GROUP_DOF> = Vec::new();
             for j in g.joints() {
@@ -132,8 +143,7 @@ impl Controller {
                 })?;
                 let scale = JointScale::new(j.counts_per_unit)
                     .map_err(|_| ConfigError::BadScale { joint: j.name })?;
-                let master =
-                    DriveMaster::new(node, scale, config.servo_period_us() as u32, heartbeat, now);
+                let master = DriveMaster::new(node, scale, j.pdo, &settings, now);
                 drives
                     .push(Drive { master, bus: g.bus })
                     .map_err(|_| ConfigError::TooManyDof)?;
@@ -161,7 +171,8 @@ impl Controller {
             state_buf: [0.0; MAX_DOF],
             last_upstream: now,
             executed_seen: 0,
-            nmt_broadcast_due: true,
+            master,
+            next_heartbeat: now,
             can: CanCounters::default(),
         })
     }
@@ -503,29 +514,24 @@ impl Controller {
             tx(bus, f);
         };
         let buses = self.config.buses().len() as u8;
-        if core::mem::take(&mut self.nmt_broadcast_due) {
+        if now >= self.next_heartbeat {
+            let period = Duration::from_millis(i64::from(self.config.master_heartbeat_ms));
+            // Due times stay on the grid of the period, one beat per period at most.
+            self.next_heartbeat = (self.next_heartbeat + period).max(now);
+            let beat = Heartbeat {
+                node: self.master,
+                state: NmtState::Operational,
+            }
+            .emit();
             for bus in 0..buses {
-                send(
-                    bus,
-                    Nmt {
-                        command: NmtCommand::Start,
-                        target: None,
-                    }
-                    .emit(),
-                );
+                send(bus, beat);
             }
         }
         let quick_stop = matches!(state, SafetyState::Fault(FaultReason::EStop));
         for (i, d) in self.drives.iter_mut().enumerate() {
-            if d.master.take_nmt_start() && d.master.stage() != Stage::Boot {
-                send(
-                    d.bus,
-                    Nmt {
-                        command: NmtCommand::Start,
-                        target: Some(d.master.node()),
-                    }
-                    .emit(),
-                );
+            if let Some(command) = d.master.take_nmt(now) {
+                let target = Some(d.master.node());
+                send(d.bus, Nmt { command, target }.emit());
             }
             if let Some(f) = d.master.poll_sdo(now) {
                 send(d.bus, f);

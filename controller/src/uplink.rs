@@ -790,8 +790,7 @@ mod tests {
     use crate::schedule::Method;
     use rand_chacha::rand_core::SeedableRng;
     use seam_can_protocol::{
-        Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, SdoResponse,
-        SdoResponseOp, Tpdo1,
+        accepting_answer, Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, Tpdo1,
     };
     use seam_hal::CanFrame;
     use seam_link_protocol::session::{Initiator, SessionKeys};
@@ -959,16 +958,10 @@ mod tests {
         fn tick(&mut self) {
             for (bus, f) in self.io.can_out.drain(..) {
                 match Can::parse(&f, Direction::ToNodes) {
-                    Ok(Can::SdoRequest(r)) => self.io.frames_in.push_back((
-                        bus,
-                        Can::SdoResponse(SdoResponse {
-                            node: r.node,
-                            index: r.index,
-                            subindex: r.subindex,
-                            op: SdoResponseOp::Download,
-                        })
-                        .emit(),
-                    )),
+                    Ok(Can::SdoRequest(r)) => self
+                        .io
+                        .frames_in
+                        .push_back((bus, accepting_answer(&r).emit())),
                     Ok(Can::Rpdo1(p)) => self.io.frames_in.push_back((
                         bus,
                         Tpdo1 {

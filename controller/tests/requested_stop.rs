@@ -8,8 +8,8 @@
 
 use rand_chacha::rand_core::SeedableRng;
 use seam_can_protocol::{
-    Controlword, Direction, Heartbeat, Message, NmtState, NodeId, PowerState, SdoResponse,
-    SdoResponseOp, Tpdo1,
+    accepting_answer, Controlword, Direction, Heartbeat, Message, NmtState, NodeId, PowerState,
+    Tpdo1,
 };
 use seam_controller::config::RobotConfig;
 use seam_controller::node::{Node, NodeIo};
@@ -314,16 +314,7 @@ impl Rig {
         let mut cws = Vec::new();
         for (bus, f) in std::mem::take(&mut self.io.can_out) {
             match Message::parse(&f, Direction::ToNodes) {
-                Ok(Message::SdoRequest(r)) => replies.push((
-                    bus,
-                    Message::SdoResponse(SdoResponse {
-                        node: r.node,
-                        index: r.index,
-                        subindex: r.subindex,
-                        op: SdoResponseOp::Download,
-                    })
-                    .emit(),
-                )),
+                Ok(Message::SdoRequest(r)) => replies.push((bus, accepting_answer(&r).emit())),
                 Ok(Message::Rpdo1(p)) => {
                     cws.push(p.controlword);
                     if let Some(d) = self

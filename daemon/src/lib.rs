@@ -55,6 +55,7 @@ use limits::LimitCheck;
 use rtt::RttTracker;
 use seam_can_protocol::Function;
 use seam_controller::config::RobotConfig;
+use seam_controller::drives::{DriveFault, Stage};
 use seam_controller::node::{Node, NodeIo};
 use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, Method, SafetyState};
@@ -69,7 +70,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use summary::{ControllerSummary, LinkSummary, RtSummary, StopSummary, TimingSummary};
-use tracing::{debug, info, warn};
+use tracing::{debug, error, info, warn};
 use upstream::Upstream;
 
 /// Arguments of `seam run`.
@@ -710,6 +711,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let mut last_state = node.state();
     let mut running_ticks = 0u64;
     let mut refused_seen = [0u64; REJECT_REASONS];
+    // Per drive: the fault last seen and whether commissioning was seen to finish, so each
+    // change is logged once.
+    let mut drives_seen: Vec<(Option<DriveFault>, bool)> =
+        vec![(None, false); node.controller().drives().count()];
     let mut now;
 
     loop {
@@ -765,6 +770,22 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         if state != last_state {
             info!(from = %last_state, to = %state, "controller state");
             last_state = state;
+        }
+        let joints = ctl.config().joints();
+        for ((seen, d), j) in drives_seen.iter_mut().zip(ctl.drives()).zip(joints) {
+            let commissioned = matches!(
+                d.stage(),
+                Stage::Starting | Stage::Enabling | Stage::Enabled
+            );
+            if commissioned && !seen.1 {
+                info!(joint = %j.joint.name, node = d.node().get(), sdo = d.counters().sdo, "drive commissioned");
+            }
+            if d.fault() != seen.0 {
+                if let Some(f) = d.fault() {
+                    error!(joint = %j.joint.name, node = d.node().get(), bus = j.group.bus, fault = %f, "drive fault");
+                }
+            }
+            *seen = (d.fault(), commissioned);
         }
         if now >= next_status {
             next_status += status_every;
@@ -896,6 +917,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         link: link_summary(node.uplink(), &io.upstream),
         rtt_us: io.rtt.summary(),
         can_buses: io.bus_counters.clone(),
+        drives: seam_world::drive_report::drive_reports(ctl),
         estop: summary::EStopSummary {
             first_asserted_s: io.estop_first.map(|t| (t - start).as_secs_f64()),
             ..io.estop.summary()
@@ -932,7 +954,19 @@ pub fn main(args: Args) -> Result<(), String> {
     } else {
         print!("{}", summary.text());
     }
-    if summary.stop.at_rest {
+    let refused: Vec<String> = summary
+        .drives
+        .iter()
+        .filter(|d| d.commissioning_failed)
+        .filter_map(seam_world::drive_report::DriveReport::fault_line)
+        .collect();
+    if !refused.is_empty() {
+        Err(format!(
+            "never ran: {} drive(s) did not commission: {}",
+            refused.len(),
+            refused.join("; ")
+        ))
+    } else if summary.stop.at_rest {
         Ok(())
     } else {
         Err(format!(

@@ -41,6 +41,8 @@ pub struct Summary {
     pub rtt_us: Quantiles,
     /// Per bus.
     pub can_buses: Vec<BusCounters>,
+    /// Per drive: commissioning, fault, counters.
+    pub drives: Vec<seam_world::drive_report::DriveReport>,
     /// The e-stop input.
     pub estop: EStopSummary,
     /// Simulated drives: highest bus utilisation (fraction).
@@ -381,6 +383,26 @@ impl Summary {
                 b.sync_interval_min_us.map_or("-".into(), |x| x.to_string()),
                 b.sync_interval_max_us.map_or("-".into(), |x| x.to_string()),
             );
+        }
+        let d = &self.drives;
+        let _ = writeln!(
+            s,
+            "drives:        {} of {} commissioned ({} SDO transfers), {} enabled; TPDOs {} late {}, heartbeats {}, EMCY {}, bad frames {}",
+            d.iter().filter(|d| d.commissioned).count(),
+            d.len(),
+            d.iter().map(|d| d.sdo_transfers).sum::<u32>(),
+            d.iter().filter(|d| d.stage == "enabled").count(),
+            d.iter().map(|d| d.tpdo).sum::<u32>(),
+            d.iter().map(|d| d.tpdo_late).sum::<u32>(),
+            d.iter().map(|d| d.heartbeats).sum::<u32>(),
+            d.iter().map(|d| d.emcy).sum::<u32>(),
+            d.iter().map(|d| d.bad_frames).sum::<u32>(),
+        );
+        for line in d
+            .iter()
+            .filter_map(seam_world::drive_report::DriveReport::fault_line)
+        {
+            let _ = writeln!(s, "  fault       {line}");
         }
         if let Some(log) = &self.can_log {
             let _ = writeln!(

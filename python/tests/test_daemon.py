@@ -11,8 +11,10 @@ from seam_client import Client, Request, RobotShape, RunState, serve
 
 from .daemon_harness import Daemon, connect, quantile, robot_config, seam_bin, sine_policy
 
-SERVE_S = 5.0
 DURATION_S = 7.0
+# Chunks until 1 s before the end of --duration: the last one covers the plan past the
+# stop, so the stop is the requested one and not an underrun already under way.
+SERVE_S = DURATION_S - 1.0
 
 
 def figures(name: str, values_us: list[float]) -> str:

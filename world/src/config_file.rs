@@ -5,6 +5,7 @@
 //! [`RobotConfig::validate`] after loading; anything it refuses is an error naming the
 //! joint, group or bus.
 
+use seam_can_protocol::{MapEntry, PdoLayout, PdoMapping};
 use seam_controller::config::{
     BusConfig, Component, DelayMode, GroupConfig, JointConfig, Name, RobotConfig, Unit,
 };
@@ -40,6 +41,15 @@ pub struct RobotFile {
     /// Heartbeat silence before a fault, ms.
     #[serde(default = "default_heartbeat_timeout")]
     pub heartbeat_timeout_ms: u32,
+    /// The drives' heartbeat producer time (0x1017), ms.
+    #[serde(default = "default_drive_heartbeat")]
+    pub drive_heartbeat_ms: u32,
+    /// The master's CANopen node id (its heartbeat is 0x700 + id).
+    #[serde(default = "default_master_node")]
+    pub master_node: u8,
+    /// The master's heartbeat period, ms.
+    #[serde(default = "default_master_heartbeat")]
+    pub master_heartbeat_ms: u32,
     /// Oldest acceptable chunk, ms.
     #[serde(default = "default_max_age")]
     pub max_chunk_age_ms: u32,
@@ -52,23 +62,40 @@ pub struct RobotFile {
     pub group: Vec<GroupFile>,
 }
 
+// Every default is the one of `RobotConfig::new`: one set of defaults.
 fn default_delay_mode() -> String {
-    "fixed".into()
+    delay_mode_name(RobotConfig::new().delay_mode).into()
 }
 fn default_load() -> f64 {
-    0.70
+    RobotConfig::new().max_bus_load
 }
 fn default_upstream_timeout() -> u32 {
-    2_000
+    RobotConfig::new().upstream_timeout_ms
 }
 fn default_heartbeat_timeout() -> u32 {
-    350
+    RobotConfig::new().heartbeat_timeout_ms
+}
+fn default_drive_heartbeat() -> u32 {
+    RobotConfig::new().drive_heartbeat_ms
+}
+fn default_master_node() -> u8 {
+    RobotConfig::new().master_node
+}
+fn default_master_heartbeat() -> u32 {
+    RobotConfig::new().master_heartbeat_ms
 }
 fn default_max_age() -> u32 {
-    3_000
+    RobotConfig::new().max_chunk_age_ms
 }
 fn default_future_tolerance() -> u32 {
-    5
+    RobotConfig::new().future_tolerance_ms
+}
+
+const fn delay_mode_name(m: DelayMode) -> &'static str {
+    match m {
+        DelayMode::Fixed => "fixed",
+        DelayMode::Adaptive => "adaptive",
+    }
 }
 
 /// A `[[bus]]` table.
@@ -117,6 +144,85 @@ pub struct JointFile {
     pub amax: f64,
     /// Jerk limit.
     pub jmax: f64,
+    /// The drive's PDO layout; the default one (`PdoLayout::CSP`) when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pdo: Option<PdoFile>,
+}
+
+/// A `[group.joint.pdo]` table: the objects each PDO carries, in order, each written
+/// `"0xIIII:SS/BITS"` (index, subindex, length in bits; `:SS` may be left out for 0). A PDO
+/// left out keeps the default; an empty list leaves that PDO disabled.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PdoFile {
+    /// RPDO1 (master to drive).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rpdo1: Option<Vec<String>>,
+    /// TPDO1 (drive to master).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tpdo1: Option<Vec<String>>,
+    /// TPDO2 (drive to master).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tpdo2: Option<Vec<String>>,
+}
+
+/// Parses `"0x6040:00/16"` or `"0x6040/16"`.
+fn map_entry(text: &str) -> Option<MapEntry> {
+    let (object, bits) = text.trim().split_once('/')?;
+    let (index, sub) = object.split_once(':').unwrap_or((object, "0"));
+    let hex = |t: &str| {
+        let t = t.trim();
+        let t = t
+            .strip_prefix("0x")
+            .or_else(|| t.strip_prefix("0X"))
+            .unwrap_or(t);
+        u32::from_str_radix(t, 16).ok()
+    };
+    Some(MapEntry::new(
+        u16::try_from(hex(index)?).ok()?,
+        u8::try_from(hex(sub)?).ok()?,
+        bits.trim().parse().ok()?,
+    ))
+}
+
+fn mapping(joint: &str, pdo: &str, entries: &[String]) -> Result<PdoMapping, LoadError> {
+    let mut parsed = Vec::with_capacity(entries.len());
+    for e in entries {
+        parsed.push(map_entry(e).ok_or_else(|| {
+            LoadError::Value(format!(
+                "joint {joint}: {pdo} entry {e:?} is not \"0xIIII:SS/BITS\""
+            ))
+        })?);
+    }
+    PdoMapping::new(&parsed).map_err(|err| LoadError::Value(format!("joint {joint}: {pdo}: {err}")))
+}
+
+impl PdoFile {
+    fn to_layout(&self, joint: &str) -> Result<PdoLayout, LoadError> {
+        let mut layout = PdoLayout::CSP;
+        for (pdo, entries, slot) in [
+            ("rpdo1", &self.rpdo1, &mut layout.rpdo1),
+            ("tpdo1", &self.tpdo1, &mut layout.tpdo1),
+            ("tpdo2", &self.tpdo2, &mut layout.tpdo2),
+        ] {
+            if let Some(entries) = entries {
+                *slot = mapping(joint, pdo, entries)?;
+            }
+        }
+        Ok(layout)
+    }
+
+    fn from_layout(layout: &PdoLayout) -> Option<Self> {
+        if *layout == PdoLayout::CSP {
+            return None;
+        }
+        let list = |m: &PdoMapping| Some(m.entries().iter().map(ToString::to_string).collect());
+        Some(PdoFile {
+            rpdo1: list(&layout.rpdo1),
+            tpdo1: list(&layout.tpdo1),
+            tpdo2: list(&layout.tpdo2),
+        })
+    }
 }
 
 /// Why a configuration file could not be used.
@@ -181,6 +287,9 @@ impl RobotFile {
         c.max_bus_load = self.max_bus_load;
         c.upstream_timeout_ms = self.upstream_timeout_ms;
         c.heartbeat_timeout_ms = self.heartbeat_timeout_ms;
+        c.drive_heartbeat_ms = self.drive_heartbeat_ms;
+        c.master_node = self.master_node;
+        c.master_heartbeat_ms = self.master_heartbeat_ms;
         c.max_chunk_age_ms = self.max_chunk_age_ms;
         c.future_tolerance_ms = self.future_tolerance_ms;
         for b in &self.bus {
@@ -236,6 +345,10 @@ impl RobotFile {
                             amax: j.amax,
                             jmax: j.jmax,
                         },
+                        pdo: match &j.pdo {
+                            Some(p) => p.to_layout(&j.name)?,
+                            None => PdoLayout::CSP,
+                        },
                     })
                     .map_err(|_| LoadError::Value(format!("group {}: too many joints", g.name)))?;
             }
@@ -256,13 +369,13 @@ impl RobotFile {
             h: c.h,
             s: c.s,
             d_est: c.d_est,
-            delay_mode: match c.delay_mode {
-                DelayMode::Fixed => "fixed".into(),
-                DelayMode::Adaptive => "adaptive".into(),
-            },
+            delay_mode: delay_mode_name(c.delay_mode).into(),
             max_bus_load: c.max_bus_load,
             upstream_timeout_ms: c.upstream_timeout_ms,
             heartbeat_timeout_ms: c.heartbeat_timeout_ms,
+            drive_heartbeat_ms: c.drive_heartbeat_ms,
+            master_node: c.master_node,
+            master_heartbeat_ms: c.master_heartbeat_ms,
             max_chunk_age_ms: c.max_chunk_age_ms,
             future_tolerance_ms: c.future_tolerance_ms,
             bus: buses
@@ -295,6 +408,7 @@ impl RobotFile {
                             vmax: j.limits.vmax,
                             amax: j.limits.amax,
                             jmax: j.limits.jmax,
+                            pdo: PdoFile::from_layout(&j.pdo),
                         })
                         .collect(),
                 })

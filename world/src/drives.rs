@@ -4,7 +4,11 @@
 
 use seam_controller::config::RobotConfig;
 use seam_hal::Instant;
-use seam_sim_bus::drive::{Cia402Drive, DriveConfig};
+use seam_sim_bus::drive::{
+    Cia402Drive, DriveConfig, PdoDefaults, PdoMap, MAP_CONTROLWORD, MAP_MODE_DISPLAY,
+    MAP_POSITION_ACTUAL, MAP_STATUSWORD, MAP_TARGET_POSITION, MAP_TORQUE_OFFSET,
+    MAP_VELOCITY_ACTUAL,
+};
 use seam_sim_bus::plant::PlantConfig;
 
 /// The drive of one joint: its node id and counts, at mid-range, with a plant that can
@@ -35,7 +39,31 @@ pub fn drive_config(
     cfg.following_error_window = following_error_window(lim.max - lim.min, lim.vmax);
     cfg.quick_stop_deceleration = lim.amax;
     cfg.boot_time = boot_time;
+    (cfg.pdo_defaults, cfg.pdos_valid_at_boot) = shipped_pdos(joint.node);
     cfg
+}
+
+/// The PDO mapping a simulated drive ships with, which commissioning must replace: the
+/// configured layout on a third of the nodes, a vendor's typical layout on another third
+/// (TPDO1 statusword and mode display, TPDO2 position and velocity actual, RPDO1 with a
+/// torque offset), and on the rest every PDO shipped disabled. A run that moves proves the
+/// master wrote the mapping.
+#[must_use]
+pub fn shipped_pdos(node: u8) -> (PdoDefaults, bool) {
+    match node % 3 {
+        0 => (PdoDefaults::default(), true),
+        1 => (
+            PdoDefaults {
+                rpdo1: PdoMap::new(&[MAP_CONTROLWORD, MAP_TARGET_POSITION, MAP_TORQUE_OFFSET])
+                    .unwrap_or(PdoMap::EMPTY),
+                tpdo1: PdoMap::new(&[MAP_STATUSWORD, MAP_MODE_DISPLAY]).unwrap_or(PdoMap::EMPTY),
+                tpdo2: PdoMap::new(&[MAP_POSITION_ACTUAL, MAP_VELOCITY_ACTUAL])
+                    .unwrap_or(PdoMap::EMPTY),
+            },
+            true,
+        ),
+        _ => (PdoDefaults::default(), false),
+    }
 }
 
 /// The drives of every joint, grouped by bus index (in configuration order), each list in

@@ -6,7 +6,10 @@
 //!
 //! Everything here runs on one virtual clock, so a run is a pure function of its inputs.
 
+pub mod commissioning;
 pub mod config_file;
+pub mod dbc;
+pub mod drive_report;
 pub mod drives;
 pub mod eval;
 pub mod faults;
