@@ -528,6 +528,8 @@ impl Controller {
             }
         }
         let quick_stop = matches!(state, SafetyState::Fault(FaultReason::EStop));
+        // Drives enable only while the targets follow their positions (see `rpdo`).
+        let walk = matches!(state, SafetyState::Enabling);
         for (i, d) in self.drives.iter_mut().enumerate() {
             if let Some(command) = d.master.take_nmt(now) {
                 let target = Some(d.master.node());
@@ -537,7 +539,7 @@ impl Controller {
                 send(d.bus, f);
             }
             let target = self.command.get(i).copied().unwrap_or(0.0);
-            if let Some(f) = d.master.rpdo(target, quick_stop) {
+            if let Some(f) = d.master.rpdo(target, quick_stop, walk) {
                 send(d.bus, f);
             }
         }

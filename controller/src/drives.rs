@@ -194,6 +194,8 @@ pub struct DriveMaster {
     /// The drive rebooted (or lost its configuration) since it was commissioned.
     recommission: bool,
     statusword_seen: bool,
+    /// The last RPDO1 let the power state machine advance.
+    walking: bool,
     fault: Option<DriveFault>,
     last_emcy: Option<Emcy>,
     heartbeat_timeout: Duration,
@@ -247,6 +249,7 @@ impl DriveMaster {
             nmt_due: Some(NmtCommand::EnterPreOperational),
             recommission: false,
             statusword_seen: false,
+            walking: true,
             fault: None,
             last_emcy: None,
             heartbeat_timeout: settings.heartbeat_timeout,
@@ -568,9 +571,10 @@ impl DriveMaster {
                 self.latch(DriveFault::HeartbeatLost);
             }
         }
-        if matches!(self.stage, Stage::Starting | Stage::Enabling)
-            && now - self.stage_since > ENABLE_TIMEOUT
-        {
+        // A walk the controller holds (`rpdo`'s `walk`) is not late.
+        let enabling =
+            self.stage == Stage::Starting || self.stage == Stage::Enabling && self.walking;
+        if enabling && now - self.stage_since > ENABLE_TIMEOUT {
             self.latch(DriveFault::EnableTimeout);
         }
         if self.power == Some(PowerState::OperationEnabled)
@@ -614,9 +618,13 @@ impl DriveMaster {
     /// The RPDO1 for this cycle: the controlword the stage calls for and the target
     /// position (a torque offset, where the layout carries one, is zero).
     ///
-    /// `quick_stop` asks the drive for its own quick stop. Before the drive is commissioned
-    /// and operational nothing is sent (PDOs are not valid then).
-    pub fn rpdo(&mut self, target: f64, quick_stop: bool) -> Option<CanFrame> {
+    /// `quick_stop` asks the drive for its own quick stop. `walk` lets the power state
+    /// machine advance towards operation enabled; the controller allows it only while it
+    /// makes the targets follow the drives' positions, so that a drive never enables onto a
+    /// target it is not at (without it the last controlword is repeated and the drive stays
+    /// where it is in the walk). Before the drive is commissioned and operational nothing
+    /// is sent (PDOs are not valid then).
+    pub fn rpdo(&mut self, target: f64, quick_stop: bool, walk: bool) -> Option<CanFrame> {
         if !matches!(self.stage, Stage::Enabling | Stage::Enabled)
             || self.nmt != Some(NmtState::Operational)
         {
@@ -632,12 +640,16 @@ impl DriveMaster {
         } else if self.fault.is_some() && self.stage == Stage::Enabled {
             // Latched fault on an enabled drive: keep holding the (stopping) target.
             Controlword::ENABLE_OPERATION
+        } else if !walk && self.stage == Stage::Enabling {
+            self.walking = false;
+            self.last_cw
         } else {
             match self.power {
                 Some(state) => next_command(state, self.last_cw),
                 None => Controlword::DISABLE_VOLTAGE,
             }
         };
+        self.walking |= walk;
         self.last_cw = cw;
         // A non-finite target never reaches the drive: the last one is repeated.
         if let Some(counts) = self.scale.to_counts_saturating(target) {
@@ -738,10 +750,10 @@ mod tests {
         assert_eq!(m.stage(), Stage::Starting);
         assert_eq!(m.take_nmt(t), Some(NmtCommand::Start));
         assert_eq!(m.take_nmt(t), None);
-        assert_eq!(m.rpdo(0.0, false), None, "no PDO before operational");
+        assert_eq!(m.rpdo(0.0, false, true), None, "no PDO before operational");
         heartbeat(&mut m, t, NmtState::Operational);
         assert_eq!(m.stage(), Stage::Enabling);
-        let f = m.rpdo(0.25, false).unwrap();
+        let f = m.rpdo(0.25, false, true).unwrap();
         assert_eq!(f.standard_id(), Some(0x200 + u16::from(NODE)));
         assert_eq!(
             f.data(),
@@ -790,7 +802,7 @@ mod tests {
         );
         assert_eq!(m.take_nmt(t), None, "never started");
         heartbeat(&mut m, t, NmtState::PreOperational);
-        assert_eq!(m.rpdo(0.0, false), None, "never enabled");
+        assert_eq!(m.rpdo(0.0, false, true), None, "never enabled");
         assert!(!m.is_enabled());
     }
 
@@ -946,7 +958,63 @@ mod tests {
         let bad = m.counters().bad;
         m.on_frame(ms(9_000), &frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0]));
         assert_eq!(m.counters().bad, bad + 1);
-        let f = m.rpdo(-0.002, false).unwrap();
+        let f = m.rpdo(-0.002, false, true).unwrap();
         assert_eq!(f.data(), &[0x0F, 0x00, 0xFE, 0xFF, 0xFF, 0xFF, 0x00, 0x00]);
+    }
+
+    #[test]
+    fn a_reset_commissions_a_failed_or_rebooted_drive_again_and_walks_the_others() {
+        // Failed commissioning: the reset starts it over.
+        let mut m = master(PdoLayout::CSP);
+        commission(&mut m, |_| None);
+        assert!(matches!(m.fault(), Some(DriveFault::Commissioning(_))));
+        m.reset(ms(5_000));
+        assert_eq!(m.fault(), None);
+        assert_eq!(m.take_nmt(ms(5_000)), Some(NmtCommand::EnterPreOperational));
+        let first = SdoRequest::parse(&m.poll_sdo(ms(5_000)).unwrap()).unwrap();
+        assert_eq!(first, m.commissioning_plan()[0].request);
+        assert_eq!(m.counters().commissionings, 2);
+
+        // A drive that rebooted while enabled (boot-up, then its own defaults): latched,
+        // and the reset commissions it again.
+        let n = u16::from(NODE);
+        let mut m = enabled(PdoLayout::CSP, |_| {
+            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
+        });
+        heartbeat(&mut m, ms(6_000), NmtState::BootUp);
+        assert_eq!(m.fault(), Some(DriveFault::NmtState));
+        m.reset(ms(6_100));
+        assert_eq!(m.stage(), Stage::Boot);
+        assert_eq!(m.take_nmt(ms(6_100)), Some(NmtCommand::EnterPreOperational));
+
+        // A drive that faulted while enabled: walked again, fault-reset edge first.
+        let mut m = enabled(PdoLayout::CSP, |_| {
+            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
+        });
+        m.on_frame(ms(7_000), &frame(0x180 + n, &[0x08, 0, 0, 0, 0, 0]));
+        assert_eq!(m.fault(), Some(DriveFault::PowerFault));
+        m.reset(ms(7_010));
+        assert_eq!(m.stage(), Stage::Enabling);
+        // The last word was enable operation (0x0F, bit 7 clear): the edge comes at once.
+        assert_eq!(m.rpdo(0.0, false, true).unwrap().data()[0], 0x80);
+    }
+
+    #[test]
+    fn a_held_walk_repeats_the_controlword_and_does_not_time_out() {
+        let mut m = master(PdoLayout::CSP);
+        let (_, t) = commission(&mut m, |r| Some(accepting_answer(r)));
+        let _ = m.take_nmt(t);
+        heartbeat(&mut m, t, NmtState::Operational);
+        let n = u16::from(NODE);
+        // Switch-on disabled: walking would send shutdown (0x06); held, it repeats 0x00.
+        m.on_frame(t, &frame(0x180 + n, &[0x40, 0, 0, 0, 0, 0]));
+        for _ in 0..3 {
+            assert_eq!(m.rpdo(0.0, false, false).unwrap().data()[0], 0x00);
+        }
+        let later = t + Duration::from_secs(5);
+        heartbeat(&mut m, later, NmtState::Operational);
+        m.check(later);
+        assert_eq!(m.fault(), None, "a held walk is not late");
+        assert_eq!(m.rpdo(0.0, false, true).unwrap().data()[0], 0x06);
     }
 }

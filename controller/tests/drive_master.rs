@@ -51,7 +51,7 @@ proptest! {
             }
             m.on_frame(now, &f);
             m.check(now);
-            if m.rpdo(0.0, false).is_some() {
+            if m.rpdo(0.0, false, true).is_some() {
                 // Random frames can only answer a transfer by chance; the plan has 28.
                 prop_assert!(matches!(m.stage(), Stage::Enabling | Stage::Enabled));
             }

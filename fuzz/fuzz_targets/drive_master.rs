@@ -35,7 +35,7 @@ fuzz_target!(|data: &[u8]| {
         };
         m.on_frame(now, &frame);
         m.check(now);
-        let pdo = m.rpdo(0.1, false);
+        let pdo = m.rpdo(0.1, false, true);
         if pdo.is_some() {
             assert!(matches!(m.stage(), Stage::Enabling | Stage::Enabled));
         }

@@ -519,6 +519,54 @@ mod tests {
         let m = refused(|f| f.group[2].joint[0].min = f64::NAN);
         assert!(m.contains("torso_lift"), "{m}");
         assert!(RobotFile::parse("servo_hz = 250\nbogus = 1").is_err());
+        let m = refused(|f| f.master_node = 3);
+        assert!(m.contains("master_node 3"), "{m}");
+        let m = refused(|f| f.drive_heartbeat_ms = 350);
+        assert!(m.contains("heartbeat"), "{m}");
+        let pdo = |rpdo1: &[&str]| {
+            Some(PdoFile {
+                rpdo1: Some(rpdo1.iter().map(ToString::to_string).collect()),
+                tpdo1: None,
+                tpdo2: None,
+            })
+        };
+        let m = refused(|f| f.group[0].joint[1].pdo = pdo(&["0x6040/16"]));
+        assert!(
+            m.contains("arm_left_2") && m.contains("0x607A is in no PDO"),
+            "{m}"
+        );
+        let m = refused(|f| f.group[0].joint[1].pdo = pdo(&["0x6040/16", "607A:00/20"]));
+        assert!(
+            m.contains("arm_left_2") && m.contains("8, 16 or 32 bits"),
+            "{m}"
+        );
+        let m = refused(|f| f.group[0].joint[1].pdo = pdo(&["controlword"]));
+        assert!(m.contains("\"0xIIII:SS/BITS\""), "{m}");
+    }
+
+    #[test]
+    fn a_joint_gives_its_own_pdo_layout() {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/single-arm.toml"),
+        )
+        .unwrap();
+        let text = text.replacen(
+            "[[group.joint]]",
+            "[[group.joint]]\npdo.tpdo1 = [\"0x6041/16\", \"0x6061:00/8\"]\npdo.tpdo2 = [\"0x6064/32\", \"0x606C/32\"]",
+            1,
+        );
+        let c = RobotFile::parse(&text).unwrap().to_config().unwrap();
+        let first = c.joints().next().unwrap().joint.pdo;
+        assert_eq!(
+            first.tpdo1,
+            PdoMapping::new(&[MapEntry::STATUSWORD, MapEntry::MODE_DISPLAY]).unwrap()
+        );
+        assert_eq!(first.rpdo1, PdoLayout::CSP.rpdo1, "left out: the default");
+        assert_eq!(c.joints().nth(1).unwrap().joint.pdo, PdoLayout::CSP);
+        // The file form keeps it, and only where it is not the default.
+        let f = RobotFile::from_config(&c);
+        assert!(f.group[0].joint[0].pdo.is_some() && f.group[0].joint[1].pdo.is_none());
+        assert_eq!(f.to_config().unwrap(), c);
     }
 
     #[test]

@@ -31,7 +31,7 @@ use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState};
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{JointLimits, State};
-use seam_sim_bus::drive::{Cia402Drive, InjectedFault};
+use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
 use seam_sim_bus::fault::FaultConfig;
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
@@ -150,6 +150,9 @@ pub struct SimOptions {
     pub link_down: Option<(f64, f64)>,
     /// Faults to inject, each at its time ([`crate::faults`]).
     pub faults: Vec<Fault>,
+    /// Changes the simulated drive of a DoF before the run (another device type, drive
+    /// modes or shipped mapping), called with the DoF index.
+    pub drive_setup: Option<fn(usize, &mut DriveConfig)>,
 }
 
 impl SimOptions {
@@ -167,6 +170,7 @@ impl SimOptions {
             net: NetConfig::default(),
             link_down: None,
             faults: Vec::new(),
+            drive_setup: None,
         }
     }
 }
@@ -455,6 +459,8 @@ pub struct TickView<'a> {
     pub reference: &'a [f64],
     /// The supervisor state after the tick.
     pub state: SafetyState,
+    /// The controller after the tick (drives, counters).
+    pub controller: &'a Controller,
 }
 
 /// Runs one closed loop.
@@ -605,8 +611,12 @@ pub fn run_observed(
     let joints: Vec<(u8, JointConfig)> = config.joints().map(|j| (j.group.bus, *j.joint)).collect();
     let handles: Vec<NodeHandle> = joints
         .iter()
-        .map(|(bus, j)| {
-            let cfg = drive_config(j, Instant::from_micros(0));
+        .enumerate()
+        .map(|(dof, (bus, j))| {
+            let mut cfg = drive_config(j, Instant::from_micros(0));
+            if let Some(setup) = opts.drive_setup {
+                setup(dof, &mut cfg);
+            }
             world.attach(buses[usize::from(*bus)], Cia402Drive::new(cfg))
         })
         .collect();
@@ -902,6 +912,7 @@ pub fn run_observed(
             command: cmd,
             reference,
             state,
+            controller: ctl,
         });
         host.advance(now, &mut io.net, source);
         now += Duration::from_micros(dt_us as i64);
