@@ -48,13 +48,13 @@ pub fn table(runs: &[FaultRun]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<42} {:<38} {:>8} {:>8} {:>9} {:<38} {:>9}",
+        "{:<42} {:<48} {:>8} {:>8} {:>9} {:<48} {:>9}",
         "fault", "reaction", "after_ms", "rest_ms", "recovered", "final state", "viol c/can"
     );
     for r in runs {
         let _ = writeln!(
             s,
-            "{:<42} {:<38} {:>8} {:>8} {:>9} {:<38} {:>5}/{}",
+            "{:<42} {:<48} {:>8} {:>8} {:>9} {:<48} {:>5}/{}",
             r.spec,
             r.reaction.as_deref().unwrap_or("none (keeps running)"),
             ms(r.reaction_ms),

@@ -57,8 +57,9 @@ enum Command {
         loss: f64,
         /// A fault with the controller in the loop, `KIND@SECONDS[:ARG...]` (repeatable):
         /// bus-off@T:BUS, frame-loss@T:BUS:P, frame-corrupt@T:BUS:P, babble@T:BUS,
-        /// heartbeat-stop@T:JOINT, drive-fault@T:JOINT:over-temperature|encoder-loss|silent,
-        /// estop@T, policy-crash@T, link-down@T:SECONDS, clock-step@T:MS.
+        /// heartbeat-stop@T:JOINT, drive-fault@T:JOINT:over-temperature|encoder-loss|silent|reboot,
+        /// estop@T, policy-crash@T, link-down@T:SECONDS, clock-step@T:MS; reset@T is the
+        /// operator's fault reset.
         #[arg(long)]
         fault: Vec<String>,
     },

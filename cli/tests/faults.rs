@@ -59,7 +59,12 @@ fn the_fault_table_has_every_kind_and_no_violation() {
         .iter()
         .map(|r| r["spec"].as_str().unwrap().split('@').next().unwrap())
         .collect();
-    assert_eq!(kinds.len(), seam_world::faults::KINDS.len(), "{kinds:?}");
+    // Every kind but `reset`, the operator's fault reset, which is not a fault.
+    let faults = seam_world::faults::KINDS
+        .iter()
+        .filter(|k| **k != "reset")
+        .count();
+    assert_eq!(kinds.len(), faults, "{kinds:?}");
     for r in &runs {
         assert_eq!(r["report"]["limits"]["violations"], 0, "{}", r["spec"]);
         assert_eq!(r["report"]["can_violations"], 0, "{}", r["spec"]);

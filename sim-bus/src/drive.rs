@@ -377,6 +377,10 @@ pub enum InjectedFault {
     /// out meanwhile; it starts again with the first heartbeat after). Only restoring it
     /// ends this.
     Silent,
+    /// The drive power-cycles (a supply dip, a watchdog): it boots again with its shipped
+    /// defaults (PDO mapping, heartbeat, mode), switch-on disabled, and sends its boot-up
+    /// message. Nothing to clear.
+    Reboot,
 }
 
 /// One interpolation segment of the CSP reference.
@@ -772,6 +776,7 @@ impl Cia402Drive {
             }
             InjectedFault::Silent => self.silent = true,
             InjectedFault::HeartbeatStop => self.heartbeat_stopped = true,
+            InjectedFault::Reboot => self.nmt_command(now, &[129, self.cfg.node_id]),
         }
     }
 
@@ -782,6 +787,7 @@ impl Cia402Drive {
         match fault {
             InjectedFault::OverTemperature => self.over_temperature = false,
             InjectedFault::EncoderLoss => self.encoder_lost = None,
+            InjectedFault::Reboot => {}
             InjectedFault::Silent | InjectedFault::HeartbeatStop => {
                 if fault == InjectedFault::Silent {
                     self.silent = false;

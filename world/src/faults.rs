@@ -8,11 +8,12 @@
 //! | `frame-corrupt@T:BUS:P` | every transmission on `BUS` is corrupted with probability `P` (retransmitted, up to 16 attempts) |
 //! | `babble@T:BUS` | a node floods `BUS` with the highest-priority id (0x001) |
 //! | `heartbeat-stop@T:JOINT` | the drive of `JOINT` stops its heartbeat, everything else working |
-//! | `drive-fault@T:JOINT:KIND` | the drive of `JOINT` faults: `over-temperature`, `encoder-loss` or `silent` |
+//! | `drive-fault@T:JOINT:KIND` | the drive of `JOINT` faults: `over-temperature`, `encoder-loss`, `silent`, or `reboot` (it power-cycles and boots with its shipped defaults) |
 //! | `estop@T` | the e-stop input is asserted (and stays) |
 //! | `policy-crash@T` | the policy host stops: it neither reads nor sends |
 //! | `link-down@T:SECONDS` | every datagram is lost for `SECONDS` |
 //! | `clock-step@T:MS` | the policy host's clock jumps by `MS` milliseconds (may be negative) |
+//! | `reset@T` | not a fault: the operator's fault reset (`Controller::reset_faults`) |
 //!
 //! `BUS` is a bus's name or index, `JOINT` a joint's name or index (`seam config show`).
 //! The reaction to each is documented in the README's fault table; `seam faults` runs them.
@@ -70,6 +71,9 @@ pub enum FaultKind {
     EStop,
     /// The policy host stops.
     PolicyCrash,
+    /// Not a fault: the operator's fault reset (`Controller::reset_faults`; SIGUSR1 to
+    /// `seam run`), refused while the e-stop is asserted.
+    Reset,
     /// Every datagram is lost for `seconds`.
     LinkDown {
         /// Duration, s.
@@ -116,7 +120,7 @@ fn err(s: impl Into<String>) -> FaultError {
 }
 
 /// The kinds, as written.
-pub const KINDS: [&str; 10] = [
+pub const KINDS: [&str; 11] = [
     "bus-off",
     "frame-loss",
     "frame-corrupt",
@@ -127,6 +131,7 @@ pub const KINDS: [&str; 10] = [
     "policy-crash",
     "link-down",
     "clock-step",
+    "reset",
 ];
 
 impl FromStr for FaultSpec {
@@ -230,9 +235,10 @@ impl FaultSpec {
                     "over-temperature" => InjectedFault::OverTemperature,
                     "encoder-loss" => InjectedFault::EncoderLoss,
                     "silent" => InjectedFault::Silent,
+                    "reboot" => InjectedFault::Reboot,
                     other => {
                         return Err(err(format!(
-                            "drive-fault: {other:?} is not over-temperature, encoder-loss or silent"
+                            "drive-fault: {other:?} is not over-temperature, encoder-loss, silent or reboot"
                         )))
                     }
                 };
@@ -248,6 +254,10 @@ impl FaultSpec {
             "policy-crash" => {
                 want(0)?;
                 FaultKind::PolicyCrash
+            }
+            "reset" => {
+                want(0)?;
+                FaultKind::Reset
             }
             "link-down" => {
                 want(1)?;
@@ -314,6 +324,7 @@ pub fn catalogue(config: &RobotConfig, at: f64) -> Vec<String> {
         format!("drive-fault@{at}:{}:over-temperature", joint(3)),
         format!("drive-fault@{at}:{}:encoder-loss", joint(5)),
         format!("drive-fault@{at}:{}:silent", joint(1)),
+        format!("drive-fault@{at}:{}:reboot", joint(2)),
         format!("estop@{at}"),
         format!("policy-crash@{at}"),
         format!("link-down@{at}:2"),

@@ -23,12 +23,13 @@
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha20Rng;
 use rsruckig::prelude::{InputParameter, Ruckig, ThrowErrorHandler, Trajectory};
-use seam_can_protocol::{Direction, Message};
+use seam_can_protocol::object;
 use seam_controller::config::{JointConfig, RobotConfig, Unit, MAX_DOF};
 use seam_controller::node::{Node, NodeIo};
 use seam_controller::schedule::{Method, RequestView};
 use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState};
+use seam_hal::embedded_can::Frame as _;
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{JointLimits, State};
 use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
@@ -690,6 +691,9 @@ pub fn run_observed(
     let mut diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
     let mut can_diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
     let mut can_pos = vec![f64::NAN; dof];
+    // Whether this tick carried a target for the DoF: a tick without one (a drive not
+    // commanded, e.g. rebooted) ends the sequence its limits are checked on.
+    let mut can_sent = vec![false; dof];
     let mut limits = LimitStats::default();
     let mut can_violations = 0u64;
     let mut quant_max = 0.0f64;
@@ -760,6 +764,11 @@ pub fn run_observed(
                 }
                 FaultKind::EStop => io.estop = Some((f.at, f64::INFINITY)),
                 FaultKind::PolicyCrash => host.crash(),
+                FaultKind::Reset => {
+                    let t = (now - start).as_secs_f64();
+                    let estop = io.estop.is_some_and(|(a, b)| t >= a && t < b);
+                    let _ = node.reset_faults(now, estop);
+                }
                 FaultKind::LinkDown { seconds } => {
                     io.net
                         .set_down(now, now + Duration::from_micros((seconds * 1e6) as i64));
@@ -805,11 +814,19 @@ pub fn run_observed(
         let state = node.poll(now, &mut io).state;
         let net = &mut io.net;
         io.outbox.drain(|t, d| net.send(Toward::Policy, t, d));
+        can_sent.fill(false);
         for (bus, f) in io.tx.iter().copied() {
             can_frames += 1;
-            if let Ok(Message::Rpdo1(p)) = Message::parse(&f, Direction::ToNodes) {
-                if let Some(d) = node_to_dof(bus, p.node.get()) {
-                    can_pos[d] = f64::from(p.target_position) / joints[d].1.counts_per_unit;
+            // RPDO1 by the joint's own layout: its target position.
+            let rpdo = f
+                .standard_id()
+                .filter(|id| (0x201..=0x27F).contains(id))
+                .and_then(|id| node_to_dof(bus, (id - 0x200) as u8));
+            if let Some(d) = rpdo {
+                let j = &joints[d].1;
+                if let Some(counts) = j.pdo.rpdo1.read_signed(f.data(), object::TARGET_POSITION) {
+                    can_pos[d] = f64::from(counts) / j.counts_per_unit;
+                    can_sent[d] = true;
                 }
             }
             if let Some(port) = io.ports.get(usize::from(bus)) {
@@ -870,7 +887,9 @@ pub fn run_observed(
                 jerk_sq[group_of[d]] += jerk * jerk;
                 jerk_n[group_of[d]] += 1;
             }
-            if can_pos[d].is_finite() {
+            if !can_sent[d] {
+                can_diffs[d] = Diff::new();
+            } else if can_pos[d].is_finite() {
                 let q = 1.0 / j.counts_per_unit;
                 quant_max = quant_max.max((can_pos[d] - cmd[d]).abs() / q);
                 if let Some((v, a, jerk)) = can_diffs[d].push(can_pos[d], dt) {

@@ -138,3 +138,63 @@ fn a_drive_of_another_profile_is_named_and_nothing_moves() {
         },
     );
 }
+
+#[test]
+fn a_rebooted_drive_is_commissioned_again_at_the_reset_and_the_robot_runs_on() {
+    use seam_world::faults::FaultSpec;
+    let c = RobotConfig::bimanual();
+    let mut opts = SimOptions::new(Method::AsyncBlend, 8.0, 4);
+    for spec in ["drive-fault@3:arm_left_2:reboot", "reset@4.5"] {
+        let f: FaultSpec = spec.parse().unwrap();
+        opts.faults.push(f.resolve(&c).unwrap());
+    }
+    let mut src = ScriptedChunks::new(&c, 4);
+    let mut states = Vec::new();
+    let mut reports = Vec::new();
+    let mut t0 = None;
+    let out = run_observed(&c, &opts, &mut src, &mut |v: &TickView<'_>| {
+        let t0 = *t0.get_or_insert(v.t);
+        let t = (v.t - t0).as_secs_f64();
+        if states.last().map(|(_, s)| *s) != Some(v.state) {
+            states.push((t, v.state));
+        }
+        if (t - 4.4).abs() < 0.002 || (t - 7.9).abs() < 0.002 {
+            reports.push((t, drive_reports(v.controller)));
+        }
+    });
+    let rep = &out.report;
+    assert_eq!(
+        (rep.limits.violations, rep.can_violations),
+        (0, 0),
+        "{rep:#?}"
+    );
+    println!("{states:?}");
+    // Latched as a drive fault by the boot-up, then running again after the reset.
+    let fault_at = states
+        .iter()
+        .find(|(_, s)| matches!(s, SafetyState::Fault(_)))
+        .map(|(t, _)| *t)
+        .expect("latched");
+    assert!((3.0..3.1).contains(&fault_at), "{states:?}");
+    let ran_again = states
+        .iter()
+        .any(|(t, s)| *t > 4.5 && *s == SafetyState::Running);
+    assert!(ran_again, "{states:?}");
+    let (_, before) = &reports[0];
+    assert_eq!(
+        before[1].fault.as_deref(),
+        Some("drive left the operational state")
+    );
+    let (_, after) = &reports[1];
+    assert_eq!(after[1].commissionings, 2, "{:?}", after[1]);
+    assert!(
+        after
+            .iter()
+            .all(|r| r.fault.is_none() && r.stage == "enabled"),
+        "{after:?}"
+    );
+    assert!(after
+        .iter()
+        .enumerate()
+        .all(|(i, r)| i == 1 || r.commissionings == 1));
+}
