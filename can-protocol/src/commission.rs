@@ -204,12 +204,12 @@ impl PdoMapping {
         self.entries().iter().map(|e| e.bytes()).sum()
     }
 
-    /// The offset of object `index` in the frame, and its entry.
+    /// The offset of object `index` (subindex 0) in the frame, and its entry.
     #[must_use]
     pub fn find(&self, index: u16) -> Option<(usize, MapEntry)> {
         let mut at = 0;
         for &e in self.entries() {
-            if e.index == index {
+            if e.index == index && e.subindex == 0 {
                 return Some((at, e));
             }
             at += e.bytes();
@@ -234,8 +234,8 @@ impl PdoMapping {
         (out, at)
     }
 
-    /// Object `index` read from `data`, sign-extended from its length, if the mapping
-    /// carries it and `data` has the mapping's length.
+    /// Object `index` (subindex 0) read from `data`, sign-extended from its length, if the
+    /// mapping carries it and `data` has the mapping's length.
     #[must_use]
     pub fn read_signed(&self, data: &[u8], index: u16) -> Option<i32> {
         if data.len() != self.byte_len() {

@@ -3,7 +3,8 @@
 //! Byte 0 is the command specifier, bytes 1–2 the index (LE), byte 3 the subindex, bytes
 //! 4–7 the data (LE) or abort code. Only expedited transfers with the size indicated and
 //! aborts are supported: download request 0x2F/0x2B/0x27/0x23 (1/2/3/4 bytes), download
-//! response 0x60, upload request 0x40, upload response 0x4F/0x4B/0x47/0x43, abort 0x80.
+//! response 0x60, upload request 0x40, upload response 0x4F/0x4B/0x47/0x43 (and 0x42, size
+//! not indicated, read as 4 bytes; it re-encodes as 0x43), abort 0x80.
 
 use seam_hal::CanFrame;
 
@@ -305,6 +306,10 @@ impl SdoResponse {
         let op = match cs {
             0x60 => SdoResponseOp::Download,
             0x80 => SdoResponseOp::Abort(u32::from_le_bytes(d)),
+            // Expedited without the size indicated (CiA 301 allows it): all four bytes.
+            0x42 => {
+                SdoResponseOp::Upload(SdoData::read(4, d).ok_or(ParseError::InvalidSdoCommand(cs))?)
+            }
             _ => {
                 let n = expedited_len(cs, 0x43).ok_or(ParseError::InvalidSdoCommand(cs))?;
                 SdoResponseOp::Upload(SdoData::read(n, d).ok_or(ParseError::InvalidSdoCommand(cs))?)
@@ -465,7 +470,7 @@ mod tests {
     #[test]
     fn sdo_rejects_bad_frames() {
         // Segmented / unsized / block specifiers.
-        for cs in [0x00, 0x21, 0x22, 0x41, 0x42, 0x20, 0xA0, 0xC0, 0x61] {
+        for cs in [0x00, 0x21, 0x22, 0x41, 0x20, 0xA0, 0xC0, 0x61] {
             let d = [cs, 0x00, 0x10, 0x00, 0, 0, 0, 0];
             assert_eq!(
                 SdoResponse::parse(&f(0x581, &d)),
@@ -490,6 +495,14 @@ mod tests {
                 actual: 4
             })
         );
+    }
+
+    #[test]
+    fn an_upload_without_its_size_is_four_bytes() {
+        let d = [0x42, 0x61, 0x60, 0x00, 0x08, 0x00, 0x00, 0x00];
+        let r = SdoResponse::parse(&f(0x581, &d)).unwrap();
+        assert_eq!(r.op, SdoResponseOp::Upload(SdoData::from_u32(8)));
+        assert_eq!(r.emit().data()[0], 0x43);
     }
 
     #[test]

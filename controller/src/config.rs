@@ -382,8 +382,8 @@ pub enum ConfigError {
         /// What is wrong.
         error: LayoutError,
     },
-    /// The drive or master heartbeat period is zero, beyond 65,535 ms, or not shorter than
-    /// the heartbeat timeout.
+    /// The drive or master heartbeat period is zero, beyond 65,535 ms, or more than half the
+    /// heartbeat timeout.
     BadHeartbeat,
     /// The master's node id is outside 1..=127 or a drive's.
     BadMasterNode {
@@ -413,7 +413,7 @@ impl fmt::Display for ConfigError {
             ConfigError::UnknownBus { group } => write!(f, "group {group}: unknown bus"),
             ConfigError::EmptyGroup { group } => write!(f, "group {group}: no joints"),
             ConfigError::BadRates => f.write_str(
-                "servo_hz and frame_hz must be positive and servo_hz a multiple of frame_hz",
+                "servo_hz and frame_hz must be positive, servo_hz a multiple of frame_hz, and the servo period a whole number of µs that a drive's interpolation period (0x60C2, units · 10^k s, units ≤ 255) can state",
             ),
             ConfigError::HorizonTooShort { h, s, d_est } => write!(
                 f,
@@ -431,7 +431,7 @@ impl fmt::Display for ConfigError {
             ConfigError::TooManyDof => write!(f, "more than {MAX_DOF} joints"),
             ConfigError::BadPdo { joint, error } => write!(f, "joint {joint}: PDO layout: {error}"),
             ConfigError::BadHeartbeat => f.write_str(
-                "drive_heartbeat_ms and master_heartbeat_ms must be in 1..=65535 and below heartbeat_timeout_ms",
+                "drive_heartbeat_ms and master_heartbeat_ms must be in 1..=65535 and at most half of heartbeat_timeout_ms",
             ),
             ConfigError::BadMasterNode { node } => write!(
                 f,
@@ -606,6 +606,10 @@ impl RobotConfig {
             || self.frame_hz == 0
             || !self.servo_hz.is_multiple_of(self.frame_hz)
             || !1_000_000u32.is_multiple_of(self.servo_hz)
+            || u32::try_from(self.servo_period_us())
+                .ok()
+                .and_then(seam_can_protocol::sdo::interpolation_period_for)
+                .is_none()
         {
             return Err(ConfigError::BadRates);
         }
@@ -667,7 +671,9 @@ impl RobotConfig {
                 });
             }
         }
-        let beat = |ms: u32| ms > 0 && ms <= u32::from(u16::MAX) && ms < self.heartbeat_timeout_ms;
+        // The timeout allows at least one lost beat.
+        let beat =
+            |ms: u32| ms > 0 && ms <= u32::from(u16::MAX) && 2 * ms <= self.heartbeat_timeout_ms;
         if !beat(self.drive_heartbeat_ms) || !beat(self.master_heartbeat_ms) {
             return Err(ConfigError::BadHeartbeat);
         }

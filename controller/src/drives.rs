@@ -24,8 +24,11 @@ pub const SDO_TIMEOUT: Duration = Duration::from_millis(50);
 pub const SDO_ATTEMPTS: u8 = 3;
 /// Time allowed for the drive to answer its first SDO (it may still be booting).
 pub const BOOT_TIMEOUT: Duration = Duration::from_millis(1_500);
-/// Time allowed from NMT start to operation enabled.
+/// Time allowed from NMT start to the operational heartbeat, and again from then to
+/// operation enabled.
 pub const ENABLE_TIMEOUT: Duration = Duration::from_millis(1_000);
+/// Time the mode display (0x6061) is given to show the mode written (read every 10 ms).
+pub const MODE_SETTLE: Duration = Duration::from_millis(200);
 
 /// Why commissioning stopped at an object.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,7 +74,7 @@ impl fmt::Display for CommissionFailure {
                 }
                 Ok(())
             }
-            Refusal::Timeout => write!(f, ": no answer after {SDO_ATTEMPTS} attempts"),
+            Refusal::Timeout => f.write_str(": no answer"),
             Refusal::NotCia402(v) => {
                 write!(
                     f,
@@ -194,6 +197,10 @@ pub struct DriveMaster {
     /// The drive rebooted (or lost its configuration) since it was commissioned.
     recommission: bool,
     statusword_seen: bool,
+    /// A statusword arrived since the stage began (enabled is judged on it alone).
+    fresh_statusword: bool,
+    /// A read to repeat no earlier than this (the mode display settling).
+    retry_at: Option<Instant>,
     /// The last RPDO1 let the power state machine advance.
     walking: bool,
     fault: Option<DriveFault>,
@@ -249,6 +256,8 @@ impl DriveMaster {
             nmt_due: Some(NmtCommand::EnterPreOperational),
             recommission: false,
             statusword_seen: false,
+            fresh_statusword: false,
+            retry_at: None,
             walking: true,
             fault: None,
             last_emcy: None,
@@ -321,7 +330,10 @@ impl DriveMaster {
     /// `true` when the drive follows targets.
     #[must_use]
     pub fn is_enabled(&self) -> bool {
-        self.stage == Stage::Enabled && self.fault.is_none() && !self.disabling
+        self.stage == Stage::Enabled
+            && self.fault.is_none()
+            && !self.disabling
+            && self.nmt == Some(NmtState::Operational)
     }
 
     /// Switches the drive off in order from the next RPDO1 on: shutdown, then disable
@@ -351,12 +363,21 @@ impl DriveMaster {
         Some(cmd)
     }
 
+    /// Starts commissioning over: nothing known of the drive's state is kept (it may have
+    /// rebooted), and its heartbeat is not watched until the plan sets it again.
     fn begin_commissioning(&mut self, now: Instant) {
         self.set_stage(Stage::Commissioning(0), now);
         self.started = now;
         self.sdo_sent = None;
         self.sdo_attempts = 0;
+        self.retry_at = None;
         self.heartbeat_armed = None;
+        self.last_heartbeat = None;
+        self.power = None;
+        self.position = None;
+        self.velocity = None;
+        self.statusword_seen = false;
+        self.fresh_statusword = false;
         self.recommission = false;
         self.counters.commissionings = self.counters.commissionings.saturating_add(1);
     }
@@ -364,11 +385,17 @@ impl DriveMaster {
     fn set_stage(&mut self, stage: Stage, now: Instant) {
         self.stage = stage;
         self.stage_since = now;
+        self.fresh_statusword = false;
     }
 
     fn latch(&mut self, fault: DriveFault) {
         if self.fault.is_none() {
             self.fault = Some(fault);
+        }
+        // Lost or restarted communication: the drive may have rebooted unseen (a boot-up
+        // lost, a reboot within a heartbeat gap) into its own defaults.
+        if matches!(fault, DriveFault::HeartbeatLost | DriveFault::NmtState) {
+            self.recommission = true;
         }
     }
 
@@ -381,9 +408,10 @@ impl DriveMaster {
         }));
     }
 
-    /// Clears the latched fault. A drive that was not commissioned, or rebooted since, is
-    /// commissioned again from the start; otherwise its power state machine is walked to
-    /// operation enabled again (a fault reset edge first, if it reports a fault).
+    /// Clears the latched fault. A drive that was not commissioned, that rebooted, or whose
+    /// communication was lost (heartbeat, NMT state) is commissioned again from the start;
+    /// otherwise its power state machine is walked to operation enabled again (a fault
+    /// reset edge first, if it reports a fault), from a statusword received after the reset.
     pub fn reset(&mut self, now: Instant) {
         self.fault = None;
         self.disabling = false;
@@ -393,16 +421,19 @@ impl DriveMaster {
         );
         if !commissioned || self.recommission {
             self.set_stage(Stage::Boot, now);
+            self.heartbeat_armed = None;
             self.nmt_due = Some(NmtCommand::EnterPreOperational);
+        } else if self.nmt != Some(NmtState::Operational) {
+            // Commissioned but never seen operational (an enable timeout at start).
+            self.nmt_due = Some(NmtCommand::Start);
+            self.set_stage(Stage::Starting, now);
         } else {
-            if self.nmt != Some(NmtState::Operational) {
-                self.nmt_due = Some(NmtCommand::Start);
-            }
             self.set_stage(Stage::Enabling, now);
         }
         self.started = now;
         self.sdo_sent = None;
         self.sdo_attempts = 0;
+        self.retry_at = None;
     }
 
     /// Takes a frame sent by this drive (the caller routes by node id).
@@ -420,7 +451,14 @@ impl DriveMaster {
             Message::Emcy(e) if e.node == self.node => {
                 self.counters.emcy = self.counters.emcy.saturating_add(1);
                 self.last_emcy = Some(e);
-                if !e.is_reset() {
+                // Drives report stale errors at power-up: only an EMCY once the drive is
+                // commissioned latches (a fault it is in shows in its statusword, and the
+                // walk resets it).
+                let commissioned = matches!(
+                    self.stage,
+                    Stage::Starting | Stage::Enabling | Stage::Enabled
+                );
+                if !e.is_reset() && commissioned {
                     self.latch(DriveFault::Emcy(e.error_code));
                 }
             }
@@ -457,6 +495,7 @@ impl DriveMaster {
         if let Some(sw) = mapping.read_unsigned(data, object::STATUSWORD) {
             self.counters.tpdo1 = self.counters.tpdo1.saturating_add(1);
             self.statusword_seen = true;
+            self.fresh_statusword = true;
             self.on_statusword(seam_can_protocol::Statusword(sw as u16));
         }
         true
@@ -492,7 +531,9 @@ impl DriveMaster {
                 // A boot-up: the drive restarted with its own defaults.
                 match self.stage {
                     Stage::Commissioning(_) | Stage::Starting if self.fault.is_none() => {
+                        // Put it (back) into pre-operational: a drive may start itself.
                         self.begin_commissioning(now);
+                        self.nmt_due = Some(NmtCommand::EnterPreOperational);
                     }
                     Stage::Boot => {}
                     _ => {
@@ -539,6 +580,13 @@ impl DriveMaster {
             SdoResponseOp::Download => None,
         };
         if !step.accepts(data) {
+            if matches!(step.expect, Expect::Equals(_)) && now - self.stage_since < MODE_SETTLE {
+                // The mode display may follow the mode a few milliseconds late: read again.
+                self.sdo_sent = None;
+                self.sdo_attempts = 0;
+                self.retry_at = Some(now + Duration::from_millis(10));
+                return;
+            }
             let v = data.map_or(0, |d| d.to_u32());
             let refusal = match step.expect {
                 Expect::Profile402 => Refusal::NotCia402(v),
@@ -579,6 +627,8 @@ impl DriveMaster {
         }
         if self.power == Some(PowerState::OperationEnabled)
             && self.stage == Stage::Enabling
+            && self.fresh_statusword
+            && self.nmt == Some(NmtState::Operational)
             && self.fault.is_none()
         {
             self.set_stage(Stage::Enabled, now);
@@ -594,6 +644,10 @@ impl DriveMaster {
             return None;
         }
         let step = *self.plan.steps().get(usize::from(n))?;
+        if self.retry_at.is_some_and(|t| now < t) {
+            return None;
+        }
+        self.retry_at = None;
         if let Some(sent) = self.sdo_sent {
             if now - sent < SDO_TIMEOUT {
                 return None;
@@ -1016,5 +1070,145 @@ mod tests {
         m.check(later);
         assert_eq!(m.fault(), None, "a held walk is not late");
         assert_eq!(m.rpdo(0.0, false, true).unwrap().data()[0], 0x06);
+    }
+
+    #[test]
+    fn a_boot_up_while_start_is_pending_commissions_again_from_pre_operational() {
+        let mut m = master(PdoLayout::CSP);
+        let (_, t) = commission(&mut m, |r| Some(accepting_answer(r)));
+        assert_eq!(m.stage(), Stage::Starting);
+        // The drive reboots before the tick takes the NMT start.
+        heartbeat(&mut m, t, NmtState::BootUp);
+        assert_eq!(m.stage(), Stage::Commissioning(0));
+        assert_eq!(
+            m.take_nmt(t),
+            Some(NmtCommand::EnterPreOperational),
+            "not start"
+        );
+        assert_eq!(m.take_nmt(t), None);
+        assert_eq!(m.counters().commissionings, 2);
+        assert_eq!(m.power(), None, "nothing of before the boot is kept");
+    }
+
+    #[test]
+    fn a_reset_walks_from_a_fresh_statusword_only() {
+        let n = u16::from(NODE);
+        let mut m = enabled(PdoLayout::CSP, |_| {
+            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
+        });
+        // Leaves operational (pre-operational heartbeat): latched, commissioned again.
+        heartbeat(&mut m, ms(8_000), NmtState::PreOperational);
+        assert_eq!(m.fault(), Some(DriveFault::NmtState));
+        m.reset(ms(8_010));
+        assert_eq!(m.stage(), Stage::Boot);
+        assert!(!m.is_enabled());
+        // A drive faulted in operation: after the reset the old "operation enabled" does
+        // not count; only a statusword received since does.
+        let mut m = enabled(PdoLayout::CSP, |_| {
+            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
+        });
+        heartbeat(&mut m, ms(9_000), NmtState::Operational);
+        m.on_emcy_for_test(ms(9_000), 0x2310);
+        assert_eq!(m.fault(), Some(DriveFault::Emcy(0x2310)));
+        m.reset(ms(9_010));
+        m.check(ms(9_010));
+        assert_eq!(
+            m.stage(),
+            Stage::Enabling,
+            "not enabled from the old statusword"
+        );
+        m.on_frame(ms(9_014), &frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0]));
+        m.check(ms(9_014));
+        assert!(m.is_enabled());
+    }
+
+    #[test]
+    fn a_silent_drive_reset_is_commissioned_again_once_it_answers() {
+        let n = u16::from(NODE);
+        let mut m = enabled(PdoLayout::CSP, |_| {
+            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
+        });
+        let t = ms(20_000);
+        m.check(t);
+        assert_eq!(m.fault(), Some(DriveFault::HeartbeatLost));
+        m.reset(t);
+        m.check(t);
+        assert_eq!(m.fault(), None, "the old heartbeat is not held against it");
+        assert_eq!(m.take_nmt(t), Some(NmtCommand::EnterPreOperational));
+        let req = SdoRequest::parse(&m.poll_sdo(t).unwrap()).unwrap();
+        assert_eq!(req.index, 0x1000);
+    }
+
+    #[test]
+    fn an_emcy_before_the_start_does_not_stop_commissioning() {
+        let mut m = master(PdoLayout::CSP);
+        assert_eq!(m.take_nmt(ms(0)), Some(NmtCommand::EnterPreOperational));
+        m.on_emcy_for_test(ms(1), 0x3220); // undervoltage at power-up
+        assert_eq!(m.fault(), None);
+        assert_eq!(m.counters().emcy, 1);
+        assert!(m.poll_sdo(ms(1)).is_some());
+    }
+
+    #[test]
+    fn the_mode_display_is_given_time_to_follow() {
+        let mut m = master(PdoLayout::CSP);
+        let mut reads = 0;
+        commission(&mut m, |r| {
+            let mut a = accepting_answer(r);
+            if r.index == 0x6061 {
+                reads += 1;
+                if reads < 4 {
+                    a.op = SdoResponseOp::Upload(SdoData::from_i8(0));
+                }
+            }
+            Some(a)
+        });
+        assert_eq!(m.fault(), None);
+        assert_eq!(m.stage(), Stage::Starting);
+        assert_eq!(reads, 4);
+        // One that never shows 8 is refused after the settling time.
+        let mut m = master(PdoLayout::CSP);
+        let (asked, t) = commission(&mut m, |r| {
+            let mut a = accepting_answer(r);
+            if r.index == 0x6061 {
+                a.op = SdoResponseOp::Upload(SdoData::from_i8(0));
+            }
+            Some(a)
+        });
+        assert!(matches!(
+            m.fault(),
+            Some(DriveFault::Commissioning(CommissionFailure {
+                refusal: Refusal::WrongMode(0),
+                ..
+            }))
+        ));
+        let tries = asked.iter().filter(|r| r.index == 0x6061).count();
+        assert!((10..=20).contains(&tries), "{tries} reads before {t}");
+    }
+
+    #[test]
+    fn a_duplicate_or_stray_answer_is_counted_not_taken() {
+        let mut m = master(PdoLayout::CSP);
+        assert!(m.take_nmt(ms(0)).is_some());
+        let first = SdoRequest::parse(&m.poll_sdo(ms(0)).unwrap()).unwrap();
+        let ack = accepting_answer(&first).emit();
+        m.on_frame(ms(1), &ack);
+        assert_eq!(m.stage(), Stage::Commissioning(1));
+        let bad = m.counters().bad;
+        m.on_frame(ms(2), &ack); // a late duplicate of the first answer
+        assert_eq!(m.stage(), Stage::Commissioning(1));
+        assert_eq!(m.counters().bad, bad + 1);
+    }
+
+    impl DriveMaster {
+        fn on_emcy_for_test(&mut self, t: Instant, code: u16) {
+            let e = Emcy {
+                node: self.node,
+                error_code: code,
+                error_register: 1,
+                vendor: [0; 5],
+            };
+            self.on_frame(t, &e.emit());
+        }
     }
 }

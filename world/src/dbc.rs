@@ -8,33 +8,36 @@ use std::fmt::Write as _;
 use seam_can_protocol::{object, MapEntry, PdoLayout, PdoMapping};
 use seam_controller::config::RobotConfig;
 
-/// The signal name, unit and comment of a mapped object.
+/// The signal name and unit of a mapped object: its name for the objects the master
+/// knows (at subindex 0), `ObjIIIIsubSS` for any other.
 fn signal(e: &MapEntry) -> (String, &'static str) {
-    let name = match e.index {
-        object::CONTROLWORD => "Controlword",
-        object::TARGET_POSITION => "TargetPosition",
-        object::TORQUE_OFFSET => "TorqueOffset",
-        object::STATUSWORD => "Statusword",
-        object::POSITION_ACTUAL => "PositionActual",
-        object::VELOCITY_ACTUAL => "VelocityActual",
-        object::MODES_OF_OPERATION_DISPLAY => "ModeDisplay",
-        _ => return (format!("Obj{:04X}sub{:02X}", e.index, e.subindex), ""),
+    let known = match (e.index, e.subindex) {
+        (object::CONTROLWORD, 0) => Some(("Controlword", "")),
+        (object::TARGET_POSITION, 0) => Some(("TargetPosition", "counts")),
+        (object::TORQUE_OFFSET, 0) => Some(("TorqueOffset", "")),
+        (object::STATUSWORD, 0) => Some(("Statusword", "")),
+        (object::POSITION_ACTUAL, 0) => Some(("PositionActual", "counts")),
+        (object::VELOCITY_ACTUAL, 0) => Some(("VelocityActual", "counts/s")),
+        (object::MODES_OF_OPERATION_DISPLAY, 0) => Some(("ModeDisplay", "")),
+        _ => None,
     };
-    let unit = match e.index {
-        object::TARGET_POSITION | object::POSITION_ACTUAL => "counts",
-        object::VELOCITY_ACTUAL => "counts/s",
-        _ => "",
-    };
-    (name.to_string(), unit)
+    match known {
+        Some((name, unit)) => (name.to_string(), unit),
+        None => (format!("Obj{:04X}sub{:02X}", e.index, e.subindex), ""),
+    }
 }
 
-/// Signed objects: positions, velocity, torque offset, mode display.
+/// The signed objects among those (CiA 402 types INTEGER8/16/32); any other is unsigned.
 fn signed(e: &MapEntry) -> bool {
-    !matches!(e.index, object::CONTROLWORD | object::STATUSWORD) && known(e.index)
-}
-
-fn known(index: u16) -> bool {
-    object::name(index).is_some()
+    e.subindex == 0
+        && matches!(
+            e.index,
+            object::TARGET_POSITION
+                | object::POSITION_ACTUAL
+                | object::VELOCITY_ACTUAL
+                | object::TORQUE_OFFSET
+                | object::MODES_OF_OPERATION_DISPLAY
+        )
 }
 
 fn message(s: &mut String, id: u16, name: &str, sender: &str, receiver: &str, m: &PdoMapping) {
