@@ -11,6 +11,9 @@
 #   MOTION_CONFIG_JSON  its `seam config show --json` (host path)
 #   MOTION_KEY       the link key file (host path)
 #   MOTION_PORT MOTION_METHOD MOTION_SECONDS MOTION_READY_TIMEOUT
+#   CANOPEN_CONFIG CANOPEN_CONFIG_JSON  the CANopen scenario's robot (tests/vcan/canopen.toml)
+#   CANOPEN_DRIVE    tests/vcan/canopen_drive.py (run by MOTION_PY, which has python-canopen)
+#   CANOPEN_IFACE CANOPEN_PORT CANOPEN_BUS_ARG
 # The host's root is mounted read-only at /host (tag "hostroot") and every program below
 # runs in `chroot /host`, so the host's paths, interpreter and libraries work unchanged.
 
@@ -138,6 +141,234 @@ motion() {
 	echo "VCAN MOTION: policy exited with $policy_rc, seam drives with $drives_rc," \
 		"candump logged $(wc -l </log/motion.log) frames; done at $(up) s ($(echo "$(up) $t0" | awk '{printf "%.1f", $1 - $2}') s)"
 	sync
+	# The CANopen scenario's outcome is judged on the host (canopen_check.py, from its
+	# events and summaries), so that a failure there still leaves every check to run.
+	local co_rc=0
+	canopen_motion "$scratch" "$H" || co_rc=$?
+	echo "VCAN CANOPEN: finished with status $co_rc at $(up) s"
+	sync
 	[ $run_rc -eq 0 ] && [ $policy_rc -eq 0 ] && [ $drives_rc -eq 0 ] && [ -s /log/motion.log ] && ok=1
 	[ $ok -eq 1 ]
+}
+
+# --- The CANopen scenario -----------------------------------------------------------------
+# seam's master against an independent CiA 402 drive (tests/vcan/canopen_drive.py, on
+# python-canopen: its SDO server, NMT, heartbeat, EMCY) on its own vcan, robot
+# tests/vcan/canopen.toml (2 joints, nodes 1 and 2):
+#   1. the drive process (both nodes) and candump; `seam run` commissions the drives (SDO),
+#      starts them, walks them to operation enabled and moves them with the policy client's
+#      chunks; once both drives have been enabled for CO_CYCLES cycles,
+#   2. the fault file appears: node 2 sends EMCY 0x2310 and latches fault, the daemon stops
+#      the robot; the file is removed and the daemon gets SIGUSR1 (fault reset): the master
+#      sends the controlword's fault reset edge and walks the drive to operation enabled
+#      again, and the motion goes on for CO_CYCLES more cycles of node 2; then SIGTERM
+#      (a requested stop, the drives switched off);
+#   3. node 1 as before and node 2 without CSP in 0x6502 (--no-csp, a second process): a
+#      short `seam run` whose commissioning of node 2 must be refused.
+# The events with their uptimes go to canopen-events.txt; every file lands in MOTION_OUT as
+# canopen-*. tests/vcan/canopen_check.py judges them on the host. The drives run under
+# SCHED_FIFO (--realtime): each stands for hardware of its own, and on an emulated CPU
+# shared with the daemon, the client and candump a Python process otherwise answers an
+# SDO later than the master's 50 ms retry time.
+CO_CYCLES=400
+
+# Shell builtins only from here on (no awk, cut or $(...) in the polling loops): every fork
+# costs an emulated CPU time the Python drive needs.
+# CO_VAL = the value of KEY in the drive's status line of node NODE: co_get NODE KEY.
+co_get() {
+	CO_VAL=
+	local line
+	[ -f "$CO_STATUS" ] || return 1
+	while read -r line; do
+		case "$line" in
+		"node=$1 "*)
+			case "$line" in *" $2="*) ;; *) return 1 ;; esac
+			CO_VAL=${line#* $2=}
+			CO_VAL=${CO_VAL%% *}
+			return 0
+			;;
+		esac
+	done <"$CO_STATUS"
+	return 1
+}
+co_status() { co_get "$1" "$2" && echo "$CO_VAL"; }
+co_ge() { co_get "$1" "$2" && [ -n "$CO_VAL" ] && [ "$CO_VAL" -ge "$3" ]; }
+co_is() { co_get "$1" "$2" && [ "$CO_VAL" = "$3" ]; }
+# CO_NOW = whole seconds since boot.
+co_now() {
+	read -r CO_NOW _ </proc/uptime
+	CO_NOW=${CO_NOW%.*}
+}
+# co_until SECONDS WHAT COMMAND...: polls COMMAND every 0.25 s (uptime deadline) while the
+# drive (and the daemon, while it runs) live.
+co_until() {
+	local what=$2 end
+	co_now
+	end=$((CO_NOW + $1))
+	shift 2
+	while ! "$@"; do
+		co_now
+		if [ "$CO_NOW" -ge "$end" ]; then
+			co_event "timeout" "waiting for $what"
+			return 1
+		fi
+		if ! kill -0 $CO_DRIVE_PID 2>/dev/null; then
+			co_event "error" "the drive exited while waiting for $what"
+			return 1
+		fi
+		if [ -n "$CO_SEAM_PID" ] && ! kill -0 $CO_SEAM_PID 2>/dev/null; then
+			co_event "error" "seam run exited while waiting for $what"
+			return 1
+		fi
+		sleep 0.25
+	done
+}
+# co_stop PID NAME: SIGTERM, up to 15 s to exit, then its threads' stacks (SIGUSR2, to its
+# log) and SIGKILL; returns its exit status.
+co_stop() {
+	local pid=$1 n=0
+	kill -TERM $pid 2>/dev/null
+	while kill -0 $pid 2>/dev/null && [ $n -lt 75 ]; do
+		sleep 0.2
+		n=$((n + 1))
+	done
+	if kill -0 $pid 2>/dev/null; then
+		co_event error "$2 did not exit within 15 s of SIGTERM: stacks to its log, SIGKILL"
+		kill -USR2 $pid 2>/dev/null
+		sleep 1
+		kill -KILL $pid 2>/dev/null
+	fi
+	wait $pid
+}
+co_event() {
+	local u
+	read -r u _ </proc/uptime
+	echo "$u $*" >>"$CO_EVENTS"
+	echo "VCAN CANOPEN: $* at $u s"
+}
+
+canopen_motion() {
+	local scratch="$1" H="$2" O="$MOTION_OUT" I="$CANOPEN_IFACE" rc=0
+	CO_EVENTS="/host$O/canopen-events.txt"
+	CO_STATUS="/host$scratch/canopen-status.txt"
+	CO_SEAM_PID=
+	: >"$CO_EVENTS"
+	co_event start "iface $I, config $(basename "$CANOPEN_CONFIG")"
+	ip link add dev "$I" type vcan && ip link set "$I" up || { co_event error "ip link add $I failed"; return 1; }
+	rm -f "/host$scratch/canopen.fault" "$CO_STATUS"
+
+	candump -L "$I" >/log/canopen.log 2>/log/canopen-candump.err &
+	local candump_pid=$!
+	renice -n -10 -p $candump_pid >/dev/null
+	# The client and the drive import (numpy, python-canopen) side by side.
+	rm -f "/host$O/canopen-policy.ready" "/host$O/canopen-policy.stop"
+	chroot /host $H "$MOTION_PY" "$MOTION_POLICY" --addr "127.0.0.1:$CANOPEN_PORT" --key "$MOTION_KEY" \
+		--config "$CANOPEN_CONFIG_JSON" --duration 600 \
+		--ready "$O/canopen-policy.ready" --stop-file "$O/canopen-policy.stop" \
+		--connect-timeout $((MOTION_READY_TIMEOUT + 120)) \
+		--out "$O/canopen-policy.json" >"/host$O/canopen-policy.log" 2>&1 &
+	CO_POLICY_PID=$!
+	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 1,2 \
+		--fault-file "$scratch/canopen.fault" --fault-node 2 --status "$scratch/canopen-status.txt" \
+		--realtime 10 --out "$O/canopen-drive.json" 2>"/host$O/canopen-drive.log" &
+	CO_DRIVE_PID=$!
+	co_until 60 "the drive's first status" test -s "$CO_STATUS" || rc=1
+	[ $rc -eq 0 ] && co_event drive-up "$(tr '\n' ';' <"$CO_STATUS")"
+	local n=0
+	while [ $rc -eq 0 ] && [ ! -f "/host$O/canopen-policy.ready" ]; do
+		kill -0 $CO_POLICY_PID 2>/dev/null || { co_event error "the policy client exited before it was ready"; rc=1; }
+		n=$((n + 1))
+		[ $n -gt $((MOTION_READY_TIMEOUT * 5)) ] && { co_event error "the policy client was not ready"; rc=1; }
+		sleep 0.2
+	done
+
+	local seam_rc=255
+	if [ $rc -eq 0 ]; then
+		chroot /host $H "$MOTION_SEAM" run --config "$CANOPEN_CONFIG" --method "$MOTION_METHOD" \
+			--can "socketcan:$I" --upstream "udp:127.0.0.1:$CANOPEN_PORT" --key "$MOTION_KEY" \
+			--duration 300 --json >"/host$O/canopen-run.json" 2>"/host$O/canopen-run.log" &
+		CO_SEAM_PID=$!
+		# chroot and env exec: the job's pid is seam's, the one SIGUSR1 and SIGTERM go to.
+		sleep 0.2
+		co_event seam-run "pid $CO_SEAM_PID"
+		if co_until 60 "both drives enabled for $CO_CYCLES cycles" co_ge 1 enabled $CO_CYCLES &&
+			co_until 10 "node 2 enabled for $CO_CYCLES cycles" co_ge 2 enabled $CO_CYCLES; then
+			co_event enabled "$(tr '\n' ';' <"$CO_STATUS")"
+			touch "/host$scratch/canopen.fault"
+			co_event fault-file-created
+			co_until 10 "node 2 in fault" co_is 2 state fault && co_event drive-fault "$(co_status 2 sw)" || rc=1
+			sleep 2
+			rm -f "/host$scratch/canopen.fault"
+			co_event fault-file-removed
+			sleep 0.5
+			kill -USR1 $CO_SEAM_PID && co_event sigusr1 "fault reset asked for (pid $CO_SEAM_PID, $(cat /proc/$CO_SEAM_PID/comm 2>/dev/null))"
+			co_until 15 "node 2's fault reset" co_ge 2 resets 1 && co_event drive-reset "$(co_status 2 state)" || rc=1
+			co_until 60 "node 2 enabled for $CO_CYCLES cycles after the reset" co_ge 2 after_reset $CO_CYCLES &&
+				co_event moving-again "$(tr '\n' ';' <"$CO_STATUS")" || rc=1
+		else
+			rc=1
+		fi
+		kill -TERM $CO_SEAM_PID 2>/dev/null && co_event sigterm "stop requested"
+		n=0
+		while kill -0 $CO_SEAM_PID 2>/dev/null && [ $n -lt 150 ]; do
+			sleep 0.2
+			n=$((n + 1))
+		done
+		kill -KILL $CO_SEAM_PID 2>/dev/null && co_event error "seam run killed after 30 s"
+		wait $CO_SEAM_PID
+		seam_rc=$?
+		co_event seam-exit "status $seam_rc"
+		CO_SEAM_PID=
+	fi
+	touch "/host$O/canopen-policy.stop"
+	n=0
+	while kill -0 $CO_POLICY_PID 2>/dev/null && [ $n -lt 40 ]; do
+		sleep 0.25
+		n=$((n + 1))
+	done
+	kill $CO_POLICY_PID 2>/dev/null
+	wait $CO_POLICY_PID
+	local policy_rc=$?
+	co_stop $CO_DRIVE_PID "the drive"
+	local drive_rc=$?
+	co_event drive-exit "status $drive_rc, policy $policy_rc"
+	sleep 0.3
+	kill $candump_pid
+	wait $candump_pid
+	cp /log/canopen.log "/host$O/canopen-candump.log" || rc=1
+
+	# A drive without CSP (node 2): commissioning must be refused.
+	rm -f "$CO_STATUS" "/host$scratch/canopen-status2.txt"
+	candump -L "$I" >/log/canopen-nocsp.log 2>/log/canopen-candump.err &
+	candump_pid=$!
+	renice -n -10 -p $candump_pid >/dev/null
+	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 1 --status "$scratch/canopen-status.txt" \
+		--realtime 10 --out "$O/canopen-nocsp-drive1.json" 2>"/host$O/canopen-nocsp-drive1.log" &
+	local drive1_pid=$!
+	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 2 --no-csp \
+		--status "$scratch/canopen-status2.txt" \
+		--realtime 10 --out "$O/canopen-nocsp-drive2.json" 2>"/host$O/canopen-nocsp-drive2.log" &
+	local drive2_pid=$!
+	CO_DRIVE_PID=$drive2_pid
+	co_until 60 "the drive without CSP's first status" test -s "/host$scratch/canopen-status2.txt" || rc=1
+	CO_DRIVE_PID=$drive1_pid
+	co_until 60 "the CSP drive's first status" test -s "$CO_STATUS" || rc=1
+	co_event nocsp-drives-up
+	timeout 90 chroot /host $H "$MOTION_SEAM" run --config "$CANOPEN_CONFIG" --method "$MOTION_METHOD" \
+		--can "socketcan:$I" --upstream "udp:127.0.0.1:$((CANOPEN_PORT + 1))" --key "$MOTION_KEY" \
+		--duration 6 --json >"/host$O/canopen-nocsp-run.json" 2>"/host$O/canopen-nocsp-run.log"
+	local nocsp_rc=$?
+	echo "$nocsp_rc" >"/host$O/canopen-nocsp-run.status"
+	co_event nocsp-seam-exit "status $nocsp_rc"
+	co_stop $drive1_pid "the CSP drive (node 1)"
+	local d1_rc=$?
+	co_stop $drive2_pid "the drive without CSP (node 2)"
+	local d2_rc=$?
+	co_event nocsp-drives-exit "status $d1_rc $d2_rc"
+	sleep 0.3
+	kill $candump_pid
+	wait $candump_pid
+	cp /log/canopen-nocsp.log "/host$O/canopen-nocsp-candump.log" || rc=1
+	co_event done "$(wc -l </log/canopen.log) + $(wc -l </log/canopen-nocsp.log) frames logged"
+	[ $rc -eq 0 ] && [ $drive_rc -eq 0 ] && [ $d1_rc -eq 0 ] && [ $d2_rc -eq 0 ] && [ $policy_rc -eq 0 ] && [ $seam_rc -eq 0 ]
 }

@@ -20,6 +20,12 @@
 # commanded target against the joint limits, and motion_check.py checks the daemon's,
 # the drives' and the client's summaries.
 #
+# Last in the VM, the CANopen scenario: `seam run` with tests/vcan/canopen.toml against an
+# independent drive on python-canopen (tests/vcan/canopen_drive.py, tested first on the host
+# by test_canopen_drive.py): commissioning, motion, an EMCY fault, a fault reset (SIGUSR1)
+# and motion again, then a drive without CSP whose commissioning must be refused; checked
+# on the host by tools/can_limits.py and tests/vcan/canopen_check.py.
+#
 # Usage (from anywhere):   bash tests/vcan/run.sh
 # Environment:
 #   SEAM_VCAN_PROFILE   cargo profile for the test binaries and seam: dev (default) or release
@@ -48,13 +54,21 @@ MOTION_CONFIG="${SEAM_VCAN_CONFIG:-$ROOT/configs/single-arm.toml}"
 MOTION_METHOD="${SEAM_VCAN_METHOD:-async-blend}"
 MOTION_SECONDS="${SEAM_VCAN_SECONDS:-8}"
 MOTION_PORT=7400
+# The CANopen scenario: seam's master against tests/vcan/canopen_drive.py (python-canopen).
+CANOPEN_CONFIG="$HERE/canopen.toml"
+CANOPEN_IFACE=vcanopen
+CANOPEN_PORT=7402
+# Pinned: the versions tests/vcan/test_canopen_drive.py was written against.
+CANOPEN_PIP=(canopen==2.4.1 python-can==4.6.1)
 SMP="${SEAM_VCAN_SMP:-2}"
 OUT="$BUILD/motion"
 VENV="$BUILD/venv"
 # The kernel modules the tests need. Only these: modorder.py finds their dependencies in
 # the kernel's own modules (depends= in each one's modinfo) and computes the insmod order.
-# The CAN tests: PF_CAN, raw sockets, virtual CAN interfaces.
-CAN_MODULES=(can can-raw vcan)
+# The CAN tests: PF_CAN, raw sockets, virtual CAN interfaces; the broadcast manager for the
+# CANopen scenario's drive (python-can's periodic tasks, which send its heartbeat, are BCM
+# jobs on SocketCAN).
+CAN_MODULES=(can can-raw can-bcm vcan)
 # The motion run's 9p shares: the 9p filesystem, its virtio transport, the virtio-pci bus.
 NINEP_MODULES=(9p 9pnet_virtio virtio_pci)
 
@@ -281,6 +295,12 @@ done
 MOTION_CAN="socketcan:$(IFS=,; echo "${MOTION_IFACES[*]}")"
 say "motion run: $(basename "$MOTION_CONFIG"), buses ${BUS_MAP[*]}, $MOTION_METHOD for $MOTION_SECONDS s"
 python3 -c 'import secrets; print(secrets.token_hex(32))' >"$OUT/link.key"
+"$SEAM_BIN" config show --config "$CANOPEN_CONFIG" --json >"$OUT/canopen-config.json" ||
+	die "seam config show --config $CANOPEN_CONFIG failed"
+CANOPEN_BUS=$(python3 -c 'import json,sys
+b = json.load(open(sys.argv[1]))["buses"]
+assert len(b) == 1, "canopen.toml has one bus"
+print(b[0]["name"])' "$OUT/canopen-config.json") || die "$CANOPEN_CONFIG must name exactly one bus"
 
 VENV_NS=$(date +%s%N)
 if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c 'import numpy' 2>/dev/null; then
@@ -289,6 +309,13 @@ if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c 'import numpy' 2>/dev/
 	python3 -m venv "$VENV" || die "python3 -m venv failed (install python3-venv)"
 	"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check numpy ||
 		die "pip install numpy into $VENV failed"
+fi
+# python-canopen and python-can for the CANopen scenario's drive, into the same virtualenv.
+if ! "$VENV/bin/python" -c 'import sys, canopen, can
+sys.exit(0 if [f"canopen=={canopen.__version__}", f"python-can=={can.__version__}"] == sys.argv[1:] else 1)' "${CANOPEN_PIP[@]}" 2>/dev/null; then
+	say "pip install ${CANOPEN_PIP[*]} into $VENV"
+	"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check "${CANOPEN_PIP[@]}" ||
+		die "pip install ${CANOPEN_PIP[*]} into $VENV failed"
 fi
 # Install the client from a copy, so that building it leaves nothing in python/; again
 # whenever its sources differ from the copy installed last.
@@ -303,11 +330,19 @@ if [ "$(cat "$VENV/.seam_client" 2>/dev/null)" != "$PY_HASH" ]; then
 		die "pip install python/ (seam_client) into $VENV failed"
 	echo "$PY_HASH" >"$VENV/.seam_client"
 fi
-PY_INFO=$("$VENV/bin/python" -c 'import os, sys, numpy, seam_client
+PY_INFO=$("$VENV/bin/python" -c 'import os, sys, numpy, seam_client, canopen, can
 assert seam_client.__file__.startswith(sys.prefix), seam_client.__file__
-print(f"python {sys.version.split()[0]} at {os.path.realpath(sys.executable)}, numpy {numpy.__version__}, seam_client {seam_client.__version__}")') ||
-	die "the virtualenv cannot import numpy and the installed seam_client"
+print(f"python {sys.version.split()[0]} at {os.path.realpath(sys.executable)}, numpy {numpy.__version__}, seam_client {seam_client.__version__}, canopen {canopen.__version__}, python-can {can.__version__}")') ||
+	die "the virtualenv cannot import numpy, the installed seam_client, canopen and can"
 say "virtualenv: $PY_INFO ($(elapsed "$VENV_NS") s)"
+# The CANopen drive's own test, on python-can's virtual bus (no kernel needed): the spec's
+# commissioning replayed by a scripted master, the power walk, CSP, fault and reset.
+SELFTEST_NS=$(date +%s%N)
+"$VENV/bin/python" -m unittest -q "$HERE/test_canopen_drive.py" >"$BUILD/test_canopen_drive.log" 2>&1 || {
+	tail -n 30 "$BUILD/test_canopen_drive.log" >&2
+	die "tests/vcan/test_canopen_drive.py failed (log $BUILD/test_canopen_drive.log)"
+}
+say "canopen_drive.py self-test passed ($(elapsed "$SELFTEST_NS") s)"
 
 # ---------------------------------------------------------------------------------------
 # 4. The initramfs.
@@ -370,6 +405,11 @@ cp "$HERE/motion.sh" "$RD/bin/motion.sh"
 	printf 'MOTION_METHOD=%q\n' "$MOTION_METHOD"
 	printf 'MOTION_SECONDS=%q\n' "$MOTION_SECONDS"
 	printf 'MOTION_READY_TIMEOUT=%q\n' 240
+	printf 'CANOPEN_CONFIG=%q\n' "$CANOPEN_CONFIG"
+	printf 'CANOPEN_CONFIG_JSON=%q\n' "$OUT/canopen-config.json"
+	printf 'CANOPEN_DRIVE=%q\n' "$HERE/canopen_drive.py"
+	printf 'CANOPEN_IFACE=%q\n' "$CANOPEN_IFACE"
+	printf 'CANOPEN_PORT=%q\n' "$CANOPEN_PORT"
 } >"$RD/motion.env"
 INITRD="$BUILD/initrd.gz"
 (cd "$RD" && find . -print0 | sort -z | cpio --null -o -H newc --quiet | gzip -1 >"$INITRD") ||
@@ -403,7 +443,7 @@ say "qemu exited with status $QEMU_RC after $VM_S s"
 # ---------------------------------------------------------------------------------------
 python3 "$HERE/check.py" --self-test || die "the host-side checker failed its self-test"
 if ! python3 "$HERE/check.py" "$CONSOLE" "$BUILD"; then
-	for f in run.log drives.log policy.log; do
+	for f in run.log drives.log policy.log canopen-run.log canopen-drive.log canopen-policy.log canopen-nocsp-run.log; do
 		[ -s "$OUT/$f" ] && { say "last lines of $OUT/$f:"; tail -n 15 "$OUT/$f" | sed 's/^/    /'; }
 	done
 	die "host-side checks failed (console: $CONSOLE)"
@@ -419,7 +459,16 @@ python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --config "$OUT/config.json" \
 	LIMITS_RC=$?
 MOTION_RC=0
 python3 "$HERE/motion_check.py" --self-test && python3 "$HERE/motion_check.py" "$OUT" || MOTION_RC=$?
+# The CANopen scenario: its bus log against the limits of canopen.toml, then its summaries.
+CO_LIMITS_RC=0
+python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --config "$OUT/canopen-config.json" \
+	--bus "$CANOPEN_IFACE=$CANOPEN_BUS" --json "$OUT/canopen-limits.json" "$OUT/canopen-candump.log" ||
+	CO_LIMITS_RC=$?
+CO_RC=0
+python3 "$HERE/canopen_check.py" --self-test && python3 "$HERE/canopen_check.py" "$OUT" || CO_RC=$?
 [ "$LIMITS_RC" -eq 0 ] || die "the commanded targets on the bus broke a check (tools/can_limits.py, log $OUT/motion-candump.log)"
 [ "$MOTION_RC" -eq 0 ] || die "the motion run's summaries broke a check (tests/vcan/motion_check.py, $OUT)"
+[ "$CO_LIMITS_RC" -eq 0 ] || die "the CANopen scenario's targets broke a check (tools/can_limits.py, log $OUT/canopen-candump.log)"
+[ "$CO_RC" -eq 0 ] || die "the CANopen scenario broke a check (tests/vcan/canopen_check.py, $OUT)"
 say "elapsed $(elapsed) s (VM $VM_S s)"
 echo "VCAN HOST RESULT: PASS"
