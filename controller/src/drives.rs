@@ -17,8 +17,9 @@ use seam_can_protocol::{
 };
 use seam_hal::{CanFrame, Duration, Instant};
 
-/// SDO answer timeout.
-pub const SDO_TIMEOUT: Duration = Duration::from_millis(50);
+/// SDO answer timeout. Drives running a CANopen stack in a user-space task answer in tens
+/// of milliseconds under load (50 ms measured against python-canopen in the vcan run).
+pub const SDO_TIMEOUT: Duration = Duration::from_millis(100);
 /// SDO attempts before the drive counts as faulted (the first transfer excepted, which is
 /// retried until [`BOOT_TIMEOUT`]).
 pub const SDO_ATTEMPTS: u8 = 3;
@@ -902,12 +903,12 @@ mod tests {
 
     #[test]
     fn a_silent_drive_is_waited_for_then_named() {
-        // Nothing answers: the first transfer is retried every 50 ms until 1.5 s.
+        // Nothing answers: the first transfer is retried every 100 ms until 1.5 s.
         let mut m = master(PdoLayout::CSP);
         let (asked, t) = commission(&mut m, |_| None);
         assert!(asked.iter().all(|r| r.index == 0x1000));
-        // A retry goes out at the first 4 ms tick 50 ms after the last: every 52 ms.
-        assert_eq!(asked.len(), 29, "1.5 s / 52 ms, rounded up");
+        // A retry goes out at the first 4 ms tick 100 ms after the last: every 100 ms.
+        assert_eq!(asked.len(), 15, "1.5 s / 100 ms");
         assert!(t >= ms(1_500) && t < ms(1_560), "{t}");
         assert!(matches!(
             m.fault(),
