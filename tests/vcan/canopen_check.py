@@ -373,10 +373,19 @@ def check_nocsp(d1, d2, run, log, status, fail, figs, cfg):
             fail.append("refused run: node 2 was enabled")
     if d1 is not None:
         d = d1["drives"][0]
-        figs.append(f"refused run, node 1: {len(d.get('sdo', []))} SDO transfers, aborts {len(d.get('sdo_aborts', []))}, "
-                    f"NMT {[n['cmd'] for n in d.get('nmt', [])]}, state {d.get('state')}, enabled {d.get('enabled_cycles')}")
-        if d.get("sdo_aborts"):
-            fail.append(f"refused run: node 1's drive aborted {d['sdo_aborts'][0]}")
+        sdo, _ = dedupe(d.get("sdo", []))
+        reqs = [s["req"] for s in sdo]
+        aborts = [s["result"] for s in d.get("sdo_aborts", [])]
+        figs.append(f"refused run, node 1 (no 0x6502 object): SDO {reqs}, aborts {aborts}, "
+                    f"NMT {[n['cmd'] for n in d.get('nmt', [])]}, state {d.get('state')}")
+        if reqs != ["r 1000:00", "r 6502:00"]:
+            fail.append(f"refused run: node 1's drive saw {reqs}, expected only the reads of 0x1000 and 0x6502")
+        if not aborts or not all("06020000" in a for a in aborts):
+            fail.append(f"refused run: node 1's drive did not abort the 0x6502 read with 0x06020000 ({aborts})")
+        if any(n["cmd"] == "0x01" for n in d.get("nmt", [])):
+            fail.append("refused run: node 1 was started (NMT 0x01)")
+        if d.get("enabled_cycles") or d.get("first_enabled_t") is not None:
+            fail.append("refused run: node 1 was enabled")
     else:
         fail.append("no summary from the refused run's node 1 drive")
     st = None if status is None else status.strip()
@@ -390,6 +399,16 @@ def check_nocsp(d1, d2, run, log, status, fail, figs, cfg):
         if c.get("chunks_executed") or c.get("running_ticks"):
             fail.append(f"refused run: seam run executed {c.get('chunks_executed')} chunks, "
                         f"{c.get('running_ticks')} running ticks")
+        r1 = [r for r in run.get("drives") or [] if r.get("node") == 1]
+        if not r1:
+            fail.append("refused run: the summary has no drive node 1")
+        else:
+            r = r1[0]
+            figs.append(f"refused run, seam's report of node 1: {r.get('fault')!r}")
+            text = r.get("fault") or ""
+            if not r.get("commissioning_failed") or "0x6502" not in text or "0x06020000" not in text:
+                fail.append(f"refused run: node 1 reported {r!r}; expected a failed commissioning naming 0x6502 "
+                            "and the abort code 0x06020000")
         r2 = [r for r in run.get("drives") or [] if r.get("node") == 2]
         if not r2:
             fail.append("refused run: the summary has no drive node 2")
@@ -409,8 +428,10 @@ def check_nocsp(d1, d2, run, log, status, fail, figs, cfg):
         else:
             figs.append(f"refused run, seam run's log: {hits[0].strip()[:240]}")
         never = [ln for ln in log.splitlines() if "never ran" in ln]
-        if not never or "6502" not in never[-1] or cfg["dofs"][1]["name"] not in never[-1]:
-            fail.append(f"refused run: no 'never ran' line naming {cfg['dofs'][1]['name']} and 0x6502 ({never})")
+        if (not never or "6502" not in never[-1] or cfg["dofs"][1]["name"] not in never[-1]
+                or cfg["dofs"][0]["name"] not in never[-1] or "0x06020000" not in never[-1]):
+            fail.append(f"refused run: no 'never ran' line naming {cfg['dofs'][0]['name']}, {cfg['dofs'][1]['name']}, "
+                        f"0x6502 and 0x06020000 ({never})")
         else:
             figs.append(f"refused run, seam run's error: {never[-1].strip()[:300]}")
 
@@ -528,7 +549,13 @@ def _good(tmp):
                                         for n, j in ((1, "shoulder"), (2, "elbow"))]},
         "canopen-policy.json": {"connected": True, "chunks_sent": 90},
         "canopen-limits.json": {"failures": []},
-        "canopen-nocsp-drive1.json": {"drives": [{**drive(1), "sdo_aborts": []}]},
+        "canopen-nocsp-drive1.json": {"drives": [{"node": 1, "csp_supported": False, "supported_modes": None,
+                                                  "sdo": [{"t": 0, "req": "r 1000:00", "result": "ok 20192"},
+                                                          {"t": 0.1, "req": "r 6502:00", "result": "abort 0x06020000"}],
+                                                  "sdo_aborts": [{"t": 0.1, "req": "r 6502:00",
+                                                                  "result": "abort 0x06020000"}],
+                                                  "nmt": [{"cmd": "0x80", "to": 1}], "enabled_cycles": 0,
+                                                  "first_enabled_t": None}]},
         "canopen-nocsp-drive2.json": {"drives": [{"node": 2, "csp_supported": False, "supported_modes": "0x00000025",
                                                   "sdo": [{"t": 0, "req": "r 1000:00", "result": "ok 20192"},
                                                           {"t": 0.05, "req": "r 1000:00", "result": "ok 20192"},
@@ -536,13 +563,16 @@ def _good(tmp):
                                                   "nmt": [{"cmd": "0x80", "to": 2}], "enabled_cycles": 0,
                                                   "first_enabled_t": None}]},
         "canopen-nocsp-run.json": {"controller": {"chunks_executed": 0, "running_ticks": 0},
-                                   "drives": [{"node": 2, "commissioning_failed": True,
+                                   "drives": [{"node": 1, "commissioning_failed": True,
+                                               "fault": "commissioning failed at 0x6502:00: SDO abort 0x06020000"},
+                                              {"node": 2, "commissioning_failed": True,
                                                "fault": "commissioning: 0x6502:00 supported drive modes lack CSP (bit 7)"}]},
     }
     texts = {
         "canopen-run.log": "WARN drive fault node 2 (elbow): EMCY 0x2310 over-current\nINFO faults reset: the drives ...\n",
         "canopen-nocsp-run.log": "ERROR node 2: commissioning refused: 0x6502 has no CSP\n"
-                                 "seam: never ran: 1 drive(s) did not commission: elbow (node 2 on can0): "
+                                 "seam: never ran: 2 drive(s) did not commission: shoulder (node 1 on can0): "
+                                 "commissioning failed at 0x6502:00: SDO abort 0x06020000; elbow (node 2 on can0): "
                                  "commissioning failed at 0x6502:00\n",
         "canopen-nocsp-run.status": "1\n",
         "canopen-events.txt": "\n".join(f"{t} {k} x" for t, k in enumerate(
@@ -646,6 +676,15 @@ def self_test():
         def nocsp_ran(x):
             x["controller"]["chunks_executed"] = 4
 
+        def nocsp1_no_abort(x):
+            x["drives"][0]["sdo_aborts"] = []
+
+        def nocsp1_started(x):
+            x["drives"][0]["nmt"].append({"cmd": "0x01", "to": 1})
+
+        def nocsp_report2(x):
+            x["drives"][1]["fault"] = "commissioning failed"
+
         mutations = [
             ("canopen-drive.json", f) for f in (
                 drive_sdo_swap, drive_mapping_default, drive_abort, drive_extra_write, drive_broadcast_nmt,
@@ -655,6 +694,8 @@ def self_test():
         ] + [("canopen-run.json", f) for f in (run_no_fault, run_final_fault, run_no_drives, run_bad_frames)] + [
             ("canopen-nocsp-drive2.json", nocsp_written), ("canopen-nocsp-drive2.json", nocsp_started),
             ("canopen-nocsp-run.json", nocsp_report), ("canopen-nocsp-run.json", nocsp_ran),
+            ("canopen-nocsp-run.json", nocsp_report2),
+            ("canopen-nocsp-drive1.json", nocsp1_no_abort), ("canopen-nocsp-drive1.json", nocsp1_started),
             ("canopen-limits.json", lambda x: x.update(failures=["a jerk spike"])),
             ("canopen-policy.json", lambda x: x.update(connected=False)),
         ]

@@ -2,7 +2,7 @@
 """An independent CiA 402 drive for seam's vcan runs, built on python-canopen.
 
 Usage: canopen_drive.py --channel IFACE --node N [--node N ...] [--interface socketcan|virtual]
-                        [--no-csp] [--fault-file PATH] [--fault-node N ...] [--lag-ms MS]
+                        [--no-csp | --no-modes-object] [--fault-file PATH] [--fault-node N ...] [--lag-ms MS]
                         [--start-position COUNTS[,COUNTS...]] [--status FILE] [--out JSON]
                         [--duration S] [--realtime PRIO]
 
@@ -69,7 +69,7 @@ RPDO1 (0x200+N, valid, type 255) = controlword + modes of operation (0x6060); TP
 (0x280+N, not valid) = position actual; other PDOs not valid and empty; producer
 heartbeat 1000 ms; mode 1 (profile position); interpolation period 1 ms. Device type
 0x00020192 (CiA 402, servo); supported modes 0x000000A5 (PP, PV, homing, CSP), 0x00000025
-with --no-csp.
+with --no-csp; no 0x6502 object at all with --no-modes-object.
 
 --status FILE is rewritten (atomically) every 0.2 s with one line per node of key=value
 pairs, for the VM's shell script to wait on. --out JSON is written at exit (SIGTERM,
@@ -194,7 +194,8 @@ def build_od(node_id, csp=True):
         ("Interpolation time period value", 1, U8, "rw", 1),
         ("Interpolation time index", 2, I8, "rw", -3),
     ])
-    add("Supported drive modes", 0x6502, 0, U32, "ro", MODES_SUPPORTED if csp else MODES_SUPPORTED & ~CSP_BIT)
+    if csp is not None:  # None: a drive without the object (its SDO server aborts 0x06020000)
+        add("Supported drive modes", 0x6502, 0, U32, "ro", MODES_SUPPORTED if csp else MODES_SUPPORTED & ~CSP_BIT)
     return d
 
 
@@ -396,7 +397,7 @@ class Drive:
         self.window = self.od_raw(0x6065, 0)
         self.abort_option = self.od_raw(0x6007, 0)
         self.quick_stop_option = self.od_raw(0x605A, 0)
-        self.modes = self.od_raw(0x6502, 0)
+        self.modes = self.od_raw(0x6502, 0) if self.csp is not None else 0
         units, exp = self.od_raw(0x60C2, 1), self.od_raw(0x60C2, 2)
         self.period = units * 10.0 ** exp if units else 1e-3
         self.alpha = 1.0 if self.lag_ms <= 0 else 1.0 - math.exp(-self.period / (self.lag_ms / 1e3))
@@ -850,8 +851,8 @@ class Drive:
             t_sdo = self.first_sdo_t
             return {
                 "node": self.id,
-                "csp_supported": bool(self.od_raw(0x6502, 0) & CSP_BIT),
-                "supported_modes": f"0x{self.od_raw(0x6502, 0):08X}",
+                "csp_supported": bool(self.modes & CSP_BIT),
+                "supported_modes": f"0x{self.modes:08X}" if self.csp is not None else None,
                 "lag_ms": self.lag_ms,
                 "fault_node": self.fault_here,
                 "nmt_state": self.node.nmt.state,
@@ -1063,6 +1064,8 @@ def main(argv):
     p.add_argument("--interface", default="socketcan", help="python-can interface (socketcan, virtual)")
     p.add_argument("--node", action="append", required=True, help="node id (repeatable, or a comma list)")
     p.add_argument("--no-csp", action="store_true", help="0x6502 without bit 7 (CSP not supported)")
+    p.add_argument("--no-modes-object", action="store_true",
+                   help="no 0x6502 at all (a drive that does not say what it supports)")
     p.add_argument("--fault-file", help="while this file exists the drives are in fault (EMCY 0x2310)")
     p.add_argument("--fault-node", action="append", help="nodes the fault file affects (default all)")
     p.add_argument("--lag-ms", type=float, default=5.0, help="CSP first-order lag time constant (0: none)")
@@ -1086,7 +1089,7 @@ def main(argv):
     if len(set(nodes)) != len(nodes):
         raise SystemExit("a node id is given twice")
     bus = can.Bus(interface=a.interface, channel=a.channel)
-    host = Host(bus, nodes, csp=not a.no_csp, lag_ms=a.lag_ms,
+    host = Host(bus, nodes, csp=None if a.no_modes_object else not a.no_csp, lag_ms=a.lag_ms,
                 start_positions=[int(x, 0) for x in a.start_position.split(",")],
                 fault_file=a.fault_file,
                 fault_nodes=set(parse_nodes(a.fault_node)) if a.fault_node else None,
@@ -1102,7 +1105,7 @@ def main(argv):
     # SIGUSR2: every thread's stack to stderr (the VM script sends it to a drive that hangs).
     faulthandler.register(signal.SIGUSR2, all_threads=True)
     host.start()
-    print(f"canopen_drive: nodes {nodes} on {a.interface}:{a.channel}, CSP {'yes' if not a.no_csp else 'no'}, "
+    print(f"canopen_drive: nodes {nodes} on {a.interface}:{a.channel}, CSP {'no 0x6502' if a.no_modes_object else 'no' if a.no_csp else 'yes'}, "
           f"canopen {canopen.__version__}, python-can {can.__version__}, scheduling {realtime or 'default'}",
           file=sys.stderr, flush=True)
     host.run(a.duration)

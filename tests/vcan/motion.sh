@@ -163,13 +163,15 @@ motion() {
 #      sends the controlword's fault reset edge and walks the drive to operation enabled
 #      again, and the motion goes on for CO_CYCLES more cycles of node 2; then SIGTERM
 #      (a requested stop, the drives switched off);
-#   3. node 1 as before and node 2 without CSP in 0x6502 (--no-csp, a second process): a
-#      short `seam run` whose commissioning of node 2 must be refused.
+#   3. node 1 without an 0x6502 object (--no-modes-object: its SDO server aborts the read)
+#      and node 2 without CSP in 0x6502 (--no-csp, a second process): a short `seam run`
+#      whose commissioning of both must be refused, naming each drive, 0x6502, and node
+#      1's abort code.
 # The events with their uptimes go to canopen-events.txt; every file lands in MOTION_OUT as
 # canopen-*. tests/vcan/canopen_check.py judges them on the host. The drives run under
 # SCHED_FIFO (--realtime): each stands for hardware of its own, and on an emulated CPU
 # shared with the daemon, the client and candump a Python process otherwise answers an
-# SDO later than the master's 50 ms retry time.
+# SDO later than the master's retry time.
 CO_CYCLES=400
 
 # Shell builtins only from here on (no awk, cut or $(...) in the polling loops): every fork
@@ -342,7 +344,8 @@ canopen_motion() {
 	candump -L "$I" >/log/canopen-nocsp.log 2>/log/canopen-candump.err &
 	candump_pid=$!
 	renice -n -10 -p $candump_pid >/dev/null
-	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 1 --status "$scratch/canopen-status.txt" \
+	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 1 --no-modes-object \
+		--status "$scratch/canopen-status.txt" \
 		--realtime 10 --out "$O/canopen-nocsp-drive1.json" 2>"/host$O/canopen-nocsp-drive1.log" &
 	local drive1_pid=$!
 	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 2 --no-csp \
