@@ -198,3 +198,67 @@ fn a_rebooted_drive_is_commissioned_again_at_the_reset_and_the_robot_runs_on() {
         .enumerate()
         .all(|(i, r)| i == 1 || r.commissionings == 1));
 }
+
+#[test]
+fn joints_with_their_own_pdo_layouts_run_within_limits_on_the_wire() {
+    use seam_can_protocol::{MapEntry, PdoLayout, PdoMapping};
+    use seam_controller::config::GroupConfig;
+    // The first arm's drives: RPDO1 with a torque offset (8 bytes), TPDO1 with the mode
+    // display and the position (7 bytes), TPDO2 off: no velocity actual.
+    let layout = PdoLayout {
+        rpdo1: PdoMapping::new(&[
+            MapEntry::CONTROLWORD,
+            MapEntry::TARGET_POSITION,
+            MapEntry::TORQUE_OFFSET,
+        ])
+        .unwrap(),
+        tpdo1: PdoMapping::new(&[
+            MapEntry::STATUSWORD,
+            MapEntry::MODE_DISPLAY,
+            MapEntry::POSITION_ACTUAL,
+        ])
+        .unwrap(),
+        tpdo2: PdoMapping::EMPTY,
+    };
+    let base = RobotConfig::bimanual();
+    let mut c = RobotConfig::new();
+    for b in base.buses() {
+        c.push_bus(*b).unwrap();
+    }
+    for (i, g) in base.groups().iter().enumerate() {
+        let mut ng = GroupConfig::new(g.name, g.component, g.bus);
+        for j in g.joints() {
+            let mut j = *j;
+            if i == 0 {
+                j.pdo = layout;
+            }
+            ng.push(j).unwrap();
+        }
+        c.push_group(ng).unwrap();
+    }
+    c.validate().unwrap();
+    let mut src = ScriptedChunks::new(&c, 5);
+    let mut reports = Vec::new();
+    let out = run_observed(
+        &c,
+        &SimOptions::new(Method::AsyncBlend, 4.0, 5),
+        &mut src,
+        &mut |v: &TickView<'_>| reports = drive_reports(v.controller),
+    );
+    let rep = &out.report;
+    assert_eq!(
+        (rep.limits.violations, rep.can_violations),
+        (0, 0),
+        "{rep:#?}"
+    );
+    assert!(rep.chunks_executed >= 5, "{rep:#?}");
+    for r in &reports {
+        assert!(
+            r.commissioned && r.fault.is_none() && r.stage == "enabled",
+            "{r:?}"
+        );
+    }
+    // 7 transfers for RPDO1 + 1 more entry, TPDO1 + 1, TPDO2 only disabled (−5).
+    assert_eq!(reports[0].sdo_transfers, 28 + 1 + 1 - 5, "{:?}", reports[0]);
+    assert_eq!(reports[7].sdo_transfers, 28, "{:?}", reports[7]);
+}
