@@ -77,17 +77,6 @@ impl MapEntry {
         (self.index as u32) << 16 | (self.subindex as u32) << 8 | self.bits as u32
     }
 
-    /// The entry a mapping value stands for, if its length is 8, 16 or 32 bits.
-    #[must_use]
-    pub const fn from_u32(v: u32) -> Option<Self> {
-        let e = Self::new((v >> 16) as u16, (v >> 8) as u8, v as u8);
-        if e.is_whole_bytes() {
-            Some(e)
-        } else {
-            None
-        }
-    }
-
     /// Its length in bytes.
     #[must_use]
     pub const fn bytes(self) -> usize {
@@ -810,11 +799,6 @@ mod tests {
         assert_eq!(m.read_signed(d, 0x6064), Some(-5));
         assert_eq!(m.read_signed(d, 0x606C), None);
         assert_eq!(m.read_signed(&d[..6], 0x6041), None, "wrong length");
-        assert_eq!(
-            MapEntry::from_u32(0x6064_0020),
-            Some(MapEntry::POSITION_ACTUAL)
-        );
-        assert_eq!(MapEntry::from_u32(0x6064_0011), None);
     }
 
     proptest::proptest! {

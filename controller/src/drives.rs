@@ -688,6 +688,9 @@ impl DriveMaster {
         if self.stage == Stage::Enabled && !core::mem::take(&mut self.statusword_seen) {
             self.counters.tpdo_late = self.counters.tpdo_late.saturating_add(1);
         }
+        // The controller holds the walk: the drive stays where it is in it.
+        let held = !walk && self.stage == Stage::Enabling;
+        self.walking = !held;
         let cw = if self.disabling {
             seam_can_protocol::disable_command(self.power.unwrap_or(PowerState::SwitchOnDisabled))
         } else if quick_stop {
@@ -695,8 +698,7 @@ impl DriveMaster {
         } else if self.fault.is_some() && self.stage == Stage::Enabled {
             // Latched fault on an enabled drive: keep holding the (stopping) target.
             Controlword::ENABLE_OPERATION
-        } else if !walk && self.stage == Stage::Enabling {
-            self.walking = false;
+        } else if held {
             self.last_cw
         } else {
             match self.power {
@@ -704,7 +706,6 @@ impl DriveMaster {
                 None => Controlword::DISABLE_VOLTAGE,
             }
         };
-        self.walking |= walk;
         self.last_cw = cw;
         // A non-finite target never reaches the drive: the last one is repeated.
         if let Some(counts) = self.scale.to_counts_saturating(target) {
