@@ -17,6 +17,7 @@ use seam_controller::safety::{SafetyState, StopReason};
 use seam_controller::uplink::{Dropped, Event, To};
 use seam_controller::{Controller, Method, UplinkConfig};
 use seam_hal::{CanFrame, Duration, Instant};
+use seam_limiter::check::first_violation;
 use seam_limiter::JointLimits;
 use seam_link_protocol::session::{hello_key, Initiator, Role};
 use seam_link_protocol::{
@@ -396,51 +397,6 @@ impl Rig {
     }
 }
 
-/// Finite differences of one DoF's positions: (v, a, j) for every sample from index 3.
-fn differences(p: &[f64], dt: f64) -> Vec<(f64, f64, f64)> {
-    (3..p.len())
-        .map(|k| {
-            let v = |i: usize| (p[i] - p[i - 1]) / dt;
-            let a = |i: usize| (v(i) - v(i - 1)) / dt;
-            (v(k), a(k), (a(k) - a(k - 1)) / dt)
-        })
-        .collect()
-}
-
-/// Rounding tolerance of the k-th difference at position magnitude `p` (the limiter's
-/// tests use the same).
-fn tol(limit: f64, p: f64, dt: f64, k: i32) -> f64 {
-    1e-9 * limit + 16.0 * f64::EPSILON * (p.abs() + 1.0) / dt.powi(k)
-}
-
-/// Checks position, velocity, acceleration and jerk of `p`; the first violation.
-fn check(l: &JointLimits, p: &[f64], dt: f64) -> Result<(), String> {
-    if let Some((k, x)) = p
-        .iter()
-        .enumerate()
-        .find(|(_, x)| **x < l.min || **x > l.max)
-    {
-        return Err(format!(
-            "sample {k}: position {x} outside [{}, {}]",
-            l.min, l.max
-        ));
-    }
-    let pm = p.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-    for (i, (v, a, j)) in differences(p, dt).into_iter().enumerate() {
-        let k = i + 3;
-        if v.abs() > l.vmax + tol(l.vmax, pm, dt, 1) {
-            return Err(format!("sample {k}: |v| = {v} > {}", l.vmax));
-        }
-        if a.abs() > l.amax + tol(l.amax, pm, dt, 2) {
-            return Err(format!("sample {k}: |a| = {a} > {}", l.amax));
-        }
-        if j.abs() > l.jmax + tol(l.jmax, pm, dt, 3) {
-            return Err(format!("sample {k}: |j| = {j} > {}", l.jmax));
-        }
-    }
-    Ok(())
-}
-
 /// A rig running the wave: enabled, holding, then `secs` of execution.
 fn running(secs: f64) -> Rig {
     let mut rig = Rig::new();
@@ -505,7 +461,9 @@ fn a_requested_stop_comes_to_rest_within_limits_and_holds_enabled() {
     // Within every limit from three samples before the request to rest, and at rest.
     for (d, l) in limits.iter().enumerate() {
         let p = rig.column(d, at - 3);
-        check(l, &p, dt).unwrap_or_else(|e| panic!("dof {d}: {e}"));
+        if let Some(v) = first_violation(l, &p, dt) {
+            panic!("dof {d}: {v}");
+        }
         let n = p.len();
         let v = (p[n - 1] - p[n - 2]) / dt;
         assert!(v.abs() <= 1e-9, "dof {d}: commanded |v| {v} at rest");

@@ -17,11 +17,9 @@
 use seam_controller::config::RobotConfig;
 use seam_controller::SafetyState;
 use seam_hal::Instant;
+use seam_limiter::check::{Differences, Tally, REL_TOL};
 use seam_limiter::JointLimits;
 use serde::Serialize;
-
-/// Relative tolerance for float rounding.
-const REL_TOL: f64 = 1e-6;
 
 /// The shortest interval between two periods, as a fraction of the period.
 const SPACING: f64 = crate::rt::MIN_INTERVAL.0 as f64 / crate::rt::MIN_INTERVAL.1 as f64;
@@ -60,10 +58,11 @@ pub struct SendTimeStats {
 #[derive(Clone, Debug)]
 pub struct LimitCheck {
     limits: Vec<JointLimits>,
-    history: Vec<[f64; 4]>,
+    diffs: Vec<Differences>,
     times: [f64; 4],
     filled: u32,
     dt: f64,
+    tally: Tally,
     /// Findings so far.
     pub stats: LimitStats,
     /// Largest |v|/vmax of the last tick.
@@ -76,11 +75,12 @@ impl LimitCheck {
     pub fn new(config: &RobotConfig) -> Self {
         let limits: Vec<JointLimits> = config.joints().map(|j| j.joint.limits).collect();
         LimitCheck {
-            history: vec![[0.0; 4]; limits.len()],
+            diffs: vec![Differences::new(); limits.len()],
             times: [0.0; 4],
             limits,
             filled: 0,
             dt: config.servo_period_us() as f64 * 1e-6,
+            tally: Tally::default(),
             stats: LimitStats::default(),
             last_speed_ratio: 0.0,
         }
@@ -91,6 +91,7 @@ impl LimitCheck {
     pub fn push(&mut self, sent: Instant, command: &[f64], state: SafetyState) {
         if state == SafetyState::Enabling {
             self.filled = 0;
+            self.diffs.iter_mut().for_each(Differences::restart);
             return;
         }
         self.filled = (self.filled + 1).min(4);
@@ -103,25 +104,16 @@ impl LimitCheck {
         let (da3, da2, dj) = ((t3 - t1) / 2.0, (t2 - t0) / 2.0, (t3 + t2 - t1 - t0) / 4.0);
         let timed = d3 > 0.0 && d2 > 0.0 && d1 > 0.0;
         let mut speed = 0.0f64;
-        for ((h, lim), x) in self.history.iter_mut().zip(&self.limits).zip(command) {
-            *h = [h[1], h[2], h[3], *x];
-            if self.filled < 4 {
+        for ((diff, lim), x) in self.diffs.iter_mut().zip(&self.limits).zip(command) {
+            let Some(d) = diff.push(*x, dt) else {
                 continue;
-            }
-            let [p0, p1, p2, p3] = *h;
-            let v = (p3 - p2) / dt;
-            let a = (p3 - 2.0 * p2 + p1) / (dt * dt);
-            let j = (p3 - 3.0 * p2 + 3.0 * p1 - p0) / (dt * dt * dt);
-            let (rv, ra, rj) = (v.abs() / lim.vmax, a.abs() / lim.amax, j.abs() / lim.jmax);
+            };
+            let [p0, p1, p2, p3] = diff.window();
+            let rv = self.tally.record(lim, p3, d).v;
             let s = &mut self.stats;
-            s.samples += 1;
-            s.max_v_ratio = s.max_v_ratio.max(rv);
-            s.max_a_ratio = s.max_a_ratio.max(ra);
-            s.max_j_ratio = s.max_j_ratio.max(rj);
-            let pos_ok = p3 >= lim.min - REL_TOL && p3 <= lim.max + REL_TOL;
-            if rv > 1.0 + REL_TOL || ra > 1.0 + REL_TOL || rj > 1.0 + REL_TOL || !pos_ok {
-                s.violations += 1;
-            }
+            (s.samples, s.violations) = (self.tally.samples, self.tally.violations);
+            (s.max_v_ratio, s.max_a_ratio, s.max_j_ratio) =
+                (self.tally.worst.v, self.tally.worst.a, self.tally.worst.j);
             speed = speed.max(rv);
             if timed {
                 let (v3, v2, v1) = ((p3 - p2) / d3, (p2 - p1) / d2, (p1 - p0) / d1);

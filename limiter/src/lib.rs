@@ -12,6 +12,7 @@
 
 extern crate alloc;
 
+pub mod check;
 mod follower;
 pub mod limiter;
 pub mod limits;

@@ -31,6 +31,7 @@ use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState};
 use seam_hal::embedded_can::Frame as _;
 use seam_hal::{CanFrame, Duration, Instant};
+use seam_limiter::check::{Derivatives, Differences, Tally};
 use seam_limiter::{JointLimits, State};
 use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
 use seam_sim_bus::fault::FaultConfig;
@@ -189,6 +190,17 @@ pub struct LimitStats {
     pub max_j_ratio: f64,
 }
 
+impl From<Tally> for LimitStats {
+    fn from(t: Tally) -> Self {
+        LimitStats {
+            violations: t.violations,
+            max_v_ratio: t.worst.v,
+            max_a_ratio: t.worst.a,
+            max_j_ratio: t.worst.j,
+        }
+    }
+}
+
 /// Per-group summary.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct GroupStats {
@@ -328,30 +340,6 @@ pub struct SimOutcome {
     pub can_log: Option<String>,
 }
 
-struct Diff {
-    p: [f64; 4],
-    n: u32,
-}
-
-impl Diff {
-    const fn new() -> Self {
-        Diff { p: [0.0; 4], n: 0 }
-    }
-    /// Pushes a position; returns (v, a, j) once enough samples exist.
-    fn push(&mut self, x: f64, dt: f64) -> Option<(f64, f64, f64)> {
-        self.p = [self.p[1], self.p[2], self.p[3], x];
-        self.n = self.n.saturating_add(1);
-        if self.n < 4 {
-            return None;
-        }
-        let [p0, p1, p2, p3] = self.p;
-        let v = (p3 - p2) / dt;
-        let a = (p3 - 2.0 * p2 + p1) / (dt * dt);
-        let j = (p3 - 3.0 * p2 + 3.0 * p1 - p0) / (dt * dt * dt);
-        Some((v, a, j))
-    }
-}
-
 /// The output state `out` less the reference's `r`, the reference's velocity and
 /// acceleration clamped into the limits (as the limiter rejoins a reference faster than the
 /// limits: as if it moved at them).
@@ -439,9 +427,6 @@ impl Outbox {
         self.bytes.clear();
     }
 }
-
-/// Relative tolerance for float rounding in the strict limit check.
-const REL_TOL: f64 = 1e-6;
 
 /// The longest a run goes on after its end to come to rest.
 const STOP_LIMIT: Duration = Duration::from_secs(5);
@@ -688,13 +673,13 @@ pub fn run_observed(
             switches: 0,
         },
     };
-    let mut diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
-    let mut can_diffs: Vec<Diff> = (0..dof).map(|_| Diff::new()).collect();
+    let mut diffs = vec![Differences::new(); dof];
+    let mut can_diffs = vec![Differences::new(); dof];
     let mut can_pos = vec![f64::NAN; dof];
     // Whether this tick carried a target for the DoF: a tick without one (a drive not
     // commanded, e.g. rebooted) ends the sequence its limits are checked on.
     let mut can_sent = vec![false; dof];
-    let mut limits = LimitStats::default();
+    let mut limits = Tally::default();
     let mut can_violations = 0u64;
     let mut quant_max = 0.0f64;
     let mut jerk_sq = vec![0.0f64; config.groups().len()];
@@ -858,7 +843,7 @@ pub fn run_observed(
             // Targets follow the drives' feedback until they are enabled; the limiter takes
             // over from their positions, so measurement starts there.
             for d in diffs.iter_mut().chain(can_diffs.iter_mut()) {
-                *d = Diff::new();
+                d.restart();
             }
         }
         for d in 0..dof {
@@ -868,35 +853,28 @@ pub fn run_observed(
             if state == SafetyState::Enabling {
                 continue;
             }
-            if let Some((v, a, jerk)) = diffs[d].push(cmd[d], dt) {
-                seams.out_state[d] = State { p: cmd[d], v, a };
-                let rv = v.abs() / lim.vmax;
-                let ra = a.abs() / lim.amax;
-                let rj = jerk.abs() / lim.jmax;
-                limits.max_v_ratio = limits.max_v_ratio.max(rv);
-                limits.max_a_ratio = limits.max_a_ratio.max(ra);
-                limits.max_j_ratio = limits.max_j_ratio.max(rj);
-                let pos_ok = cmd[d] >= lim.min - REL_TOL && cmd[d] <= lim.max + REL_TOL;
-                if rv > 1.0 + REL_TOL || ra > 1.0 + REL_TOL || rj > 1.0 + REL_TOL || !pos_ok {
-                    limits.violations += 1;
-                }
+            if let Some(dd) = diffs[d].push(cmd[d], dt) {
+                seams.out_state[d] = State {
+                    p: cmd[d],
+                    v: dd.v,
+                    a: dd.a,
+                };
+                let rv = limits.record(lim, cmd[d], dd).v;
                 if d == 0 {
                     last_speed = 0.0;
                 }
                 last_speed = last_speed.max(rv);
+                let jerk = dd.j;
                 jerk_sq[group_of[d]] += jerk * jerk;
                 jerk_n[group_of[d]] += 1;
             }
             if !can_sent[d] {
-                can_diffs[d] = Diff::new();
+                can_diffs[d].restart();
             } else if can_pos[d].is_finite() {
                 let q = 1.0 / j.counts_per_unit;
                 quant_max = quant_max.max((can_pos[d] - cmd[d]).abs() / q);
-                if let Some((v, a, jerk)) = can_diffs[d].push(can_pos[d], dt) {
-                    let bad = v.abs() > lim.vmax * (1.0 + REL_TOL) + q / dt
-                        || a.abs() > lim.amax * (1.0 + REL_TOL) + 2.0 * q / (dt * dt)
-                        || jerk.abs() > lim.jmax * (1.0 + REL_TOL) + 4.0 * q / (dt * dt * dt);
-                    if bad {
+                if let Some(dd) = can_diffs[d].push(can_pos[d], dt) {
+                    if dd.exceeds(lim, Derivatives::quantisation(q, dt)) {
                         can_violations += 1;
                     }
                 }
@@ -964,7 +942,7 @@ pub fn run_observed(
         faults: ctl.supervisor().counters().faults,
         estops: ctl.supervisor().counters().estops,
         final_speed_ratio: last_speed,
-        limits,
+        limits: limits.into(),
         can_violations,
         can_quantisation_counts: quant_max,
         seam_jump_mean: if seams.switches == 0 {

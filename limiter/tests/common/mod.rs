@@ -1,6 +1,7 @@
 //! Shared helpers of the limiter's integration tests: the finite-difference checker.
 #![allow(dead_code)]
 
+use seam_limiter::check::{first_violation, Differences};
 use seam_limiter::JointLimits;
 
 /// Servo period of the tests (250 Hz).
@@ -17,46 +18,17 @@ pub const JOINT: JointLimits = JointLimits {
 
 /// Finite differences of one DoF's position sequence: (v, a, j) per sample from index 3.
 pub fn differences(p: &[f64], dt: f64) -> Vec<(f64, f64, f64)> {
-    let mut out = Vec::new();
-    for k in 3..p.len() {
-        let v = |i: usize| (p[i] - p[i - 1]) / dt;
-        let a = |i: usize| (v(i) - v(i - 1)) / dt;
-        let j = (a(k) - a(k - 1)) / dt;
-        out.push((v(k), a(k), j));
-    }
-    out
-}
-
-/// Rounding tolerance of the k-th difference at position magnitude `p` (see the README).
-pub fn tol(limit: f64, p: f64, dt: f64, k: i32) -> f64 {
-    1e-9 * limit + 16.0 * f64::EPSILON * (p.abs() + 1.0) / dt.powi(k)
+    let mut diff = Differences::new();
+    p.iter()
+        .filter_map(|x| diff.push(*x, dt))
+        .map(|d| (d.v, d.a, d.j))
+        .collect()
 }
 
 /// Checks every limit on the backward differences of `p` (which starts with the limiter's
 /// three history samples). Returns the first violation.
 pub fn check(l: &JointLimits, p: &[f64], dt: f64) -> Result<(), String> {
-    for (k, x) in p.iter().enumerate() {
-        if !x.is_finite() || *x < l.min || *x > l.max {
-            return Err(format!(
-                "sample {k}: position {x} outside [{}, {}]",
-                l.min, l.max
-            ));
-        }
-    }
-    let pm = p.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-    for (i, (v, a, j)) in differences(p, dt).into_iter().enumerate() {
-        let k = i + 3;
-        if v.abs() > l.vmax + tol(l.vmax, pm, dt, 1) {
-            return Err(format!("sample {k}: |v| = {v} > {}", l.vmax));
-        }
-        if a.abs() > l.amax + tol(l.amax, pm, dt, 2) {
-            return Err(format!("sample {k}: |a| = {a} > {}", l.amax));
-        }
-        if j.abs() > l.jmax + tol(l.jmax, pm, dt, 3) {
-            return Err(format!("sample {k}: |j| = {j} > {}", l.jmax));
-        }
-    }
-    Ok(())
+    first_violation(l, p, dt).map_or(Ok(()), |v| Err(v.to_string()))
 }
 
 /// RMS of the finite-difference jerk of `p[from..to]` (differences need 3 earlier samples).

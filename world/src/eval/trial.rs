@@ -5,6 +5,7 @@ use crate::sim::{run_observed, ChunkSource, Request, Response, SimOptions, SimRe
 use seam_controller::config::RobotConfig;
 use seam_controller::config::{Component, DelayMode, GroupConfig};
 use seam_controller::{Method, SafetyState};
+use seam_limiter::check::Differences;
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
     Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, LatencyShape, TaskKind,
@@ -242,29 +243,30 @@ pub struct Trial {
 /// The RMS translational jerk of one hand from its positions at the servo period.
 #[derive(Clone, Copy, Debug, Default)]
 struct HandJerk {
-    last: [[f64; 3]; 3],
-    seen: u32,
+    axes: [Differences; 3],
     sum_sq: f64,
     n: u64,
 }
 
 impl HandJerk {
     fn push(&mut self, p: [f64; 3], dt: f64) {
-        if self.seen >= 3 {
-            let [a, b, c] = self.last;
-            let j: f64 = (0..3)
-                .map(|i| ((p[i] - 3.0 * c[i] + 3.0 * b[i] - a[i]) / (dt * dt * dt)).powi(2))
-                .sum();
-            self.sum_sq += j;
+        let mut sum_sq = 0.0;
+        let mut known = true;
+        for (axis, x) in self.axes.iter_mut().zip(p) {
+            match axis.push(x, dt) {
+                Some(d) => sum_sq += d.j.powi(2),
+                None => known = false,
+            }
+        }
+        if known {
+            self.sum_sq += sum_sq;
             self.n += 1;
         }
-        self.last = [self.last[1], self.last[2], p];
-        self.seen = self.seen.saturating_add(1);
     }
 
     /// Differences do not span a stop or a fault.
     fn restart(&mut self) {
-        self.seen = 0;
+        self.axes.iter_mut().for_each(Differences::restart);
     }
 
     fn rms(&self) -> f64 {
