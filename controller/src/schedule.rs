@@ -21,17 +21,6 @@
 //! the older plan only in its own delay region: chunk n+1 matches a plan that is no longer
 //! executed, and the seam is as large as with `async`. [`Pipeline`] chooses what to do:
 //!
-//! - [`Pipeline::InForce`]: the literal scheme: commit to the plan in force, switch to every
-//!   chunk.
-//! - [`Pipeline::Expected`]: commit to the plan as it is expected to stand once the chunks in
-//!   flight are switched in: the latest in-flight request's committed plan weighted by its
-//!   weights, the plan in force for the rest (the part of that chunk the controller cannot
-//!   know).
-//! - [`Pipeline::Committed`]: as `Expected`, and while requests overlap the weights are 1 up
-//!   to d_est + s instead of d_est, so that the frames an in-flight chunk will execute are
-//!   known when the next request goes out. The executed trajectory is then the committed
-//!   plan only: the policy's own frames reach the robot two requests later, blended in by
-//!   the controller.
 //! - [`Pipeline::Conditioned`] (the default): commit to the plan in force and switch only to
 //!   chunks whose request committed to the plan in force at arrival. Another chunk is not
 //!   executed (counted as `skipped`, answered as superseded) while a request committed to
@@ -39,14 +28,16 @@
 //!   runs out); otherwise it is switched in as usual. Requests still go out every s frames;
 //!   with two in flight every other chunk is executed (for s frames more each) and the
 //!   others cover the loss of one.
+//! - [`Pipeline::InForce`]: commit to the plan in force and switch to every chunk, for a
+//!   policy server that composes the prior itself (request ids are consecutive; it knows the
+//!   chunks it sent and when they arrive, and can lay them over the plan from their arrival
+//!   on): `Conditioned` would skip the very chunks it composed for.
 //!
 //! The controller-side methods ignore the choice: `sync` has one request in flight by
 //! construction, `async` and `async+blend` execute every chunk.
 //!
-//! A policy server that composes the prior itself (request ids are consecutive; it knows the
-//! chunks it sent and when they arrive, and can lay them over the plan from their arrival
-//! on) should run with `InForce`: `Conditioned` would skip the very chunks it composed for.
-//! `tests/schedule_pipeline.rs` measures every choice.
+//! `tests/schedule_pipeline.rs` measures both, and `docs/design.md` ("Requests in flight")
+//! the schemes that were measured and not kept.
 
 use crate::align::{switch_frame, AlignBounds, AlignError};
 use crate::config::{RobotConfig, MAX_DOF, MAX_H};
@@ -71,10 +62,6 @@ pub use seam_link_protocol::Method;
 pub enum Pipeline {
     /// Commit to the plan in force; switch to every chunk.
     InForce,
-    /// Commit to the plan expected once the chunks in flight are switched in.
-    Expected,
-    /// `Expected`, with the frames in-flight chunks will execute committed as well.
-    Committed,
     /// Commit to the plan in force; switch only to chunks conditioned on the plan in force
     /// while one is expected in time.
     #[default]
@@ -82,21 +69,14 @@ pub enum Pipeline {
 }
 
 impl Pipeline {
-    /// All four.
-    pub const ALL: [Pipeline; 4] = [
-        Pipeline::InForce,
-        Pipeline::Expected,
-        Pipeline::Committed,
-        Pipeline::Conditioned,
-    ];
+    /// Both.
+    pub const ALL: [Pipeline; 2] = [Pipeline::InForce, Pipeline::Conditioned];
 
     /// Lower-case name (`in-force`).
     #[must_use]
     pub const fn as_str(self) -> &'static str {
         match self {
             Pipeline::InForce => "in-force",
-            Pipeline::Expected => "expected",
-            Pipeline::Committed => "committed",
             Pipeline::Conditioned => "conditioned",
         }
     }
@@ -105,20 +85,6 @@ impl Pipeline {
     #[must_use]
     pub fn from_name(s: &str) -> Option<Pipeline> {
         Pipeline::ALL.into_iter().find(|p| p.as_str() == s)
-    }
-
-    /// `true` if a request's plan is composed from the latest in-flight request's plan.
-    const fn composes(self) -> bool {
-        matches!(self, Pipeline::Expected | Pipeline::Committed)
-    }
-
-    /// The frames a request commits with weight 1 (where its schedule starts to fall).
-    const fn commit_start(self, d_est: usize, s: usize) -> usize {
-        if matches!(self, Pipeline::Committed) && d_est > s {
-            d_est + s
-        } else {
-            d_est
-        }
     }
 }
 
@@ -279,16 +245,6 @@ struct Pending {
     t_obs: Instant,
 }
 
-/// The plan sent with the latest request.
-#[derive(Clone, Copy, Debug, PartialEq)]
-struct Sent {
-    id: u32,
-    t_obs: Instant,
-    frames: usize,
-    /// The weights its chunk is expected to honour the plan with.
-    weights: Weights,
-}
-
 /// The scheduler: chunk ring, weights, alignment, delay estimate, requests.
 #[derive(Debug)]
 pub struct Scheduler {
@@ -300,14 +256,7 @@ pub struct Scheduler {
     /// The weights of the request being handed out: `upstream`, its ramp ending where the
     /// committed plan does.
     request_weights: Weights,
-    /// The weights an in-flight chunk is expected to honour its plan with (the upstream
-    /// weights, a `step` replaced by the `linear` ramp of the same start: a prefix-conditioned
-    /// chunk continues smoothly from its prefix).
-    estimate: Option<Weights>,
     pending: heapless::Vec<Pending, MAX_IN_FLIGHT>,
-    sent: Option<Sent>,
-    /// The plan sent with the previous request, while the next one is composed.
-    prev_buf: [f32; MAX_H * MAX_DOF],
     delay: DelayEstimator,
     in_flight: InFlightTable<MAX_IN_FLIGHT>,
     bounds: AlignBounds,
@@ -343,7 +292,6 @@ impl Scheduler {
     #[must_use]
     pub fn with_pipeline(config: &RobotConfig, method: Method, pipeline: Pipeline) -> Scheduler {
         let (h, s, d_est) = (config.h, config.s, config.d_est);
-        let start = pipeline.commit_start(d_est, s);
         let mut min = [0.0f32; MAX_DOF];
         let mut max = [0.0f32; MAX_DOF];
         for j in config.joints() {
@@ -358,14 +306,9 @@ impl Scheduler {
             pipeline,
             ring: ChunkRing::new(),
             blend: Weights::new(Schedule::Linear, h, s, d_est),
-            upstream: method.schedule().map(|sch| Weights::new(sch, h, s, start)),
-            request_weights: Weights::new(Schedule::Ones, h, s, start),
-            estimate: method
-                .schedule()
-                .map(|sch| Weights::new(estimate_schedule(sch), h, s, start)),
+            upstream: method.schedule().map(|sch| Weights::new(sch, h, s, d_est)),
+            request_weights: Weights::new(Schedule::Ones, h, s, d_est),
             pending: heapless::Vec::new(),
-            sent: None,
-            prev_buf: [0.0; MAX_H * MAX_DOF],
             delay: DelayEstimator::new(
                 config.delay_mode,
                 d_est,
@@ -445,7 +388,6 @@ impl Scheduler {
             .saturating_add(self.in_flight.len() as u32);
         self.in_flight.clear();
         self.pending.clear();
-        self.sent = None;
         self.sync_pending = false;
         self.next_request = Some(now);
         self.request_ready = None;
@@ -576,11 +518,6 @@ impl Scheduler {
         }
         let id = self.next_id;
         self.next_id = self.next_id.wrapping_add(1).max(1);
-        // Compose from the latest request's plan while its chunk is still to come.
-        let compose = self.pipeline.composes()
-            && self
-                .sent
-                .is_some_and(|s| self.pending.last().is_some_and(|p| p.id == s.id));
         let before = self.in_flight.evicted;
         self.in_flight.insert(InFlight {
             id,
@@ -601,72 +538,38 @@ impl Scheduler {
             .saturating_add(self.in_flight.evicted - before);
         self.sync_pending = self.method == Method::Sync;
         self.counters.requests = self.counters.requests.saturating_add(1);
-        self.fill_committed_plan(id, now, compose);
+        self.fill_committed_plan(now);
         self.request_ready = Some((id, now));
     }
 
     /// The committed plan over frames [0, H − s) of a chunk observed at `t_obs`, as far as
-    /// the plan in force (or, when composing, the previous request's plan) reaches.
-    ///
-    /// Composed frames are the chunk the previous request is expected to bring:
-    /// w(x)·sent(x) + (1 − w(x))·plan(x) with x its frame index and w its estimate weights.
-    fn fill_committed_plan(&mut self, id: u32, t_obs: Instant, compose: bool) {
-        let dof = self.dof;
-        let prev = if compose { self.sent } else { None };
-        if let Some(p) = prev {
-            let n = (p.frames * dof).min(self.plan_buf.len());
-            if let (Some(dst), Some(src)) = (self.prev_buf.get_mut(..n), self.plan_buf.get(..n)) {
-                dst.copy_from_slice(src);
-            }
-        }
+    /// the plan in force reaches.
+    fn fill_committed_plan(&mut self, t_obs: Instant) {
         self.plan_frames = 0;
-        self.sent = None;
-        let Some(estimate) = self.estimate else {
+        if self.upstream.is_none() {
+            return;
+        }
+        let Some(plan) = self.ring.active() else {
             return;
         };
-        let plan = self.ring.active();
+        let dof = self.dof;
         let overlap = self.bounds.h.saturating_sub(self.bounds.s);
-        let frame_us = self.frame_us() as f64;
-        let x_plan = plan.map(|p| self.plan_x(p, t_obs));
-        let x_prev = prev.map(|p| (t_obs - p.t_obs).as_micros() as f64 / frame_us);
+        let x0 = self.plan_x(plan, t_obs);
         let mut frames = 0;
         for i in 0..overlap {
-            let xa = x_plan
-                .map(|x| x + i as f64)
-                .filter(|x| plan.is_some_and(|p| *x <= p.last_index()));
-            let xp = prev.zip(x_prev).and_then(|(p, x)| {
-                let x = x + i as f64;
-                (x >= 0.0 && x <= p.frames.saturating_sub(1) as f64)
-                    .then(|| (x, f64::from(p.weights.at(x))))
-            });
-            if xa.is_none() && xp.is_none() {
+            let x = x0 + i as f64;
+            if x > plan.last_index() {
                 break;
             }
             let Some(row) = self.plan_buf.get_mut(i * dof..(i + 1) * dof) else {
                 break;
             };
             for (d, v) in row.iter_mut().enumerate() {
-                let a = plan.zip(xa).map(|(p, x)| p.sample(d, x));
-                let e = xp.map(|(x, w)| (sample_frames(&self.prev_buf, dof, x, d), w));
-                *v = match (e, a) {
-                    (Some((e, w)), Some(a)) => w * e + (1.0 - w) * a,
-                    (Some((e, _)), None) => e,
-                    (None, Some(a)) => a,
-                    (None, None) => 0.0,
-                } as f32;
+                *v = plan.sample(d, x) as f32;
             }
             frames = i + 1;
         }
         self.plan_frames = frames;
-        if frames > 0 {
-            self.sent = Some(Sent {
-                id,
-                t_obs,
-                frames,
-                // The weights go out tapered to the plan's length (see `take_request`).
-                weights: estimate.ending_at(frames),
-            });
-        }
     }
 
     /// `true` if a request committed to `active` is still expected in time: by
@@ -784,12 +687,8 @@ impl Scheduler {
         {
             let d = self.delay.d_est();
             self.blend.update_d_est(d);
-            let start = self.pipeline.commit_start(d, self.bounds.s);
             if let Some(w) = self.upstream.as_mut() {
-                w.update_d_est(start);
-            }
-            if let Some(w) = self.estimate.as_mut() {
-                w.update_d_est(start);
+                w.update_d_est(d);
             }
         }
         let k = k.map_err(ChunkError::Align)?;
@@ -844,29 +743,6 @@ enum Refusal {
 impl From<ChunkError> for Refusal {
     fn from(e: ChunkError) -> Self {
         Refusal::Error(e)
-    }
-}
-
-/// The schedule an in-flight chunk is expected to follow its plan with: its own, except that
-/// a hard prefix (`step`) is continued smoothly (`linear` of the same start).
-const fn estimate_schedule(s: Schedule) -> Schedule {
-    match s {
-        Schedule::Step => Schedule::Linear,
-        other => other,
-    }
-}
-
-/// Frame-major `buf` (`dof` values per frame) of DoF `d` at fractional frame `x`, linearly
-/// interpolated between frames.
-fn sample_frames(buf: &[f32], dof: usize, x: f64, d: usize) -> f64 {
-    let at = |i: usize| f64::from(buf.get(i * dof + d).copied().unwrap_or(0.0));
-    let x = if x.is_nan() { 0.0 } else { x.max(0.0) };
-    let i = x as usize;
-    let f = x - i as f64;
-    if f <= 0.0 {
-        at(i)
-    } else {
-        (1.0 - f) * at(i) + f * at(i + 1)
     }
 }
 
@@ -1196,62 +1072,6 @@ mod tests {
             assert!(offer(&mut s, 1_140, r2.0, r2.1, &f).is_ok(), "{m}");
             assert_eq!(s.counters().skipped, 0);
         }
-    }
-
-    #[test]
-    fn expected_plan_is_the_in_flight_chunk_as_committed() {
-        let c = cfg();
-        let dof = c.dof();
-        let ramp: heapless::Vec<f32, { MAX_H * MAX_DOF }> =
-            (0..c.h * dof).map(|i| (i / dof) as f32 * 0.01).collect();
-        let flat = frames(0.4, dof, c.h);
-        let plan_at = |p: Pipeline, i: usize| {
-            let mut s = Scheduler::with_pipeline(&c, Method::Simple, p);
-            let r1 = request(&mut s, Instant::from_millis(0));
-            let _r2 = request(&mut s, Instant::from_millis(400));
-            let r3 = request(&mut s, Instant::from_millis(800));
-            assert!(offer(&mut s, 700, r1.0, r1.1, &ramp).is_ok());
-            // Request 4 commits to chunk 1 (frames 12..23 of the ramp); chunk 3 (flat) is
-            // switched in before request 5 goes out while chunk 4 is still in flight.
-            let _r4 = request(&mut s, Instant::from_millis(1_200));
-            assert!(offer(&mut s, 1_500, r3.0, r3.1, &flat).is_ok());
-            s.poll(Instant::from_millis(1_600), true);
-            let r = s.take_request().unwrap();
-            r.plan[i * dof]
-        };
-        // Request 4's plan reached 12 frames, so its ramp ended there.
-        let w = Weights::new(Schedule::Linear, c.h, c.s, c.d_est).ending_at(12);
-        for i in [0, 3, 5, 7, 8, 12] {
-            let x = i + 4; // frame of chunk 4
-            let want = if x < 12 {
-                let committed = 0.01 * (12 + x) as f32;
-                w.get(x) * committed + (1.0 - w.get(x)) * 0.4
-            } else {
-                0.4
-            };
-            let got = plan_at(Pipeline::Expected, i);
-            assert!((got - want).abs() < 1e-5, "frame {i}: {got} vs {want}");
-            assert!((plan_at(Pipeline::InForce, i) - 0.4).abs() < 1e-5);
-        }
-    }
-
-    #[test]
-    fn committed_weights_cover_the_in_flight_window() {
-        let c = cfg();
-        let mut s = Scheduler::with_pipeline(&c, Method::Train, Pipeline::Committed);
-        s.poll(Instant::from_millis(0), true);
-        let r = s.take_request().unwrap();
-        assert_eq!(r.d_est, c.d_est);
-        assert_eq!(r.weights[..c.d_est + c.s], [1.0; 12]);
-        assert_eq!(r.weights[c.d_est + c.s], 0.0);
-        // One in flight (s ≥ d_est): the paper's weights.
-        let mut one = c;
-        one.s = 8;
-        let mut s = Scheduler::with_pipeline(&one, Method::Train, Pipeline::Committed);
-        s.poll(Instant::from_millis(0), true);
-        let r = s.take_request().unwrap();
-        assert_eq!(r.weights[..8], [1.0; 8]);
-        assert_eq!(r.weights[8], 0.0);
     }
 
     #[test]

@@ -504,7 +504,7 @@ fn pipelines_compared() {
         for p in Pipeline::ALL {
             cases.push((p.as_str(), Case::new(m, p)));
         }
-        for p in [Pipeline::InForce, Pipeline::Conditioned] {
+        for p in Pipeline::ALL {
             let c = Case {
                 policy: Policy::Composing,
                 ..Case::new(m, p)
@@ -531,7 +531,6 @@ fn pipelines_compared() {
         assert!(cond.jump_max < 0.8 * in_force.jump_max, "{m}");
         assert!(cond.skipped > 0, "{m}: nothing skipped");
         assert_eq!(cond.exhausted, in_force.exhausted, "{m}: the plan ran out");
-        assert!(get(Pipeline::Expected).seam_mean() <= 1.05 * in_force.seam_mean());
     }
 }
 
@@ -572,8 +571,6 @@ fn pipelines_against_an_unforeseen_truth() {
             let j = Pipeline::ALL.iter().position(|q| *q == p).unwrap();
             st[2 + i * per + j]
         };
-        // Committing the in-flight windows executes the oldest predictions.
-        assert!(get(Pipeline::Committed).tracking() > get(Pipeline::Conditioned).tracking());
         // Executing each chunk for 2s frames instead of s costs some tracking, boundedly.
         assert!(get(Pipeline::Conditioned).tracking() < 1.15 * get(Pipeline::InForce).tracking());
     }
