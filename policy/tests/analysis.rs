@@ -198,12 +198,17 @@ fn reference_pairs_carry_the_committed_plan() {
     // where the next A starts (its frame 0 is drawn around that state).
     let next_a0 = &pairs[4].a[..dof];
     let prev_s = &pairs[0].a[4 * dof..5 * dof];
+    // Relative to each DoF's range (radians for the joints, percent for the grippers).
     let gap = next_a0
         .iter()
         .zip(prev_s)
-        .map(|(x, y)| (x - y).abs())
+        .zip(p.config().ranges())
+        .map(|((x, y), (lo, hi))| (x - y).abs() / (hi - lo))
         .fold(0.0, f64::max);
-    assert!(gap < 0.1, "frame 0 drifted {gap} from the observed state");
+    assert!(
+        gap < 0.02,
+        "frame 0 drifted {gap} of its range from the observed state"
+    );
 }
 
 #[test]

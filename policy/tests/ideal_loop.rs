@@ -8,6 +8,7 @@
 use seam_policy::chunk::{ChunkRequest, DenoiseMethod};
 use seam_policy::model::{ModelConfig, ReferencePolicy};
 
+/// Every figure is a fraction of the DoF's range.
 struct Run {
     /// Largest |frame j − frame j−1| over every chunk and DoF.
     max_step: f64,
@@ -50,13 +51,17 @@ fn run(method: DenoiseMethod, steps: usize, seed: u64, chunks: u64) -> Run {
         let c = p.respond(&req, seed * 1000 + n).unwrap();
         for j in 0..h {
             for (k, &(lo, hi)) in ranges.iter().enumerate() {
+                // Every measure is a fraction of the DoF's range (rad or percent).
+                let span = hi - lo;
                 let x = c.get(j, k).unwrap();
-                r.max_outside = r.max_outside.max(lo - x).max(x - hi);
+                r.max_outside = r.max_outside.max((lo - x) / span).max((x - hi) / span);
                 if j > 0 {
-                    r.max_step = r.max_step.max((x - c.get(j - 1, k).unwrap()).abs());
+                    let step = (x - c.get(j - 1, k).unwrap()).abs() / span;
+                    r.max_step = r.max_step.max(step);
                 }
                 if !first && j < d {
-                    r.max_delay_error = r.max_delay_error.max((x - prefix[j * dof + k]).abs());
+                    let e = (x - prefix[j * dof + k]).abs() / span;
+                    r.max_delay_error = r.max_delay_error.max(e);
                 }
             }
         }
@@ -90,12 +95,12 @@ fn chunks_stay_in_range_and_smooth_in_a_closed_loop() {
                 r.max_step
             );
             assert!(
-                r.max_outside <= 0.05,
+                r.max_outside <= 0.01,
                 "{method:?} seed {seed}: {} outside the range",
                 r.max_outside
             );
             assert!(
-                r.max_delay_error <= 0.1,
+                r.max_delay_error <= 0.02,
                 "{method:?} seed {seed}: delay-region error {}",
                 r.max_delay_error
             );

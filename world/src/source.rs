@@ -21,8 +21,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
 use seam_policy::{
-    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, DofGroup, ModeConfig, ModelConfig,
-    ReferencePolicy, RespondError,
+    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, ModelConfig, ReferencePolicy,
+    RespondError,
 };
 
 #[derive(Clone, Debug)]
@@ -163,37 +163,6 @@ impl ChunkSource for ScriptedChunks {
 /// Euler steps of the reference policy unless told otherwise.
 pub const DEFAULT_STEPS: usize = 10;
 
-/// The reference model for `robot`: one DoF group per joint, with the joint's position range
-/// (so the model's goals and samples lie within its limits), a kernel amplitude of 1.5 % of
-/// the range, the frames and frame period of the robot, and the three modes and motion
-/// parameters of [`ModelConfig::default_robot`].
-#[must_use]
-pub fn model_config(robot: &RobotConfig) -> ModelConfig {
-    let base = ModelConfig::default_robot();
-    let groups: Vec<DofGroup> = robot
-        .joints()
-        .map(|j| {
-            let l = j.joint.limits;
-            DofGroup {
-                name: j.joint.name.as_str().to_string(),
-                dof: 1,
-                lower: l.min,
-                upper: l.max,
-                amplitude: 0.015 * (l.max - l.min),
-            }
-        })
-        .collect();
-    let dof = groups.len();
-    let modes = ModeConfig::default_modes(dof);
-    ModelConfig {
-        frames: robot.h,
-        frame_period_us: robot.frame_period_us(),
-        groups,
-        modes,
-        ..base
-    }
-}
-
 /// The policy's delay model for `robot`: [`DelayConfig::default`] with the median
 /// inference time set so that the median end-to-end delay is d_est frames.
 #[must_use]
@@ -233,7 +202,7 @@ impl ReferenceChunks {
     /// # Errors
     /// A message if the model or the delay model refuses the configuration.
     pub fn new(robot: &RobotConfig, seed: u64, steps: usize) -> Result<Self, String> {
-        let policy = ReferencePolicy::new(model_config(robot), steps)
+        let policy = ReferencePolicy::new(ModelConfig::for_robot(robot), steps)
             .map_err(|e| format!("reference model: {e}"))?;
         let delay =
             DelayModel::new(delay_config(robot), seed).map_err(|e| format!("delay model: {e}"))?;
