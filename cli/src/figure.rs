@@ -1013,92 +1013,6 @@ pub fn esc(s: &str) -> String {
     o
 }
 
-/// Checks that `svg` is a well-formed tag tree: every element closed in order, quotes
-/// balanced, a single `<svg>` root. Returns the element names in document order.
-///
-/// # Errors
-/// What is unbalanced, with the byte offset.
-pub fn check_well_formed(svg: &str) -> Result<Vec<String>, String> {
-    let b = svg.as_bytes();
-    let mut i = 0;
-    let mut stack: Vec<String> = Vec::new();
-    let mut names = Vec::new();
-    let mut roots = 0;
-    while let Some(off) = svg[i..].find('<') {
-        let start = i + off;
-        if svg[start..].starts_with("<?") {
-            i = start
-                + svg[start..]
-                    .find("?>")
-                    .ok_or(format!("unclosed <? at {start}"))?
-                + 2;
-            continue;
-        }
-        if svg[start..].starts_with("<!--") {
-            i = start
-                + svg[start..]
-                    .find("-->")
-                    .ok_or(format!("unclosed comment at {start}"))?
-                + 3;
-            continue;
-        }
-        // Find the tag end, skipping quoted attribute values.
-        let mut j = start + 1;
-        let mut quote: Option<u8> = None;
-        while j < b.len() {
-            match (quote, b[j]) {
-                (None, b'"' | b'\'') => quote = Some(b[j]),
-                (Some(q), c) if c == q => quote = None,
-                (None, b'<') => return Err(format!("'<' inside tag at {j}")),
-                (None, b'>') => break,
-                _ => {}
-            }
-            j += 1;
-        }
-        if j >= b.len() {
-            return Err(format!("unterminated tag at {start}"));
-        }
-        let inner = &svg[start + 1..j];
-        if let Some(name) = inner.strip_prefix('/') {
-            let name = name.trim();
-            match stack.pop() {
-                Some(open) if open == name => {}
-                Some(open) => return Err(format!("</{name}> closes <{open}> at {start}")),
-                None => return Err(format!("</{name}> without an open element at {start}")),
-            }
-        } else {
-            let self_close = inner.ends_with('/');
-            let name: String = inner
-                .trim_end_matches('/')
-                .split(|c: char| c.is_whitespace())
-                .next()
-                .unwrap_or("")
-                .to_string();
-            if name.is_empty() {
-                return Err(format!("empty tag name at {start}"));
-            }
-            if stack.is_empty() {
-                roots += 1;
-                if name != "svg" || roots > 1 {
-                    return Err(format!("unexpected root element <{name}> at {start}"));
-                }
-            }
-            names.push(name.clone());
-            if !self_close {
-                stack.push(name);
-            }
-        }
-        i = j + 1;
-    }
-    if let Some(open) = stack.pop() {
-        return Err(format!("<{open}> never closed"));
-    }
-    if roots != 1 {
-        return Err("no <svg> root".to_string());
-    }
-    Ok(names)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1154,8 +1068,9 @@ mod tests {
             .panel(Panel::lines("torso").line("async", &[(1.0, 1.0)]))
             .panel(Panel::bars("jerk", &["a", "b"]).bar_series("async", &[1.0, -2.0]))
             .render();
-        let names = check_well_formed(&svg).unwrap();
-        assert!(names.iter().filter(|n| *n == "g").count() >= 3);
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        assert!(doc.root_element().has_tag_name("svg"));
+        assert!(doc.descendants().filter(|n| n.has_tag_name("g")).count() >= 3);
         // NaN breaks "async" into a lone point (drawn as marker) and a 2-point line.
         assert_eq!(
             svg.matches(r#"class="series" data-name="async""#).count(),
@@ -1185,7 +1100,7 @@ mod tests {
                 &[(0.4, 0.6), (f64::NAN, 0.9)],
             ))
             .render();
-        check_well_formed(&svg).unwrap();
+        roxmltree::Document::parse(&svg).unwrap();
         // The finite interval is drawn, the one with a NaN end is not.
         assert_eq!(svg.matches(r#"class="whisker""#).count(), 1);
         assert!(svg.contains("95 % interval 0.4 to 0.6"));
@@ -1203,20 +1118,10 @@ mod tests {
             )
             .panel(Panel::lines("b").line("x", &[(0.0, 0.0), (1.0, 2.0)]));
         let svg = f.render();
-        check_well_formed(&svg).unwrap();
+        roxmltree::Document::parse(&svg).unwrap();
         assert_eq!(svg.matches(r#"class="legend-label""#).count(), 2);
         assert!(!svg.contains(r#"class="legend""#));
         assert!(svg.contains(r##"stroke="#000000""##));
         assert_eq!(f.len(), 2);
-    }
-
-    #[test]
-    fn checker_rejects_broken_documents() {
-        assert!(check_well_formed("<svg><g></svg>").is_err());
-        assert!(check_well_formed("<svg><g/></svg><svg/>").is_err());
-        assert!(check_well_formed("<svg a=\"<\"/>").is_ok());
-        assert!(check_well_formed("<svg").is_err());
-        assert!(check_well_formed("<g/>").is_err());
-        assert!(check_well_formed("text").is_err());
     }
 }

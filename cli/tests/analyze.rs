@@ -1,11 +1,12 @@
 //! `seam analyze`: the JSON-lines pair format (round trip, clear errors), the files and the
 //! figure it writes, determinism per seed.
 
+mod common;
+use common::check_well_formed;
 use seam_cli::analyze::{
     errors_csv, figure, pair_to_json, parse_pairs, reference_jsonl, run_reference, summary_csv,
     table, to_json, ReferenceSpec, Source,
 };
-use seam_cli::figure::check_well_formed;
 use seam_policy::analysis::analyze_pairs;
 use std::path::PathBuf;
 use std::process::Command;

@@ -1,11 +1,12 @@
 //! Closed-loop task evaluation (`seam eval`): determinism, limits on the CAN output for
 //! every task and method, scores that can fail, and the outputs.
 
+mod common;
+use common::check_well_formed;
 use seam_cli::eval::{
     body_from_config, plots, run_all, run_trial, specs, summarise, table, trial_seed, PrefixSource,
     TrialRecord, TrialSpec,
 };
-use seam_cli::figure::check_well_formed;
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
 use seam_policy::{Body, TaskKind};
