@@ -29,8 +29,9 @@ trap 'rm -rf "$venv"' EXIT
 
 python3 -m venv "$venv" || { echo "run_tests.sh: python3 -m venv failed (install python3-venv)" >&2; exit 2; }
 py="$venv/bin/python"
-if ! "$py" -m pip install --quiet --disable-pip-version-check numpy; then
-    echo "run_tests.sh: could not install numpy into the venv (no registry access or pip cache?)" >&2
+# numpy for the client; mcap (an independent reader of the format) for the recording test.
+if ! "$py" -m pip install --quiet --disable-pip-version-check numpy mcap; then
+    echo "run_tests.sh: could not install numpy and mcap into the venv (no registry access or pip cache?)" >&2
     exit 2
 fi
 if ! "$py" -m pip install --quiet --disable-pip-version-check "$here"; then

@@ -62,6 +62,19 @@ enum Command {
         /// operator's fault reset.
         #[arg(long)]
         fault: Vec<String>,
+        /// Record the session to an MCAP file for `seam replay` and for people (Foxglove);
+        /// with `all`, the method name is inserted before the extension.
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
+    /// Replay a recorded session into a new controller in virtual time and compare every
+    /// frame and datagram it sends with the recording, bit for bit.
+    Replay {
+        /// The recording (`seam sim --record`, `seam run --record`).
+        file: PathBuf,
+        /// The link key file of a session recorded on a real link.
+        #[arg(long)]
+        key: Option<PathBuf>,
     },
     /// The daemon: the controller in a real-time loop (SocketCAN or simulated drives).
     Run(seam_daemon::Args),
@@ -121,7 +134,7 @@ fn log_path(base: &std::path::Path, method: Method, many: bool) -> PathBuf {
     if !many {
         return base.to_path_buf();
     }
-    let stem = base.file_stem().and_then(|s| s.to_str()).unwrap_or("can");
+    let stem = base.file_stem().and_then(|s| s.to_str()).unwrap_or("seam");
     let ext = base.extension().and_then(|s| s.to_str()).unwrap_or("log");
     base.with_file_name(format!("{stem}.{}.{ext}", method.as_str()))
 }
@@ -164,6 +177,7 @@ fn main() -> ExitCode {
             source,
             loss,
             fault,
+            record,
         } => (|| {
             let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
             let ms = methods(&method)?;
@@ -187,6 +201,7 @@ fn main() -> ExitCode {
             for m in &ms {
                 let mut opts = SimOptions::new(*m, seconds, seed);
                 opts.can_log = can_log.is_some();
+                opts.record = record.is_some();
                 opts.net.loss = loss;
                 opts.faults.clone_from(&faults);
                 let mut source: Box<dyn seam_world::sim::ChunkSource> = match kind {
@@ -199,6 +214,9 @@ fn main() -> ExitCode {
                 if let (Some(base), Some(text)) = (&can_log, &out.can_log) {
                     let p = log_path(base, *m, ms.len() > 1);
                     std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+                }
+                if let (Some(base), Some(session)) = (&record, &out.recording) {
+                    seam_world::record::write_file(session, &log_path(base, *m, ms.len() > 1))?;
                 }
                 reports.push(out.report);
             }
@@ -216,6 +234,20 @@ fn main() -> ExitCode {
                     c.dof(), seconds, c.servo_hz, c.frame_hz, c.h, c.s, c.d_est, kind.as_str(),
                     sim_table(&reports)
                 ))
+            }
+        })(),
+        Command::Replay { file, key } => (|| {
+            let session = seam_world::record::read_file(&file)?;
+            let key = key.map(|k| seam_daemon::read_key(&k)).transpose()?;
+            let r = seam_world::record::replay(&session, key)?;
+            match r.difference {
+                None => emit(&format!(
+                    "{}: identical ({} node calls, {} frames and datagrams compared)\n",
+                    file.display(),
+                    r.steps,
+                    r.outputs
+                )),
+                Some(d) => Err(format!("{}: differs at {d}", file.display())),
             }
         })(),
         Command::Run(a) => seam_daemon::main(a),

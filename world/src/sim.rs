@@ -42,6 +42,7 @@ use serde::Serialize;
 use crate::drives::drive_config;
 use crate::faults::{Fault, FaultKind};
 use crate::linked::{sim_key, HostStats, NetConfig, NetStats, Network, PolicyHost, Toward};
+use crate::record::{self, Description, Recording, Session, StepKind, Taped};
 
 pub use seam_controller::node::Call;
 
@@ -155,6 +156,9 @@ pub struct SimOptions {
     /// Changes the simulated drive of a DoF before the run (another device type, drive
     /// modes or shipped mapping), called with the DoF index.
     pub drive_setup: Option<fn(usize, &mut DriveConfig)>,
+    /// Record the session ([`crate::record`]): every I/O call of the node, for replay, and
+    /// the channels for people.
+    pub record: bool,
 }
 
 impl SimOptions {
@@ -173,6 +177,7 @@ impl SimOptions {
             link_down: None,
             faults: Vec::new(),
             drive_setup: None,
+            record: false,
         }
     }
 }
@@ -338,6 +343,8 @@ pub struct SimOutcome {
     pub report: SimReport,
     /// The candump log, if asked for.
     pub can_log: Option<String>,
+    /// The recorded session, if asked for.
+    pub recording: Option<Session>,
 }
 
 /// The output state `out` less the reference's `r`, the reference's velocity and
@@ -613,23 +620,32 @@ pub fn run_observed(
         SimOutcome {
             report,
             can_log: None,
+            recording: None,
         }
     };
     // The link: one key per run; each side's entropy (handshake nonces, the first request
     // id) seeded from the run's seed, so the run stays a function of it.
     let key = sim_key(opts.seed);
     let entropy = |side: u64| ChaCha20Rng::seed_from_u64(opts.seed ^ side);
+    let mut node_entropy = Taped::new(entropy(0x0063_746c));
     let mut node = match Node::new(
         *config,
         opts.method,
         key.clone(),
         UplinkConfig::default(),
         start,
-        &mut entropy(0x0063_746c),
+        &mut node_entropy,
     ) {
         Ok(n) => n,
         Err(e) => return fail(e.to_string()),
     };
+    let mut recording = opts.record.then(|| Session {
+        description: Some(Description {
+            entropy: node_entropy.bytes,
+            ..record::describe_sim(config, opts.method, start, opts.seed)
+        }),
+        ..Session::default()
+    });
     let mut host = match PolicyHost::new(config, key, &opts.net, start, &mut entropy(0x0070_6f6c)) {
         Ok(h) => h,
         Err(e) => return fail(e),
@@ -752,7 +768,10 @@ pub fn run_observed(
                 FaultKind::Reset => {
                     let t = (now - start).as_secs_f64();
                     let estop = io.estop.is_some_and(|(a, b)| t >= a && t < b);
-                    let _ = node.reset_faults(now, estop);
+                    let done = node.reset_faults(now, estop);
+                    if let Some(session) = recording.as_mut() {
+                        session.operator(StepKind::ResetFaults { estop }, now, done);
+                    }
                 }
                 FaultKind::LinkDown { seconds } => {
                     io.net
@@ -763,7 +782,10 @@ pub fn run_observed(
         }
         if now >= end {
             let t0 = *stop_requested_at.get_or_insert_with(|| {
-                node.request_stop(now);
+                let done = node.request_stop(now);
+                if let Some(session) = recording.as_mut() {
+                    session.operator(StepKind::RequestStop, now, done);
+                }
                 now
             });
             let resting = !matches!(
@@ -796,7 +818,16 @@ pub fn run_observed(
         }
         io.now = now;
         io.tx.clear();
-        let state = node.poll(now, &mut io).state;
+        let state = match recording.as_mut() {
+            Some(session) => {
+                let mut rec = Recording::new(&mut io, StepKind::Poll, now);
+                let state = node.poll(now, &mut rec).state;
+                rec.finish(session);
+                session.tick(now, node.controller());
+                state
+            }
+            None => node.poll(now, &mut io).state,
+        };
         let net = &mut io.net;
         io.outbox.drain(|t, d| net.send(Toward::Policy, t, d));
         can_sent.fill(false);
@@ -987,6 +1018,7 @@ pub fn run_observed(
     SimOutcome {
         report,
         can_log: opts.can_log.then(|| world.log_text()),
+        recording,
     }
 }
 

@@ -1,0 +1,122 @@
+//! Recording and replay: a recorded session replays identically for every method and with
+//! faults and operator calls in it, a one-bit change is found and named, and the MCAP file
+//! round-trips the tape.
+
+use seam_controller::config::RobotConfig;
+use seam_controller::Method;
+use seam_world::faults::FaultSpec;
+use seam_world::record::{read_mcap, replay, write_mcap, Channel, Io, Session, StepKind};
+use seam_world::sim::{run, SimOptions};
+use seam_world::source::ScriptedChunks;
+use std::io::Cursor;
+
+fn recorded(method: Method, seconds: f64, seed: u64, faults: &[&str]) -> Session {
+    let config = RobotConfig::bimanual();
+    let mut opts = SimOptions::new(method, seconds, seed);
+    opts.record = true;
+    opts.faults = faults
+        .iter()
+        .map(|f| f.parse::<FaultSpec>().unwrap().resolve(&config).unwrap())
+        .collect();
+    let mut source = ScriptedChunks::new(&config, seed);
+    run(&config, &opts, &mut source).recording.unwrap()
+}
+
+#[test]
+fn every_method_replays_identically() {
+    for (i, m) in Method::ALL.into_iter().enumerate() {
+        let s = recorded(m, 3.0, 10 + i as u64, &[]);
+        let r = replay(&s, None).unwrap();
+        assert_eq!(r.difference, None, "{m}");
+        assert_eq!(r.steps, s.steps.len());
+        // Every servo period's RPDO1s and SYNCs, the requests, Status and Telemetry.
+        assert!(r.outputs > 20 * 700, "{m}: {} outputs", r.outputs);
+        let polls = s.steps.iter().filter(|x| x.kind == StepKind::Poll).count();
+        assert_eq!(s.count(Channel::Tick), polls, "{m}");
+        assert!(s.count(Channel::Chunk) > 0, "{m}: no chunk recorded");
+    }
+}
+
+#[test]
+fn faults_and_operator_calls_replay_identically() {
+    let s = recorded(
+        Method::AsyncBlend,
+        5.0,
+        3,
+        &[
+            "drive-fault@1.5:0:over-temperature",
+            "reset@3.0",
+            "frame-loss@0.5:0:0.05",
+        ],
+    );
+    assert!(s
+        .steps
+        .iter()
+        .any(|x| matches!(x.kind, StepKind::ResetFaults { .. })));
+    assert!(s.steps.iter().any(|x| x.kind == StepKind::RequestStop));
+    assert_eq!(replay(&s, None).unwrap().difference, None);
+}
+
+#[test]
+fn one_bit_changed_is_found_where_it_is() {
+    let s = recorded(Method::Infer, 2.0, 5, &[]);
+    // Flip the lowest bit of a data byte of the 300th CAN frame sent.
+    let mut altered = s.clone();
+    let mut seen = 0;
+    let mut at = None;
+    'find: for (i, step) in altered.steps.iter_mut().enumerate() {
+        for (j, io) in step.io.iter_mut().enumerate() {
+            if let Io::TxFrame { frame, .. } = io {
+                if !frame.data.is_empty() {
+                    seen += 1;
+                    if seen == 300 {
+                        frame.data[0] ^= 1;
+                        at = Some((i, j));
+                        break 'find;
+                    }
+                }
+            }
+        }
+    }
+    let (i, j) = at.unwrap();
+    let d = replay(&altered, None).unwrap().difference.unwrap();
+    assert_eq!((d.step, d.io), (i, j), "{d}");
+    assert!(d.what.contains("byte 0"), "{d}");
+    // An input changed by one bit makes the node's outputs differ somewhere after it.
+    let mut altered = s.clone();
+    let (i, j, _) = altered
+        .steps
+        .iter()
+        .enumerate()
+        .flat_map(|(i, st)| st.io.iter().enumerate().map(move |(j, io)| (i, j, io)))
+        .find(|(i, _, io)| *i > 100 && matches!(io, Io::RxDatagram { .. }))
+        .map(|(i, j, io)| (i, j, io.clone()))
+        .unwrap();
+    if let Io::RxDatagram { data, .. } = &mut altered.steps[i].io[j] {
+        let n = data.len() - 1;
+        data[n] ^= 0x80; // inside the MAC: the datagram is refused
+    }
+    let d = replay(&altered, None).unwrap().difference;
+    assert!(
+        d.is_some_and(|d| d.step >= i),
+        "a refused datagram changed nothing"
+    );
+}
+
+#[test]
+fn the_mcap_file_round_trips_the_tape() {
+    let s = recorded(Method::Train, 2.0, 7, &[]);
+    let mut buf = Cursor::new(Vec::new());
+    write_mcap(&s, &mut buf).unwrap();
+    let back = read_mcap(buf.get_ref()).unwrap();
+    assert_eq!(back.description, s.description);
+    assert_eq!(back.steps, s.steps);
+    assert_eq!(replay(&back, None).unwrap().difference, None);
+    // Same run, same tape (the writer's index records may come in another order).
+    let mut again = Cursor::new(Vec::new());
+    write_mcap(&recorded(Method::Train, 2.0, 7, &[]), &mut again).unwrap();
+    assert_eq!(read_mcap(again.get_ref()).unwrap().steps, s.steps);
+    // A truncated file is an error, not a panic.
+    let cut = &buf.get_ref()[..buf.get_ref().len() / 2];
+    assert!(read_mcap(cut).is_err());
+}
