@@ -520,6 +520,53 @@ fn a_policy_over_udp_gets_its_chunks_executed_within_limits() {
     assert_eq!(u(&s, "/link/transport/peer_changes"), 1);
 }
 
+/// A session of the daemon recorded with `--record` (a policy over UDP, the requested stop
+/// and the drives switched off at the end) replays into a new controller identically, frame
+/// for frame and datagram for datagram; without the key file it cannot be replayed.
+#[test]
+fn a_recorded_session_replays_identically() {
+    let config = RobotConfig::bimanual();
+    let scratch = Scratch::new("record");
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let daemon = format!("127.0.0.1:{port}");
+    let path = scratch.0.join("session.mcap");
+    let path_s = path.display().to_string();
+    let mut child = seam_run(
+        &scratch,
+        &format!("udp:{daemon}"),
+        &["--duration", "5", "--record", &path_s],
+    );
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(2)))
+        .unwrap();
+    let mut end = PolicyEnd::Udp { sock, daemon };
+    let run = run_policy(&mut child, &mut end, &config);
+    let s = summary(&child.wait_with_output().unwrap());
+    check_policy_run(&s, &run);
+    let replay = |key: bool| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_seam"));
+        c.args(["replay", &path_s]);
+        if key {
+            c.arg("--key").arg(scratch.key());
+        }
+        c.output().unwrap()
+    };
+    let out = replay(true);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains("identical"),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = replay(false);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--key"));
+}
+
 #[test]
 fn a_policy_over_serial_gets_its_chunks_executed_within_limits() {
     use serialport::{SerialPort, TTYPort};

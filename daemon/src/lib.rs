@@ -63,6 +63,7 @@ use seam_hal::embedded_can::Frame as _;
 use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanEStop, CanFrame, Clock, Duration, EStop, Instant};
 use seam_link_protocol::{Key, RejectReason, REJECT_REASONS};
+use seam_world::record::{tick_note, Description, Recorder, Recording, StepKind, Taped};
 use std::collections::VecDeque;
 use std::fmt;
 use std::net::SocketAddr;
@@ -102,6 +103,10 @@ pub struct Args {
     /// Write every CAN frame sent and received in candump format.
     #[arg(long)]
     pub can_log: Option<PathBuf>,
+    /// Record the session to an MCAP file: every I/O call of the controller, for `seam
+    /// replay FILE --key KEYFILE`, and channels for people (Foxglove).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// Try SCHED_FIFO and mlockall (a refusal is a warning).
     #[arg(long)]
     pub rt: bool,
@@ -623,7 +628,8 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         None => EStopInput::None,
     };
     let uplink_config = UplinkConfig::default();
-    let mut entropy = os_entropy()?;
+    let mut entropy = Taped::new(os_entropy()?);
+    let mut recorder = args.record.as_deref().map(Recorder::create).transpose()?;
     let can_log = match &args.can_log {
         Some(p) => {
             let names = bus_counters.iter().map(|b| b.name.clone()).collect();
@@ -697,6 +703,11 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let start = clock.now();
     let mut node = Node::new(config, method, key, uplink_config, start, &mut entropy)
         .map_err(|e| e.to_string())?;
+    let description = Description {
+        entropy: entropy.bytes,
+        ..Description::new(&config, method, start, "file".into(), "seam run")
+    };
+    let mut overruns_recorded = 0u32;
     let mut pacer = Pacer::new(start + period, period);
     let end = args
         .duration
@@ -732,7 +743,11 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         // A fault reset asked for (SIGUSR1): refused while the e-stop is asserted.
         if reset.swap(false, Ordering::Relaxed) {
             let asserted = io.estop.asserted(now);
-            if node.reset_faults(now, asserted) {
+            let done = node.reset_faults(now, asserted);
+            if let Some(r) = recorder.as_mut() {
+                r.operator(StepKind::ResetFaults { estop: asserted }, now, done);
+            }
+            if done {
                 info!("faults reset: the drives are walked to operation enabled again");
             } else {
                 warn!(state = %node.state(), estop = asserted, "fault reset refused (nothing latched, or the e-stop is asserted)");
@@ -749,7 +764,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
                 None
             };
             if let Some(r) = reason {
-                node.request_stop(now);
+                let done = node.request_stop(now);
+                if let Some(rec) = recorder.as_mut() {
+                    rec.operator(StepKind::RequestStop, now, done);
+                }
                 info!(reason = ?r, state = %node.state(), "stop requested: stopping under jerk limits, drives held enabled");
                 stop_at = Some((now, r));
             }
@@ -757,8 +775,30 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
 
         // One servo period: CAN in, upstream in, e-stop, tick, CAN out, upstream out.
         io.read_buses(now);
-        node.set_servo_overruns(u32::try_from(pacer.overruns).unwrap_or(u32::MAX));
-        node.poll(now, &mut io);
+        let overruns = u32::try_from(pacer.overruns).unwrap_or(u32::MAX);
+        node.set_servo_overruns(overruns);
+        match recorder.as_mut() {
+            Some(rec) => {
+                if overruns != overruns_recorded {
+                    overruns_recorded = overruns;
+                    let _ = rec.begin(StepKind::ServoOverruns { count: overruns }, now);
+                    rec.commit();
+                }
+                match rec.begin(StepKind::Poll, now) {
+                    Some(buf) => {
+                        node.poll(now, &mut Recording::new(&mut io, buf));
+                        tick_note(node.controller(), buf);
+                    }
+                    None => {
+                        node.poll(now, &mut io);
+                    }
+                }
+                rec.commit();
+            }
+            None => {
+                node.poll(now, &mut io);
+            }
+        }
         io.upstream.flush();
 
         let ctl = node.controller();
@@ -822,7 +862,11 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
                     break;
                 }
                 info!("at rest: switching the drives off");
-                if !node.disable_drives() {
+                let done = node.disable_drives();
+                if let Some(rec) = recorder.as_mut() {
+                    rec.operator(StepKind::DisableDrives, now, done);
+                }
+                if !done {
                     warn!(state = %node.state(), "the drives cannot be switched off in this state");
                     break;
                 }
@@ -862,7 +906,19 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
             if !io.upstream.wait(left) {
                 break;
             }
-            if node.serve_link(clock.now(), &mut io) == 0 {
+            let t = clock.now();
+            let served = match recorder.as_mut() {
+                Some(rec) => {
+                    let n = match rec.begin(StepKind::ServeLink, t) {
+                        Some(buf) => node.serve_link(t, &mut Recording::new(&mut io, buf)),
+                        None => node.serve_link(t, &mut io),
+                    };
+                    rec.commit();
+                    n
+                }
+                None => node.serve_link(t, &mut io),
+            };
+            if served == 0 {
                 // Woken by something the transport did not deliver (a foreign or broken
                 // datagram): do not spin on it.
                 break;
@@ -870,6 +926,14 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
     }
 
+    if let Some(rec) = recorder {
+        let st = rec.finish(description)?;
+        info!(
+            node_calls = st.steps,
+            dropped = st.dropped,
+            "session recorded"
+        );
+    }
     let (t_stop, reason) = stop_at.unwrap_or((now, StopReason::Duration));
     let can_log = match io.can_log.take() {
         Some(l) => Some(l.finish().map_err(|e| format!("CAN log: {e}"))?),

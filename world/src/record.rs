@@ -44,7 +44,7 @@ pub const METADATA: &str = "seam";
 pub const TAPE_VERSION: u32 = 1;
 
 /// One I/O call of the node and its result, in the order the node made it.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Io {
     /// A CAN frame received on `bus` at `t_us`.
     RxFrame {
@@ -91,9 +91,49 @@ pub enum Io {
     },
     /// What an operator's call answered.
     Answer(bool),
+    /// A note for people, not compared on replay: the controller after a servo period.
+    Tick(TickNote),
+    /// A note for people, not compared on replay: a datagram that completed a chunk.
+    Chunk(ChunkNote),
+}
+
+/// The controller after a servo period, for `/seam/tick`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TickNote {
+    /// The supervisor's state.
+    pub state: String,
+    /// The reference per DoF.
+    pub reference: Vec<f64>,
+    /// The command per DoF (what went to CAN).
+    pub command: Vec<f64>,
+    /// Chunks received, executed, stale and rejected so far.
+    pub chunks: [u32; 4],
+    /// Underruns so far.
+    pub underruns: u32,
+    /// The delay estimate, frames.
+    pub d_est: u32,
+}
+
+/// A datagram that completed a chunk, for `/seam/chunk`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChunkNote {
+    /// Its receive time, µs.
+    pub t_us: u64,
+    /// Executed.
+    pub accepted: bool,
+    /// `executed`, or why it was refused.
+    pub detail: String,
+    /// The switch frame k, if executed.
+    pub k: Option<f64>,
 }
 
 impl Io {
+    /// `true` for the notes for people, which a replay passes over.
+    #[must_use]
+    pub const fn is_note(&self) -> bool {
+        matches!(self, Io::Tick(_) | Io::Chunk(_))
+    }
+
     /// `true` for what the node emits (compared on replay), `false` for what it reads.
     #[must_use]
     pub const fn is_output(&self) -> bool {
@@ -101,6 +141,62 @@ impl Io {
             self,
             Io::TxFrame { .. } | Io::TxDatagram { .. } | Io::SessionOpened { .. } | Io::Answer(_)
         )
+    }
+
+    /// The entry by reference.
+    #[must_use]
+    pub fn as_ref(&self) -> IoRef<'_> {
+        fn frame(f: &WireFrame) -> FrameRef<'_> {
+            FrameRef {
+                id: f.id,
+                data: &f.data,
+                dlc: f.dlc,
+            }
+        }
+        match self {
+            Io::RxFrame {
+                bus,
+                t_us,
+                frame: f,
+            } => IoRef::RxFrame {
+                bus: *bus,
+                t_us: *t_us,
+                frame: frame(f),
+            },
+            Io::RxFramesEnd => IoRef::RxFramesEnd,
+            Io::RxDatagram { t_us, data } => IoRef::RxDatagram { t_us: *t_us, data },
+            Io::RxDatagramsEnd => IoRef::RxDatagramsEnd,
+            Io::Estop(e) => IoRef::Estop(*e),
+            Io::TxFrame { bus, frame: f } => IoRef::TxFrame {
+                bus: *bus,
+                frame: frame(f),
+            },
+            Io::TxDatagram {
+                t_us,
+                to_source,
+                data,
+            } => IoRef::TxDatagram {
+                t_us: *t_us,
+                to_source: *to_source,
+                data,
+            },
+            Io::SessionOpened { t_us } => IoRef::SessionOpened { t_us: *t_us },
+            Io::Answer(a) => IoRef::Answer(*a),
+            Io::Tick(t) => IoRef::Tick {
+                state: &t.state,
+                reference: &t.reference,
+                command: &t.command,
+                chunks: t.chunks,
+                underruns: t.underruns,
+                d_est: t.d_est,
+            },
+            Io::Chunk(c) => IoRef::Chunk {
+                t_us: c.t_us,
+                accepted: c.accepted,
+                detail: &c.detail,
+                k: c.k,
+            },
+        }
     }
 
     fn name(&self) -> &'static str {
@@ -114,6 +210,8 @@ impl Io {
             Io::TxDatagram { .. } => "datagram sent",
             Io::SessionOpened { .. } => "session opened",
             Io::Answer(_) => "an operator's call answered",
+            Io::Tick(_) => "tick note",
+            Io::Chunk(_) => "chunk note",
         }
     }
 }
@@ -184,10 +282,16 @@ pub enum StepKind {
     },
     /// The operator's [`Node::disable_drives`].
     DisableDrives,
+    /// [`Node::set_servo_overruns`]: the real-time loop's count of late periods, which the
+    /// Status messages carry.
+    ServoOverruns {
+        /// The count.
+        count: u32,
+    },
 }
 
 /// One call of the node and its I/O.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Step {
     /// Which call.
     pub kind: StepKind,
@@ -216,19 +320,84 @@ pub struct Description {
     pub entropy: Vec<u8>,
     /// What made the recording (`seam sim`, `seam run`).
     pub source: String,
-    /// Records the recorder could not keep (0 in virtual time).
+    /// Node calls the recorder could not keep (always 0 in virtual time); a tape with
+    /// gaps cannot be replayed.
     pub dropped: u64,
 }
 
-/// A recorded session: its description, the tape and the channels for people.
+impl Description {
+    /// A session of `config` running `method` from `start`, keyed by `key` (`sim:SEED` or
+    /// `file`), made by `source`; the entropy is filled in once the node is made.
+    #[must_use]
+    pub fn new(
+        config: &RobotConfig,
+        method: Method,
+        start: Instant,
+        key: String,
+        source: &str,
+    ) -> Self {
+        Description {
+            version: TAPE_VERSION,
+            config_toml: toml::to_string(&RobotFile::from_config(config)).unwrap_or_default(),
+            method: method.as_str().to_owned(),
+            start_us: start.as_micros(),
+            key,
+            entropy: Vec::new(),
+            source: source.to_owned(),
+            dropped: 0,
+        }
+    }
+}
+
+/// A recorded session in memory: its description and the tape.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Session {
     /// The description; `None` until the node is made.
     pub description: Option<Description>,
     /// The tape.
     pub steps: Vec<Step>,
-    /// Decoded messages: (channel, log time in ns, JSON).
-    pub decoded: Vec<(Channel, u64, serde_json::Value)>,
+}
+
+impl Session {
+    /// Adds the controller's state after the poll at the end of the tape, as a note.
+    pub fn tick(&mut self, ctl: &Controller) {
+        if let Some(step) = self.steps.last_mut() {
+            tick_note(ctl, step);
+        }
+    }
+
+    /// Records an operator's call `kind` at `now` and what it answered.
+    pub fn operator(&mut self, kind: StepKind, now: Instant, answer: bool) {
+        let mut step = Step::new(kind, now);
+        step.push(IoRef::Answer(answer));
+        self.steps.push(step);
+    }
+
+    /// Messages `channel` would carry.
+    #[must_use]
+    pub fn count(&self, channel: Channel) -> usize {
+        self.steps
+            .iter()
+            .map(|s| {
+                s.io.iter()
+                    .filter(|io| Channel::of(io) == Some(channel))
+                    .count()
+            })
+            .sum()
+    }
+}
+
+/// Writes the controller's state as a [`TickNote`] into `sink`.
+pub fn tick_note(ctl: &Controller, sink: &mut impl Sink) {
+    let c = ctl.scheduler().counters();
+    sink.push(IoRef::Tick {
+        state: ctl.state().as_str(),
+        reference: ctl.reference(),
+        command: ctl.command(),
+        chunks: [c.received, c.executed, c.stale, c.rejected],
+        underruns: ctl.supervisor().counters().underruns,
+        d_est: u32::try_from(ctl.scheduler().delay().d_est()).unwrap_or(u32::MAX),
+    });
 }
 
 /// The channels for people.
@@ -272,8 +441,21 @@ impl Channel {
         }
     }
 
+    /// The channel a tape entry shows on, if any.
+    #[must_use]
+    pub const fn of(io: &Io) -> Option<Channel> {
+        match io {
+            Io::RxFrame { .. } => Some(Channel::CanRx),
+            Io::TxFrame { .. } => Some(Channel::CanTx),
+            Io::RxDatagram { .. } => Some(Channel::LinkRx),
+            Io::TxDatagram { .. } => Some(Channel::LinkTx),
+            Io::Chunk(_) => Some(Channel::Chunk),
+            Io::Tick(_) => Some(Channel::Tick),
+            _ => None,
+        }
+    }
+
     fn schema(self) -> serde_json::Value {
-        let num = json!({"type": "number"});
         let int = json!({"type": "integer"});
         let text = json!({"type": "string"});
         let nums = json!({"type": "array", "items": {"type": "number"}});
@@ -285,95 +467,55 @@ impl Channel {
             Channel::LinkRx | Channel::LinkTx => json!({
                 "t_us": int, "len": int, "kind": text, "data": text
             }),
-            Channel::Chunk => json!({"t_us": int, "result": text, "accepted": {"type": "boolean"}}),
+            Channel::Chunk => json!({
+                "t_us": int, "accepted": {"type": "boolean"}, "detail": text,
+                "k": {"type": ["number", "null"]}
+            }),
             Channel::Tick => json!({
                 "t_us": int, "state": text, "reference": nums, "command": nums,
                 "chunks_received": int, "chunks_executed": int, "chunks_stale": int,
-                "chunks_rejected": int, "underruns": int, "d_est": num
+                "chunks_rejected": int, "underruns": int, "d_est": int
             }),
         };
         json!({"type": "object", "title": self.topic(), "properties": props})
     }
-}
 
-impl Session {
-    /// Adds the decoded form of `step`'s I/O (CAN and link channels).
-    fn decode_io(&mut self, step: &Step) {
-        for io in &step.io {
-            let (channel, t_us, value) = match io {
-                Io::RxFrame { bus, t_us, frame } => {
-                    (Channel::CanRx, *t_us, can_json(*t_us, *bus, frame))
-                }
-                Io::TxFrame { bus, frame } => (
-                    Channel::CanTx,
-                    step.now_us,
-                    can_json(step.now_us, *bus, frame),
-                ),
-                Io::RxDatagram { t_us, data } => (Channel::LinkRx, *t_us, link_json(*t_us, data)),
-                Io::TxDatagram { t_us, data, .. } => {
-                    (Channel::LinkTx, *t_us, link_json(*t_us, data))
-                }
-                _ => continue,
-            };
-            self.decoded
-                .push((channel, t_us.saturating_mul(1_000), value));
-        }
+    /// The JSON message for `io` of a step at `now_us`: (log time µs, value).
+    fn decode(io: &Io, now_us: u64) -> Option<(Channel, u64, serde_json::Value)> {
+        let can = |t_us: u64, bus: u8, f: &WireFrame| {
+            json!({
+                "t_us": t_us, "bus": bus, "id": f.id & !(EXTENDED | REMOTE),
+                "extended": f.id & EXTENDED != 0, "dlc": f.dlc, "data": hex(&f.data),
+            })
+        };
+        let link = |t_us: u64, data: &[u8]| {
+            let kind = Header::parse(data)
+                .map_or_else(|_| "unparsable".to_owned(), |h| format!("{:?}", h.kind));
+            json!({"t_us": t_us, "len": data.len(), "kind": kind, "data": hex(data)})
+        };
+        Some(match io {
+            Io::RxFrame { bus, t_us, frame } => (Channel::CanRx, *t_us, can(*t_us, *bus, frame)),
+            Io::TxFrame { bus, frame } => (Channel::CanTx, now_us, can(now_us, *bus, frame)),
+            Io::RxDatagram { t_us, data } => (Channel::LinkRx, *t_us, link(*t_us, data)),
+            Io::TxDatagram { t_us, data, .. } => (Channel::LinkTx, *t_us, link(*t_us, data)),
+            Io::Chunk(c) => (
+                Channel::Chunk,
+                c.t_us,
+                json!({"t_us": c.t_us, "accepted": c.accepted, "detail": c.detail, "k": c.k}),
+            ),
+            Io::Tick(t) => (
+                Channel::Tick,
+                now_us,
+                json!({
+                    "t_us": now_us, "state": t.state, "reference": t.reference,
+                    "command": t.command, "chunks_received": t.chunks[0],
+                    "chunks_executed": t.chunks[1], "chunks_stale": t.chunks[2],
+                    "chunks_rejected": t.chunks[3], "underruns": t.underruns, "d_est": t.d_est,
+                }),
+            ),
+            _ => return None,
+        })
     }
-
-    /// Records one servo period's state after the poll at `now`.
-    pub fn tick(&mut self, now: Instant, ctl: &Controller) {
-        let t_us = now.as_micros();
-        let c = ctl.scheduler().counters();
-        let value = json!({
-            "t_us": t_us,
-            "state": format!("{:?}", ctl.state()),
-            "reference": ctl.reference(),
-            "command": ctl.command(),
-            "chunks_received": c.received,
-            "chunks_executed": c.executed,
-            "chunks_stale": c.stale,
-            "chunks_rejected": c.rejected,
-            "underruns": ctl.supervisor().counters().underruns,
-            "d_est": ctl.scheduler().delay().d_est(),
-        });
-        self.decoded
-            .push((Channel::Tick, t_us.saturating_mul(1_000), value));
-    }
-
-    /// Records an operator's call `kind` at `now` and what it answered.
-    pub fn operator(&mut self, kind: StepKind, now: Instant, answer: bool) {
-        self.steps.push(Step {
-            kind,
-            now_us: now.as_micros(),
-            io: vec![Io::Answer(answer)],
-        });
-    }
-
-    /// Messages on `channel`.
-    #[must_use]
-    pub fn count(&self, channel: Channel) -> usize {
-        self.decoded
-            .iter()
-            .filter(|(c, _, _)| *c == channel)
-            .count()
-    }
-}
-
-fn can_json(t_us: u64, bus: u8, f: &WireFrame) -> serde_json::Value {
-    json!({
-        "t_us": t_us,
-        "bus": bus,
-        "id": f.id & !(EXTENDED | REMOTE),
-        "extended": f.id & EXTENDED != 0,
-        "dlc": f.dlc,
-        "data": hex(&f.data),
-    })
-}
-
-fn link_json(t_us: u64, data: &[u8]) -> serde_json::Value {
-    let kind =
-        Header::parse(data).map_or_else(|_| "unparsable".to_owned(), |h| format!("{:?}", h.kind));
-    json!({"t_us": t_us, "len": data.len(), "kind": kind, "data": hex(data)})
 }
 
 fn hex(b: &[u8]) -> String {
@@ -383,6 +525,254 @@ fn hex(b: &[u8]) -> String {
         let _ = write!(s, "{x:02x}");
     }
     s
+}
+
+/// A tape entry by reference: what a [`Sink`] takes, so that a recorder need not copy.
+/// Its postcard encoding is that of the [`Io`] it stands for.
+#[derive(Clone, Copy, Debug, Serialize)]
+#[allow(missing_docs)] // the fields of `Io`, borrowed
+pub enum IoRef<'a> {
+    RxFrame {
+        bus: u8,
+        t_us: u64,
+        frame: FrameRef<'a>,
+    },
+    RxFramesEnd,
+    RxDatagram {
+        t_us: u64,
+        data: &'a [u8],
+    },
+    RxDatagramsEnd,
+    Estop(bool),
+    TxFrame {
+        bus: u8,
+        frame: FrameRef<'a>,
+    },
+    TxDatagram {
+        t_us: u64,
+        to_source: bool,
+        data: &'a [u8],
+    },
+    SessionOpened {
+        t_us: u64,
+    },
+    Answer(bool),
+    Tick {
+        state: &'a str,
+        reference: &'a [f64],
+        command: &'a [f64],
+        chunks: [u32; 4],
+        underruns: u32,
+        d_est: u32,
+    },
+    Chunk {
+        t_us: u64,
+        accepted: bool,
+        detail: &'a str,
+        k: Option<f64>,
+    },
+}
+
+/// A [`WireFrame`] by reference.
+#[derive(Clone, Copy, Debug, Serialize)]
+#[allow(missing_docs)] // the fields of `WireFrame`, borrowed
+pub struct FrameRef<'a> {
+    pub id: u32,
+    pub data: &'a [u8],
+    pub dlc: u8,
+}
+
+impl<'a> FrameRef<'a> {
+    fn of(f: &'a CanFrame) -> Self {
+        let (raw, ext) = match f.id() {
+            Id::Standard(s) => (u32::from(s.as_raw()), 0),
+            Id::Extended(e) => (e.as_raw(), EXTENDED),
+        };
+        let rtr = if f.is_remote_frame() { REMOTE } else { 0 };
+        FrameRef {
+            id: raw | ext | rtr,
+            data: f.data(),
+            dlc: u8::try_from(f.dlc()).unwrap_or(u8::MAX),
+        }
+    }
+
+    fn owned(self) -> WireFrame {
+        WireFrame {
+            id: self.id,
+            data: self.data.to_vec(),
+            dlc: self.dlc,
+        }
+    }
+}
+
+impl From<IoRef<'_>> for Io {
+    fn from(r: IoRef<'_>) -> Io {
+        match r {
+            IoRef::RxFrame { bus, t_us, frame } => Io::RxFrame {
+                bus,
+                t_us,
+                frame: frame.owned(),
+            },
+            IoRef::RxFramesEnd => Io::RxFramesEnd,
+            IoRef::RxDatagram { t_us, data } => Io::RxDatagram {
+                t_us,
+                data: data.to_vec(),
+            },
+            IoRef::RxDatagramsEnd => Io::RxDatagramsEnd,
+            IoRef::Estop(e) => Io::Estop(e),
+            IoRef::TxFrame { bus, frame } => Io::TxFrame {
+                bus,
+                frame: frame.owned(),
+            },
+            IoRef::TxDatagram {
+                t_us,
+                to_source,
+                data,
+            } => Io::TxDatagram {
+                t_us,
+                to_source,
+                data: data.to_vec(),
+            },
+            IoRef::SessionOpened { t_us } => Io::SessionOpened { t_us },
+            IoRef::Answer(a) => Io::Answer(a),
+            IoRef::Tick {
+                state,
+                reference,
+                command,
+                chunks,
+                underruns,
+                d_est,
+            } => Io::Tick(TickNote {
+                state: state.to_owned(),
+                reference: reference.to_vec(),
+                command: command.to_vec(),
+                chunks,
+                underruns,
+                d_est,
+            }),
+            IoRef::Chunk {
+                t_us,
+                accepted,
+                detail,
+                k,
+            } => Io::Chunk(ChunkNote {
+                t_us,
+                accepted,
+                detail: detail.to_owned(),
+                k,
+            }),
+        }
+    }
+}
+
+/// Where a [`Recording`] writes the tape entries of one node call.
+pub trait Sink {
+    /// Adds one entry.
+    fn push(&mut self, io: IoRef<'_>);
+}
+
+impl Step {
+    /// An empty step: the call `kind` at `now`.
+    #[must_use]
+    pub fn new(kind: StepKind, now: Instant) -> Step {
+        Step {
+            kind,
+            now_us: now.as_micros(),
+            io: Vec::new(),
+        }
+    }
+
+    /// Its encoding on the tape: the call and its time, then each entry, postcard.
+    ///
+    /// # Errors
+    /// postcard's, as text.
+    pub fn encode(&self) -> Result<Vec<u8>, String> {
+        let e = |e: postcard::Error| e.to_string();
+        let mut out = postcard::to_stdvec(&(self.kind, self.now_us)).map_err(e)?;
+        for io in &self.io {
+            out.extend_from_slice(&postcard::to_stdvec(io).map_err(e)?);
+        }
+        Ok(out)
+    }
+
+    /// The step a tape message holds.
+    ///
+    /// # Errors
+    /// What does not decode.
+    pub fn decode(bytes: &[u8]) -> Result<Step, String> {
+        let ((kind, now_us), mut rest) =
+            postcard::take_from_bytes::<(StepKind, u64)>(bytes).map_err(|e| e.to_string())?;
+        let mut io = Vec::new();
+        while !rest.is_empty() {
+            let (x, r) = postcard::take_from_bytes::<Io>(rest)
+                .map_err(|e| format!("entry {}: {e}", io.len()))?;
+            io.push(x);
+            rest = r;
+        }
+        Ok(Step { kind, now_us, io })
+    }
+}
+
+impl Sink for Step {
+    fn push(&mut self, io: IoRef<'_>) {
+        self.io.push(io.into());
+    }
+}
+
+/// A step encoded in place into a buffer of fixed size, for a recorder that may not
+/// allocate: the control path of the daemon.
+#[derive(Debug)]
+pub struct StepBuf {
+    bytes: Box<[u8]>,
+    len: usize,
+    overflow: bool,
+}
+
+impl StepBuf {
+    /// A buffer of `size` bytes.
+    #[must_use]
+    pub fn new(size: usize) -> Self {
+        StepBuf {
+            bytes: vec![0; size].into_boxed_slice(),
+            len: 0,
+            overflow: false,
+        }
+    }
+
+    /// Starts the call `kind` at `now`.
+    pub fn begin(&mut self, kind: StepKind, now: Instant) {
+        self.len = 0;
+        self.overflow = false;
+        self.put(&(kind, now.as_micros()));
+    }
+
+    fn put(&mut self, value: &impl Serialize) {
+        if self.overflow {
+            return;
+        }
+        match self
+            .bytes
+            .get_mut(self.len..)
+            .map(|rest| postcard::to_slice(value, rest).map(|used| used.len()))
+        {
+            Some(Ok(n)) => self.len += n,
+            _ => self.overflow = true,
+        }
+    }
+
+    /// The encoded step, unless it did not fit.
+    #[must_use]
+    pub fn bytes(&self) -> Option<&[u8]> {
+        (!self.overflow)
+            .then(|| self.bytes.get(..self.len))
+            .flatten()
+    }
+}
+
+impl Sink for StepBuf {
+    fn push(&mut self, io: IoRef<'_>) {
+        self.put(&io);
+    }
 }
 
 /// An entropy source that keeps what it hands out, so that a replay can hand out the same.
@@ -463,86 +853,66 @@ impl RngCore for Played<'_> {
 
 impl CryptoRng for Played<'_> {}
 
-/// A [`NodeIo`] that passes every call to `inner` and writes it, with its result, to `step`.
-pub struct Recording<'a, I> {
+/// A [`NodeIo`] that passes every call to `inner` and writes it, with its result, to a
+/// [`Sink`].
+pub struct Recording<'a, I, S> {
     inner: &'a mut I,
-    step: Step,
-    /// Chunk outcomes of this step: (receive time, result).
-    chunks: Vec<(u64, serde_json::Value)>,
+    sink: &'a mut S,
 }
 
-impl<'a, I: NodeIo> Recording<'a, I> {
-    /// Records the call `kind` at `now` made on `inner`.
-    pub fn new(inner: &'a mut I, kind: StepKind, now: Instant) -> Self {
-        Recording {
-            inner,
-            step: Step {
-                kind,
-                now_us: now.as_micros(),
-                io: Vec::new(),
-            },
-            chunks: Vec::new(),
-        }
-    }
-
-    /// Ends the step and adds it, decoded, to `session`.
-    pub fn finish(self, session: &mut Session) {
-        session.decode_io(&self.step);
-        for (t_us, v) in self.chunks {
-            session
-                .decoded
-                .push((Channel::Chunk, t_us.saturating_mul(1_000), v));
-        }
-        session.steps.push(self.step);
+impl<'a, I: NodeIo, S: Sink> Recording<'a, I, S> {
+    /// Records the calls made on `inner` into `sink`.
+    pub fn new(inner: &'a mut I, sink: &'a mut S) -> Self {
+        Recording { inner, sink }
     }
 }
 
-impl<I: NodeIo> NodeIo for Recording<'_, I> {
+impl<I: NodeIo, S: Sink> NodeIo for Recording<'_, I, S> {
     fn receive_frame(&mut self, now: Instant) -> Option<(u8, Instant, CanFrame)> {
         let r = self.inner.receive_frame(now);
-        self.step.io.push(match &r {
-            Some((bus, t, f)) => Io::RxFrame {
+        self.sink.push(match &r {
+            Some((bus, t, f)) => IoRef::RxFrame {
                 bus: *bus,
                 t_us: t.as_micros(),
-                frame: WireFrame::of(f),
+                frame: FrameRef::of(f),
             },
-            None => Io::RxFramesEnd,
+            None => IoRef::RxFramesEnd,
         });
         r
     }
 
     fn transmit_frame(&mut self, now: Instant, bus: u8, frame: &CanFrame) {
-        self.step.io.push(Io::TxFrame {
+        self.sink.push(IoRef::TxFrame {
             bus,
-            frame: WireFrame::of(frame),
+            frame: FrameRef::of(frame),
         });
         self.inner.transmit_frame(now, bus, frame);
     }
 
     fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
         let r = self.inner.receive_datagram(now, buf);
-        self.step.io.push(match r {
-            Some((t, n)) => Io::RxDatagram {
+        self.sink.push(match r {
+            Some((t, n)) => IoRef::RxDatagram {
                 t_us: t.as_micros(),
-                data: buf.get(..n).unwrap_or(buf).to_vec(),
+                data: buf.get(..n).unwrap_or(buf),
             },
-            None => Io::RxDatagramsEnd,
+            None => IoRef::RxDatagramsEnd,
         });
         r
     }
 
     fn send_datagram(&mut self, t: Instant, to: To, datagram: &[u8]) {
-        self.step.io.push(Io::TxDatagram {
+        self.sink.push(IoRef::TxDatagram {
             t_us: t.as_micros(),
             to_source: matches!(to, To::Source),
-            data: datagram.to_vec(),
+            data: datagram,
         });
         self.inner.send_datagram(t, to, datagram);
     }
 
     fn estop(&mut self, now: Instant) -> bool {
         let e = self.inner.estop(now);
-        self.step.io.push(Io::Estop(e));
+        self.sink.push(IoRef::Estop(e));
         e
     }
 
@@ -551,7 +921,7 @@ impl<I: NodeIo> NodeIo for Recording<'_, I> {
     }
 
     fn session_opened(&mut self, t: Instant) {
-        self.step.io.push(Io::SessionOpened {
+        self.sink.push(IoRef::SessionOpened {
             t_us: t.as_micros(),
         });
         self.inner.session_opened(t);
@@ -564,17 +934,23 @@ impl<I: NodeIo> NodeIo for Recording<'_, I> {
         datagram: &[u8],
         result: &Result<Event, Dropped>,
     ) {
-        let chunk = match result {
-            Ok(Event::Chunk(a)) => Some(json!({
-                "t_us": t.as_micros(), "accepted": true, "result": format!("{a:?}")
-            })),
-            Err(d) if d.kind == Some(seam_link_protocol::header::Kind::Chunk) => Some(json!({
-                "t_us": t.as_micros(), "accepted": false, "result": format!("{d:?}")
-            })),
-            _ => None,
-        };
-        if let Some(v) = chunk {
-            self.chunks.push((t.as_micros(), v));
+        let t_us = t.as_micros();
+        match result {
+            Ok(Event::Chunk(a)) => self.sink.push(IoRef::Chunk {
+                t_us,
+                accepted: true,
+                detail: "executed",
+                k: Some(a.k),
+            }),
+            Err(d) if d.kind == Some(seam_link_protocol::header::Kind::Chunk) => {
+                self.sink.push(IoRef::Chunk {
+                    t_us,
+                    accepted: false,
+                    detail: d.reason.as_str(),
+                    k: None,
+                });
+            }
+            _ => {}
         }
         self.inner.after_datagram(ctl, t, datagram, result);
     }
@@ -622,7 +998,11 @@ struct Playback<'a> {
 }
 
 impl Playback<'_> {
+    /// The next entry that is not a note.
     fn next(&mut self) -> Option<&Io> {
+        while self.io.get(self.at).is_some_and(Io::is_note) {
+            self.at += 1;
+        }
         let r = self.io.get(self.at);
         self.at += 1;
         r
@@ -769,7 +1149,7 @@ impl NodeIo for Playback<'_> {
 }
 
 /// What a replay found.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ReplayReport {
     /// Node calls replayed.
     pub steps: usize,
@@ -792,6 +1172,12 @@ pub fn replay(session: &Session, key: Option<Key>) -> Result<ReplayReport, Strin
         .description
         .as_ref()
         .ok_or("the recording has no seam metadata")?;
+    if d.dropped > 0 {
+        return Err(format!(
+            "the recorder dropped {} node calls: the tape has gaps and cannot be replayed",
+            d.dropped
+        ));
+    }
     if d.version != TAPE_VERSION {
         return Err(format!(
             "tape version {} (this seam replays version {TAPE_VERSION})",
@@ -841,12 +1227,16 @@ pub fn replay(session: &Session, key: Option<Key>) -> Result<ReplayReport, Strin
             StepKind::Resume => Some(node.resume(now)),
             StepKind::ResetFaults { estop } => Some(node.reset_faults(now, estop)),
             StepKind::DisableDrives => Some(node.disable_drives()),
+            StepKind::ServoOverruns { count } => {
+                node.set_servo_overruns(count);
+                None
+            }
         };
         if let Some(a) = answer {
             io.expect(Io::Answer(a));
         }
-        if io.differs.is_none() && io.at < step.io.len() {
-            let rest = &step.io[io.at];
+        let left = step.io.get(io.at..).unwrap_or_default();
+        if let (None, Some(rest)) = (&io.differs, left.iter().find(|x| !x.is_note())) {
             io.differs = Some((
                 io.at,
                 format!("the node stopped before the recorded {}", rest.name()),
@@ -876,23 +1266,102 @@ pub fn replay(session: &Session, key: Option<Key>) -> Result<ReplayReport, Strin
     })
 }
 
-/// Describes a simulated session about to be recorded.
-#[must_use]
-pub fn describe_sim(
-    config: &RobotConfig,
-    method: Method,
-    start: Instant,
-    seed: u64,
-) -> Description {
-    Description {
-        version: TAPE_VERSION,
-        config_toml: toml::to_string(&RobotFile::from_config(config)).unwrap_or_default(),
-        method: method.as_str().to_owned(),
-        start_us: start.as_micros(),
-        key: format!("sim:{seed}"),
-        entropy: Vec::new(),
-        source: "seam sim".to_owned(),
-        dropped: 0,
+/// Writes a recording as MCAP, one node call at a time: the tape on [`IO_TOPIC`], the
+/// channels for people decoded from it, the description last.
+pub struct McapWriter<W: Write + Seek> {
+    w: mcap::Writer<W>,
+    tape: u16,
+    channels: BTreeMap<Channel, u16>,
+    sequence: u32,
+}
+
+fn mcap_err(e: mcap::McapError) -> String {
+    e.to_string()
+}
+
+impl<W: Write + Seek> McapWriter<W> {
+    /// Starts a recording on `out` (LZ4-compressed chunks).
+    ///
+    /// # Errors
+    /// The writer's, as text.
+    pub fn new(out: W) -> Result<Self, String> {
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Lz4))
+            .create(out)
+            .map_err(mcap_err)?;
+        let none = BTreeMap::new();
+        let tape = w
+            .add_channel(0, IO_TOPIC, "postcard", &none)
+            .map_err(mcap_err)?;
+        let mut channels = BTreeMap::new();
+        for c in Channel::ALL {
+            let schema = serde_json::to_vec(&c.schema()).map_err(|e| e.to_string())?;
+            let s = w
+                .add_schema(c.topic(), "jsonschema", &schema)
+                .map_err(mcap_err)?;
+            channels.insert(
+                c,
+                w.add_channel(s, c.topic(), "json", &none)
+                    .map_err(mcap_err)?,
+            );
+        }
+        Ok(McapWriter {
+            w,
+            tape,
+            channels,
+            sequence: 0,
+        })
+    }
+
+    fn message(&mut self, channel_id: u16, t_us: u64, data: &[u8]) -> Result<(), String> {
+        self.sequence = self.sequence.wrapping_add(1);
+        let t = t_us.saturating_mul(1_000);
+        self.w
+            .write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id,
+                    sequence: self.sequence,
+                    log_time: t,
+                    publish_time: t,
+                },
+                data,
+            )
+            .map_err(mcap_err)
+    }
+
+    /// Writes one step: its tape message, then its entries on the channels for people.
+    ///
+    /// # Errors
+    /// The writer's, as text.
+    pub fn step(&mut self, step: &Step, encoded: &[u8]) -> Result<(), String> {
+        self.message(self.tape, step.now_us, encoded)?;
+        for io in &step.io {
+            if let Some((c, t_us, v)) = Channel::decode(io, step.now_us) {
+                let data = serde_json::to_vec(&v).map_err(|e| e.to_string())?;
+                self.message(self.channels[&c], t_us, &data)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the description and closes the file.
+    ///
+    /// # Errors
+    /// The writer's, as text.
+    pub fn finish(mut self, d: &Description) -> Result<(), String> {
+        let mut meta = BTreeMap::new();
+        meta.insert(
+            "description".to_owned(),
+            serde_json::to_string(d).map_err(|e| e.to_string())?,
+        );
+        self.w
+            .write_metadata(&mcap::records::Metadata {
+                name: METADATA.to_owned(),
+                metadata: meta,
+            })
+            .map_err(mcap_err)?;
+        self.w.finish().map_err(mcap_err)?;
+        Ok(())
     }
 }
 
@@ -901,61 +1370,162 @@ pub fn describe_sim(
 /// # Errors
 /// The writer's error, as text.
 pub fn write_mcap<W: Write + Seek>(session: &Session, out: W) -> Result<(), String> {
-    let e = |e: mcap::McapError| e.to_string();
-    let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Lz4))
-        .create(out)
-        .map_err(e)?;
     let d = session
         .description
         .as_ref()
         .ok_or("nothing recorded: the node was never made")?;
-    let mut meta = BTreeMap::new();
-    meta.insert(
-        "description".to_owned(),
-        serde_json::to_string(d).map_err(|e| e.to_string())?,
-    );
-    w.write_metadata(&mcap::records::Metadata {
-        name: METADATA.to_owned(),
-        metadata: meta,
-    })
-    .map_err(e)?;
-    let none = BTreeMap::new();
-    let tape = w.add_channel(0, IO_TOPIC, "postcard", &none).map_err(e)?;
-    let mut ids = BTreeMap::new();
-    for c in Channel::ALL {
-        let schema = serde_json::to_vec(&c.schema()).map_err(|e| e.to_string())?;
-        let s = w.add_schema(c.topic(), "jsonschema", &schema).map_err(e)?;
-        ids.insert(c, w.add_channel(s, c.topic(), "json", &none).map_err(e)?);
-    }
-    // Messages in time order; the tape's order is its own.
-    let mut all: Vec<(u64, u16, Vec<u8>)> = Vec::new();
+    let mut w = McapWriter::new(out)?;
     for s in &session.steps {
-        let bytes = postcard::to_stdvec(s).map_err(|e| e.to_string())?;
-        all.push((s.now_us.saturating_mul(1_000), tape, bytes));
+        w.step(s, &s.encode()?)?;
     }
-    for (c, t, v) in &session.decoded {
-        let bytes = serde_json::to_vec(v).map_err(|e| e.to_string())?;
-        all.push((*t, ids[c], bytes));
+    w.finish(d)
+}
+
+/// What a [`Recorder`] kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RecorderStats {
+    /// Node calls written.
+    pub steps: u64,
+    /// Node calls dropped: no free buffer (the writer fell behind) or too large for one.
+    pub dropped: u64,
+}
+
+enum ToWriter {
+    Step(StepBuf),
+    Finish(Box<Description>),
+}
+
+/// The recorder of a real-time session. The control path encodes each node call into one
+/// of a fixed pool of [`StepBuf`]s and hands it to a writer thread, which decodes it,
+/// writes the MCAP file and hands the buffer back: nothing is allocated on the control
+/// path, and if the writer falls behind, node calls are dropped and counted, the loop is
+/// never delayed.
+pub struct Recorder {
+    free: std::sync::mpsc::Receiver<StepBuf>,
+    full: std::sync::mpsc::SyncSender<ToWriter>,
+    current: Option<StepBuf>,
+    dropped: u64,
+    writer: std::thread::JoinHandle<Result<u64, String>>,
+}
+
+impl fmt::Debug for Recorder {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Recorder")
+            .field("dropped", &self.dropped)
+            .finish_non_exhaustive()
     }
-    all.sort_by_key(|(t, _, _)| *t);
-    let mut sequence = BTreeMap::<u16, u32>::new();
-    for (t, channel_id, data) in &all {
-        let seq = sequence.entry(*channel_id).or_insert(0);
-        *seq += 1;
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: *channel_id,
-                sequence: *seq,
-                log_time: *t,
-                publish_time: *t,
-            },
-            data,
-        )
-        .map_err(e)?;
+}
+
+impl Recorder {
+    /// Buffers in the pool.
+    pub const BUFFERS: usize = 256;
+    /// Bytes per buffer: a servo period's frames, datagrams and notes with room to spare.
+    pub const BUFFER_BYTES: usize = 64 * 1024;
+
+    /// Creates the file `path` and starts the writer thread.
+    ///
+    /// # Errors
+    /// What failed, with the path.
+    pub fn create(path: &Path) -> Result<Recorder, String> {
+        let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut out = McapWriter::new(std::io::BufWriter::new(file))?;
+        let (full, rx) = std::sync::mpsc::sync_channel::<ToWriter>(Self::BUFFERS + 1);
+        let (back, free) = std::sync::mpsc::sync_channel::<StepBuf>(Self::BUFFERS);
+        for _ in 0..Self::BUFFERS {
+            back.send(StepBuf::new(Self::BUFFER_BYTES))
+                .map_err(|_| "recorder pool".to_owned())?;
+        }
+        let writer = std::thread::Builder::new()
+            .name("seam-record".into())
+            .spawn(move || -> Result<u64, String> {
+                let mut steps = 0u64;
+                while let Ok(msg) = rx.recv() {
+                    match msg {
+                        ToWriter::Step(buf) => {
+                            if let Some(bytes) = buf.bytes() {
+                                out.step(&Step::decode(bytes)?, bytes)?;
+                                steps += 1;
+                            }
+                            let _ = back.send(buf);
+                        }
+                        ToWriter::Finish(d) => {
+                            out.finish(&d)?;
+                            return Ok(steps);
+                        }
+                    }
+                }
+                Err("the recorder was dropped without finishing".into())
+            })
+            .map_err(|e| format!("recorder thread: {e}"))?;
+        Ok(Recorder {
+            free,
+            full,
+            current: None,
+            dropped: 0,
+            writer,
+        })
     }
-    w.finish().map_err(e)?;
-    Ok(())
+
+    /// Starts recording the call `kind` at `now`; `None` (counted as dropped) when every
+    /// buffer is with the writer.
+    pub fn begin(&mut self, kind: StepKind, now: Instant) -> Option<&mut StepBuf> {
+        if self.current.is_none() {
+            self.current = self.free.try_recv().ok();
+        }
+        match self.current.as_mut() {
+            Some(b) => {
+                b.begin(kind, now);
+                Some(b)
+            }
+            None => {
+                self.dropped += 1;
+                None
+            }
+        }
+    }
+
+    /// Hands the call begun last to the writer.
+    pub fn commit(&mut self) {
+        let Some(buf) = self.current.take() else {
+            return;
+        };
+        if buf.bytes().is_none() {
+            self.dropped += 1;
+        }
+        if let Err(std::sync::mpsc::TrySendError::Full(ToWriter::Step(b))) =
+            self.full.try_send(ToWriter::Step(buf))
+        {
+            self.dropped += 1;
+            self.current = Some(b);
+        }
+    }
+
+    /// Records an operator's call `kind` at `now` and what it answered.
+    pub fn operator(&mut self, kind: StepKind, now: Instant, answer: bool) {
+        if let Some(b) = self.begin(kind, now) {
+            b.push(IoRef::Answer(answer));
+        }
+        self.commit();
+    }
+
+    /// Writes the description (with the count of dropped calls) and closes the file.
+    ///
+    /// # Errors
+    /// The writer's, as text.
+    pub fn finish(self, mut description: Description) -> Result<RecorderStats, String> {
+        description.dropped = self.dropped;
+        self.full
+            .send(ToWriter::Finish(Box::new(description)))
+            .map_err(|_| "the recorder's writer stopped".to_owned())?;
+        let steps = self
+            .writer
+            .join()
+            .map_err(|_| "the recorder's writer panicked".to_owned())??;
+        Ok(RecorderStats {
+            steps,
+            dropped: self.dropped,
+        })
+    }
 }
 
 /// Writes `session` to the file `path`.
@@ -991,8 +1561,8 @@ pub fn read_mcap(bytes: &[u8]) -> Result<Session, String> {
     for m in mcap::MessageStream::new(bytes).map_err(|e| e.to_string())? {
         let m = m.map_err(|e| e.to_string())?;
         if m.channel.topic == IO_TOPIC {
-            let step: Step = postcard::from_bytes(&m.data)
-                .map_err(|e| format!("tape message {}: {e}", m.sequence))?;
+            let step =
+                Step::decode(&m.data).map_err(|e| format!("tape message {}: {e}", m.sequence))?;
             session.steps.push(step);
         }
     }

@@ -42,7 +42,7 @@ use serde::Serialize;
 use crate::drives::drive_config;
 use crate::faults::{Fault, FaultKind};
 use crate::linked::{sim_key, HostStats, NetConfig, NetStats, Network, PolicyHost, Toward};
-use crate::record::{self, Description, Recording, Session, StepKind, Taped};
+use crate::record::{self, Description, Recording, Session, Step, StepKind, Taped};
 
 pub use seam_controller::node::Call;
 
@@ -642,7 +642,13 @@ pub fn run_observed(
     let mut recording = opts.record.then(|| Session {
         description: Some(Description {
             entropy: node_entropy.bytes,
-            ..record::describe_sim(config, opts.method, start, opts.seed)
+            ..Description::new(
+                config,
+                opts.method,
+                start,
+                format!("sim:{}", opts.seed),
+                "seam sim",
+            )
         }),
         ..Session::default()
     });
@@ -820,10 +826,12 @@ pub fn run_observed(
         io.tx.clear();
         let state = match recording.as_mut() {
             Some(session) => {
-                let mut rec = Recording::new(&mut io, StepKind::Poll, now);
-                let state = node.poll(now, &mut rec).state;
-                rec.finish(session);
-                session.tick(now, node.controller());
+                let mut step = Step::new(StepKind::Poll, now);
+                let state = node
+                    .poll(now, &mut Recording::new(&mut io, &mut step))
+                    .state;
+                record::tick_note(node.controller(), &mut step);
+                session.steps.push(step);
                 state
             }
             None => node.poll(now, &mut io).state,

@@ -8,7 +8,45 @@ use seam_world::faults::FaultSpec;
 use seam_world::record::{read_mcap, replay, write_mcap, Channel, Io, Session, StepKind};
 use seam_world::sim::{run, SimOptions};
 use seam_world::source::ScriptedChunks;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::io::Cursor;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn note() {
+    if COUNTING.try_with(Cell::get).unwrap_or(false) {
+        let _ = ALLOCS.try_with(|n| n.set(n.get() + 1));
+    }
+}
+
+struct Counting;
+
+// SAFETY: forwards to the system allocator unchanged; only counts.
+#[allow(unsafe_code)]
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
 
 fn recorded(method: Method, seconds: f64, seed: u64, faults: &[&str]) -> Session {
     let config = RobotConfig::bimanual();
@@ -119,4 +157,68 @@ fn the_mcap_file_round_trips_the_tape() {
     // A truncated file is an error, not a panic.
     let cut = &buf.get_ref()[..buf.get_ref().len() / 2];
     assert!(read_mcap(cut).is_err());
+}
+
+#[test]
+fn the_fixed_buffer_encodes_as_the_tape_does() {
+    let s = recorded(Method::Simple, 2.0, 9, &["reset@1.0"]);
+    let mut buf = seam_world::record::StepBuf::new(seam_world::record::Recorder::BUFFER_BYTES);
+    for step in &s.steps {
+        buf.begin(step.kind, seam_hal::Instant::from_micros(step.now_us));
+        for io in &step.io {
+            seam_world::record::Sink::push(&mut buf, io.as_ref());
+        }
+        let encoded = step.encode().unwrap();
+        assert_eq!(buf.bytes(), Some(&encoded[..]));
+        assert_eq!(seam_world::record::Step::decode(&encoded).unwrap(), *step);
+    }
+    // A step larger than the buffer is refused whole, never cut.
+    let mut small = seam_world::record::StepBuf::new(64);
+    let big = s.steps.iter().find(|x| x.io.len() > 10).unwrap();
+    small.begin(big.kind, seam_hal::Instant::from_micros(big.now_us));
+    for io in &big.io {
+        seam_world::record::Sink::push(&mut small, io.as_ref());
+    }
+    assert_eq!(small.bytes(), None);
+}
+
+#[test]
+fn the_threaded_recorder_writes_what_the_session_holds() {
+    let s = recorded(Method::Async, 2.0, 4, &[]);
+    let dir = std::env::temp_dir().join(format!("seam-record-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("threaded.mcap");
+    let mut rec = seam_world::record::Recorder::create(&path).unwrap();
+    for step in &s.steps {
+        // The control path's side of the recorder allocates nothing (the writer thread's
+        // allocations are not counted: the counter is this thread's).
+        COUNTING.with(|c| c.set(true));
+        if let Some(buf) = rec.begin(step.kind, seam_hal::Instant::from_micros(step.now_us)) {
+            for io in &step.io {
+                seam_world::record::Sink::push(buf, io.as_ref());
+            }
+        }
+        rec.commit();
+        COUNTING.with(|c| c.set(false));
+        // Give the writer time now and then, as a servo period would.
+        if step.now_us % 40_000 == 0 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+    }
+    assert_eq!(
+        ALLOCS.with(Cell::get),
+        0,
+        "the recorder allocated on the control path"
+    );
+    let stats = rec.finish(s.description.clone().unwrap()).unwrap();
+    assert_eq!(stats.steps + stats.dropped, s.steps.len() as u64);
+    let back = seam_world::record::read_file(&path).unwrap();
+    assert_eq!(back.description.as_ref().unwrap().dropped, stats.dropped);
+    if stats.dropped == 0 {
+        assert_eq!(back.steps, s.steps);
+        assert_eq!(replay(&back, None).unwrap().difference, None);
+    } else {
+        assert!(replay(&back, None).is_err());
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }
