@@ -222,3 +222,18 @@ fn the_threaded_recorder_writes_what_the_session_holds() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The recording kept in the repository (`seam sim --method infer --seconds 2 --seed 1
+/// --record tests/recordings/sim-infer-2s.mcap`) is a regression test: the controller of
+/// this tree, fed its inputs, must send exactly what the recorded one sent. A change of
+/// behaviour on purpose makes it differ; record it again then, and say why in the commit.
+#[test]
+fn the_recording_in_the_repository_replays_identically() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/recordings/sim-infer-2s.mcap");
+    let s = seam_world::record::read_file(&path).unwrap();
+    let r = replay(&s, None).unwrap();
+    assert_eq!(r.difference, None);
+    assert_eq!(r.steps, s.steps.len());
+    assert!(r.outputs > 10_000, "{} outputs", r.outputs);
+}
