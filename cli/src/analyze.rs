@@ -2,7 +2,9 @@
 //!
 //! Without `--input`, pairs of consecutive chunks are drawn from the reference model
 //! ([`seam_policy::analysis::reference_pairs`]) for `async`, `simple`, `infer` and `train`;
-//! with `--input FILE.jsonl`, recorded pairs are read (format below). The command prints a
+//! with `--input FILE.jsonl`, recorded pairs are read (format below), and with `--input
+//! FILE.mcap` the chunks a recorded session received (`seam sim|run --record`): every two
+//! whose observations lie s frames apart. The command prints a
 //! table of `Δ_delay` / `Δ_rem` per method and component and writes into `--out`:
 //!
 //! - `errors.csv`: `method,component,step,region,mae,max,worst`, one row per overlap step
@@ -49,7 +51,8 @@ pub struct Args {
     /// Seed of the trajectory and the sampling noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Recorded chunk pairs (JSON lines) instead of the reference model; see --help.
+    /// Recorded chunk pairs (JSON lines), or a session recording (.mcap), instead of the
+    /// reference model; see --help.
     #[arg(long, long_help = INPUT_HELP)]
     pub input: Option<PathBuf>,
     /// Output directory for the CSV files, the figure and analysis.json.
@@ -165,8 +168,14 @@ pub fn main(args: Args) -> Result<(), String> {
                 "--write-pairs writes reference pairs; it cannot be used with --input".into(),
             );
         }
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let pairs = parse_pairs(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        let pairs = if path.extension().is_some_and(|e| e == "mcap") {
+            let session = seam_world::record::read_file(path)?;
+            seam_world::record::pairs(&session).map_err(|e| format!("{}: {e}", path.display()))?
+        } else {
+            let text =
+                std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            parse_pairs(&text).map_err(|e| format!("{}: {e}", path.display()))?
+        };
         let a = analyze_pairs(&pairs).map_err(|(i, e)| match i {
             Some(i) => format!("{}: pair {}: {e}", path.display(), i + 1),
             None => format!("{}: no pairs", path.display()),

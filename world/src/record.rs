@@ -1528,6 +1528,133 @@ impl Recorder {
     }
 }
 
+/// A chunk as it arrived in a recorded session.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordedChunk {
+    /// The request it answers.
+    pub request_id: u32,
+    /// Its observation time, µs.
+    pub t_obs_us: u64,
+    /// When its last fragment arrived, µs.
+    pub arrival_us: u64,
+    /// `h × dof` positions, frame-major.
+    pub frames: Vec<f64>,
+    /// Frames and DoF.
+    pub h: usize,
+    /// DoF per frame.
+    pub dof: usize,
+    /// Executed (otherwise refused: the note's reason).
+    pub accepted: bool,
+}
+
+/// The chunks of a recorded session: the chunk datagrams received, reassembled and decoded
+/// (the MAC is not checked again: only chunks the controller itself took as complete, which
+/// it noted on the tape, are kept), in arrival order.
+#[must_use]
+pub fn chunks(session: &Session) -> Vec<RecordedChunk> {
+    use seam_link_protocol::fragment::Reassembler;
+    use seam_link_protocol::header::{Kind, HEADER_LEN};
+    use seam_link_protocol::Message;
+    let mut reassembly: Box<Reassembler<4>> = Box::default();
+    let mut out = Vec::new();
+    let mut pending: Option<RecordedChunk> = None;
+    for io in session.steps.iter().flat_map(|s| &s.io) {
+        match io {
+            Io::RxDatagram { t_us, data } => {
+                pending = None;
+                let Ok(h) = Header::parse(data) else { continue };
+                let Some(payload) = data.get(HEADER_LEN..HEADER_LEN + h.payload_len()) else {
+                    continue;
+                };
+                let now = Instant::from_micros(*t_us);
+                let Ok(Some((Kind::Chunk, body))) = reassembly.insert(now, &h, payload) else {
+                    continue;
+                };
+                if let Ok(Message::Chunk(c)) = Message::decode_body(Kind::Chunk, body) {
+                    pending = Some(RecordedChunk {
+                        request_id: c.request_id,
+                        t_obs_us: c.t_obs_us,
+                        arrival_us: *t_us,
+                        frames: c.frames.iter().map(|x| f64::from(*x)).collect(),
+                        h: usize::from(c.h),
+                        dof: usize::from(c.dof),
+                        accepted: false,
+                    });
+                }
+            }
+            Io::Chunk(note) => {
+                if let Some(mut c) = pending.take() {
+                    c.accepted = note.accepted;
+                    out.push(c);
+                }
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// The chunk pairs of a recorded session for the offline analysis: every two chunks that
+/// arrived whole and well-formed whose observations lie s frames apart, to the nearest
+/// frame (chunk n and n+1 of the request grid), under the session's method, with the
+/// robot's groups as components.
+///
+/// # Errors
+/// A session without a description, or whose configuration does not parse.
+pub fn pairs(session: &Session) -> Result<Vec<seam_policy::analysis::ChunkPair>, String> {
+    use seam_policy::analysis::{component_of, ChunkPair, GroupSpan, PairLayout};
+    let d = session
+        .description
+        .as_ref()
+        .ok_or("the recording has no seam metadata")?;
+    let config = RobotFile::parse(&d.config_toml)
+        .and_then(|f| f.to_config())
+        .map_err(|e| format!("recorded configuration: {e}"))?;
+    let mut start = 0;
+    let groups = config
+        .groups()
+        .iter()
+        .map(|g| {
+            let span = GroupSpan {
+                name: component_of(g.name.as_str()).to_owned(),
+                start,
+                len: g.dof(),
+            };
+            start += g.dof();
+            span
+        })
+        .collect();
+    let layout = PairLayout {
+        h: config.h,
+        dof: config.dof(),
+        s: config.s,
+        d_est: config.d_est,
+        groups,
+    };
+    // In real time a request's t_obs is the clock at its period's start: the grid, within
+    // the loop's wake latency. Chunks pair when they are s frames apart to the nearest frame.
+    let frame_us = config.frame_period_us().max(1);
+    let frames_apart = |a: u64, b: u64| b.checked_sub(a).map(|d| (d + frame_us / 2) / frame_us);
+    let mut all: Vec<RecordedChunk> = chunks(session)
+        .into_iter()
+        .filter(|c| {
+            c.h == layout.h && c.dof == layout.dof && c.frames.iter().all(|x| x.is_finite())
+        })
+        .collect();
+    all.sort_by_key(|c| (c.t_obs_us, c.request_id));
+    all.dedup_by_key(|c| c.t_obs_us);
+    Ok(all
+        .windows(2)
+        .filter(|w| frames_apart(w[0].t_obs_us, w[1].t_obs_us) == Some(config.s as u64))
+        .map(|w| ChunkPair {
+            method: d.method.clone(),
+            layout: layout.clone(),
+            a: w[0].frames.clone(),
+            b: w[1].frames.clone(),
+        })
+        .collect())
+}
+
 /// Writes `session` to the file `path`.
 ///
 /// # Errors

@@ -237,3 +237,44 @@ fn the_recording_in_the_repository_replays_identically() {
     assert_eq!(r.steps, s.steps.len());
     assert!(r.outputs > 10_000, "{} outputs", r.outputs);
 }
+
+/// The chunks of a recording are the ones the controller took whole, with its verdict;
+/// consecutive ones s frames apart are the pairs of the offline analysis.
+#[test]
+fn a_recording_gives_its_chunks_and_their_pairs() {
+    let s = recorded(Method::Simple, 6.0, 2, &[]);
+    let chunks = seam_world::record::chunks(&s);
+    let executed = chunks.iter().filter(|c| c.accepted).count();
+    // The last tick note's counters agree with the chunks found on the tape.
+    let last = s
+        .steps
+        .iter()
+        .rev()
+        .flat_map(|st| st.io.iter().rev())
+        .find_map(|io| match io {
+            Io::Tick(t) => Some(t.chunks),
+            _ => None,
+        })
+        .unwrap();
+    assert_eq!(executed as u32, last[1]);
+    assert_eq!(chunks.len() as u32, last[0]);
+    assert!(executed >= 5, "{executed} executed");
+    let config = RobotConfig::bimanual();
+    for c in &chunks {
+        assert_eq!((c.h, c.dof), (config.h, config.dof()));
+        assert!(c.arrival_us > c.t_obs_us);
+    }
+    let pairs = seam_world::record::pairs(&s).unwrap();
+    assert!(
+        pairs.len() + 1 >= chunks.len() - 1,
+        "{} pairs of {} chunks",
+        pairs.len(),
+        chunks.len()
+    );
+    for p in &pairs {
+        p.validate().unwrap();
+        assert_eq!(p.method, "simple");
+    }
+    let a = seam_policy::analysis::analyze_pairs(&pairs).unwrap();
+    assert_eq!(a.components, ["arm", "torso", "head", "gripper"]);
+}
