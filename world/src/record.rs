@@ -40,6 +40,8 @@ use crate::config_file::RobotFile;
 pub const IO_TOPIC: &str = "/seam/io";
 /// The name of the metadata record that describes the session.
 pub const METADATA: &str = "seam";
+/// The largest uncompressed MCAP chunk [`read_mcap`] accepts (the writer's are 768 KiB).
+pub const MAX_CHUNK_BYTES: u64 = 64 << 20;
 /// Version of the tape's encoding; [`replay`] refuses others.
 pub const TAPE_VERSION: u32 = 1;
 
@@ -1670,6 +1672,13 @@ pub fn write_file(session: &Session, path: &Path) -> Result<(), String> {
 /// # Errors
 /// What is wrong with the file.
 pub fn read_mcap(bytes: &[u8]) -> Result<Session, String> {
+    // A damaged chunk header can declare any uncompressed size, which the reader would
+    // allocate before it finds the data short: refuse what no recorder writes first.
+    for record in mcap::read::LinearReader::new(bytes).map_err(|e| e.to_string())? {
+        if let mcap::records::Record::Chunk { header, data } = record.map_err(|e| e.to_string())? {
+            check_chunk(&header, &data)?;
+        }
+    }
     let mut session = Session::default();
     let summary = mcap::Summary::read(bytes)
         .map_err(|e| e.to_string())?
@@ -1694,6 +1703,54 @@ pub fn read_mcap(bytes: &[u8]) -> Result<Session, String> {
         }
     }
     Ok(session)
+}
+
+/// Checks that a chunk's records fit in it before the MCAP reader sizes buffers by their
+/// length fields: a damaged length would otherwise ask for any amount of memory.
+fn check_chunk(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<(), String> {
+    use std::io::Read as _;
+    let size = header.uncompressed_size;
+    if size > MAX_CHUNK_BYTES {
+        return Err(format!(
+            "a chunk declares {size} bytes uncompressed (at most {MAX_CHUNK_BYTES} are read)"
+        ));
+    }
+    let plain = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "lz4" => {
+            let mut out = Vec::new();
+            lz4::Decoder::new(std::io::Cursor::new(data))
+                .and_then(|d| d.take(size + 1).read_to_end(&mut out))
+                .map_err(|e| format!("a chunk does not decompress: {e}"))?;
+            out
+        }
+        other => {
+            return Err(format!(
+                "chunk compression {other:?} (seam reads lz4 or none)"
+            ))
+        }
+    };
+    if plain.len() as u64 != size {
+        return Err(format!(
+            "a chunk holds {} bytes, its header says {size}",
+            plain.len()
+        ));
+    }
+    let mut rest = &plain[..];
+    while !rest.is_empty() {
+        let len = rest
+            .get(1..9)
+            .and_then(|b| <[u8; 8]>::try_from(b).ok())
+            .map(u64::from_le_bytes)
+            .ok_or("a record in a chunk is cut short")?;
+        let end = usize::try_from(len)
+            .ok()
+            .and_then(|l| l.checked_add(9))
+            .filter(|e| *e <= rest.len())
+            .ok_or("a record in a chunk is longer than the chunk")?;
+        rest = &rest[end..];
+    }
+    Ok(())
 }
 
 /// Reads the recording in the file `path`.

@@ -278,3 +278,38 @@ fn a_recording_gives_its_chunks_and_their_pairs() {
     let a = seam_policy::analysis::analyze_pairs(&pairs).unwrap();
     assert_eq!(a.components, ["arm", "torso", "head", "gripper"]);
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(512))]
+
+    /// Any bytes as a tape message or as a whole file: an error or a value, never a panic.
+    #[test]
+    fn decoders_take_any_bytes(bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..512)) {
+        let _ = seam_world::record::Step::decode(&bytes);
+        let _ = read_mcap(&bytes);
+    }
+
+    /// A real recording with bytes changed anywhere: an error or a session, never a panic.
+    #[test]
+    fn a_damaged_file_never_panics(
+        changes in proptest::collection::vec((proptest::num::usize::ANY, 1u8..=255), 1..8),
+    ) {
+        let mut bytes = small_file().clone();
+        for (i, x) in changes {
+            let n = bytes.len();
+            bytes[i % n] ^= x;
+        }
+        if let Ok(s) = read_mcap(&bytes) {
+            let _ = replay(&s, None);
+        }
+    }
+}
+
+fn small_file() -> &'static Vec<u8> {
+    static ONCE: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    ONCE.get_or_init(|| {
+        let mut buf = Cursor::new(Vec::new());
+        write_mcap(&recorded(Method::Infer, 0.5, 11, &[]), &mut buf).unwrap();
+        buf.into_inner()
+    })
+}
