@@ -72,6 +72,9 @@ pub struct Args {
     /// `KIND@SECONDS[:ARG...]` as `seam sim --fault` takes it (repeatable).
     #[arg(long)]
     pub fault: Vec<String>,
+    /// Record every trial to DIR/TASK-METHOD-SEED.mcap (`seam replay` reads them).
+    #[arg(long)]
+    pub record_dir: Option<PathBuf>,
 }
 
 /// A progress bar on stderr for `n` trials (hidden when stderr is not a terminal).
@@ -173,6 +176,13 @@ pub fn main(args: Args) -> Result<(), String> {
         s.latency = latency;
         s.faults.clone_from(&faults);
         s.adaptive_d_est = adaptive;
+        if let Some(dir) = &args.record_dir {
+            let name = format!("{}-{}-{}.mcap", s.task.as_str(), s.method.as_str(), s.seed);
+            s.record = Some(dir.join(name));
+        }
+    }
+    if let Some(dir) = &args.record_dir {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     }
     let started = std::time::Instant::now();
     if args.sweep_delay {

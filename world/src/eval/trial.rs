@@ -145,6 +145,8 @@ pub struct TrialSpec {
     pub horizon: Option<usize>,
     /// Faults injected with the controller in the loop ([`crate::faults`]).
     pub faults: Vec<crate::faults::Fault>,
+    /// Record the trial to this MCAP file ([`crate::record`]).
+    pub record: Option<std::path::PathBuf>,
 }
 
 /// What the latency model charges a trial.
@@ -197,6 +199,7 @@ impl TrialSpec {
             adaptive_d_est: Some(true),
             horizon: None,
             faults: Vec::new(),
+            record: None,
         }
     }
 }
@@ -427,6 +430,7 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
     });
     let mut opts = SimOptions::new(spec.method, spec.seconds, spec.seed);
     opts.faults.clone_from(&spec.faults);
+    opts.record = spec.record.is_some();
     let observer_world = Rc::clone(&world);
     let arms = *body.arms();
     let (lo, hi) = spec.task.workspace();
@@ -460,6 +464,9 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         }
     };
     let outcome = run_observed(config, &opts, &mut source, &mut observer);
+    if let (Some(path), Some(session)) = (&spec.record, &outcome.recording) {
+        crate::record::write_file(session, path)?;
+    }
     let w = world.borrow();
     if let (Some(tr), Some(t0)) = (trace.as_mut(), w.start_us()) {
         tr.arrivals = source
