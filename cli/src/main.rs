@@ -237,17 +237,12 @@ fn main() -> ExitCode {
             }
         })(),
         Command::Replay { file, key } => (|| {
-            let session = seam_world::record::read_file(&file)?;
             let key = key.map(|k| seam_daemon::read_key(&k)).transpose()?;
-            let r = seam_world::record::replay(&session, key)?;
+            let r = seam_world::record::replay(&seam_world::record::read_file(&file)?, key)?;
+            let line = format!("{}: {r}", file.display());
             match r.difference {
-                None => emit(&format!(
-                    "{}: identical ({} node calls, {} frames and datagrams compared)\n",
-                    file.display(),
-                    r.steps,
-                    r.outputs
-                )),
-                Some(d) => Err(format!("{}: differs at {d}", file.display())),
+                None => emit(&(line + "\n")),
+                Some(_) => Err(line),
             }
         })(),
         Command::Run(a) => seam_daemon::main(a),

@@ -13,6 +13,7 @@
 use rsruckig::prelude::*;
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
+use seam_world::record::{Recorder, Sink as _, StepKind};
 use seam_world::sim::{run, Call, SimOptions};
 use seam_world::source::ScriptedChunks;
 use std::cell::RefCell;
@@ -143,4 +144,60 @@ fn main() {
         t.p99 / b.p99,
         t.p9999 / b.p9999
     );
+    recording(&c);
+}
+
+/// Periods of the recording part.
+const RECORDED_PERIODS: usize = 5_000;
+
+/// What recording adds to a servo period on the control path: encoding the node's I/O
+/// calls of one period into a recorder buffer and handing it to the writer thread
+/// (`Recorder::begin`, one push per call, `commit`), on the calls of a recorded run.
+fn recording(c: &RobotConfig) {
+    let mut o = SimOptions::new(Method::AsyncBlend, SECONDS_PER_METHOD, 5);
+    o.record = true;
+    let mut src = ScriptedChunks::new(c, 5);
+    let Some(session) = run(c, &o, &mut src).recording else {
+        println!("recording: nothing recorded");
+        return;
+    };
+    let path = std::env::temp_dir().join(format!("seam-tick-bench-{}.mcap", std::process::id()));
+    let Ok(mut rec) = Recorder::create(&path) else {
+        println!("recording: cannot create {}", path.display());
+        return;
+    };
+    let mut ns = Vec::with_capacity(RECORDED_PERIODS);
+    let mut encode = Vec::with_capacity(RECORDED_PERIODS);
+    // Paced as a servo loop is, though faster (0.5 ms a period instead of 4): the writer
+    // thread decodes each period and writes the file while the next one is made.
+    for step in session
+        .steps
+        .iter()
+        .filter(|s| s.kind == StepKind::Poll)
+        .take(RECORDED_PERIODS)
+    {
+        std::thread::sleep(std::time::Duration::from_micros(500));
+        let t0 = std::time::Instant::now();
+        if let Some(buf) = rec.begin(step.kind, seam_hal::Instant::from_micros(step.now_us)) {
+            for io in &step.io {
+                buf.push(io.as_ref());
+            }
+        }
+        let t1 = std::time::Instant::now();
+        rec.commit();
+        let t2 = std::time::Instant::now();
+        let n = |d: std::time::Duration| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+        encode.push(n(t1 - t0));
+        ns.push(n(t2 - t0));
+    }
+    let Some(description) = session.description.clone() else {
+        return;
+    };
+    let kept = rec.finish(description);
+    let _ = std::fs::remove_file(&path);
+    print("recording one period: encoding", &stats(&mut encode));
+    print("recording one period: encoding + handoff", &stats(&mut ns));
+    if let Ok(k) = kept {
+        println!("recording: {} periods kept, {} dropped", k.steps, k.dropped);
+    }
 }

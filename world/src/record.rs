@@ -1161,6 +1161,19 @@ pub struct ReplayReport {
     pub difference: Option<Difference>,
 }
 
+impl fmt::Display for ReplayReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match &self.difference {
+            None => write!(
+                f,
+                "identical ({} node calls, {} frames and datagrams compared)",
+                self.steps, self.outputs
+            ),
+            Some(d) => write!(f, "differs at {d}"),
+        }
+    }
+}
+
 /// Replays `session`: a node made as the recorded one was, fed the recorded inputs at the
 /// recorded times; every output is compared with the recording. `key` is the link key of
 /// a session recorded with a key file (ignored for a simulated one, whose key follows from
