@@ -361,13 +361,6 @@ pub struct Session {
 }
 
 impl Session {
-    /// Adds the controller's state after the poll at the end of the tape, as a note.
-    pub fn tick(&mut self, ctl: &Controller) {
-        if let Some(step) = self.steps.last_mut() {
-            tick_note(ctl, step);
-        }
-    }
-
     /// Records an operator's call `kind` at `now` and what it answered.
     pub fn operator(&mut self, kind: StepKind, now: Instant, answer: bool) {
         let mut step = Step::new(kind, now);
