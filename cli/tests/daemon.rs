@@ -12,7 +12,7 @@ use seam_link_protocol::{
 };
 use serde_json::Value;
 use std::io::{Read, Write};
-use std::net::UdpSocket;
+use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
@@ -495,10 +495,10 @@ fn check_policy_run(s: &Value, run: &PolicyRun) {
     );
 }
 
-#[test]
-fn a_policy_over_udp_gets_its_chunks_executed_within_limits() {
-    let config = RobotConfig::bimanual();
-    let scratch = Scratch::new("policy-udp");
+/// `seam run --can sim` for 5 s with `extra` arguments, a policy answering it over UDP
+/// from a socket of its own, checked as every policy run is: the summary and the policy's
+/// address.
+fn run_with_a_udp_policy(scratch: &Scratch, extra: &[&str]) -> (Value, SocketAddr) {
     // A free port for the daemon.
     let port = UdpSocket::bind("127.0.0.1:0")
         .unwrap()
@@ -506,15 +506,23 @@ fn a_policy_over_udp_gets_its_chunks_executed_within_limits() {
         .unwrap()
         .port();
     let daemon = format!("127.0.0.1:{port}");
-    let mut child = seam_run(&scratch, &format!("udp:{daemon}"), &["--duration", "5"]);
+    let args: Vec<&str> = ["--duration", "5"].iter().chain(extra).copied().collect();
+    let mut child = seam_run(scratch, &format!("udp:{daemon}"), &args);
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     sock.set_read_timeout(Some(Duration::from_millis(2)))
         .unwrap();
     let local = sock.local_addr().unwrap();
     let mut end = PolicyEnd::Udp { sock, daemon };
-    let run = run_policy(&mut child, &mut end, &config);
+    let run = run_policy(&mut child, &mut end, &RobotConfig::bimanual());
     let s = summary(&child.wait_with_output().unwrap());
     check_policy_run(&s, &run);
+    (s, local)
+}
+
+#[test]
+fn a_policy_over_udp_gets_its_chunks_executed_within_limits() {
+    let scratch = Scratch::new("policy-udp");
+    let (s, local) = run_with_a_udp_policy(&scratch, &[]);
     // Replies went to the policy's address, learnt from its datagrams.
     assert_eq!(s["link"]["peer"].as_str(), Some(local.to_string().as_str()));
     assert_eq!(u(&s, "/link/transport/peer_changes"), 1);
@@ -525,28 +533,9 @@ fn a_policy_over_udp_gets_its_chunks_executed_within_limits() {
 /// for frame and datagram for datagram; without the key file it cannot be replayed.
 #[test]
 fn a_recorded_session_replays_identically() {
-    let config = RobotConfig::bimanual();
     let scratch = Scratch::new("record");
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let daemon = format!("127.0.0.1:{port}");
-    let path = scratch.0.join("session.mcap");
-    let path_s = path.display().to_string();
-    let mut child = seam_run(
-        &scratch,
-        &format!("udp:{daemon}"),
-        &["--duration", "5", "--record", &path_s],
-    );
-    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-    sock.set_read_timeout(Some(Duration::from_millis(2)))
-        .unwrap();
-    let mut end = PolicyEnd::Udp { sock, daemon };
-    let run = run_policy(&mut child, &mut end, &config);
-    let s = summary(&child.wait_with_output().unwrap());
-    check_policy_run(&s, &run);
+    let path_s = scratch.0.join("session.mcap").display().to_string();
+    let _ = run_with_a_udp_policy(&scratch, &["--record", &path_s]);
     let replay = |key: bool| {
         let mut c = Command::new(env!("CARGO_BIN_EXE_seam"));
         c.args(["replay", &path_s]);

@@ -703,10 +703,10 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
     let start = clock.now();
     let mut node = Node::new(config, method, key, uplink_config, start, &mut entropy)
         .map_err(|e| e.to_string())?;
-    let description = Description {
+    let description = recorder.is_some().then(|| Description {
         entropy: entropy.bytes,
         ..Description::new(&config, method, start, "file".into(), "seam run")
-    };
+    });
     let mut overruns_recorded = 0u32;
     let mut pacer = Pacer::new(start + period, period);
     let end = args
@@ -926,7 +926,7 @@ pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
         }
     }
 
-    if let Some(rec) = recorder {
+    if let (Some(rec), Some(description)) = (recorder, description) {
         let st = rec.finish(description)?;
         info!(
             node_calls = st.steps,

@@ -237,16 +237,7 @@ impl WireFrame {
     /// The tape's form of `f`.
     #[must_use]
     pub fn of(f: &CanFrame) -> WireFrame {
-        let (raw, ext) = match f.id() {
-            Id::Standard(s) => (u32::from(s.as_raw()), 0),
-            Id::Extended(e) => (e.as_raw(), EXTENDED),
-        };
-        let rtr = if f.is_remote_frame() { REMOTE } else { 0 };
-        WireFrame {
-            id: raw | ext | rtr,
-            data: f.data().to_vec(),
-            dlc: u8::try_from(f.dlc()).unwrap_or(u8::MAX),
-        }
+        FrameRef::of(f).owned()
     }
 
     /// The frame, if the record describes one.
@@ -1610,7 +1601,8 @@ pub fn chunks(session: &Session) -> Vec<RecordedChunk> {
 /// # Errors
 /// A session without a description, or whose configuration does not parse.
 pub fn pairs(session: &Session) -> Result<Vec<seam_policy::analysis::ChunkPair>, String> {
-    use seam_policy::analysis::{component_of, ChunkPair, GroupSpan, PairLayout};
+    use seam_policy::analysis::{reference_layout, ChunkPair};
+    use seam_policy::ModelConfig;
     let d = session
         .description
         .as_ref()
@@ -1618,27 +1610,7 @@ pub fn pairs(session: &Session) -> Result<Vec<seam_policy::analysis::ChunkPair>,
     let config = RobotFile::parse(&d.config_toml)
         .and_then(|f| f.to_config())
         .map_err(|e| format!("recorded configuration: {e}"))?;
-    let mut start = 0;
-    let groups = config
-        .groups()
-        .iter()
-        .map(|g| {
-            let span = GroupSpan {
-                name: component_of(g.name.as_str()).to_owned(),
-                start,
-                len: g.dof(),
-            };
-            start += g.dof();
-            span
-        })
-        .collect();
-    let layout = PairLayout {
-        h: config.h,
-        dof: config.dof(),
-        s: config.s,
-        d_est: config.d_est,
-        groups,
-    };
+    let layout = reference_layout(&ModelConfig::for_robot(&config), config.s, config.d_est);
     // In real time a request's t_obs is the clock at its period's start: the grid, within
     // the loop's wake latency. Chunks pair when they are s frames apart to the nearest frame.
     let frame_us = config.frame_period_us().max(1);

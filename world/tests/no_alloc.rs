@@ -12,54 +12,21 @@ use seam_sim_bus::InjectedFault;
 use seam_world::linked::NetConfig;
 use seam_world::sim::{run, Call, ChunkSource, Request, Response, SimOptions};
 use seam_world::source::ScriptedChunks;
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-struct Counting;
+mod common;
+use common::{allocs, count, Counting};
 
 thread_local! {
-    static INSIDE: Cell<bool> = const { Cell::new(false) };
-    static INSIDE_ALLOCS: Cell<u64> = const { Cell::new(0) };
     /// Completed calls per kind: Frame, Datagram, Chunk, Tick, Poll.
     static CALLS: Cell<[u64; 5]> = const { Cell::new([0; 5]) };
-}
-
-fn note() {
-    // `try_with`: the thread-locals may be gone while a thread shuts down.
-    if INSIDE.try_with(Cell::get).unwrap_or(false) {
-        let _ = INSIDE_ALLOCS.try_with(|n| n.set(n.get() + 1));
-    }
-}
-
-fn allocs() -> u64 {
-    INSIDE_ALLOCS.with(Cell::get)
-}
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
 }
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
 fn scope(call: Call, inside: bool) {
-    INSIDE.with(|c| c.set(inside));
+    count(inside);
     if !inside {
         let i = match call {
             Call::Frame => 0,

@@ -8,42 +8,10 @@ use seam_world::faults::FaultSpec;
 use seam_world::record::{read_mcap, replay, write_mcap, Channel, Io, Session, StepKind};
 use seam_world::sim::{run, SimOptions};
 use seam_world::source::ScriptedChunks;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::io::Cursor;
 
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note() {
-    if COUNTING.try_with(Cell::get).unwrap_or(false) {
-        let _ = ALLOCS.try_with(|n| n.set(n.get() + 1));
-    }
-}
-
-struct Counting;
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+mod common;
+use common::{allocs, count, Counting};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -192,24 +160,20 @@ fn the_threaded_recorder_writes_what_the_session_holds() {
     for step in &s.steps {
         // The control path's side of the recorder allocates nothing (the writer thread's
         // allocations are not counted: the counter is this thread's).
-        COUNTING.with(|c| c.set(true));
+        count(true);
         if let Some(buf) = rec.begin(step.kind, seam_hal::Instant::from_micros(step.now_us)) {
             for io in &step.io {
                 seam_world::record::Sink::push(buf, io.as_ref());
             }
         }
         rec.commit();
-        COUNTING.with(|c| c.set(false));
+        count(false);
         // Give the writer time now and then, as a servo period would.
         if step.now_us % 40_000 == 0 {
             std::thread::sleep(std::time::Duration::from_millis(1));
         }
     }
-    assert_eq!(
-        ALLOCS.with(Cell::get),
-        0,
-        "the recorder allocated on the control path"
-    );
+    assert_eq!(allocs(), 0, "the recorder allocated on the control path");
     let stats = rec.finish(s.description.clone().unwrap()).unwrap();
     assert_eq!(stats.steps + stats.dropped, s.steps.len() as u64);
     let back = seam_world::record::read_file(&path).unwrap();
