@@ -547,7 +547,11 @@ impl<const N: usize> Limiter<N> {
             } else {
                 let j = t.jerk.clamp(-lim.jmax, lim.jmax);
                 d.offset.observe(&r, j, dt);
-                (d.offset.advance(dt), j)
+                let eo = d.offset.advance(dt).unwrap_or_else(|_| {
+                    self.stats.ruckig_errors += 1;
+                    0.0
+                });
+                (eo, j)
             };
             d.last = r;
             let x = r.p + eo;
@@ -614,16 +618,22 @@ impl<const N: usize> Limiter<N> {
     }
 
     /// Duration (s) of the plan in force, from when it was computed: the stop while
-    /// stopping, the longest seam offset while rejoining; `None` otherwise.
-    pub fn plan_duration(&self) -> Option<f64> {
+    /// stopping, the longest seam offset while rejoining; `None` otherwise. Right after a
+    /// seam this finishes the seam's planning, which the next tick would otherwise do.
+    pub fn plan_duration(&mut self) -> Option<f64> {
         match self.mode {
             Mode::Stopping if self.plan_valid => Some(self.planner.traj.get_duration()),
-            Mode::Rejoin => self
-                .dofs
-                .iter()
-                .take(self.dof)
-                .filter_map(|d| d.offset.duration())
-                .reduce(f64::max),
+            Mode::Rejoin => {
+                let mut longest: Option<f64> = None;
+                for d in self.dofs.iter_mut().take(self.dof) {
+                    match d.offset.duration() {
+                        Ok(Some(t)) => longest = Some(longest.map_or(t, |l| l.max(t))),
+                        Ok(None) => {}
+                        Err(_) => self.stats.ruckig_errors += 1,
+                    }
+                }
+                longest
+            }
             _ => None,
         }
     }
@@ -813,7 +823,7 @@ mod tests {
             max: 2.0,
             ..J
         };
-        let lim = Limiter::<4>::new(&[J, high], DT).unwrap();
+        let mut lim = Limiter::<4>::new(&[J, high], DT).unwrap();
         assert_eq!(lim.dof(), 2);
         assert_eq!(lim.position(), &[0.0, 0.5]);
         assert_eq!(lim.velocity(), &[0.0, 0.0]);

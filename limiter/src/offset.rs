@@ -7,6 +7,12 @@
 //! are the joint's less what the reference uses itself (peak-held |v|, |a|, |j|), each with a floor,
 //! so that `r̃` stays admissible while the reference moves. Once the plan ends, `e_o` is 0
 //! and `r̃` is the reference bit for bit. Nothing but a new seam re-plans.
+//!
+//! The work of a seam is split across two ticks. The seam's own tick emits the offset's start,
+//! which no plan changes, and makes the first plan (which tells how long the rejoin takes, so
+//! how far ahead the headroom must hold). The next tick, which is the first to sample the
+//! plan, refines it with that headroom. The offsets are the same as if everything ran at
+//! the seam; a tick just never carries more than half of the Ruckig calculations of a seam.
 
 use crate::limits::JointLimits;
 use alloc::boxed::Box;
@@ -38,6 +44,15 @@ const FIRST_HORIZON: f64 = 0.3;
 /// it could have stayed near. Beyond this ratio the offset takes the whole shared limits
 /// and the follower absorbs what `r̃` then asks beyond the joint's.
 const EXCURSION: f64 = 1.25;
+
+/// A seam's plan could not be refined: Ruckig found no trajectory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct PlanFailed;
+
+/// Below this, an offset is nothing: relative to the joint's range.
+fn tiny(lim: &JointLimits) -> f64 {
+    1e-12 * (1.0 + libm::fabs(lim.max) + libm::fabs(lim.min))
+}
 
 /// A continuous state (position, velocity, acceleration) in a joint's unit and seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -163,12 +178,25 @@ fn first(d: &DataArrayOrVec<f64, 1>) -> f64 {
     d.get(0).copied().unwrap_or(0.0)
 }
 
+/// What the tick after a seam still has to plan: the offset's start, the joint's limits and
+/// the headroom the reference needs over the first plan's duration (`wider`; the first
+/// plan's own when they are the same, so no second plan is due).
+#[derive(Clone, Copy, Debug)]
+struct Refine {
+    start: State,
+    lim: JointLimits,
+    wider: Usage,
+    replan: bool,
+}
+
 /// The seam offset of one DoF.
 pub(crate) struct Offset {
     /// Ruckig's state and buffers; `None` for a DoF slot the limiter does not use, which
     /// never plans (and so costs no memory).
     plan: Option<Box<Plan>>,
     active: bool,
+    /// The seam's plan, still to be refined before its first sample.
+    pending: Option<Refine>,
     /// Time since the plan's start, s.
     t: f64,
     peaks: Peaks,
@@ -189,6 +217,7 @@ impl Offset {
                 a: DataArrayOrVec::new(None, 0.0),
             })),
             active: false,
+            pending: None,
             t: 0.0,
             peaks: Peaks::default(),
         }
@@ -199,6 +228,7 @@ impl Offset {
         Self {
             plan: None,
             active: false,
+            pending: None,
             t: 0.0,
             peaks: Peaks::default(),
         }
@@ -214,14 +244,17 @@ impl Offset {
         self.active
     }
 
-    /// Duration of the plan in force, s.
-    pub(crate) fn duration(&self) -> Option<f64> {
-        self.active.then(|| self.plan_duration())
+    /// Duration of the plan in force, s (refined first if a seam's plan still waits for it).
+    /// `Err` if that refinement failed.
+    pub(crate) fn duration(&mut self) -> Result<Option<f64>, PlanFailed> {
+        self.refine()?;
+        Ok(self.active.then(|| self.plan_duration()))
     }
 
     /// Drops the plan and the peak-holds.
     pub(crate) fn clear(&mut self) {
         self.active = false;
+        self.pending = None;
         self.t = 0.0;
         self.peaks = Peaks::default();
     }
@@ -251,28 +284,74 @@ impl Offset {
         }
     }
 
-    /// The offset at the next tick: the plan advanced by `dt`, exactly 0 once it is over.
-    pub(crate) fn advance(&mut self, dt: f64) -> f64 {
+    /// The offset at the next tick: the plan (refined first, on the tick after its seam)
+    /// advanced by `dt`, exactly 0 once it is over. `Err` if the refinement failed: the
+    /// offset is then dropped (0 from this tick on) and the follower takes the rest of the
+    /// jump within the limits.
+    pub(crate) fn advance(&mut self, dt: f64) -> Result<f64, PlanFailed> {
+        self.refine()?;
         if !self.active {
-            return 0.0;
+            return Ok(0.0);
         }
         self.t += dt;
         if self.t >= self.plan_duration() {
             self.active = false;
-            return 0.0;
+            return Ok(0.0);
         }
-        self.sample(self.t).p
+        Ok(self.sample(self.t).p)
+    }
+
+    /// The second half of a seam's planning ([`Offset::start`] made the first): the plan with
+    /// the headroom over its own duration, then the check of its excursion.
+    fn refine(&mut self) -> Result<(), PlanFailed> {
+        let Some(Refine {
+            start,
+            lim,
+            wider,
+            replan,
+        }) = self.pending.take()
+        else {
+            return Ok(());
+        };
+        let ok = self.finish(&start, &lim, &wider, replan);
+        self.active = ok;
+        if ok {
+            Ok(())
+        } else {
+            Err(PlanFailed)
+        }
+    }
+
+    fn finish(&mut self, start: &State, lim: &JointLimits, wider: &Usage, replan: bool) -> bool {
+        if replan && !self.plan_with(start, lim, wider) {
+            return false;
+        }
+        let tiny = tiny(lim);
+        let headroom = self.excursion();
+        if headroom > EXCURSION * libm::fabs(start.p) + tiny {
+            // The offset moves away from zero first: compare with the whole shared limits.
+            if !self.plan_with(start, lim, &Usage::default()) {
+                return false;
+            }
+            if headroom <= EXCURSION * self.excursion() + tiny && !self.plan_with(start, lim, wider)
+            {
+                return false;
+            }
+        }
+        true
     }
 
     /// Plans the offset from `start` to zero. Returns the offset at the next tick (the
     /// plan's start) and whether a plan was found.
     ///
     /// The headroom is planned twice. With the reference's future known (`ahead`: the
-    /// caller's [`Lookahead`] and this DoF's index in it): once with its usage over [`FIRST_HORIZON`], then with its
-    /// usage over the first plan's duration and a margin. Without it: once from the
-    /// peak-holds of its past, then with the acceleration it reaches over that plan's
-    /// duration (see [`Peaks::over`]). Either way the reference and the offset together stay
-    /// inside the limits while the reference keeps moving.
+    /// caller's [`Lookahead`] and this DoF's index in it): once with its usage over
+    /// [`FIRST_HORIZON`], then with its usage over the first plan's duration and a margin.
+    /// Without it: once from the peak-holds of its past, then with the acceleration it
+    /// reaches over that plan's duration (see [`Peaks::over`]). Either way the reference and
+    /// the offset together stay inside the limits while the reference keeps moving. The
+    /// second plan (and the excursion check) waits for the next tick, the first to sample
+    /// the plan (see the module's documentation).
     pub(crate) fn start(
         &mut self,
         start: &State,
@@ -281,7 +360,8 @@ impl Offset {
     ) -> (f64, bool) {
         self.t = 0.0;
         self.active = false;
-        let tiny = 1e-12 * (1.0 + libm::fabs(lim.max) + libm::fabs(lim.min));
+        self.pending = None;
+        let tiny = tiny(lim);
         if !start.is_finite() {
             return (0.0, false);
         }
@@ -303,21 +383,12 @@ impl Offset {
             Some((a, dof)) => a.usage(dof, t * 1.25 + 0.02).max(first),
             None => self.peaks.over(t, lim),
         };
-        if wider != first && !self.plan_with(start, lim, &wider) {
-            return (0.0, false);
-        }
-        let headroom = self.excursion();
-        if headroom > EXCURSION * libm::fabs(start.p) + tiny {
-            // The offset moves away from zero first: compare with the whole shared limits.
-            if !self.plan_with(start, lim, &Usage::default()) {
-                return (0.0, false);
-            }
-            if headroom <= EXCURSION * self.excursion() + tiny
-                && !self.plan_with(start, lim, &wider)
-            {
-                return (0.0, false);
-            }
-        }
+        self.pending = Some(Refine {
+            start: *start,
+            lim: *lim,
+            wider,
+            replan: wider != first,
+        });
         self.active = true;
         (start.p, true)
     }
