@@ -13,8 +13,9 @@
 //! input, the tick (RPDO1s and SYNC out), and last the uplink's poll (the request the tick
 //! prepared, Status, Telemetry). That order is the controller's contract and lives here
 //! only: the Linux daemon, the virtual-time simulation, the tests and the benches all run
-//! this loop, each with its own [`NodeIo`]. Between two periods a real-time loop may serve
-//! the link alone ([`Node::serve_link`]) so that chunks are taken at their arrival time.
+//! this loop, each with its own [`NodeIo`]. A real-time loop may instead run the period
+//! without the link ([`Node::servo`]) and serve the link alone ([`Node::serve_link`]) after
+//! the period's frames are out, so that a chunk's intake never delays them.
 //!
 //! [`HalIo`] is the [`NodeIo`] made of hal's traits: CAN buses ([`CanBus`]), a datagram
 //! link ([`DatagramLink`]) and an e-stop input ([`EStop`]), as a board has them.
@@ -117,7 +118,7 @@ impl fmt::Display for NodeError {
 
 impl core::error::Error for NodeError {}
 
-/// What one [`Node::poll`] did.
+/// What one [`Node::poll`] (or [`Node::servo`]) did.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Outcome {
     /// The safety state after the tick.
@@ -177,6 +178,23 @@ impl Node {
     /// One servo period at `now`: CAN frames in, datagrams in, e-stop, tick, CAN frames
     /// out, then the uplink's request, Status and Telemetry out.
     pub fn poll(&mut self, now: Instant, io: &mut impl NodeIo) -> Outcome {
+        let frames_in = self.take_frames(io, now);
+        let datagrams_in = self.serve_link(now, io);
+        self.tick(now, io, frames_in, datagrams_in)
+    }
+
+    /// [`Node::poll`] without the link: CAN frames in, e-stop, tick, CAN frames out, the
+    /// uplink's poll. For a real-time loop that serves the link itself
+    /// ([`Node::serve_link`]) in the rest of the period, after the frames are out: a chunk's
+    /// intake (MAC, reassembly, decoding, validation, alignment) then never delays a
+    /// period's frames. A datagram served after the period's tick is taken by the next tick,
+    /// as [`Node::poll`] at the next period would take it.
+    pub fn servo(&mut self, now: Instant, io: &mut impl NodeIo) -> Outcome {
+        let frames_in = self.take_frames(io, now);
+        self.tick(now, io, frames_in, 0)
+    }
+
+    fn take_frames(&mut self, io: &mut impl NodeIo, now: Instant) -> u32 {
         let mut frames_in = 0u32;
         while let Some((bus, t, frame)) = io.receive_frame(now) {
             io.enter(Call::Frame);
@@ -184,7 +202,17 @@ impl Node {
             io.leave(Call::Frame);
             frames_in = frames_in.saturating_add(1);
         }
-        let datagrams_in = self.serve_link(now, io);
+        frames_in
+    }
+
+    /// The e-stop input, the tick, CAN frames out, the uplink's poll.
+    fn tick(
+        &mut self,
+        now: Instant,
+        io: &mut impl NodeIo,
+        frames_in: u32,
+        datagrams_in: u32,
+    ) -> Outcome {
         let estop = io.estop(now);
         let mut frames_out = 0u32;
         io.enter(Call::Tick);
@@ -517,6 +545,31 @@ mod tests {
         );
         assert_eq!(io.link.tx[0][2], 1);
         assert_eq!(node.uplink().counters().hellos, 1);
+    }
+
+    #[test]
+    fn servo_leaves_the_link_to_serve_link() {
+        use seam_link_protocol::session::{hello_key, Role};
+        use seam_link_protocol::{Message, Sender, NO_SESSION};
+        let (mut node, mut io) = node();
+        let hello = seam_link_protocol::Hello {
+            nonce: [0x44; 16],
+            echo: NO_SESSION,
+            ..node.uplink().hello()
+        };
+        let mut buf = [0u8; MAX_DATAGRAM];
+        let n = Sender::new(hello_key(&Key::new([7; 32]), Role::Policy), 1, 0)
+            .encode(&Message::Hello(hello), &mut buf)
+            .unwrap();
+        io.link.rx.push_back(buf[..n].to_vec());
+        let out = node.servo(Instant::from_millis(1), &mut io);
+        assert_eq!(out.datagrams_in, 0);
+        assert!(out.frames_out > 0, "the period's frames still go out");
+        assert_eq!(io.link.rx.len(), 1, "the Hello waits for serve_link");
+        assert_eq!(node.uplink().counters().hellos, 0);
+        assert_eq!(node.serve_link(Instant::from_millis(2), &mut io), 1);
+        assert_eq!(node.uplink().counters().hellos, 1);
+        assert_eq!(io.link.tx.len(), 1, "the controller's Hello");
     }
 
     #[test]
