@@ -10,7 +10,9 @@
 #   ./check.sh fuzz      builds every fuzz target and runs each briefly (nightly)
 #   ./check.sh python    the Python client: golden vectors, and against the daemon over UDP
 #   ./check.sh vcan      the real-SocketCAN tests in a qemu-booted Linux kernel
-#   ./check.sh boards    the Cortex-M7 firmware (boards/qemu-m7) built and run in QEMU
+#   ./check.sh boards    the Cortex-M7 firmware (boards/qemu-m7) built and run in QEMU, the
+#                        STM32H743 firmware (boards/stm32h7) built and linked, and the
+#                        boards' shared code (boards/common) tested on the host
 #
 # A missing tool is an error, never a skip.
 set -euo pipefail
@@ -29,6 +31,8 @@ run_fmt() {
     cargo fmt --all -- --check
     (cd fuzz && cargo fmt -- --check)
     (cd boards/qemu-m7 && cargo fmt -- --check)
+    (cd boards/stm32h7 && cargo fmt -- --check)
+    (cd boards/common && cargo fmt -- --check)
 }
 
 run_clippy() {
@@ -85,6 +89,10 @@ run_boards() {
     step "boards: the Node on a Cortex-M7 (qemu-system-arm, mps2-an500)"
     need qemu-system-arm "apt-get install qemu-system-arm"
     bash boards/qemu-m7/run.sh
+    step "boards: the STM32H743 firmware (build and link)"
+    bash boards/stm32h7/build.sh
+    step "boards: the boards' shared code, on the host"
+    (cd boards/common && cargo test --locked)
 }
 
 case "${1:-all}" in

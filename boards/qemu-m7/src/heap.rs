@@ -1,88 +1,42 @@
-//! The fixed heap, for the jerk limiters' buffers that `Node::new` allocates (rsruckig), and
-//! a counting wrapper around it: the run fails if anything allocates after the node is built.
+//! The fixed heap, for the jerk limiters' buffers that `Node::new` allocates (rsruckig),
+//! behind the boards' counting allocator (`seam_board_common::heap`): the run fails if
+//! anything allocates after the node is built.
 
-use core::alloc::{GlobalAlloc, Layout};
 use core::mem::MaybeUninit;
-use core::sync::atomic::{AtomicUsize, Ordering};
 
-use embedded_alloc::LlffHeap;
+use seam_board_common::heap::Counting;
 
 /// Bytes of the heap.
 pub const HEAP_BYTES: usize = 1024 * 1024;
 
-/// A first-fit heap that counts allocations (and reallocations) and keeps its peak use.
-pub struct Counting {
-    heap: LlffHeap,
-    allocs: AtomicUsize,
-    peak: AtomicUsize,
-    largest: AtomicUsize,
-}
-
 #[global_allocator]
-static HEAP: Counting = Counting {
-    heap: LlffHeap::empty(),
-    allocs: AtomicUsize::new(0),
-    peak: AtomicUsize::new(0),
-    largest: AtomicUsize::new(0),
-};
+static HEAP: Counting = Counting::new();
 
-impl Counting {
-    fn note_alloc(&self, size: usize) {
-        self.allocs.fetch_add(1, Ordering::Relaxed);
-        self.peak.fetch_max(self.heap.used(), Ordering::Relaxed);
-        self.largest.fetch_max(size, Ordering::Relaxed);
-    }
-}
-
-// SAFETY: every call is forwarded to `LlffHeap`, a `GlobalAlloc`; the counters are atomics.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        // SAFETY: the caller's contract is passed through unchanged.
-        let p = unsafe { self.heap.alloc(layout) };
-        self.note_alloc(layout.size());
-        p
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: as above.
-        unsafe { self.heap.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        // SAFETY: as above.
-        let p = unsafe { self.heap.realloc(ptr, layout, new_size) };
-        self.note_alloc(new_size);
-        p
-    }
-}
-
-/// Gives the heap its memory. Call once, first thing.
+/// Gives the heap its memory. Call once, first thing in `main`.
 pub fn init() {
     static mut MEMORY: [MaybeUninit<u8>; HEAP_BYTES] = [MaybeUninit::uninit(); HEAP_BYTES];
-    // SAFETY: called once from `main` before anything allocates; `MEMORY` is used by the
-    // heap alone from here on.
+    // SAFETY: called once from `main` before anything allocates; MEMORY is the heap's alone.
     unsafe {
-        HEAP.heap
-            .init(core::ptr::addr_of_mut!(MEMORY) as usize, HEAP_BYTES)
+        HEAP.add_region(core::ptr::addr_of_mut!(MEMORY) as usize, HEAP_BYTES);
     }
 }
 
-/// Allocations (and reallocations) since start.
+/// Allocations (and reallocations) so far.
 pub fn allocations() -> usize {
-    HEAP.allocs.load(Ordering::Relaxed)
+    HEAP.allocations()
 }
 
-/// Bytes in use now.
+/// Bytes in use now (the sum of the sizes requested).
 pub fn used() -> usize {
-    HEAP.heap.used()
+    HEAP.used()
 }
 
-/// Most bytes ever in use.
+/// Most bytes in use at once.
 pub fn peak() -> usize {
-    HEAP.peak.load(Ordering::Relaxed)
+    HEAP.stats().peak
 }
 
-/// The largest single allocation.
+/// The largest block handed out.
 pub fn largest() -> usize {
-    HEAP.largest.load(Ordering::Relaxed)
+    HEAP.stats().largest
 }

@@ -2,13 +2,14 @@
 //!
 //! ```text
 //!  Policy (link protocol, policy side) ══ datagrams ══╗
-//!                                                    Node::poll(now) ══ CAN ══ Motors (MIT echo)
+//!                                  Node::servo(now), Node::serve_link(now) ══ CAN ══ Motors (MIT echo)
 //! ```
 //!
 //! For each of the six methods a node is built for the default 20-DoF robot with MIT motors
 //! ([`robot`]) and run for [`TICKS_PER_METHOD`] servo periods: the policy opens a session,
 //! answers every request with a chunk, a stop is requested and the robot resumed. `now`
-//! advances one servo period per tick; there is no real clock. Each `Node::poll` is timed
+//! advances one servo period per tick; there is no real clock. Each period runs
+//! `Node::servo` (the tick and its frames) and then `Node::serve_link` (the datagrams), each timed
 //! in instructions ([`measure`]); at the end the figures are printed over semihosting and
 //! the run exits with success only if every check held, allocations after start included.
 
@@ -21,6 +22,7 @@ mod measure;
 mod motors;
 mod policy;
 mod robot;
+mod stages;
 
 use core::fmt::Write as _;
 use core::panic::PanicInfo;
@@ -46,6 +48,8 @@ use policy::Policy;
 const TICKS_PER_METHOD: u32 = 4_000;
 /// Every tick of the run.
 const TICKS: usize = Method::ALL.len() * TICKS_PER_METHOD as usize;
+/// Room for the samples of switches to a new chunk (one per chunk executed).
+const SWITCHES: usize = 1_024;
 /// The tick (within a method's run) at which a stop is requested, and at which it resumes.
 const STOP_AT: u32 = 2_100;
 const RESUME_AT: u32 = 2_350;
@@ -54,8 +58,11 @@ const RESUME_AT: u32 = 2_350;
 #[derive(Default)]
 struct Run {
     ticks: u32,
+    /// Sum and maximum of `Node::servo`'s instructions.
     sum: u64,
     max: u32,
+    /// Most instructions of one period's `Node::serve_link`.
+    link_max: u32,
     running: u32,
     held_requested: bool,
     ran_after_resume: bool,
@@ -70,14 +77,25 @@ struct Run {
 /// Everything measured, over all methods.
 struct Totals<'c> {
     clock: &'c Clock,
-    all: Samples<TICKS>,
+    /// `Node::servo`, every period: the part whose frames are due.
+    servo: Samples<TICKS>,
+    /// `Node::servo` in the periods that switched to a new chunk (a seam),
+    switch: Samples<SWITCHES>,
+    /// ... and in the three periods after them.
+    after_switch: [Samples<SWITCHES>; 3],
+    /// `Node::servo` in the first period of each requested stop.
+    stop: Samples<8>,
+    /// `Node::serve_link` in the periods whose datagrams completed a chunk.
     chunk: Samples<TICKS>,
+    /// `Node::servo` + `Node::serve_link`: the whole period's work.
+    period: Samples<TICKS>,
     /// Stack the loop's calls took below the frame that holds the node, at most.
     stack: usize,
 }
 
 /// Builds a node for `method` (the `index`th run) and runs it for [`TICKS_PER_METHOD`]
-/// periods against `motors` and a fresh policy, timing every `Node::poll` into `totals`.
+/// periods against `motors` and a fresh policy, timing every `Node::servo` and
+/// `Node::serve_link` into `totals`.
 fn run_method(method: Method, index: u32, motors: &mut Motors, totals: &mut Totals) -> Run {
     let config = robot::robot();
     let key = Key::new([0x5e; 32]);
@@ -110,6 +128,7 @@ fn run_method(method: Method, index: u32, motors: &mut Motors, totals: &mut Tota
     };
     let built = heap::allocations();
     let loop_sp = measure::stack::paint();
+    let mut since_switch: Option<usize> = None;
     for k in 0..TICKS_PER_METHOD {
         let now = start + Duration::from_micros(period.as_micros() * i64::from(k));
         if k == STOP_AT {
@@ -120,16 +139,34 @@ fn run_method(method: Method, index: u32, motors: &mut Motors, totals: &mut Tota
         }
         policy.poll(now, &mut io.downlink);
         io.chunk_taken = false;
+        let executed = node.controller().scheduler().counters().executed;
         let t = totals.clock.now();
-        let out = node.poll(now, &mut io);
-        let insns = totals.clock.insns_since(t);
-        totals.all.push(insns);
+        let out = node.servo(now, &mut io);
+        let servo = totals.clock.insns_since(t);
+        // The rest of the period: the link, after the period's frames are out.
+        let t = totals.clock.now();
+        node.serve_link(now, &mut io);
+        let link = totals.clock.insns_since(t);
+        totals.servo.push(servo);
+        totals.period.push(servo + link);
+        if k == STOP_AT {
+            totals.stop.push(servo);
+        }
+        if let Some(a) = since_switch.and_then(|k| totals.after_switch.get_mut(k)) {
+            a.push(servo);
+        }
+        since_switch = since_switch.map(|k| k + 1);
+        if node.controller().scheduler().counters().executed != executed {
+            totals.switch.push(servo);
+            since_switch = Some(0);
+        }
         if io.chunk_taken {
-            totals.chunk.push(insns);
+            totals.chunk.push(link);
         }
         run.ticks += 1;
-        run.sum += u64::from(insns);
-        run.max = run.max.max(insns);
+        run.sum += u64::from(servo);
+        run.max = run.max.max(servo);
+        run.link_max = run.link_max.max(link);
         while let Some((bus, f)) = io.can_tx.pop_front() {
             if let Some(reply) = motors.answer(bus, &f) {
                 if io.can_rx.push_back((bus, reply)).is_err() {
@@ -173,11 +210,12 @@ fn report_method(method: Method, node: &Node, policy: &Policy, io: &BoardIo, run
     let link = node.uplink().link_counters();
     let p = &policy.counters;
     hprintln!(
-        "{:<12} ticks={} mean={} max={} running={} | requests={} chunks sent={} executed={} stale={} skipped={} rejected={} | sessions={} link drops={} policy refused={} rejects={} | init allocs={} allocs after={}",
+        "{:<12} ticks={} servo mean={} max={} link max={} running={} | requests={} chunks sent={} executed={} stale={} skipped={} rejected={} | sessions={} link drops={} policy refused={} rejects={} | init allocs={} allocs after={}",
         method.as_str(),
         run.ticks,
         run.sum / u64::from(run.ticks.max(1)),
         run.max,
+        run.link_max,
         run.running,
         u.requests_sent,
         p.chunks,
@@ -248,13 +286,13 @@ fn h743_us(insns: u32, cpi: f64) -> f64 {
 }
 
 /// The figures as time on a 480 MHz STM32H743 at CPI 1.0, 1.5 and 2.0 (see ../README.md).
-fn report_h743(all: &Summary, chunk: &Summary) {
+fn report_h743(rows: &[(&str, u32)]) {
     hprintln!("STM32H743 @ 480 MHz (us; share of the 4 / 2 / 1 ms servo period):");
     for cpi in [1.0, 1.5, 2.0] {
-        let line = |name: &str, x: u32| {
+        for &(name, x) in rows {
             let us = h743_us(x, cpi);
             hprintln!(
-                "  CPI {:.1} {:<10} {:>8.1} us  {:>5.1} % / {:>5.1} % / {:>5.1} %",
+                "  CPI {:.1} {:<18} {:>8.1} us  {:>5.1} % / {:>5.1} % / {:>5.1} %",
                 cpi,
                 name,
                 us,
@@ -262,12 +300,7 @@ fn report_h743(all: &Summary, chunk: &Summary) {
                 us / 20.0,
                 us / 10.0
             );
-        };
-        line("mean", all.mean);
-        line("p99", all.p99);
-        line("max", all.max);
-        line("chunk mean", chunk.mean);
-        line("chunk max", chunk.max);
+        }
     }
 }
 
@@ -303,10 +336,15 @@ fn main() -> ! {
     );
     let mut totals = Totals {
         clock: &clock,
-        all: Samples::new(),
+        servo: Samples::new(),
+        switch: Samples::new(),
+        after_switch: [Samples::new(), Samples::new(), Samples::new()],
         chunk: Samples::new(),
+        stop: Samples::new(),
+        period: Samples::new(),
         stack: 0,
     };
+    stages::report(&clock);
     report_limiter_heap(&robot::robot());
     let mut motors = Motors::new(&robot::robot());
     let mut allocs_after_init = 0;
@@ -348,43 +386,68 @@ fn main() -> ! {
         motors.replies
     );
     hprintln!(
-        "QEMU-M7: stack: the loop's calls (Node::poll, the policy, the motors) took {} B at most below the frame holding node, policy and I/O",
+        "QEMU-M7: stack: the loop's calls (Node::servo, Node::serve_link, the policy, the motors) took {} B at most below the frame holding node, policy and I/O",
         totals.stack
     );
-    let dropped = totals.all.dropped() + totals.chunk.dropped();
-    let all = totals.all.summary();
+    let dropped = totals.servo.dropped()
+        + totals.switch.dropped()
+        + totals.after_switch.iter().map(|a| a.dropped()).sum::<u32>()
+        + totals.chunk.dropped()
+        + totals.stop.dropped()
+        + totals.period.dropped();
+    let servo = totals.servo.summary();
+    let switch = totals.switch.summary();
+    let after_switch = totals.after_switch.each_mut().map(|a| a.summary());
     let chunk = totals.chunk.summary();
-    hprintln!(
-        "QEMU-M7: instructions per tick: all n={} mean={} p99={} max={}; with a chunk n={} mean={} p99={} max={}",
-        all.n,
-        all.mean,
-        all.p99,
-        all.max,
-        chunk.n,
-        chunk.mean,
-        chunk.p99,
-        chunk.max
-    );
-    report_h743(&all, &chunk);
+    let stop = totals.stop.summary();
+    let period = totals.period.summary();
+    let line = |name: &str, x: &Summary| {
+        hprintln!(
+            "QEMU-M7: instructions: {:<34} n={} mean={} p99={} max={}",
+            name,
+            x.n,
+            x.mean,
+            x.p99,
+            x.max
+        );
+    };
+    line("servo tick (Node::servo)", &servo);
+    line("servo tick counting a switch (k)", &switch);
+    line("servo tick k+1 (the seam: first plans)", &after_switch[0]);
+    line("servo tick k+2 (second plans)", &after_switch[1]);
+    line("servo tick k+3", &after_switch[2]);
+    line("servo tick starting a requested stop", &stop);
+    line("link taking a chunk (serve_link)", &chunk);
+    line("period (servo + serve_link)", &period);
+    report_h743(&[
+        ("servo mean", servo.mean),
+        ("servo p99", servo.p99),
+        ("servo max", servo.max),
+        ("seam tick max", after_switch[0].max),
+        ("tick after it max", after_switch[1].max),
+        ("stop tick max", stop.max),
+        ("chunk intake max", chunk.max),
+        ("period max", period.max),
+    ]);
     if allocs_after_init != 0 {
         hprintln!("QEMU-M7: {} allocations after init", allocs_after_init);
         ok = false;
     }
-    if dropped > 0 || all.n < 10_000 || chunk.n == 0 {
+    if dropped > 0 || servo.n < 10_000 || chunk.n == 0 || switch.n == 0 {
         hprintln!("QEMU-M7: too few samples");
         ok = false;
     }
     hprintln!(
-        "QEMU-M7: {} ticks={} mean={} p99={} max={} chunk_ticks={} chunk_mean={} chunk_p99={} chunk_max={} allocs_after_init={}",
+        "QEMU-M7: {} ticks={} servo_mean={} servo_p99={} servo_max={} switch_max={} chunk_mean={} chunk_max={} period_max={} allocs_after_init={}",
         if ok { "PASS" } else { "FAIL" },
-        all.n,
-        all.mean,
-        all.p99,
-        all.max,
-        chunk.n,
+        servo.n,
+        servo.mean,
+        servo.p99,
+        servo.max,
+        switch.max,
         chunk.mean,
-        chunk.p99,
         chunk.max,
+        period.max,
         allocs_after_init
     );
     debug::exit(if ok {

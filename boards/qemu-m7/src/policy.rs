@@ -246,6 +246,7 @@ impl Policy {
                 t_obs_us: r.t_obs_us,
                 dof: self.dof,
                 h: self.h,
+                flags: 0,
                 frames,
             },
         });
