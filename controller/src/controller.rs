@@ -27,7 +27,7 @@ use core::fmt;
 use heapless::Vec;
 use seam_can_protocol::{Heartbeat, JointScale, Nmt, NmtState, NodeId, SyncFrame};
 use seam_hal::{CanFrame, Duration, Instant};
-use seam_limiter::{Limiter, LimiterError, Lookahead, Mode, State, Usage};
+use seam_limiter::{LimiterError, Lookahead, Mode, SizedLimiter, State, Usage};
 
 /// Why a controller could not be made.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -79,8 +79,11 @@ pub struct CanCounters {
     pub ticks: u64,
 }
 
+const _: () = assert!(MAX_GROUP_DOF <= seam_limiter::sized::MAX_SIZED_DOF);
+
 struct Group {
-    limiter: Limiter<MAX_GROUP_DOF>,
+    /// Sized to the group: a gripper's limiter holds one DoF's Ruckig buffers, not eight.
+    limiter: SizedLimiter,
     first: usize,
     dof: usize,
 }
@@ -323,7 +326,7 @@ impl Controller {
                     })
                     .map_err(|_| ConfigError::TooManyDof)?;
             }
-            let limiter = Limiter::new(&limits, dt).map_err(InitError::Limiter)?;
+            let limiter = SizedLimiter::new(&limits, dt).map_err(InitError::Limiter)?;
             groups
                 .push(Group {
                     limiter,
@@ -425,9 +428,7 @@ impl Controller {
     pub fn modified_reference(&self, out: &mut [f64]) {
         for g in &self.groups {
             if let Some(o) = out.get_mut(g.first..g.first + g.dof) {
-                for (o, x) in o.iter_mut().zip(g.limiter.modified_reference()) {
-                    *o = x;
-                }
+                g.limiter.modified_reference_into(o);
             }
         }
     }

@@ -19,7 +19,9 @@ pub mod limits;
 mod offset;
 mod reference;
 mod sample;
+pub mod sized;
 
 pub use limiter::{Limiter, LimiterError, LimiterStats, Mode};
 pub use limits::{JointLimits, LimitsError};
 pub use offset::{Lookahead, State, Usage};
+pub use sized::SizedLimiter;

@@ -36,7 +36,7 @@ use seam_controller::safety::StopReason;
 use seam_controller::uplink::UplinkConfig;
 use seam_controller::{Method, Node, SafetyState};
 use seam_hal::{Duration, Instant};
-use seam_limiter::{JointLimits, Limiter};
+use seam_limiter::{JointLimits, Limiter, SizedLimiter};
 use seam_link_protocol::Key;
 
 use io::{BoardIo, CALLS};
@@ -244,40 +244,35 @@ fn report_method(method: Method, node: &Node, policy: &Policy, io: &BoardIo, run
     hprintln!("{:<12} calls:{}", "", line);
 }
 
-/// Heap bytes a jerk limiter of capacity `N` for `limits` holds.
-fn limiter_heap<const N: usize>(limits: &[JointLimits], dt: f64) -> usize {
-    let before = heap::used();
-    let limiter = Limiter::<N>::new(limits, dt);
-    let held = heap::used() - before;
-    drop(limiter);
-    held
-}
-
-/// What the node's jerk limiters hold on the heap: the controller gives every group a
-/// `Limiter<MAX_GROUP_DOF>`, which allocates Ruckig's buffers for all its DoF slots, used
-/// or not; limiters sized to each group are measured beside it.
+/// What the node's jerk limiters hold on the heap: the controller sizes each group's limiter
+/// to it (`SizedLimiter`: capacity 1, 2, 4 or 8); a `Limiter<MAX_GROUP_DOF>` for every group
+/// is measured beside it.
 fn report_limiter_heap(config: &RobotConfig) {
     let dt = 1.0 / f64::from(config.servo_hz);
-    let mut as_built = 0;
-    let mut exact = 0;
+    let mut sized = 0;
+    let mut widest = 0;
     for g in config.groups() {
         let limits: heapless::Vec<JointLimits, MAX_GROUP_DOF> =
             g.joints().iter().map(|j| j.limits).collect();
-        as_built += limiter_heap::<MAX_GROUP_DOF>(&limits, dt);
-        exact += match limits.len() {
-            1 => limiter_heap::<1>(&limits, dt),
-            2 => limiter_heap::<2>(&limits, dt),
-            7 => limiter_heap::<7>(&limits, dt),
-            _ => limiter_heap::<MAX_GROUP_DOF>(&limits, dt),
-        };
+        widest += limiter_heap(|| Limiter::<MAX_GROUP_DOF>::new(&limits, dt));
+        sized += limiter_heap(|| SizedLimiter::new(&limits, dt));
     }
     hprintln!(
-        "QEMU-M7: jerk limiters' heap: {} B as the controller sizes them ({} groups x Limiter<{}>), {} B sized to each group",
-        as_built,
-        config.groups().len(),
+        "QEMU-M7: jerk limiters' heap: {} B sized to each group (as the controller builds them), {} B with a Limiter<{}> for each of the {} groups",
+        sized,
+        widest,
         MAX_GROUP_DOF,
-        exact
+        config.groups().len()
     );
+}
+
+/// Heap bytes what `build` makes holds.
+fn limiter_heap<T>(build: impl FnOnce() -> T) -> usize {
+    let before = heap::used();
+    let made = build();
+    let held = heap::used() - before;
+    drop(made);
+    held
 }
 
 /// Cost of `insns` on a 480 MHz STM32H743 at `cpi`, in µs.
