@@ -51,7 +51,7 @@ pub fn traced_joint(task: TaskKind) -> (usize, usize) {
         TaskKind::Conveyor => (0, 0),
         // The right arm's shoulder pitch carries the descent into the slot.
         TaskKind::Placement => (1, 1),
-        TaskKind::Sequence => (1, 0),
+        TaskKind::Sequence | TaskKind::Obstacle => (1, 0),
     }
 }
 

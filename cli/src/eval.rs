@@ -75,6 +75,9 @@ pub struct Args {
     /// Record every trial to DIR/TASK-METHOD-SEED.mcap (`seam replay` reads them).
     #[arg(long)]
     pub record_dir: Option<PathBuf>,
+    /// Divergence handling of the policy (docs/design.md): on or off.
+    #[arg(long, default_value = "off")]
+    pub divergence: String,
 }
 
 /// A progress bar on stderr for `n` trials (hidden when stderr is not a terminal).
@@ -147,16 +150,7 @@ pub fn main(args: Args) -> Result<(), String> {
     if !(args.infer_cost.is_finite() && args.infer_cost > 0.0) {
         return Err("--infer-cost must be positive".into());
     }
-    let adaptive = match args.d_est.as_str() {
-        "config" => None,
-        "fixed" => Some(false),
-        "adaptive" => Some(true),
-        other => {
-            return Err(format!(
-                "unknown --d-est {other:?}: fixed, adaptive or config"
-            ))
-        }
-    };
+    let adaptive = d_est_mode(&args.d_est)?;
     let latency = Latency {
         shape,
         infer_cost: args.infer_cost,
@@ -171,8 +165,11 @@ pub fn main(args: Args) -> Result<(), String> {
                 .map_err(|e| format!("--fault {f}: {e}"))
         })
         .collect::<Result<Vec<_>, _>>()?;
+    let divergence =
+        seam_policy::Divergence::from_name(&args.divergence).ok_or("--divergence: on or off")?;
     let mut all = all;
     for s in &mut all {
+        s.divergence = divergence;
         s.latency = latency;
         s.faults.clone_from(&faults);
         s.adaptive_d_est = adaptive;
@@ -198,7 +195,7 @@ pub fn main(args: Args) -> Result<(), String> {
         prefix,
         jobs: args.jobs.unwrap_or_else(default_jobs),
     };
-    let (_, results) = run_with_bar(&config, &body, &all, &run, "seam eval")?;
+    let (trials, results) = run_with_bar(&config, &body, &all, &run, "seam eval")?;
     let json = serde_json::to_string_pretty(&results).map_err(|e| e.to_string())?;
     if args.json {
         println!("{json}");
@@ -208,6 +205,10 @@ pub fn main(args: Args) -> Result<(), String> {
             args.trials, args.seed, args.steps, config.h, config.s, config.d_est, args.d_est, shape.as_str(), args.infer_cost, prefix.as_str()
         );
         print!("{}", report_tables(&results));
+        if ts.contains(&seam_policy::TaskKind::Obstacle) {
+            let frame_s = config.frame_period_us() as f64 * 1e-6;
+            print!("\n{}", obstacle::table(&obstacle::rows(&trials, frame_s)));
+        }
     }
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;

@@ -66,6 +66,9 @@ enum Command {
         /// with `all`, the method name is inserted before the extension.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Divergence handling of the reference model: on or off (docs/design.md).
+        #[arg(long, default_value = "off")]
+        divergence: String,
     },
     /// Replay a recorded session into a new controller in virtual time and compare every
     /// frame and datagram it sends with the recording, bit for bit.
@@ -170,7 +173,10 @@ fn main() -> ExitCode {
             loss,
             fault,
             record,
+            divergence,
         } => (|| {
+            let divergence =
+                seam_policy::Divergence::from_name(&divergence).ok_or("--divergence: on or off")?;
             let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
             let ms = methods(&method)?;
             let kind = seam_world::source::SourceKind::from_name(&source)
@@ -200,7 +206,9 @@ fn main() -> ExitCode {
                     seam_world::source::SourceKind::Scripted => {
                         Box::new(ScriptedChunks::new(&c, seed))
                     }
-                    seam_world::source::SourceKind::Reference => kind.build(&c, seed)?,
+                    seam_world::source::SourceKind::Reference => {
+                        kind.build(&c, seed, divergence)?
+                    }
                 };
                 let out = run(&c, &opts, source.as_mut());
                 if let (Some(base), Some(text)) = (&can_log, &out.can_log) {

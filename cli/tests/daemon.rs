@@ -428,6 +428,7 @@ fn run_policy(child: &mut Child, end: &mut PolicyEnd, config: &RobotConfig) -> P
                     t_obs_us: r.t_obs_us,
                     dof: dof as u8,
                     h: h as u8,
+                    flags: 0,
                     frames,
                 });
                 if let Some(tx) = tx.as_mut() {

@@ -107,6 +107,9 @@ pub struct ChunkIn<'a> {
     pub dof: usize,
     /// H × DoF positions, frame-major, in joint units.
     pub frames: &'a [f32],
+    /// The policy sampled it without the committed plan, which it found implausible under
+    /// the new observation (the link's `DIVERGED` flag; see [`Scheduler::on_chunk`]).
+    pub diverged: bool,
 }
 
 /// Why a chunk was not executed.
@@ -195,6 +198,8 @@ pub struct ScheduleCounters {
     pub rejected: u32,
     /// Requests dropped from the in-flight table unanswered.
     pub lost_requests: u32,
+    /// Executed chunks the policy marked diverged: each switch is a divergence seam.
+    pub diverged: u32,
 }
 
 /// Where the plan stands at a given time.
@@ -270,6 +275,9 @@ pub struct Scheduler {
     plan_buf: [f32; MAX_H * MAX_DOF],
     plan_frames: usize,
     request_ready: Option<(u32, Instant)>,
+    /// When the last diverged chunk was switched in, until a chunk observed since then is
+    /// executed unmarked: requests meanwhile commit only the delay region of the plan.
+    recovering_since: Option<Instant>,
     counters: ScheduleCounters,
 }
 
@@ -333,6 +341,7 @@ impl Scheduler {
             plan_buf: [0.0; MAX_H * MAX_DOF],
             plan_frames: 0,
             request_ready: None,
+            recovering_since: None,
             counters: ScheduleCounters::default(),
         }
     }
@@ -391,6 +400,14 @@ impl Scheduler {
         self.sync_pending = false;
         self.next_request = Some(now);
         self.request_ready = None;
+        self.recovering_since = None;
+    }
+
+    /// `true` while the scheduler recovers from a diverged chunk: from its switch until a
+    /// chunk observed since is executed unmarked. Requests commit only the delay region then.
+    #[must_use]
+    pub const fn recovering(&self) -> bool {
+        self.recovering_since.is_some()
     }
 
     fn frame_us(&self) -> i64 {
@@ -553,7 +570,12 @@ impl Scheduler {
             return;
         };
         let dof = self.dof;
-        let overlap = self.bounds.h.saturating_sub(self.bounds.s);
+        let mut overlap = self.bounds.h.saturating_sub(self.bounds.s);
+        if self.recovering_since.is_some() {
+            // After a divergence the plan holds only for the frames the robot executes
+            // while the new chunk is computed: commit those alone.
+            overlap = overlap.min(self.delay.d_est());
+        }
         let x0 = self.plan_x(plan, t_obs);
         let mut frames = 0;
         for i in 0..overlap {
@@ -637,11 +659,23 @@ impl Scheduler {
     }
 
     /// Offers a chunk that arrived at `now`. On success it is the plan from now on.
+    ///
+    /// A diverged chunk ([`ChunkIn::diverged`]) is switched in at its aligned frame like any
+    /// other, and never skipped for one conditioned on the plan in force (that plan is what
+    /// the policy found obsolete); its switch is counted as a divergence seam, and from it
+    /// until a chunk observed since is executed unmarked, requests commit only the delay
+    /// region of the plan ([`Scheduler::recovering`]).
     pub fn on_chunk(&mut self, now: Instant, c: &ChunkIn<'_>) -> Result<Accepted, ChunkError> {
         self.counters.received = self.counters.received.saturating_add(1);
         match self.accept(now, c) {
             Ok(a) => {
                 self.counters.executed = self.counters.executed.saturating_add(1);
+                if c.diverged {
+                    self.counters.diverged = self.counters.diverged.saturating_add(1);
+                    self.recovering_since = Some(now);
+                } else if self.recovering_since.is_some_and(|t| c.t_obs >= t) {
+                    self.recovering_since = None;
+                }
                 Ok(a)
             }
             Err(Refusal::Skipped) => {
@@ -698,6 +732,7 @@ impl Scheduler {
             }
             if self.pipeline == Pipeline::Conditioned
                 && self.upstream.is_some()
+                && !c.diverged
                 && base.is_some_and(|b| b != active.request_id)
                 && self.conditioned_expected(now, active)
             {
@@ -800,10 +835,66 @@ mod tests {
                 h: c.h,
                 dof: c.dof(),
                 frames: &f,
+                diverged: false,
             };
             let a = s.on_chunk(arr, &chunk).unwrap();
             assert!((a.k - d as f64).abs() < 1e-9, "d = {d}: k = {}", a.k);
         }
+    }
+
+    /// A diverged chunk is executed at its aligned frame even where the pipeline would skip
+    /// it, counted, and the requests until a chunk observed after its switch is executed
+    /// commit the delay region only.
+    #[test]
+    fn a_diverged_chunk_switches_and_shortens_the_committed_plan() {
+        let c = cfg();
+        let mut s = Scheduler::new(&c, Method::Train);
+        let dof = c.dof();
+        let f = frames(0.1, dof, c.h);
+        let chunk = |id, t_obs, diverged| ChunkIn {
+            request_id: id,
+            t_obs,
+            h: c.h,
+            dof,
+            frames: &f,
+            diverged,
+        };
+        let ms = Instant::from_millis;
+        let (id0, t0) = request(&mut s, ms(0));
+        assert!(s.on_chunk(ms(800), &chunk(id0, t0, false)).is_ok());
+        // Two requests committed to chunk 0; the first goes out before the second is answered.
+        let (id1, t1) = request(&mut s, ms(800));
+        let full = s.plan_frames;
+        assert!(full > c.d_est);
+        let (id2, t2) = request(&mut s, ms(1_200));
+        assert!(s.on_chunk(ms(1_600), &chunk(id1, t1, false)).is_ok());
+        // Chunk 2 answers a plan no longer in force; a request committed to chunk 1 is due
+        // in time, so unmarked it would be skipped. Marked diverged it is executed.
+        let (id3, t3) = request(&mut s, ms(1_600));
+        let a = s.on_chunk(ms(2_000), &chunk(id2, t2, true)).unwrap();
+        assert!((a.k - 8.0).abs() < 1e-9);
+        assert_eq!(s.counters().diverged, 1);
+        assert_eq!(s.counters().skipped, 0);
+        assert!(s.recovering());
+        // The next request commits the delay region alone, weights 1 there.
+        let r = {
+            s.poll(ms(2_000), true);
+            s.take_request().unwrap()
+        };
+        let d = r.d_est;
+        assert_eq!(r.plan_frames, d.min(full));
+        assert!(r.weights[..d].iter().all(|w| *w == 1.0));
+        assert!(r.weights[d..].iter().all(|w| *w == 0.0));
+        let (id4, t4) = (r.id, r.t_obs);
+        // Chunk 3 was observed before the switch: recovery goes on.
+        let _ = s.on_chunk(ms(2_400), &chunk(id3, t3, false));
+        assert!(s.recovering());
+        // Chunk 4, observed after it, ends it: the plan is committed whole again.
+        assert!(s.on_chunk(ms(2_800), &chunk(id4, t4, false)).is_ok());
+        assert!(!s.recovering());
+        s.poll(ms(2_800), true);
+        assert_eq!(s.take_request().unwrap().plan_frames, full);
+        assert_eq!(s.counters().diverged, 1);
     }
 
     #[test]
@@ -861,6 +952,7 @@ mod tests {
                     h,
                     dof: c.dof(),
                     frames: f,
+                    diverged: false,
                 },
             )
         };
@@ -911,6 +1003,7 @@ mod tests {
             h: c.h,
             dof: c.dof(),
             frames: &f,
+            diverged: false,
         };
         assert!(s
             .on_chunk(Instant::from_millis(1_200), &chunk(id1, t1))
@@ -941,6 +1034,7 @@ mod tests {
             h: c.h,
             dof,
             frames: &zeros,
+            diverged: false,
         };
         s.on_chunk(Instant::from_millis(800), &ch).unwrap();
         let (id1, t1) = request(&mut s, Instant::from_millis(1_200));
@@ -951,6 +1045,7 @@ mod tests {
             h: c.h,
             dof,
             frames: &ones,
+            diverged: false,
         };
         s.on_chunk(Instant::from_millis(2_000), &ch).unwrap();
         let plan = s.plan().unwrap();
@@ -980,6 +1075,7 @@ mod tests {
             h: c.h,
             dof,
             frames: &ramp,
+            diverged: false,
         };
         assert_eq!(s.on_chunk(arr, &ch).unwrap().k, 0.0);
         let mut out = [0.0; MAX_DOF];
@@ -1008,6 +1104,7 @@ mod tests {
                 h: c.h,
                 dof: c.dof(),
                 frames: f,
+                diverged: false,
             },
         )
     }
@@ -1088,6 +1185,7 @@ mod tests {
             h: c.h,
             dof,
             frames: &ramp,
+            diverged: false,
         };
         s.on_chunk(Instant::from_millis(800), &ch).unwrap();
         s.poll(Instant::from_millis(1_200), true);

@@ -780,6 +780,7 @@ fn chunk_in(c: &Chunk) -> ChunkIn<'_> {
         h: usize::from(c.h),
         dof: usize::from(c.dof),
         frames: &c.frames,
+        diverged: c.diverged(),
     }
 }
 
@@ -1038,6 +1039,7 @@ mod tests {
             t_obs_us: r.t_obs_us,
             dof: dof as u8,
             h: r.h,
+            flags: 0,
             frames,
         })
     }

@@ -287,6 +287,7 @@ impl Rig {
                 t_obs_us: c.t_obs.as_micros(),
                 dof: dof as u8,
                 h: self.cfg.h as u8,
+                flags: 0,
                 frames: heapless::Vec::from_slice(&c.frames).unwrap(),
             });
             let n = self.policy.encode(&chunk, &mut buf).unwrap();

@@ -327,6 +327,7 @@ fn run(case: Case, seed: u64, seconds: f64) -> Stats {
                 h: cfg.h,
                 dof,
                 frames: &frames,
+                diverged: false,
             };
             let ok = sched.on_chunk(t_arr, &chunk).is_ok();
             // The reference jumps when the first plan replaces the hold: not a jerk sample.

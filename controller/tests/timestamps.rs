@@ -55,7 +55,7 @@ proptest! {
                 (t_obs as u32, Instant::from_micros(t_obs))
             };
             now += Duration::from_micros(wait_us as i64);
-            let chunk = ChunkIn { request_id: id, t_obs: t, h: config.h, dof, frames: &frames };
+            let chunk = ChunkIn { request_id: id, t_obs: t, h: config.h, dof, frames: &frames, diverged: false };
             let _ = s.on_chunk(now, &chunk);
         }
         // A genuine answer, two frames after its observation, is executed.
@@ -67,7 +67,7 @@ proptest! {
             if arrive > now {
                 now = arrive;
             }
-            let chunk = ChunkIn { request_id: id, t_obs, h: config.h, dof, frames: &frames };
+            let chunk = ChunkIn { request_id: id, t_obs, h: config.h, dof, frames: &frames, diverged: false };
             last = s.on_chunk(now, &chunk).map(|_| ());
             if last.is_ok() {
                 break;
@@ -99,6 +99,7 @@ fn a_t_obs_2_pow_63_ahead_is_refused_and_the_next_answer_runs() {
             h: config.h,
             dof: config.dof(),
             frames: &frames,
+            diverged: false,
         };
         assert!(s.on_chunk(now, &c).is_err(), "t_obs {t} accepted");
     }
@@ -109,6 +110,7 @@ fn a_t_obs_2_pow_63_ahead_is_refused_and_the_next_answer_runs() {
         h: config.h,
         dof: config.dof(),
         frames: &frames,
+        diverged: false,
     };
     assert!(s.on_chunk(now, &c).is_ok());
     assert_eq!(s.counters().executed, 1);

@@ -153,6 +153,7 @@ mod tests {
             t_obs_us: 5,
             dof: dof as u8,
             h: 24,
+            flags: 0,
             frames,
         })
     }

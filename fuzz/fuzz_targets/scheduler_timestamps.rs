@@ -39,6 +39,7 @@ fuzz_target!(|data: &[u8]| {
         h: config.h,
         dof: config.dof(),
         frames: &frames,
+        diverged: false,
     };
     let mut now = Instant::from_millis(1_000);
     let mut pending = None;

@@ -20,6 +20,7 @@ fn main() {
         t_obs_us: 1_000_000,
         dof: 20,
         h: 24,
+        flags: 0,
         frames,
     });
     let Ok(cfg) = LinkConfig::new(20, 24) else {

@@ -3,7 +3,7 @@
 //! ```text
 //! off len field
 //!   0   1 magic 0x53 ('S')
-//!   1   1 protocol version (2)
+//!   1   1 protocol version (4)
 //!   2   1 message kind
 //!   3   1 sender id
 //!   4   8 counter, u64 little-endian, strictly increasing per sender
@@ -19,7 +19,7 @@ use crate::{MAX_BODY, MAX_FRAGMENTS, MAX_FRAGMENT_PAYLOAD};
 /// First byte of every datagram.
 pub const MAGIC: u8 = 0x53;
 /// Protocol version carried in byte 1 of every datagram and in [`crate::Hello`].
-pub const VERSION: u8 = 3;
+pub const VERSION: u8 = 4;
 /// Length of the header in bytes.
 pub const HEADER_LEN: usize = 16;
 
@@ -217,7 +217,7 @@ mod tests {
     use super::*;
 
     const HEADER_BYTES: [u8; 16] = [
-        0x53, 0x03, 0x03, 0x02, 0x10, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x01, 0x02, 0xa0,
+        0x53, 0x04, 0x03, 0x02, 0x10, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x01, 0x02, 0xa0,
         0x07,
     ];
 

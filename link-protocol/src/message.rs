@@ -78,11 +78,25 @@ pub struct Chunk {
     pub dof: u8,
     /// Number of frames.
     pub h: u8,
+    /// Flag bits ([`Chunk::DIVERGED`]); every other bit is reserved and must be 0.
+    pub flags: u8,
     /// `h × dof` positions, frame-major (`frames[j·dof + i]` is DoF i at frame j).
     pub frames: Vec<f32, MAX_PLAN>,
 }
 
 impl Chunk {
+    /// Flag bit 0: the policy found the committed plan implausible under the new
+    /// observation and sampled this chunk without it (`docs/design.md`, "Divergence").
+    pub const DIVERGED: u8 = 0x01;
+    /// The flag bits a sender may set.
+    pub const KNOWN_FLAGS: u8 = Chunk::DIVERGED;
+
+    /// `true` if the chunk is marked [`Chunk::DIVERGED`].
+    #[must_use]
+    pub const fn diverged(&self) -> bool {
+        self.flags & Chunk::DIVERGED != 0
+    }
+
     /// Frame `j` as a slice of `dof` positions, or `None` if out of range.
     #[must_use]
     pub fn frame(&self, j: usize) -> Option<&[f32]> {
@@ -386,7 +400,13 @@ impl Message {
         Ok(match kind {
             Kind::Hello => Message::Hello(whole(body)?),
             Kind::InferenceRequest => Message::InferenceRequest(whole(body)?),
-            Kind::Chunk => Message::Chunk(whole(body)?),
+            Kind::Chunk => {
+                let c: Chunk = whole(body)?;
+                if c.flags & !Chunk::KNOWN_FLAGS != 0 {
+                    return Err(BodyError::ReservedFlags);
+                }
+                Message::Chunk(c)
+            }
             Kind::TimeSyncRequest => Message::TimeSyncRequest(whole(body)?),
             Kind::TimeSyncReply => Message::TimeSyncReply(whole(body)?),
             Kind::Status => Message::Status(whole(body)?),
@@ -406,6 +426,8 @@ pub enum BodyError {
     /// The bytes decode, but are not the encoding of what they decode to (an overlong
     /// varint, say): every message has exactly one body.
     NonCanonical,
+    /// A chunk's flags byte sets a reserved bit (any but [`Chunk::DIVERGED`]).
+    ReservedFlags,
 }
 
 impl core::fmt::Display for BodyError {
@@ -414,6 +436,7 @@ impl core::fmt::Display for BodyError {
             BodyError::Malformed => "body does not decode",
             BodyError::TrailingBytes => "bytes left after the body",
             BodyError::NonCanonical => "body is not the canonical encoding of its message",
+            BodyError::ReservedFlags => "chunk flags set a reserved bit",
         })
     }
 }
@@ -570,6 +593,7 @@ mod tests {
                 t_obs_us: u64::MAX,
                 dof: 3,
                 h: 2,
+                flags: Chunk::DIVERGED,
                 frames,
             }),
             Message::TimeSyncRequest(TimeSyncRequest { t1_us: 5 }),
@@ -615,6 +639,41 @@ mod tests {
         for m in msgs {
             let b = body(&m);
             assert_eq!(Message::decode_body(m.kind(), &b), Ok(m.clone()));
+        }
+    }
+
+    /// The flags byte follows `h`; bit 0 is the divergence mark, every other bit refused.
+    #[test]
+    fn chunk_flags_byte() {
+        let mut frames = Vec::new();
+        frames.extend_from_slice(&[1.0f32]).unwrap();
+        let mut c = Chunk {
+            request_id: 1,
+            t_obs_us: 2,
+            dof: 1,
+            h: 1,
+            flags: 0,
+            frames,
+        };
+        let plain = body(&Message::Chunk(c.clone()));
+        assert_eq!(plain, [1, 2, 1, 1, 0, 1, 0x00, 0x00, 0x80, 0x3f]);
+        assert!(!c.diverged());
+        c.flags = Chunk::DIVERGED;
+        assert!(c.diverged());
+        let marked = body(&Message::Chunk(c.clone()));
+        assert_eq!(marked[4], 0x01);
+        assert_eq!(
+            Message::decode_body(Kind::Chunk, &marked),
+            Ok(Message::Chunk(c))
+        );
+        for reserved in [0x02u8, 0x80, 0xff] {
+            let mut bad = plain.clone();
+            bad[4] = reserved;
+            assert_eq!(
+                Message::decode_body(Kind::Chunk, &bad),
+                Err(BodyError::ReservedFlags),
+                "{reserved:#04x}"
+            );
         }
     }
 

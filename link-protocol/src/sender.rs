@@ -161,7 +161,7 @@ mod tests {
         assert_eq!(n, 16 + 1 + 16);
         assert_eq!(
             &out[..17],
-            &[0x53, 3, 4, 1, 5, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0, 1]
+            &[0x53, 4, 4, 1, 5, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0, 1]
         );
         assert_eq!(&out[17..33], &Key::new([7; 32]).tag(&out[..17]));
         assert_eq!(s.next_counter(), 6);

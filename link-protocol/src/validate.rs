@@ -225,6 +225,7 @@ mod tests {
             t_obs_us: 0,
             dof: 2,
             h: 3,
+            flags: 0,
             frames: heapless::Vec::from_slice(frames).unwrap(),
         })
     }

@@ -38,6 +38,7 @@ fn chunk(value: impl Fn(usize, usize) -> f32) -> Message {
         t_obs_us: 1_000_000,
         dof: DOF,
         h: H,
+        flags: 0,
         frames,
     })
 }
@@ -156,10 +157,10 @@ fn every_message_round_trips() {
 fn default_chunk_needs_two_fragments_max_chunk_three() {
     let mut s = sender(1);
     let dgs = encode(&mut s, &chunk(|_, _| 0.0));
-    // 24 × 20 × 4 = 1920 float bytes + 8 bytes of fields and lengths.
+    // 24 × 20 × 4 = 1920 float bytes + 9 bytes of fields, flags and lengths.
     assert_eq!(dgs.len(), 2);
     assert_eq!(dgs[0].len(), 1472);
-    assert_eq!(dgs[1].len(), 16 + (1928 - 1440) + 16);
+    assert_eq!(dgs[1].len(), 16 + (1929 - 1440) + 16);
 
     let cfg = LinkConfig::new(32, 32).unwrap();
     let mut r = Receiver::new(Key::new(KEY), cfg).with_session(Key::new(KEY));
@@ -168,6 +169,7 @@ fn default_chunk_needs_two_fragments_max_chunk_three() {
         t_obs_us: 2,
         dof: 32,
         h: 32,
+        flags: 0,
         frames: heapless::Vec::from_slice(&[1.5; 1024]).unwrap(),
     });
     let dgs = encode(&mut s, &big);
@@ -545,4 +547,32 @@ fn serial_stream_with_garbage_between_frames() {
     // 0x13 0x37 and each 0xde 0xad decode as (garbage) frames and fail the length check.
     assert_eq!(errors, 1 + expected);
     let _ = Duration::ZERO;
+}
+
+/// A chunk whose flags byte sets a reserved bit is refused as Malformed and counted; the
+/// same chunk with only the divergence bit arrives with it.
+#[test]
+fn a_reserved_chunk_flag_is_malformed_and_counted() {
+    let mut s = sender(1);
+    let mut r = receiver();
+    let Message::Chunk(mut c) = chunk(|_, _| 0.25) else {
+        unreachable!()
+    };
+    c.flags = Chunk::DIVERGED;
+    let marked = Message::Chunk(c.clone());
+    assert_eq!(
+        deliver(&mut r, Instant::ZERO, &encode(&mut s, &marked)),
+        Some(marked)
+    );
+    c.flags = 0x04;
+    let dgs = encode(&mut s, &Message::Chunk(c));
+    let mut errors = Vec::new();
+    for d in &dgs {
+        if let Err(e) = r.receive(Instant::ZERO, d) {
+            errors.push(e);
+        }
+    }
+    assert_eq!(errors, [DecodeError::Malformed]);
+    assert_eq!(r.counters().count(DecodeError::Malformed), 1);
+    assert_eq!(r.counters().messages, 1);
 }

@@ -25,6 +25,7 @@ fn valid_datagrams() -> Vec<Vec<u8>> {
             t_obs_us: 5,
             dof: 4,
             h: 6,
+            flags: 0,
             frames,
         }),
         Message::Reject(Reject {
@@ -121,6 +122,7 @@ proptest! {
             t_obs_us: 5,
             dof: 20,
             h: 24,
+            flags: 0,
             frames: heapless::Vec::from_slice(&[0.5f32; 480]).unwrap(),
         });
         let mut out = vec![0u8; 4096];

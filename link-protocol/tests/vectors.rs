@@ -165,7 +165,22 @@ fn vectors() -> Vec<Vector> {
                 t_obs_us: 2_000_000,
                 dof: 2,
                 h: 4,
+                flags: 0,
                 frames: v(&[0.5, -0.25, 0.625, -0.375, 0.75, -0.5, 0.875, -0.625]),
+            }),
+        ),
+        small(
+            "chunk_diverged",
+            "session_p2c",
+            1,
+            3,
+            Message::Chunk(Chunk {
+                request_id: 44,
+                t_obs_us: 2_400_000,
+                dof: 2,
+                h: 4,
+                flags: Chunk::DIVERGED,
+                frames: v(&[0.5, -0.25, 0.5, -0.125, 0.5, 0.0, 0.5, 0.125]),
             }),
         ),
         small(
@@ -236,6 +251,7 @@ fn vectors() -> Vec<Vector> {
                 t_obs_us: 2_400_000,
                 dof: 20,
                 h: 24,
+                flags: 0,
                 frames: big,
             }),
         },
@@ -279,7 +295,7 @@ fn render(vec: &Vector) -> Value {
 
 fn document() -> Value {
     json!({
-        "description": "seam link protocol v3 golden vectors: HMAC-SHA256/16 over header||payload under the named key derived by HKDF-SHA256; see docs/protocol.md",
+        "description": "seam link protocol v4 golden vectors: HMAC-SHA256/16 over header||payload under the named key derived by HKDF-SHA256; see docs/protocol.md",
         "version": VERSION,
         "key_hex": hex(&key()),
         "policy_nonce_hex": hex(&NP),

@@ -28,6 +28,7 @@ use core::fmt;
 use nalgebra::DMatrix;
 
 use crate::chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError};
+use crate::divergence::Divergence;
 use crate::mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
 use crate::sampler::{sample, Guidance, Prior, SampleError};
 use seam_controller::config::RobotConfig;
@@ -292,6 +293,21 @@ impl ModelConfig {
             .collect()
     }
 
+    /// The DoF indices of every group whose name starts with `arm`: the ones the divergence
+    /// check scores ([`crate::divergence`]).
+    #[must_use]
+    pub fn arm_groups(&self) -> Vec<Vec<usize>> {
+        let mut start = 0;
+        let mut out = Vec::new();
+        for g in &self.groups {
+            if g.name.starts_with("arm") {
+                out.push((start..start + g.dof).collect());
+            }
+            start += g.dof;
+        }
+        out
+    }
+
     /// Group index of every DoF in order.
     #[must_use]
     pub fn group_of_dof(&self) -> Vec<usize> {
@@ -501,9 +517,17 @@ pub struct ReferencePolicy {
     /// The same in normalised units.
     normalised: TrajectoryMixture,
     norm: ActionNormaliser,
+    divergence: Divergence,
 }
 
 impl ReferencePolicy {
+    /// The same policy checking committed plans as `divergence` says (on by default).
+    #[must_use]
+    pub fn with_divergence(mut self, divergence: Divergence) -> Self {
+        self.divergence = divergence;
+        self
+    }
+
     /// A policy sampling with `steps` Euler steps.
     ///
     /// # Errors
@@ -544,6 +568,7 @@ impl ReferencePolicy {
             template,
             normalised,
             norm,
+            divergence: Divergence::default(),
         })
     }
 
@@ -618,12 +643,23 @@ impl ReferencePolicy {
         let dof = self.config.dof();
         req.validate(h, dof)?;
         let model = self.normalised_mixture(&req.state, req.t_obs_us)?;
-        let frames = sample_method(&model, &self.norm, req, self.steps, seed)?;
+        let groups = self.config.arm_groups();
+        let s = sample_method(
+            &model,
+            &self.norm,
+            req,
+            self.steps,
+            seed,
+            self.divergence,
+            &groups,
+        )?;
         Ok(Chunk {
             t_obs_us: req.t_obs_us,
             h,
             dof,
-            frames,
+            frames: s.frames,
+            diverged: s.diverged,
+            statistic: s.statistic,
         })
     }
 }
@@ -632,13 +668,20 @@ impl ReferencePolicy {
 /// units of `norm`, with `steps` Euler steps and noise seed `seed`: the prefix is mapped
 /// into those units for the guidance and the conditioning, and the chunk (joint units) is
 /// mapped back. `Train`'s fixed frames are the prefix itself, bit for bit.
+///
+/// The plan's delay region (`min(d_est, prefix frames)` frames) is scored under `model`
+/// first ([`crate::divergence::statistic`]); with `divergence` on, a plan above the
+/// threshold is ignored, the chunk sampled plainly (as `Async` would, with the same noise)
+/// and marked.
 pub(crate) fn sample_method(
     model: &TrajectoryMixture,
     norm: &ActionNormaliser,
     req: &ChunkRequest,
     steps: usize,
     seed: u64,
-) -> Result<Vec<f64>, RespondError> {
+    divergence: Divergence,
+    scored: &[Vec<usize>],
+) -> Result<Sampled, RespondError> {
     let h = model.frames();
     let dof = model.dof();
     let plan = norm.to_normalised(&req.prefix);
@@ -647,7 +690,22 @@ pub(crate) fn sample_method(
         weights: &req.weights,
         dof,
     };
-    let mut frames = match req.method {
+    // The delay region: what train imposes, and what the divergence check scores.
+    let p = req.d_est.min(req.prefix_frames()).min(h.saturating_sub(1));
+    let fixed = plan.get(..p * dof).unwrap_or(&[]);
+    // Scored whether or not handling is on: the statistic is reported either way.
+    let statistic = if req.method != DenoiseMethod::None && p > 0 {
+        Some(crate::divergence::statistic(model, fixed, p, scored)?)
+    } else {
+        None
+    };
+    let diverged = statistic.is_some_and(|s| divergence.diverged(s));
+    let method = if diverged {
+        DenoiseMethod::None
+    } else {
+        req.method
+    };
+    let mut frames = match method {
         DenoiseMethod::None => sample(model, steps, &Guidance::None, seed)?,
         DenoiseMethod::Simple => sample(model, steps, &Guidance::Simple(prior), seed)?,
         DenoiseMethod::Infer { beta } => {
@@ -657,15 +715,33 @@ pub(crate) fn sample_method(
             let p = req.d_est.min(req.prefix_frames()).min(h);
             let mut out = req.prefix.get(..p * dof).unwrap_or(&[]).to_vec();
             if p < h {
-                let fixed = plan.get(..p * dof).unwrap_or(&[]);
                 let cond = model.condition_on_prefix(fixed, p)?;
                 out.extend(norm.to_joint(&sample(&cond, steps, &Guidance::None, seed)?));
             }
-            return Ok(out);
+            return Ok(Sampled {
+                frames: out,
+                statistic,
+                diverged,
+            });
         }
     };
     norm.to_joint_in_place(&mut frames);
-    Ok(frames)
+    Ok(Sampled {
+        frames,
+        statistic,
+        diverged,
+    })
+}
+
+/// A chunk's frames as [`sample_method`] drew them, with the divergence check's outcome.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Sampled {
+    /// `h × dof` values, joint units.
+    pub frames: Vec<f64>,
+    /// The plan's statistic, when it was scored.
+    pub statistic: Option<f64>,
+    /// The plan was ignored.
+    pub diverged: bool,
 }
 
 #[cfg(test)]
@@ -759,6 +835,39 @@ mod tests {
         }
     }
 
+    /// A plan the new observation makes implausible (an arm's committed path bent 1.5 rad
+    /// off) is detected and the chunk sampled as `None` would, marked; the plan of the
+    /// previous chunk is followed. With handling off the statistic is still reported.
+    #[test]
+    fn an_implausible_plan_is_dropped_and_the_chunk_marked() {
+        let p = policy().with_divergence(Divergence::ON);
+        for method in [
+            DenoiseMethod::Simple,
+            DenoiseMethod::INFER,
+            DenoiseMethod::Train,
+        ] {
+            let normal = request(&p, method);
+            let kept = p.respond(&normal, 5).unwrap();
+            assert!(!kept.diverged, "{method:?}: {:?}", kept.statistic);
+            let mut moved = normal.clone();
+            for (i, x) in moved.prefix.iter_mut().enumerate() {
+                if i % 20 < 7 {
+                    *x += 1.5 * (i / 20) as f64 / 8.0;
+                }
+            }
+            let dropped = p.respond(&moved, 5).unwrap();
+            assert!(dropped.diverged, "{method:?}: {:?}", dropped.statistic);
+            let plain = ChunkRequest {
+                method: DenoiseMethod::None,
+                ..moved.clone()
+            };
+            assert_eq!(dropped.frames, p.respond(&plain, 5).unwrap().frames);
+            let off = policy().respond(&moved, 5).unwrap();
+            assert!(!off.diverged);
+            assert_eq!(off.statistic, dropped.statistic);
+        }
+    }
+
     #[test]
     fn infer_with_zero_beta_equals_none() {
         let p = policy();
@@ -766,7 +875,7 @@ mod tests {
         let zero = p
             .respond(&request(&p, DenoiseMethod::Infer { beta: 0.0 }), 3)
             .unwrap();
-        assert_eq!(none, zero);
+        assert_eq!(none.frames, zero.frames);
         let tiny = p
             .respond(&request(&p, DenoiseMethod::Infer { beta: 1e-9 }), 3)
             .unwrap();

@@ -537,6 +537,7 @@ pub fn wire_chunk(request_id: u32, c: &crate::Chunk) -> Result<Chunk, WireChunkE
         t_obs_us: c.t_obs_us,
         dof: u8::try_from(c.dof).map_err(|_| WireChunkError::TooLarge)?,
         h: u8::try_from(c.h).map_err(|_| WireChunkError::TooLarge)?,
+        flags: if c.diverged { Chunk::DIVERGED } else { 0 },
         frames: c.frames.iter().map(|x| *x as f32).collect(),
     })
 }
@@ -963,8 +964,16 @@ mod tests {
             h: 6,
             dof: 3,
             frames: (0..18).map(|i| f64::from(i) / 32.0).collect(),
+            diverged: false,
+            statistic: None,
         };
         let w = wire_chunk(r.request_id, &c).unwrap();
+        assert_eq!(w.flags, 0);
+        let marked = crate::Chunk {
+            diverged: true,
+            ..c.clone()
+        };
+        assert_eq!(wire_chunk(1, &marked).map(|m| m.flags), Ok(Chunk::DIVERGED));
         let mut out = Vec::new();
         assert_eq!(
             ep.send_chunk(w.clone(), &mut |d| out.push(d.to_vec())),
@@ -1037,6 +1046,8 @@ mod tests {
                     h: 6,
                     dof: 3,
                     frames: vec![0.25; 18],
+                    diverged: false,
+                    statistic: None,
                 };
                 wire_chunk(r.request_id, &c).ok()
             };

@@ -136,6 +136,10 @@ pub enum TaskKind {
     Placement,
     /// Open the door, pick the food, put it in, close the door, press start: 10 milestones.
     Sequence,
+    /// Carry the hand along a line while an obstacle appears across it at a seeded time:
+    /// the world changes under the committed plan ([`obstacle`]). Not one of
+    /// [`TaskKind::ALL`].
+    Obstacle,
 }
 
 impl TaskKind {
@@ -149,13 +153,17 @@ impl TaskKind {
             TaskKind::Conveyor => "conveyor",
             TaskKind::Placement => "placement",
             TaskKind::Sequence => "sequence",
+            TaskKind::Obstacle => "obstacle",
         }
     }
 
     /// Parses a command-line name.
     #[must_use]
     pub fn from_name(name: &str) -> Option<Self> {
-        TaskKind::ALL.into_iter().find(|k| k.as_str() == name)
+        TaskKind::ALL
+            .into_iter()
+            .chain([TaskKind::Obstacle])
+            .find(|k| k.as_str() == name)
     }
 
     /// Length of a trial, virtual seconds: time enough for a smooth method to finish, not
@@ -166,6 +174,7 @@ impl TaskKind {
             TaskKind::Conveyor => 20.0,
             TaskKind::Placement => 20.0,
             TaskKind::Sequence => 40.0,
+            TaskKind::Obstacle => obstacle::DURATION_S,
         }
     }
 }
@@ -205,6 +214,7 @@ impl TaskKind {
                 points.push(add(HINGE, [0.0, -DOOR_WIDTH, 0.0]));
                 points.extend([HINGE, INTERIOR, FOOD, BUTTON, STAGING]);
             }
+            TaskKind::Obstacle => points.extend(obstacle::workspace_points()),
         }
         let mut lo = [f64::INFINITY; 3];
         let mut hi = [f64::NEG_INFINITY; 3];
@@ -647,6 +657,7 @@ enum Scene {
     Conveyor(Conveyor),
     Placement(Placement),
     Sequence(Sequence),
+    Obstacle(obstacle::Obstacle),
 }
 
 // ---------------------------------------------------------------------------------------
@@ -665,6 +676,9 @@ pub struct TaskOptions {
     /// Denoise in the normalised action space of [`TaskWorld::normaliser`] instead of joint
     /// units (the default).
     pub normalise: bool,
+    /// `obstacle`: the world does not change (the obstacle never appears), for the
+    /// counterfactual the reaction time is measured against.
+    pub unchanged: bool,
 }
 
 impl Default for TaskOptions {
@@ -674,6 +688,7 @@ impl Default for TaskOptions {
             arm_amplitude: 0.04,
             misdirected: false,
             normalise: true,
+            unchanged: false,
         }
     }
 }
@@ -712,6 +727,10 @@ impl TaskWorld {
                 vec!["above_slot", "inserted", "settled", "released"],
             ),
             TaskKind::Sequence => (Scene::Sequence(Sequence::new(seed)), SEQUENCE.to_vec()),
+            TaskKind::Obstacle => (
+                Scene::Obstacle(obstacle::Obstacle::new(seed)),
+                obstacle::MILESTONES.to_vec(),
+            ),
         };
         TaskWorld {
             kind,
@@ -855,6 +874,7 @@ impl TaskWorld {
             Scene::Conveyor(c) => self.step_conveyor(c, now, dt),
             Scene::Placement(p) => self.step_placement(p, now, actual, dt),
             Scene::Sequence(s) => self.step_sequence(s, now, dt),
+            Scene::Obstacle(o) => self.step_obstacle(o, now, dt),
         }
         self.scene = scene;
     }
@@ -1127,6 +1147,7 @@ impl TaskWorld {
             Scene::Conveyor(c) => self.conveyor_modes(c, t, hands),
             Scene::Placement(p) => self.placement_modes(p, hands),
             Scene::Sequence(s) => self.sequence_modes(s, hands),
+            Scene::Obstacle(o) => self.obstacle_modes(o, t, hands),
         };
         Ok(modes
             .iter()
@@ -1535,6 +1556,9 @@ impl Mode {
     }
 }
 
+mod obstacle;
+pub use obstacle::{ObstacleEvent, COLLISION_RADIUS_M};
+
 /// Squared-exponential temporal covariance of [`ModelConfig`](crate::model::ModelConfig)'s
 /// default shape (ℓ = 4 frames, spread from ¼ of `amplitude`, jitter 10⁻⁴).
 fn kernel(frames: usize, amplitude: f64) -> DMatrix<f64> {
@@ -1559,6 +1583,9 @@ pub struct TaskPolicy {
     pub steps: usize,
     /// Noise seed; each request draws from `(seed, request_id)`.
     pub seed: u64,
+    /// Whether the committed plan is checked against the new observation
+    /// ([`crate::divergence`]).
+    pub divergence: crate::divergence::Divergence,
 }
 
 impl TaskPolicy {
@@ -1577,15 +1604,24 @@ impl TaskPolicy {
             .seed
             .wrapping_mul(0x9e37_79b9_7f4a_7c15)
             .wrapping_add(u64::from(req.request_id));
-        let mut frames = sample_method(&model, &world.normaliser(), req, self.steps, seed)?;
-        for (i, x) in frames.iter_mut().enumerate() {
+        let norm = world.normaliser();
+        let arms: Vec<Vec<usize>> = world
+            .body()
+            .arms()
+            .iter()
+            .map(|a| a.joints.to_vec())
+            .collect();
+        let mut s = sample_method(&model, &norm, req, self.steps, seed, self.divergence, &arms)?;
+        for (i, x) in s.frames.iter_mut().enumerate() {
             *x = world.body().clamp(i % dof, *x);
         }
         Ok(Chunk {
             t_obs_us: req.t_obs_us,
             h,
             dof,
-            frames,
+            frames: s.frames,
+            diverged: s.diverged,
+            statistic: s.statistic,
         })
     }
 }
@@ -1687,7 +1723,11 @@ mod tests {
     /// An ideal robot that executes frames 0..s of every chunk, sampled every s frames
     /// (no delay): checks that the task can be completed and scored.
     fn ideal(mut w: TaskWorld, method: DenoiseMethod, seconds: f64) -> TaskScore {
-        let policy = TaskPolicy { steps: 6, seed: 3 };
+        let policy = TaskPolicy {
+            steps: 6,
+            seed: 3,
+            divergence: crate::divergence::Divergence::default(),
+        };
         let dof = w.body().dof();
         let mut q = start(w.body());
         let dt_us = 4_000u64;
@@ -1854,7 +1894,11 @@ mod tests {
         // placement, 2.2 sequence).
         for kind in TaskKind::ALL {
             let mut w = world(kind, false, 1);
-            let policy = TaskPolicy { steps: 6, seed: 3 };
+            let policy = TaskPolicy {
+                steps: 6,
+                seed: 3,
+                divergence: crate::divergence::Divergence::default(),
+            };
             let dof = w.body().dof();
             let mut q = start(w.body());
             let (h, s) = (24usize, 4usize);

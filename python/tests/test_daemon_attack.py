@@ -217,7 +217,7 @@ class Attack:
 
     def wrong_version(self) -> None:
         d = bytearray(self.sender.encode(TimeSyncRequest(self.rng.randrange(1 << 40)))[0])
-        d[1] = self.rng.choice([0, 1, 2] + list(range(4, 256)))
+        d[1] = self.rng.choice([0, 1, 2, 3] + list(range(5, 256)))
         self._unauth(resign(self.key, bytes(d)), "version")
 
     def wrong_kind(self) -> None:
@@ -270,8 +270,8 @@ class Attack:
                                      (v, dof, h, s + 1, frame, servo), (v, dof, h, s, 2 * frame, servo),
                                      (v, dof, h, s, frame, servo // 2)])
             hello, reason, answered = Hello(*other, self._nonce()), RejectReason.WrongShape, True
-        elif case == 1:  # another version in the body (the datagram's is 3)
-            hello, reason, answered = Hello(self.rng.choice([0, 1, 2, 4, 255]), *base[1:], self._nonce()), RejectReason.BadVersion, True
+        elif case == 1:  # another version in the body (the datagram's is 4)
+            hello, reason, answered = Hello(self.rng.choice([0, 1, 2, 3, 255]), *base[1:], self._nonce()), RejectReason.BadVersion, True
         elif case == 2:  # a zero nonce
             hello, reason, answered = Hello(*base, NO_SESSION), RejectReason.WrongShape, True
         elif case == 3:  # out of range: s > h, or a zero DoF, H or s

@@ -106,7 +106,7 @@ class Refusals(unittest.TestCase):
         self.assertEqual(e.differ, ["s"])
         sh = self.shape
         self.assertIn(
-            f"controller protocol 3, dof {sh.dof}, h {sh.h}, s {sh.s}, frame period {sh.frame_period_us} us, "
+            f"controller protocol 4, dof {sh.dof}, h {sh.h}, s {sh.s}, frame period {sh.frame_period_us} us, "
             f"servo period {sh.servo_period_us} us", str(e),
         )
         self.assertEqual(self.wrong_hellos, 1, "the refused policy stops sending Hellos")

@@ -23,10 +23,10 @@ class Fragmentation(unittest.TestCase):
     def test_default_chunk_splits_in_two(self) -> None:
         c = big_chunk()
         body = c.encode()
-        # request id 1 B, t_obs 4 B, dof 1, h 1, count 2 B, 1,920 B of positions.
-        self.assertEqual(len(body), 1929)
+        # request id 1 B, t_obs 4 B, dof 1, h 1, flags 1, count 2 B, 1,920 B of positions.
+        self.assertEqual(len(body), 1930)
         d = sender(2, 10).encode(c)
-        self.assertEqual([len(x) for x in d], [1472, 1929 - 1440 + 32])
+        self.assertEqual([len(x) for x in d], [1472, 1930 - 1440 + 32])
         self.assertEqual([Header.parse(x).counter for x in d], [10, 11])
 
     def test_four_fragments_any_order(self) -> None:

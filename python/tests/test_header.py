@@ -8,7 +8,7 @@ from seam_client import DropReason, Header, Kind, LinkError
 from seam_client.header import fragment_count_for, fragment_payload_len
 
 # The reference crate's header test bytes: chunk, sender 2, counter 16, fragment 1 of 2, 1952 B.
-HEADER_BYTES = bytes([0x53, 0x03, 0x03, 0x02, 0x10, 0, 0, 0, 0, 0, 0, 0, 0x01, 0x02, 0xA0, 0x07])
+HEADER_BYTES = bytes([0x53, 0x04, 0x03, 0x02, 0x10, 0, 0, 0, 0, 0, 0, 0, 0x01, 0x02, 0xA0, 0x07])
 
 
 class HeaderTests(unittest.TestCase):
@@ -34,6 +34,8 @@ class HeaderTests(unittest.TestCase):
         b[1] = 2
         self.assertEqual(self.reason(bytes(b)), DropReason.BadVersion)  # and version 2
         b[1] = 3
+        self.assertEqual(self.reason(bytes(b)), DropReason.BadVersion)  # and version 3
+        b[1] = 4
         for kind in (0, 9, 255):
             b[2] = kind
             self.assertEqual(self.reason(bytes(b)), DropReason.UnknownKind)

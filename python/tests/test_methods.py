@@ -648,6 +648,42 @@ class RespondTest(unittest.TestCase):
             M.respond(ragged, self.denoiser, 5, 0)
 
 
+class DivergenceTest(unittest.TestCase):
+    """``respond_checked``: a plan far from the model's own prediction is dropped and the
+    chunk marked; one on it is followed."""
+
+    @staticmethod
+    def toward(goal: float):
+        # A model whose data is the constant chunk `goal`: v = (goal − x)/(1 − τ).
+        return lambda x, t, obs: (goal - np.asarray(x)) / (1.0 - t)
+
+    def request(self, plan_value: float) -> Request:
+        h, dof = 6, 2
+        return Request(
+            request_id=1, t_obs_us=0, d_est=2, s=1, h=h, method=Method.Train,
+            state=np.zeros(dof, np.float32), plan=np.full((4, dof), plan_value, np.float32),
+            weights=M.weights("step", h, 1, 2, end=4).astype(np.float32),
+            received_local_us=0, received_controller_us=None,
+        )
+
+    def test_a_far_plan_is_dropped_and_marked(self) -> None:
+        model = self.toward(0.0)
+        far, diverged = M.respond_checked(self.request(3.0), model, 8, 1, threshold=1.0)
+        self.assertTrue(diverged)
+        self.assertLess(float(np.max(np.abs(far))), 1e-9)  # the model's own chunk, not the plan
+        near, diverged = M.respond_checked(self.request(0.2), model, 8, 1, threshold=1.0)
+        self.assertFalse(diverged)
+        np.testing.assert_allclose(near[:2], 0.2, atol=1e-6)  # train imposes the plan
+        self.assertAlmostEqual(M.delay_region_distance(np.full((4, 2), 3.0), 2, far, 2), 3.0)
+
+    def test_the_flag_travels_in_the_chunk(self) -> None:
+        c = Chunk.from_frames(7, 100, np.zeros((2, 3)), diverged=True)
+        self.assertTrue(c.diverged)
+        self.assertEqual(c.flags, Chunk.DIVERGED)
+        with self.assertRaises(ValueError):
+            Chunk(7, 100, 3, 2, np.zeros(6), 0x02)
+
+
 class TorchTest(unittest.TestCase):
     def test_methods_does_not_import_torch(self) -> None:
         code = "import sys, seam_client.methods; print('torch' in sys.modules)"

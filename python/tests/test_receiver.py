@@ -128,7 +128,7 @@ class CheckOrder(unittest.TestCase):
         self.assertFalse(e.authenticated)
         d[1] = 2  # version 2, re-signed: still BadVersion, no cryptography spent on it
         self.assertEqual(self.reason(r, resign(bytes(d))).reason, DropReason.BadVersion)
-        d[1], d[2] = 3, 42
+        d[1], d[2] = 4, 42
         self.assertEqual(self.reason(r, bytes(d)).reason, DropReason.UnknownKind)
         # Wrong version with a valid MAC is still BadVersion.
         d[2] = 4

@@ -53,7 +53,7 @@ def from_json(kind: str, m: dict):
             f32(m["state"]), f32(m["plan"]), f32(m["weights"]),
         )
     if kind == "Chunk":
-        return Chunk(m["request_id"], m["t_obs_us"], m["dof"], m["h"], f32(m["frames"]))
+        return Chunk(m["request_id"], m["t_obs_us"], m["dof"], m["h"], f32(m["frames"]), m["flags"])
     if kind == "TimeSyncRequest":
         return TimeSyncRequest(m["t1_us"])
     if kind == "TimeSyncReply":
@@ -84,7 +84,7 @@ class GoldenVectors(unittest.TestCase):
         self.assertEqual(self.key, KEY)
         self.assertEqual((self.doc["policy_nonce_hex"], self.doc["controller_nonce_hex"]), (NP.hex(), NC.hex()))
         self.assertEqual(self.doc["version"], VERSION)
-        self.assertEqual(VERSION, 3)
+        self.assertEqual(VERSION, 4)
         self.assertEqual(self.doc["max_datagram"], 1472)
 
     def test_derived_keys(self) -> None:
@@ -173,7 +173,7 @@ class GoldenVectors(unittest.TestCase):
         got = r.receive(10, datagrams[1])
         assert got is not None
         self.assertEqual(got.message.encode().hex(), v["body_hex"])
-        self.assertEqual([len(d) for d in reversed(datagrams)], [1472, 521])
+        self.assertEqual([len(d) for d in reversed(datagrams)], [1472, 522])
         frames = got.message.frames_2d()
         j, i = np.meshgrid(np.arange(24), np.arange(20), indexing="ij")
         np.testing.assert_array_equal(frames, ((j - i) / 16).astype(np.float32))
@@ -182,11 +182,11 @@ class GoldenVectors(unittest.TestCase):
         v = next(v for v in self.doc["vectors"] if v["name"] == "hello")
         d = bytes.fromhex(v["datagrams_hex"][0])
         # docs/protocol.md section 12, the annotated Hello (policy, sender 1, counter 0).
-        self.assertEqual(d[:4], bytes([0x53, 3, 1, 1]))
+        self.assertEqual(d[:4], bytes([0x53, 4, 1, 1]))
         self.assertEqual(d[4:16], bytes.fromhex("0000000000000000 00012900"))
-        self.assertEqual(d[16:25], bytes.fromhex("03020401a08d06a01f"))
+        self.assertEqual(d[16:25], bytes.fromhex("04020401a08d06a01f"))
         self.assertEqual((d[25:41], d[41:57]), (NP, NO_SESSION))
-        self.assertEqual(d[57:].hex(), "8198df1fcf1a4dc9e517e4f8c1ff3b13")
+        self.assertEqual(d[57:].hex(), "67a341ff0e1d01d48f6ff965d876f370")
 
     def test_controller_hellos(self) -> None:
         answer = next(v for v in self.doc["vectors"] if v["name"] == "hello_answer")

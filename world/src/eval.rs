@@ -12,6 +12,7 @@
 //! pairwise on equal terms. Results are a pure function of the seed: trials run in
 //! parallel threads but each is independent, and the output is in a fixed order.
 
+pub mod obstacle;
 pub mod stats;
 pub mod summary;
 pub mod trial;
@@ -42,9 +43,25 @@ pub fn tasks(name: &str) -> Result<Vec<TaskKind>, String> {
     if name == "all" {
         return Ok(TaskKind::ALL.to_vec());
     }
-    TaskKind::from_name(name)
-        .map(|t| vec![t])
-        .ok_or_else(|| format!("unknown task {name:?}: conveyor, placement, sequence or all"))
+    TaskKind::from_name(name).map(|t| vec![t]).ok_or_else(|| {
+        format!("unknown task {name:?}: conveyor, placement, sequence, obstacle or all")
+    })
+}
+
+/// Parses `--d-est`: `adaptive` (`Some(true)`), `fixed` (`Some(false)`) or `config`
+/// (`None`: as the robot configuration says).
+///
+/// # Errors
+/// A message naming the accepted values.
+pub fn d_est_mode(name: &str) -> Result<Option<bool>, String> {
+    match name {
+        "config" => Ok(None),
+        "fixed" => Ok(Some(false)),
+        "adaptive" => Ok(Some(true)),
+        other => Err(format!(
+            "unknown --d-est {other:?}: fixed, adaptive or config"
+        )),
+    }
 }
 
 /// Parses `--method`.

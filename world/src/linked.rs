@@ -431,6 +431,7 @@ impl PolicyHost {
                 t_obs_us: resp.t_obs_us,
                 dof: self.dof,
                 h: self.h,
+                flags: if resp.diverged { Chunk::DIVERGED } else { 0 },
                 frames,
             },
         });

@@ -117,6 +117,9 @@ pub struct Response {
     pub frames: Vec<f32>,
     /// Delay from the request's t_obs to arrival, µs.
     pub delay_us: u64,
+    /// The policy ignored the committed plan as implausible: the chunk goes out marked
+    /// diverged (`seam_policy::divergence`).
+    pub diverged: bool,
 }
 
 /// Anything that answers requests with chunks: the scripted source, the reference policy.
@@ -239,6 +242,8 @@ pub struct SimReport {
     /// Chunks the scheduler skipped (answers to requests committed to a plan no longer in
     /// force while a chunk committed to the plan in force was on its way).
     pub chunks_skipped: u32,
+    /// Executed chunks the policy had marked diverged: divergence seams.
+    pub chunks_diverged: u32,
     /// Rejected chunks.
     pub chunks_rejected: u32,
     /// Median measured delay, frames.
@@ -1001,6 +1006,7 @@ pub fn run_observed(
         chunks_executed: sc.executed,
         chunks_stale: sc.stale,
         chunks_skipped: sc.skipped,
+        chunks_diverged: sc.diverged,
         chunks_rejected: sc.rejected + uplink.counters().chunks_invalid,
         delay_median: delay.median(),
         delay_p95: delay.p95(),
@@ -1091,6 +1097,7 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         chunks_executed: 0,
         chunks_stale: 0,
         chunks_skipped: 0,
+        chunks_diverged: 0,
         chunks_rejected: 0,
         delay_median: None,
         delay_p95: None,

@@ -21,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
 use seam_policy::{
-    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, ModelConfig, ReferencePolicy,
+    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, Divergence, ModelConfig, ReferencePolicy,
     RespondError,
 };
 
@@ -156,6 +156,7 @@ impl ChunkSource for ScriptedChunks {
             t_obs_us: req.t_obs_us,
             frames,
             delay_us,
+            diverged: false,
         })
     }
 }
@@ -202,8 +203,22 @@ impl ReferenceChunks {
     /// # Errors
     /// A message if the model or the delay model refuses the configuration.
     pub fn new(robot: &RobotConfig, seed: u64, steps: usize) -> Result<Self, String> {
+        Self::with_divergence(robot, seed, steps, Divergence::default())
+    }
+
+    /// [`ReferenceChunks::new`], checking committed plans as `divergence` says.
+    ///
+    /// # Errors
+    /// As [`ReferenceChunks::new`].
+    pub fn with_divergence(
+        robot: &RobotConfig,
+        seed: u64,
+        steps: usize,
+        divergence: Divergence,
+    ) -> Result<Self, String> {
         let policy = ReferencePolicy::new(ModelConfig::for_robot(robot), steps)
-            .map_err(|e| format!("reference model: {e}"))?;
+            .map_err(|e| format!("reference model: {e}"))?
+            .with_divergence(divergence);
         let delay =
             DelayModel::new(delay_config(robot), seed).map_err(|e| format!("delay model: {e}"))?;
         let (lower, upper) = robot
@@ -273,6 +288,7 @@ impl ChunkSource for ReferenceChunks {
             t_obs_us: c.t_obs_us,
             frames: c.frames.iter().map(|x| *x as f32).collect(),
             delay_us: self.delay.delay_us(req.id),
+            diverged: c.diverged,
         })
     }
 }
@@ -306,14 +322,26 @@ impl SourceKind {
         }
     }
 
-    /// A fresh source of this kind for `robot`, seeded.
+    /// A fresh source of this kind for `robot`, seeded; the reference model checks
+    /// committed plans as `divergence` says (the scripted source has no model to check
+    /// them against).
     ///
     /// # Errors
     /// A message if the reference model refuses the robot.
-    pub fn build(self, robot: &RobotConfig, seed: u64) -> Result<Box<dyn ChunkSource>, String> {
+    pub fn build(
+        self,
+        robot: &RobotConfig,
+        seed: u64,
+        divergence: Divergence,
+    ) -> Result<Box<dyn ChunkSource>, String> {
         Ok(match self {
             SourceKind::Scripted => Box::new(ScriptedChunks::new(robot, seed)),
-            SourceKind::Reference => Box::new(ReferenceChunks::new(robot, seed, DEFAULT_STEPS)?),
+            SourceKind::Reference => Box::new(ReferenceChunks::with_divergence(
+                robot,
+                seed,
+                DEFAULT_STEPS,
+                divergence,
+            )?),
         })
     }
 }

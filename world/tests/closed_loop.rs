@@ -294,6 +294,7 @@ impl ChunkSource for Adversary {
             t_obs_us: req.t_obs_us,
             frames,
             delay_us: self.delays[i % self.delays.len()],
+            diverged: false,
         })
     }
 }

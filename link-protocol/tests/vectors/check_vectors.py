@@ -15,7 +15,8 @@ import os
 import struct
 import sys
 
-VERSION = 3
+VERSION = 4
+CHUNK_KNOWN_FLAGS = 0x01  # bit 0 DIVERGED; bits 1-7 reserved (section 8, Chunk)
 NONCE_LEN = 16
 MAX_DATAGRAM = 1472
 FRAG = MAX_DATAGRAM - 32  # body bytes per fragment
@@ -29,7 +30,7 @@ SCHEMA = {
                          ("s", "u8"), ("h", "u8"), ("method", "enum:Method"),
                          ("state", "[f32]"), ("plan", "[f32]"), ("weights", "[f32]")],
     "Chunk": [("request_id", "u32"), ("t_obs_us", "u64"), ("dof", "u8"), ("h", "u8"),
-              ("frames", "[f32]")],
+              ("flags", "u8"), ("frames", "[f32]")],
     "TimeSyncRequest": [("t1_us", "u64")],
     "TimeSyncReply": [("t1_us", "u64"), ("t2_us", "u64"), ("t3_us", "u64")],
     "Status": [("state", "enum:RunState"), ("t_us", "u64"),
@@ -144,6 +145,8 @@ def main():
     assert len(set(keys.values())) == 4, "the four keys differ"
     for v in doc["vectors"]:
         body = encode(v["kind"], v["message"])
+        if v["kind"] == "Chunk":
+            assert v["message"]["flags"] & ~CHUNK_KNOWN_FLAGS == 0, (v["name"], "reserved flag")
         assert body.hex() == v["body_hex"], (v["name"], body.hex(), v["body_hex"])
         # A Hello under the hello key of its direction with counter 0, every other kind
         # under the session key of its direction (section 4; sender 0 is the controller).

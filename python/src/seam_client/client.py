@@ -394,12 +394,20 @@ class Client:
         return t1
 
     def send_chunk(
-        self, request_id: int, t_obs_us: int, frames: np.ndarray, *, check: bool = True
+        self,
+        request_id: int,
+        t_obs_us: int,
+        frames: np.ndarray,
+        *,
+        check: bool = True,
+        diverged: bool = False,
     ) -> list[int]:
         """Sends an (H × DoF) chunk answering ``request_id``; returns the counters of its
-        datagrams. With ``check`` (the default) a wrong shape or a non-finite value raises
-        ``ValueError`` here instead of being rejected by the controller; with no session
-        open it raises :class:`NoSession`."""
+        datagrams. ``diverged`` marks it sampled without the committed plan (the sampler
+        found the plan implausible: :func:`seam_client.methods.respond_checked`). With
+        ``check`` (the default) a wrong shape or a non-finite value raises ``ValueError``
+        here instead of being rejected by the controller; with no session open it raises
+        :class:`NoSession`."""
         arr = np.asarray(frames, dtype=F32)
         if check:
             if arr.shape != (self.shape.h, self.shape.dof):
@@ -408,7 +416,7 @@ class Client:
                 raise ValueError("frames contain NaN or infinity")
         if arr.ndim != 2:
             raise ValueError(f"frames must be 2-D (H, DoF), got shape {arr.shape}")
-        counters = self._send(Chunk.from_frames(request_id, t_obs_us, arr))
+        counters = self._send(Chunk.from_frames(request_id, t_obs_us, arr, diverged=diverged))
         self._chunk_counters.append((counters[0], counters[-1], request_id))
         self.stats.chunks_sent += 1
         return counters

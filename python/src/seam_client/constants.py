@@ -6,7 +6,7 @@ import enum
 
 MAGIC = 0x53
 """Byte 0 of every datagram (``'S'``)."""
-VERSION = 3
+VERSION = 4
 """Byte 1 of every datagram and ``Hello.protocol_version``."""
 HEADER_LEN = 16
 """Header bytes."""

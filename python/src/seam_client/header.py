@@ -3,7 +3,7 @@
 ```text
 off len field
   0   1 magic 0x53
-  1   1 version 3
+  1   1 version 4
   2   1 kind
   3   1 sender id
   4   8 counter, u64 LE: from 1 in a session, 0 in a Hello

@@ -205,23 +205,36 @@ class Chunk(_Body):
     """Policy → controller: the predicted chunk, frame-major."""
 
     KIND: ClassVar[Kind] = Kind.CHUNK
+    #: ``flags`` bit 0: sampled without the committed plan, which the policy found
+    #: implausible under its observation (docs/protocol.md, Chunk). Bits 1-7 are reserved.
+    DIVERGED: ClassVar[int] = 0x01
     request_id: int
     t_obs_us: int
     dof: int
     h: int
     frames: np.ndarray
+    flags: int = 0  # on the wire between ``h`` and ``frames``
 
     def __post_init__(self) -> None:
         self.frames = _f32_array(self.frames)
+        if not 0 <= self.flags <= 0xFF or self.flags & ~Chunk.DIVERGED:
+            raise ValueError(f"chunk flags {self.flags:#x}: only bit 0 (DIVERGED) may be set")
+
+    @property
+    def diverged(self) -> bool:
+        """The chunk is marked :attr:`DIVERGED`."""
+        return bool(self.flags & Chunk.DIVERGED)
 
     @classmethod
-    def from_frames(cls, request_id: int, t_obs_us: int, frames: np.ndarray) -> "Chunk":
-        """A chunk from an (H × DoF) array."""
+    def from_frames(
+        cls, request_id: int, t_obs_us: int, frames: np.ndarray, *, diverged: bool = False
+    ) -> "Chunk":
+        """A chunk from an (H × DoF) array, marked :attr:`DIVERGED` if ``diverged``."""
         arr = np.asarray(frames, dtype=F32)
         if arr.ndim != 2:
             raise ValueError(f"frames must be (H, DoF), got shape {arr.shape}")
         h, dof = arr.shape
-        return cls(request_id, t_obs_us, dof, h, arr)
+        return cls(request_id, t_obs_us, dof, h, arr, Chunk.DIVERGED if diverged else 0)
 
     def frames_2d(self) -> np.ndarray:
         """The frames as (H × DoF). Raises ``ValueError`` if the count is not H·DoF."""
@@ -234,11 +247,15 @@ class Chunk(_Body):
         w.uint(self.t_obs_us, 64)
         w.u8(self.dof)
         w.u8(self.h)
+        w.u8(self.flags)
         w.f32_list(self.frames, MAX_PLAN)
 
     @classmethod
     def _read(cls, r: Reader) -> "Chunk":
-        return cls(r.uint(32), r.uint(64), r.u8(), r.u8(), r.f32_list(MAX_PLAN))
+        request_id, t_obs, dof, h, flags = r.uint(32), r.uint(64), r.u8(), r.u8(), r.u8()
+        if flags & ~Chunk.DIVERGED:
+            raise BodyDecodeError(f"chunk flags {flags:#04x} set a reserved bit")
+        return cls(request_id, t_obs, dof, h, r.f32_list(MAX_PLAN), flags)
 
 
 @dataclass(eq=False)

@@ -29,6 +29,7 @@ helpers alone.
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 from typing import Any, Callable, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -58,6 +59,8 @@ __all__ = [
     "train_inputs",
     "sample",
     "respond",
+    "delay_region_distance",
+    "respond_checked",
     "denoised_vjp",
     "torch_velocity",
     "torch_vjp",
@@ -705,6 +708,49 @@ def respond(
         per_frame_tau=per_frame_tau,
         trace=trace,
     )
+
+
+def delay_region_distance(plan: Any, d_est: int, unconditioned: Any, dof: int) -> float:
+    """How far the committed ``plan`` lies from an ``unconditioned`` chunk (the model's own
+    prediction from the new observation, sampled without the plan) over the delay region:
+    the RMS difference, in the action's units, over the first ``min(d_est, plan frames)``
+    frames and every DoF; 0 for an empty plan. The frames a ``train`` policy imposes: when
+    the world changed between the plan's observation and this one, they are where the
+    policy would no longer go (docs/design.md, "Divergence")."""
+    y = np.asarray(plan, dtype=np.float64).reshape(-1, dof)
+    x = np.asarray(unconditioned, dtype=np.float64).reshape(-1, dof)
+    p = train_prefix_frames(d_est, y.shape[0], x.shape[0])
+    if p == 0:
+        return 0.0
+    return float(np.sqrt(np.mean((y[:p] - x[:p]) ** 2)))
+
+
+def respond_checked(
+    request: Any, denoiser: Denoiser, steps: int, rng: Any = None, *, threshold: float, **kwargs: Any
+) -> Tuple[np.ndarray, bool]:
+    """:func:`respond` with divergence handling: the chunk is also sampled plainly (as
+    ``Async``, with the same initial noise: one more sampling run), and when the committed
+    plan lies farther than ``threshold`` from it over the delay region
+    (:func:`delay_region_distance`, action units) the plain chunk is returned with ``True``,
+    to be sent marked (``client.send_chunk(..., diverged=True)``); otherwise the method's
+    chunk with ``False``. A request without a plan, or of a controller-side method, is
+    answered as :func:`respond` answers it, unmarked. ``kwargs`` go to :func:`respond`."""
+    if not (math.isfinite(float(threshold)) and float(threshold) >= 0.0):
+        raise SampleError("request", "threshold must be finite and non-negative")
+    seed = int(_generator(rng).integers(2**63))
+    name = method_name(request.method)
+    plan = np.asarray(request.plan, dtype=np.float64).reshape(-1)
+    if name == "none" or plan.size == 0:
+        return respond(request, denoiser, steps, np.random.default_rng(seed), **kwargs), False
+    plain = SimpleNamespace(
+        state=request.state, h=request.h, d_est=request.d_est, method="async", plan=[], weights=[]
+    )
+    kwargs.setdefault("obs", request)
+    free = respond(plain, denoiser, steps, np.random.default_rng(seed), **kwargs)
+    dof = np.asarray(request.state).size
+    if delay_region_distance(plan, int(request.d_est), free, dof) > float(threshold):
+        return free, True
+    return respond(request, denoiser, steps, np.random.default_rng(seed), **kwargs), False
 
 
 # ---------------------------------------------------------------------------------------

@@ -81,6 +81,15 @@ pub struct TrialRecord {
     pub ee_rms_jerk: f64,
     /// Running ticks at which the reference put a hand outside the task's workspace.
     pub workspace_exits: u64,
+    /// Executed chunks the policy had marked diverged.
+    pub chunks_diverged: u32,
+    /// Committed plans the policy scored for divergence.
+    pub plans_scored: u32,
+    /// Of those, the ones it found diverged.
+    pub plans_diverged: u32,
+    /// `obstacle`: the change, the collision and the reaction.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub obstacle: Option<super::obstacle::Outcome>,
 }
 
 impl TrialRecord {
@@ -90,7 +99,7 @@ impl TrialRecord {
         let r = &t.report;
         TrialRecord {
             task: t.spec.task.as_str().into(),
-            method: t.spec.method.as_str().into(),
+            method: super::obstacle::label(t),
             seed: t.spec.seed,
             score: t.score.score,
             completed: t.score.completed,
@@ -129,6 +138,10 @@ impl TrialRecord {
             policy_errors: t.policy_errors,
             ee_rms_jerk: t.ee_rms_jerk,
             workspace_exits: t.workspace_exits,
+            chunks_diverged: r.chunks_diverged,
+            plans_scored: t.plans_scored,
+            plans_diverged: t.plans_diverged,
+            obstacle: t.obstacle,
         }
     }
 }
@@ -272,7 +285,7 @@ pub fn summarise(records: &[TrialRecord]) -> Vec<Summary> {
 }
 
 /// `mean [lo, hi]` with `d` decimals, `-` without values.
-fn interval(e: Option<&Estimate>, d: usize) -> String {
+pub(crate) fn interval(e: Option<&Estimate>, d: usize) -> String {
     match e {
         Some(e) if e.n > 0 => format!("{:.d$} [{:.d$},{:.d$}]", e.mean, e.lo, e.hi),
         _ => "-".into(),

@@ -8,7 +8,7 @@ use seam_controller::{Method, SafetyState};
 use seam_limiter::check::Differences;
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
-    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, LatencyShape, TaskKind,
+    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, Divergence, LatencyShape, TaskKind,
     TaskOptions, TaskPolicy, TaskScore, TaskWorld,
 };
 use std::cell::RefCell;
@@ -72,6 +72,7 @@ pub fn trial_seed(seed: u64, task: TaskKind, trial: u32) -> u64 {
         TaskKind::Conveyor => 1u64,
         TaskKind::Placement => 2,
         TaskKind::Sequence => 3,
+        TaskKind::Obstacle => 4,
     };
     // SplitMix64 of the three.
     let mut z = seed
@@ -147,6 +148,12 @@ pub struct TrialSpec {
     pub faults: Vec<crate::faults::Fault>,
     /// Record the trial to this MCAP file ([`crate::record`]).
     pub record: Option<std::path::PathBuf>,
+    /// Whether the policy checks the committed plan against each new observation
+    /// ([`seam_policy::divergence`]).
+    pub divergence: Divergence,
+    /// `obstacle`: run the world without its change (the counterfactual of
+    /// [`super::obstacle`]).
+    pub unchanged: bool,
 }
 
 /// What the latency model charges a trial.
@@ -200,6 +207,8 @@ impl TrialSpec {
             horizon: None,
             faults: Vec::new(),
             record: None,
+            divergence: Divergence::default(),
+            unchanged: false,
         }
     }
 }
@@ -241,6 +250,16 @@ pub struct Trial {
     pub workspace_exits: u64,
     /// The trace, if asked for.
     pub trace: Option<Trace>,
+    /// Requests whose committed plan the policy scored for divergence.
+    pub plans_scored: u32,
+    /// Of those, the ones it found diverged (answered without the plan, marked).
+    pub plans_diverged: u32,
+    /// The statistic of every plan scored, with the task time of its observation, s.
+    pub statistics: Vec<(f64, f64)>,
+    /// `obstacle`: the change, the collision and the reaction ([`super::obstacle`]).
+    pub obstacle: Option<super::obstacle::Outcome>,
+    /// `obstacle`: the right hand's actual position every servo tick (task time, s; m).
+    pub hand: Vec<(f64, [f64; 3])>,
 }
 
 /// The RMS translational jerk of one hand from its positions at the servo period.
@@ -291,6 +310,8 @@ struct TaskSource {
     frame_us: u64,
     /// The latest chunk produced: observation time and frames.
     last: Option<(u64, Vec<f64>)>,
+    /// Divergence statistics of the plans scored: (t_obs µs, statistic, diverged).
+    scored: Vec<(u64, f64, bool)>,
 }
 
 impl TaskSource {
@@ -354,6 +375,9 @@ impl ChunkSource for TaskSource {
             }
         };
         self.last = Some((chunk.t_obs_us, chunk.frames.clone()));
+        if let Some(stat) = chunk.statistic {
+            self.scored.push((chunk.t_obs_us, stat, chunk.diverged));
+        }
         let delay_us = self.delay.delay_us(req.id);
         self.arrivals_us.push(req.t_obs_us.saturating_add(delay_us));
         Some(Response {
@@ -361,6 +385,7 @@ impl ChunkSource for TaskSource {
             t_obs_us: req.t_obs_us,
             frames: chunk.frames.iter().map(|x| *x as f32).collect(),
             delay_us,
+            diverged: chunk.diverged,
         })
     }
 }
@@ -374,6 +399,7 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
     let options = TaskOptions {
         frame_period_us: 1_000_000 / u64::from(config.frame_hz.max(1)),
         misdirected: spec.misdirected,
+        unchanged: spec.unchanged,
         ..TaskOptions::default()
     };
     let world = Rc::new(RefCell::new(TaskWorld::new(
@@ -416,6 +442,7 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         policy: TaskPolicy {
             steps: spec.steps.max(1),
             seed: spec.seed,
+            divergence: spec.divergence,
         },
         delay,
         arrivals_us: Vec::new(),
@@ -423,7 +450,10 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         prefix: spec.prefix,
         frame_us: options.frame_period_us,
         last: None,
+        scored: Vec::new(),
     };
+    let mut hand_trace: Vec<(f64, [f64; 3])> = Vec::new();
+    let track_hand = spec.task == TaskKind::Obstacle;
     let mut trace = spec.trace_dof.map(|dof| Trace {
         dof,
         ..Trace::default()
@@ -440,6 +470,9 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
     let mut observer = |v: &TickView<'_>| {
         let mut w = observer_world.borrow_mut();
         w.observe(v.t.as_micros(), v.actual);
+        if track_hand {
+            hand_trace.push((w.time_s(), arms[1].end_effector(v.actual)));
+        }
         if v.state == SafetyState::Running {
             for (arm, hand) in arms.iter().zip(hands.iter_mut()) {
                 hand.push(arm.end_effector(v.command), dt);
@@ -476,7 +509,8 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
             .filter(|t| *t <= spec.seconds)
             .collect();
     }
-    Ok(Trial {
+    let t0 = w.start_us().unwrap_or(0);
+    let mut trial = Trial {
         spec: spec.clone(),
         score: w.score(),
         report: outcome.report,
@@ -484,5 +518,28 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         ee_rms_jerk: hands.iter().map(HandJerk::rms).fold(0.0, f64::max),
         workspace_exits,
         trace,
-    })
+        plans_scored: source.scored.len() as u32,
+        plans_diverged: source.scored.iter().filter(|s| s.2).count() as u32,
+        statistics: source
+            .scored
+            .iter()
+            .map(|(t, stat, _)| ((*t as f64 - t0 as f64) * 1e-6, *stat))
+            .collect(),
+        obstacle: None,
+        hand: hand_trace,
+    };
+    drop(w);
+    if spec.task == TaskKind::Obstacle && !spec.unchanged {
+        let mut cf = spec.clone();
+        cf.unchanged = true;
+        cf.record = None;
+        cf.trace_dof = None;
+        let counterfactual = run_trial(config, body, &cf)?;
+        trial.obstacle = Some(super::obstacle::outcome(
+            &world.borrow(),
+            &trial,
+            &counterfactual,
+        ));
+    }
+    Ok(trial)
 }

@@ -1,0 +1,175 @@
+//! The `obstacle` task's own figures: collisions and the reaction time, per method, with
+//! and without divergence handling (docs/design.md, "Divergence").
+//!
+//! The reaction time is measured against the counterfactual: the same trial (same seed,
+//! so the same noise, delays and network) run with a world that does not change. Both runs
+//! are identical up to the first chunk predicted from an observation that shows the
+//! obstacle, so the first servo tick after the change at which the right hand's actual
+//! position lies more than [`REACTION_TOL_M`] from where it is in the counterfactual is the
+//! first moment the robot left the plan it was on before the change. A trial in which that
+//! never happens has no reaction time (it is counted, not averaged).
+
+use super::stats::{bootstrap_mean, seed_of, Estimate};
+use super::summary::interval;
+use super::trial::Trial;
+use seam_policy::TaskWorld;
+use serde::Serialize;
+use std::fmt::Write;
+
+/// Distance from the counterfactual hand position that counts as a reaction, m.
+pub const REACTION_TOL_M: f64 = 0.01;
+
+/// What became of one `obstacle` trial.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Outcome {
+    /// Task time the obstacle appeared, s (`None`: the carry never started).
+    pub change_s: Option<f64>,
+    /// The hand hit it.
+    pub collided: bool,
+    /// From the change to the first tick the hand left the counterfactual by more than
+    /// [`REACTION_TOL_M`], s.
+    pub reaction_s: Option<f64>,
+}
+
+/// The outcome of `main` (whose world is `world`) against `counterfactual`, the same trial
+/// with an unchanging world.
+#[must_use]
+pub fn outcome(world: &TaskWorld, main: &Trial, counterfactual: &Trial) -> Outcome {
+    let change = world.obstacle();
+    let change_s = change.map(|e| e.t_s);
+    let reaction_s = change_s.and_then(|t_c| {
+        main.hand
+            .iter()
+            .zip(&counterfactual.hand)
+            .filter(|((t, _), _)| *t >= t_c)
+            .find(|((_, a), (_, b))| {
+                let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+                d.sqrt() > REACTION_TOL_M
+            })
+            .map(|((t, _), _)| t - t_c)
+    });
+    Outcome {
+        change_s,
+        collided: main
+            .score
+            .failure
+            .is_some_and(|f| f.what == "hand hit the obstacle"),
+        reaction_s,
+    }
+}
+
+/// One method (and handling) over its `obstacle` trials.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Row {
+    /// The method, `+div` appended with divergence handling.
+    pub method: String,
+    /// Trials.
+    pub trials: usize,
+    /// Trials in which the obstacle appeared.
+    pub changed: usize,
+    /// Mean reaction time over the trials that reacted, s, with its 95 % interval.
+    pub reaction_s: Option<Estimate>,
+    /// Trials that reacted.
+    pub reacted: usize,
+    /// Trials in which the hand hit the obstacle.
+    pub collisions: usize,
+    /// Mean score with its 95 % interval.
+    pub score: Option<Estimate>,
+    /// Trials that reached the goal.
+    pub completed: usize,
+    /// Diverged chunks executed, summed.
+    pub chunks_diverged: u64,
+    /// Median measured delay over the trials' medians, s.
+    pub delay_s: Option<f64>,
+    /// Limit violations on the commands and the CAN targets, summed.
+    pub violations: u64,
+}
+
+/// The method label of a trial: the method, `+div` appended when divergence handling is on.
+#[must_use]
+pub fn label(t: &Trial) -> String {
+    let m = t.spec.method.as_str();
+    match t.spec.divergence {
+        seam_policy::Divergence::Off => m.to_string(),
+        seam_policy::Divergence::On { .. } => format!("{m}+div"),
+    }
+}
+
+/// One row per method label among `trials`, in order of first appearance; `frame_s` is the
+/// frame period.
+#[must_use]
+pub fn rows(trials: &[Trial], frame_s: f64) -> Vec<Row> {
+    let mut labels: Vec<String> = Vec::new();
+    for t in trials {
+        let l = label(t);
+        if !labels.contains(&l) {
+            labels.push(l);
+        }
+    }
+    labels
+        .into_iter()
+        .map(|method| {
+            let ts: Vec<&Trial> = trials.iter().filter(|t| label(t) == method).collect();
+            let outcomes: Vec<Outcome> = ts.iter().filter_map(|t| t.obstacle).collect();
+            let reactions: Vec<f64> = outcomes.iter().filter_map(|o| o.reaction_s).collect();
+            let scores: Vec<f64> = ts.iter().map(|t| t.score.score).collect();
+            let mut delays: Vec<f64> = ts
+                .iter()
+                .filter_map(|t| t.report.delay_median)
+                .map(|d| f64::from(d) * frame_s)
+                .collect();
+            delays.sort_by(f64::total_cmp);
+            Row {
+                trials: ts.len(),
+                changed: outcomes.iter().filter(|o| o.change_s.is_some()).count(),
+                reaction_s: bootstrap_mean(&reactions, seed_of(&format!("{method}/reaction"))),
+                reacted: reactions.len(),
+                collisions: outcomes.iter().filter(|o| o.collided).count(),
+                score: bootstrap_mean(&scores, seed_of(&format!("{method}/score"))),
+                completed: ts.iter().filter(|t| t.score.completed).count(),
+                chunks_diverged: ts.iter().map(|t| u64::from(t.report.chunks_diverged)).sum(),
+                delay_s: delays.get(delays.len() / 2).copied(),
+                violations: ts
+                    .iter()
+                    .map(|t| t.report.limits.violations + t.report.can_violations)
+                    .sum(),
+                method,
+            }
+        })
+        .collect()
+}
+
+/// The table of [`rows`].
+#[must_use]
+pub fn table(rows: &[Row]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<16} {:>22} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
+        "method",
+        "reaction_s [95% CI]",
+        "reacted",
+        "collided",
+        "score [95% CI]",
+        "done",
+        "diverged",
+        "delay_s",
+        "viol"
+    );
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{:<16} {:>22} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
+            r.method,
+            interval(r.reaction_s.as_ref(), 3),
+            format!("{}/{}", r.reacted, r.changed),
+            format!("{}/{}", r.collisions, r.trials),
+            interval(r.score.as_ref(), 3),
+            format!("{}/{}", r.completed, r.trials),
+            r.chunks_diverged,
+            r.delay_s.map_or("-".into(), |d| format!("{d:.2}")),
+            r.violations,
+        );
+    }
+    s
+}
