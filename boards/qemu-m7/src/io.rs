@@ -90,6 +90,8 @@ pub struct BoardIo<'c> {
     pub can_overflow: u32,
     /// A chunk was completed (accepted or not) in this poll.
     pub chunk_taken: bool,
+    /// The e-stop input.
+    pub estop: bool,
     /// Instructions spent in each [`CALLS`] call since start (frames are not timed: a
     /// reading costs as much as a frame's intake).
     pub call_insns: [u64; 5],
@@ -111,6 +113,7 @@ impl<'c> BoardIo<'c> {
             uplink: Datagrams::new(),
             can_overflow: 0,
             chunk_taken: false,
+            estop: false,
             call_insns: [0; 5],
             call_max: [0; 5],
             calls: [0; 5],
@@ -144,7 +147,7 @@ impl NodeIo for BoardIo<'_> {
     }
 
     fn estop(&mut self, _now: Instant) -> bool {
-        false
+        self.estop
     }
 
     fn enter(&mut self, call: Call) {

@@ -32,7 +32,7 @@ use cortex_m_semihosting::{debug, hprintln};
 use rand_chacha::rand_core::{RngCore, SeedableRng};
 use rand_chacha::ChaCha20Rng;
 use seam_controller::config::{RobotConfig, MAX_GROUP_DOF};
-use seam_controller::safety::StopReason;
+use seam_controller::safety::{FaultReason, StopReason};
 use seam_controller::uplink::UplinkConfig;
 use seam_controller::{Method, Node, SafetyState};
 use seam_hal::{Duration, Instant};
@@ -53,6 +53,10 @@ const SWITCHES: usize = 1_024;
 /// The tick (within a method's run) at which a stop is requested, and at which it resumes.
 const STOP_AT: u32 = 2_100;
 const RESUME_AT: u32 = 2_350;
+/// Periods with the e-stop asserted after the measured ones (not timed).
+const ESTOP_TICKS: u32 = 100;
+/// Most periods after the e-stop's reset for the robot to run again.
+const AFTER_RESET_TICKS: u32 = 1_000;
 
 /// What one method's run showed.
 #[derive(Default)]
@@ -72,6 +76,16 @@ struct Run {
     init_allocs: usize,
     heap_used: usize,
     allocs: usize,
+    /// The state at the first period with the e-stop asserted,
+    estop_first: Option<SafetyState>,
+    /// ... and whether it was latched as `Fault(EStop)` at the last.
+    estop_latched: bool,
+    /// Every motor got damping-only commands under the e-stop.
+    all_damped: bool,
+    /// A reset was refused while the e-stop was held, and taken once it was released.
+    reset: bool,
+    /// The robot ran again after the reset.
+    ran_after_reset: bool,
 }
 
 /// Everything measured, over all methods.
@@ -167,17 +181,7 @@ fn run_method(method: Method, index: u32, motors: &mut Motors, totals: &mut Tota
         run.sum += u64::from(servo);
         run.max = run.max.max(servo);
         run.link_max = run.link_max.max(link);
-        while let Some((bus, f)) = io.can_tx.pop_front() {
-            if let Some(reply) = motors.answer(bus, &f) {
-                if io.can_rx.push_back((bus, reply)).is_err() {
-                    io.can_overflow += 1;
-                }
-            }
-        }
-        while let Some(d) = io.uplink.front() {
-            policy.on_datagram(now, d);
-            io.uplink.pop();
-        }
+        deliver(&mut io, motors, &mut policy, now);
         match out.state {
             SafetyState::Running => {
                 run.running += 1;
@@ -201,7 +205,95 @@ fn run_method(method: Method, index: u32, motors: &mut Motors, totals: &mut Tota
     if io.can_overflow + io.downlink.overflow + io.uplink.overflow > 0 {
         fail(format_args!("{}: a queue overflowed", method.as_str()));
     }
+    estop_and_reset(
+        &mut node,
+        &mut io,
+        motors,
+        &mut policy,
+        &mut run,
+        start,
+        period,
+    );
+    run.allocs = heap::allocations() - built;
+    hprintln!(
+        "{:<12} e-stop: first period {:?}, latched {}, every motor damped {} ({} damping commands), reset refused while held then taken {}, running again after the reset {} | allocs after, e-stop included={}",
+        "",
+        run.estop_first,
+        run.estop_latched,
+        run.all_damped,
+        motors.damping,
+        run.reset,
+        run.ran_after_reset,
+        run.allocs
+    );
     run
+}
+
+/// Frames to the motors and their replies back, datagrams to the policy.
+fn deliver(io: &mut BoardIo, motors: &mut Motors, policy: &mut Policy, now: Instant) {
+    while let Some((bus, f)) = io.can_tx.pop_front() {
+        if let Some(reply) = motors.answer(bus, &f) {
+            if io.can_rx.push_back((bus, reply)).is_err() {
+                io.can_overflow += 1;
+            }
+        }
+    }
+    while let Some(d) = io.uplink.front() {
+        policy.on_datagram(now, d);
+        io.uplink.pop();
+    }
+}
+
+/// One period, not timed.
+fn period_untimed(
+    node: &mut Node,
+    io: &mut BoardIo,
+    motors: &mut Motors,
+    policy: &mut Policy,
+    now: Instant,
+) -> SafetyState {
+    policy.poll(now, &mut io.downlink);
+    let out = node.servo(now, io);
+    node.serve_link(now, io);
+    deliver(io, motors, policy, now);
+    out.state
+}
+
+/// After the measured periods (not timed): the e-stop asserted for [`ESTOP_TICKS`], then
+/// released, the faults reset, and up to [`AFTER_RESET_TICKS`] for the robot to run again.
+#[allow(clippy::too_many_arguments)]
+fn estop_and_reset(
+    node: &mut Node,
+    io: &mut BoardIo,
+    motors: &mut Motors,
+    policy: &mut Policy,
+    run: &mut Run,
+    start: Instant,
+    period: Duration,
+) {
+    let at = |k: u32| start + Duration::from_micros(period.as_micros() * i64::from(k));
+    motors.clear_damped();
+    io.estop = true;
+    let mut k = TICKS_PER_METHOD;
+    let mut first_state = None;
+    for _ in 0..ESTOP_TICKS {
+        let state = period_untimed(node, io, motors, policy, at(k));
+        first_state = first_state.or(Some(state));
+        k += 1;
+    }
+    run.estop_first = first_state;
+    run.estop_latched = node.state() == SafetyState::Fault(FaultReason::EStop);
+    run.all_damped = motors.all_damped();
+    io.estop = false;
+    let refused_held = !node.reset_faults(at(k), true);
+    run.reset = refused_held && node.reset_faults(at(k), false);
+    for _ in 0..AFTER_RESET_TICKS {
+        if period_untimed(node, io, motors, policy, at(k)) == SafetyState::Running {
+            run.ran_after_reset = true;
+            break;
+        }
+        k += 1;
+    }
 }
 
 fn report_method(method: Method, node: &Node, policy: &Policy, io: &BoardIo, run: &Run) {
@@ -364,6 +456,20 @@ fn main() -> ! {
                 run.link_clean,
                 "nothing refused on the link, every request answered",
             ),
+            (
+                run.estop_first == Some(SafetyState::Fault(FaultReason::EStop))
+                    && run.estop_latched,
+                "e-stop: Fault(EStop) from its first period on",
+            ),
+            (
+                run.all_damped,
+                "e-stop: damping-only commands to every motor",
+            ),
+            (
+                run.reset,
+                "e-stop: reset refused while held, taken once released",
+            ),
+            (run.ran_after_reset, "e-stop: running again after the reset"),
         ];
         for (held, what) in checks {
             if !held {

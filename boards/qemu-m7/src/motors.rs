@@ -20,6 +20,8 @@ struct Motor {
     state: DamiaoState,
     p: f32,
     v: f32,
+    /// A damping-only command (kp 0) came since [`Motors::clear_damped`].
+    damped: bool,
 }
 
 /// Every joint's motor.
@@ -29,6 +31,8 @@ pub struct Motors {
     pub replies: u32,
     /// Frames no motor took (another id, or not 8 bytes).
     pub ignored: u32,
+    /// Damping-only commands (kp 0: what an e-stop sends) taken since [`Motors::clear_damped`].
+    pub damping: u32,
 }
 
 impl Motors {
@@ -45,6 +49,7 @@ impl Motors {
                     state: DamiaoState::Disabled,
                     p: 0.0,
                     v: 0.0,
+                    damped: false,
                 });
             }
         }
@@ -52,7 +57,21 @@ impl Motors {
             motors,
             replies: 0,
             ignored: 0,
+            damping: 0,
         }
+    }
+
+    /// Forgets which motors got a damping-only command, and how many came.
+    pub fn clear_damped(&mut self) {
+        self.damping = 0;
+        for m in self.motors.iter_mut() {
+            m.damped = false;
+        }
+    }
+
+    /// Did every motor get a damping-only command since [`Motors::clear_damped`]?
+    pub fn all_damped(&self) -> bool {
+        self.motors.iter().all(|m| m.damped)
     }
 
     /// The reply to `frame`, sent on bus `bus`, if a motor takes it.
@@ -83,6 +102,10 @@ impl Motors {
                 {
                     m.p = c.p;
                     m.v = c.v;
+                    if c.kp == 0.0 {
+                        m.damped = true;
+                        self.damping += 1;
+                    }
                 }
             }
         }
