@@ -522,13 +522,12 @@ mod tests {
         assert_eq!(node.uplink().counters().no_session, 2);
     }
 
-    #[test]
-    fn a_hello_on_the_link_is_answered_on_it() {
+    /// Queues a policy's Hello (under the hello key, fresh nonce `nonce`) on the link.
+    fn queue_policy_hello(node: &Node, io: &mut Io, nonce: u8) {
         use seam_link_protocol::session::{hello_key, Role};
         use seam_link_protocol::{Message, Sender, NO_SESSION};
-        let (mut node, mut io) = node();
         let hello = seam_link_protocol::Hello {
-            nonce: [0x33; 16],
+            nonce: [nonce; 16],
             echo: NO_SESSION,
             ..node.uplink().hello()
         };
@@ -537,6 +536,12 @@ mod tests {
             .encode(&Message::Hello(hello), &mut buf)
             .unwrap();
         io.link.rx.push_back(buf[..n].to_vec());
+    }
+
+    #[test]
+    fn a_hello_on_the_link_is_answered_on_it() {
+        let (mut node, mut io) = node();
+        queue_policy_hello(&node, &mut io, 0x33);
         node.poll(Instant::from_millis(1), &mut io);
         assert_eq!(
             io.link.tx.len(),
@@ -549,19 +554,8 @@ mod tests {
 
     #[test]
     fn servo_leaves_the_link_to_serve_link() {
-        use seam_link_protocol::session::{hello_key, Role};
-        use seam_link_protocol::{Message, Sender, NO_SESSION};
         let (mut node, mut io) = node();
-        let hello = seam_link_protocol::Hello {
-            nonce: [0x44; 16],
-            echo: NO_SESSION,
-            ..node.uplink().hello()
-        };
-        let mut buf = [0u8; MAX_DATAGRAM];
-        let n = Sender::new(hello_key(&Key::new([7; 32]), Role::Policy), 1, 0)
-            .encode(&Message::Hello(hello), &mut buf)
-            .unwrap();
-        io.link.rx.push_back(buf[..n].to_vec());
+        queue_policy_hello(&node, &mut io, 0x44);
         let out = node.servo(Instant::from_millis(1), &mut io);
         assert_eq!(out.datagrams_in, 0);
         assert!(out.frames_out > 0, "the period's frames still go out");
