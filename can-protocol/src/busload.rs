@@ -108,14 +108,7 @@ impl CycleFrames {
     /// than [`MAX_FRAMES_PER_NODE`] frames per node.
     #[must_use]
     pub fn new(sync_len: Option<u8>, per_node: &[u8]) -> Option<Self> {
-        if sync_len.is_some_and(|n| n > 8) || per_node.iter().any(|&n| n > 8) {
-            return None;
-        }
-        Some(CycleFrames {
-            sync_len,
-            per_node: Vec::from_slice(per_node).ok()?,
-            fd: false,
-        })
+        Self::with(sync_len, per_node, false)
     }
 
     /// A cycle like [`new`](Self::new) whose per-node frames are CAN FD frames with bit-rate
@@ -123,13 +116,20 @@ impl CycleFrames {
     /// stays classic. `None` for a length over 64 or too many frames.
     #[must_use]
     pub fn new_fd(sync_len: Option<u8>, per_node: &[u8]) -> Option<Self> {
-        if sync_len.is_some_and(|n| n > 8) || per_node.iter().any(|&n| usize::from(n) > MAX_DATA) {
+        Self::with(sync_len, per_node, true)
+    }
+
+    /// [`new`](Self::new) or, with `fd`, [`new_fd`](Self::new_fd): the SYNC is classic (at
+    /// most 8 bytes), the per-node frames at most 8 bytes classic or 64 FD.
+    fn with(sync_len: Option<u8>, per_node: &[u8], fd: bool) -> Option<Self> {
+        let max = if fd { MAX_DATA } else { 8 };
+        if sync_len.is_some_and(|n| n > 8) || per_node.iter().any(|&n| usize::from(n) > max) {
             return None;
         }
         Some(CycleFrames {
             sync_len,
             per_node: Vec::from_slice(per_node).ok()?,
-            fd: true,
+            fd,
         })
     }
 

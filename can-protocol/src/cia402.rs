@@ -108,16 +108,9 @@ impl PowerState {
 }
 
 /// The statusword's state bits match no CiA 402 state (the raw statusword).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("statusword 0x{0:04X} matches no CiA 402 state")]
 pub struct UnknownStatusword(pub u16);
-
-impl fmt::Display for UnknownStatusword {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "statusword 0x{:04X} matches no CiA 402 state", self.0)
-    }
-}
-
-impl core::error::Error for UnknownStatusword {}
 
 impl Controlword {
     /// Shutdown (0x0006): to ready to switch on.

@@ -99,40 +99,30 @@ impl fmt::Display for MapEntry {
 }
 
 /// Why a PDO mapping or layout is refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum LayoutError {
     /// More than eight entries.
+    #[error("a PDO maps at most 8 objects")]
     TooManyEntries,
     /// The entries add up to more than eight bytes.
+    #[error("a PDO carries at most 8 bytes")]
     TooLong,
     /// An entry's length is not 8, 16 or 32 bits.
+    #[error("{0}: a mapped object has 8, 16 or 32 bits")]
     BadLength(MapEntry),
     /// An object appears twice in the layout.
+    #[error("{0} is mapped twice")]
     Duplicate(MapEntry),
     /// An RPDO entry the master cannot fill (it fills the controlword, the target position
     /// and a torque offset of zero).
+    #[error("{0}: RPDO1 carries only 0x6040, 0x607A and 0x60B2 (what the master fills)")]
     UnknownRpdoObject(MapEntry),
     /// A known object mapped with a length other than its own.
+    #[error("{0}: the object has another length")]
     WrongLength(MapEntry),
     /// An object the master needs is in no PDO: the index.
+    #[error("object 0x{0:04X} is in no PDO")]
     Missing(u16),
-}
-
-impl fmt::Display for LayoutError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            LayoutError::TooManyEntries => f.write_str("a PDO maps at most 8 objects"),
-            LayoutError::TooLong => f.write_str("a PDO carries at most 8 bytes"),
-            LayoutError::BadLength(e) => write!(f, "{e}: a mapped object has 8, 16 or 32 bits"),
-            LayoutError::Duplicate(e) => write!(f, "{e} is mapped twice"),
-            LayoutError::UnknownRpdoObject(e) => write!(
-                f,
-                "{e}: RPDO1 carries only 0x6040, 0x607A and 0x60B2 (what the master fills)"
-            ),
-            LayoutError::WrongLength(e) => write!(f, "{e}: the object has another length"),
-            LayoutError::Missing(i) => write!(f, "object 0x{i:04X} is in no PDO"),
-        }
-    }
 }
 
 /// The objects one PDO carries, in order: up to eight, eight bytes in all. Empty means the
@@ -588,12 +578,7 @@ pub fn accepting_answer(request: &SdoRequest) -> crate::sdo::SdoResponse {
             _ => SdoData::from_u32(0),
         }),
     };
-    crate::sdo::SdoResponse {
-        node: request.node,
-        index: request.index,
-        subindex: request.subindex,
-        op,
-    }
+    crate::sdo::SdoResponse::new(request.node, request.index, request.subindex, op)
 }
 
 /// The CiA 301 text of an SDO abort code, or `None` for a code it does not define.
@@ -641,10 +626,7 @@ pub const fn abort_text(code: u32) -> Option<&'static str> {
 mod tests {
     use super::*;
     use crate::sdo::SdoRequestOp;
-
-    fn node(n: u8) -> NodeId {
-        NodeId::new(n).unwrap()
-    }
+    use crate::wire::test_node as node;
 
     fn settings() -> Settings {
         Settings {

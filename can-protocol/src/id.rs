@@ -196,29 +196,15 @@ impl fmt::Display for CobId {
 }
 
 /// A COB-ID could not be classified.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ClassifyError {
     /// A per-node function code with node id 0 (the raw COB-ID is given).
+    #[error("COB-ID 0x{0:03X} has node id 0")]
     MissingNode(u16),
     /// The id is outside the predefined connection set used by seam (the raw COB-ID).
+    #[error("COB-ID 0x{0:03X} is not in the predefined connection set")]
     Unassigned(u16),
 }
-
-impl fmt::Display for ClassifyError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ClassifyError::MissingNode(id) => write!(f, "COB-ID 0x{id:03X} has node id 0"),
-            ClassifyError::Unassigned(id) => {
-                write!(
-                    f,
-                    "COB-ID 0x{id:03X} is not in the predefined connection set"
-                )
-            }
-        }
-    }
-}
-
-impl core::error::Error for ClassifyError {}
 
 #[cfg(test)]
 mod tests {

@@ -111,10 +111,7 @@ mod tests {
     use super::*;
     use crate::cia402::Statusword;
     use crate::nmt::NmtState;
-
-    fn f(id: u16, data: &[u8]) -> CanFrame {
-        CanFrame::new_standard(id, data).unwrap()
-    }
+    use crate::wire::test_frame as f;
 
     #[test]
     fn master_receives_node_frames() {

@@ -178,38 +178,20 @@ pub enum MitField {
 }
 
 /// A command could not be packed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum MitPackError {
     /// The field is NaN.
+    #[error("MIT {0:?} is NaN")]
     NotANumber(MitField),
 }
 
-impl fmt::Display for MitPackError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            MitPackError::NotANumber(field) => write!(f, "MIT {field:?} is NaN"),
-        }
-    }
-}
-
-impl core::error::Error for MitPackError {}
-
 /// A frame could not be decoded as an MIT command or reply.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum MitDecodeError {
     /// The data length is wrong (commands: 8 bytes, replies: 6 to 8); the length given.
+    #[error("MIT frame of {0} bytes")]
     BadLength(u8),
 }
-
-impl fmt::Display for MitDecodeError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            MitDecodeError::BadLength(n) => write!(f, "MIT frame of {n} bytes"),
-        }
-    }
-}
-
-impl core::error::Error for MitDecodeError {}
 
 /// `x` clamped to [`min`, `max`] as a `bits`-bit unsigned integer.
 fn to_uint(x: f32, min: f32, max: f32, bits: u32, field: MitField) -> Result<u16, MitPackError> {

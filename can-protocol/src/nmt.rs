@@ -3,7 +3,7 @@
 use seam_hal::CanFrame;
 
 use crate::id::{CobId, Function, NodeId};
-use crate::wire::{fixed, frame, node_frame, standard, ParseError};
+use crate::wire::{fixed, fixed_id_frame, frame, node_frame, ParseError};
 
 /// An NMT command specifier (byte 0 of an NMT frame).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -64,10 +64,7 @@ impl Nmt {
     /// A [`ParseError`] for a non-standard or remote frame, a COB-ID other than 0x000, a
     /// length other than 2, an unknown command or a node byte above 127.
     pub fn parse(f: &CanFrame) -> Result<Self, ParseError> {
-        let (id, data) = standard(f)?;
-        if id != CobId::NMT {
-            return Err(ParseError::UnexpectedCobId(id.raw()));
-        }
+        let data = fixed_id_frame(f, CobId::NMT)?;
         let [cs, node] = fixed::<2>(data)?;
         let command = NmtCommand::from_code(cs).ok_or(ParseError::InvalidNmtCommand(cs))?;
         let target = match node {
@@ -157,11 +154,8 @@ impl Heartbeat {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::wire::{assert_refused, test_frame as f};
     use embedded_can::Frame;
-
-    fn f(id: u16, data: &[u8]) -> CanFrame {
-        CanFrame::new_standard(id, data).unwrap()
-    }
 
     #[test]
     fn nmt_start_all_bytes() {
@@ -195,24 +189,21 @@ mod tests {
 
     #[test]
     fn nmt_rejects_bad_frames() {
-        assert_eq!(
-            Nmt::parse(&f(0, &[3, 0])),
-            Err(ParseError::InvalidNmtCommand(3))
-        );
-        assert_eq!(
-            Nmt::parse(&f(0, &[1, 128])),
-            Err(ParseError::InvalidNodeId(128))
-        );
-        assert_eq!(
-            Nmt::parse(&f(0, &[1])),
-            Err(ParseError::BadLength {
-                expected: 2,
-                actual: 1
-            })
-        );
-        assert_eq!(
-            Nmt::parse(&f(0x001, &[1, 0])),
-            Err(ParseError::UnexpectedCobId(0x001))
+        assert_refused(
+            Nmt::parse,
+            &[
+                (0, &[3, 0], ParseError::InvalidNmtCommand(3)),
+                (0, &[1, 128], ParseError::InvalidNodeId(128)),
+                (
+                    0,
+                    &[1],
+                    ParseError::BadLength {
+                        expected: 2,
+                        actual: 1,
+                    },
+                ),
+                (0x001, &[1, 0], ParseError::UnexpectedCobId(0x001)),
+            ],
         );
     }
 
@@ -235,24 +226,21 @@ mod tests {
 
     #[test]
     fn heartbeat_rejects_bad_frames() {
-        assert_eq!(
-            Heartbeat::parse(&f(0x705, &[0x85])),
-            Err(ParseError::InvalidNmtState(0x85))
-        );
-        assert_eq!(
-            Heartbeat::parse(&f(0x700, &[0x05])),
-            Err(ParseError::UnexpectedCobId(0x700))
-        );
-        assert_eq!(
-            Heartbeat::parse(&f(0x185, &[0x05])),
-            Err(ParseError::UnexpectedCobId(0x185))
-        );
-        assert_eq!(
-            Heartbeat::parse(&f(0x705, &[])),
-            Err(ParseError::BadLength {
-                expected: 1,
-                actual: 0
-            })
+        assert_refused(
+            Heartbeat::parse,
+            &[
+                (0x705, &[0x85], ParseError::InvalidNmtState(0x85)),
+                (0x700, &[0x05], ParseError::UnexpectedCobId(0x700)),
+                (0x185, &[0x05], ParseError::UnexpectedCobId(0x185)),
+                (
+                    0x705,
+                    &[],
+                    ParseError::BadLength {
+                        expected: 1,
+                        actual: 0,
+                    },
+                ),
+            ],
         );
     }
 }

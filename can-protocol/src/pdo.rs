@@ -139,10 +139,7 @@ impl Tpdo2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn f(id: u16, data: &[u8]) -> CanFrame {
-        CanFrame::new_standard(id, data).unwrap()
-    }
+    use crate::wire::{assert_refused, test_frame as f};
 
     const RPDO1_BYTES: [u8; 6] = [0x0F, 0x00, 0x18, 0xFC, 0xFF, 0xFF];
     const TPDO1_BYTES: [u8; 6] = [0x37, 0x12, 0x40, 0xE2, 0x01, 0x00];
@@ -182,27 +179,34 @@ mod tests {
 
     #[test]
     fn pdos_reject_wrong_id_and_length() {
-        assert_eq!(
-            Rpdo1::parse(&f(0x181, &RPDO1_BYTES)),
-            Err(ParseError::UnexpectedCobId(0x181))
+        assert_refused(
+            Rpdo1::parse,
+            &[(0x181, &RPDO1_BYTES, ParseError::UnexpectedCobId(0x181))],
         );
-        assert_eq!(
-            Tpdo1::parse(&f(0x180, &TPDO1_BYTES)),
-            Err(ParseError::UnexpectedCobId(0x180))
+        assert_refused(
+            Tpdo1::parse,
+            &[
+                (0x180, &TPDO1_BYTES, ParseError::UnexpectedCobId(0x180)),
+                (
+                    0x181,
+                    &[0; 8],
+                    ParseError::BadLength {
+                        expected: 6,
+                        actual: 8,
+                    },
+                ),
+            ],
         );
-        assert_eq!(
-            Tpdo1::parse(&f(0x181, &[0; 8])),
-            Err(ParseError::BadLength {
-                expected: 6,
-                actual: 8
-            })
-        );
-        assert_eq!(
-            Tpdo2::parse(&f(0x281, &[0; 6])),
-            Err(ParseError::BadLength {
-                expected: 4,
-                actual: 6
-            })
+        assert_refused(
+            Tpdo2::parse,
+            &[(
+                0x281,
+                &[0; 6],
+                ParseError::BadLength {
+                    expected: 4,
+                    actual: 6,
+                },
+            )],
         );
     }
 }

@@ -175,13 +175,25 @@ pub struct SdoResponse {
     pub op: SdoResponseOp,
 }
 
-/// Splits an 8-byte SDO frame into (command, index, subindex, data).
-fn split(data: &[u8]) -> Result<(u8, u16, u8, [u8; 4]), ParseError> {
+/// Splits an 8-byte SDO frame of `function` into (node, command, index, subindex, data).
+fn split(f: &CanFrame, function: Function) -> Result<SdoFields, ParseError> {
+    let (node, data) = node_frame(f, function)?;
     let [cs, i0, i1, sub, d0, d1, d2, d3] = fixed::<8>(data)?;
-    Ok((cs, u16::from_le_bytes([i0, i1]), sub, [d0, d1, d2, d3]))
+    Ok((
+        node,
+        cs,
+        u16::from_le_bytes([i0, i1]),
+        sub,
+        [d0, d1, d2, d3],
+    ))
 }
 
-fn join(id: CobId, cs: u8, index: u16, subindex: u8, d: [u8; 4]) -> CanFrame {
+/// (node, command, index, subindex, data) of an SDO frame.
+type SdoFields = (NodeId, u8, u16, u8, [u8; 4]);
+
+/// The SDO frame of `function` with these fields.
+fn join(function: Function, (node, cs, index, subindex, d): SdoFields) -> CanFrame {
+    let id = CobId::of(function, node).unwrap_or(CobId::NMT);
     let [i0, i1] = index.to_le_bytes();
     let [d0, d1, d2, d3] = d;
     frame(id, &[cs, i0, i1, subindex, d0, d1, d2, d3])
@@ -199,26 +211,27 @@ fn expedited_cs(base: u8, n: usize) -> u8 {
 }
 
 impl SdoRequest {
-    /// An expedited download of `data` to `index`/`subindex`.
+    /// The request `op` on `index`/`subindex` of `node`.
     #[must_use]
-    pub const fn download(node: NodeId, index: u16, subindex: u8, data: SdoData) -> Self {
+    pub const fn new(node: NodeId, index: u16, subindex: u8, op: SdoRequestOp) -> Self {
         SdoRequest {
             node,
             index,
             subindex,
-            op: SdoRequestOp::Download(data),
+            op,
         }
+    }
+
+    /// An expedited download of `data` to `index`/`subindex`.
+    #[must_use]
+    pub const fn download(node: NodeId, index: u16, subindex: u8, data: SdoData) -> Self {
+        Self::new(node, index, subindex, SdoRequestOp::Download(data))
     }
 
     /// An upload (read) request for `index`/`subindex`.
     #[must_use]
     pub const fn upload(node: NodeId, index: u16, subindex: u8) -> Self {
-        SdoRequest {
-            node,
-            index,
-            subindex,
-            op: SdoRequestOp::Upload,
-        }
+        Self::new(node, index, subindex, SdoRequestOp::Upload)
     }
 
     /// Sets the mode of operation (0x6060) to cyclic synchronous position (8).
@@ -259,8 +272,7 @@ impl SdoRequest {
     /// A [`ParseError`] for a non-standard or remote frame, a COB-ID outside
     /// 0x601..=0x67F, a length other than 8 or an unsupported command specifier.
     pub fn parse(f: &CanFrame) -> Result<Self, ParseError> {
-        let (node, data) = node_frame(f, Function::SdoRx)?;
-        let (cs, index, subindex, d) = split(data)?;
+        let (node, cs, index, subindex, d) = split(f, Function::SdoRx)?;
         let op = match cs {
             0x40 => SdoRequestOp::Upload,
             0x80 => SdoRequestOp::Abort(u32::from_le_bytes(d)),
@@ -271,12 +283,7 @@ impl SdoRequest {
                 )
             }
         };
-        Ok(SdoRequest {
-            node,
-            index,
-            subindex,
-            op,
-        })
+        Ok(Self::new(node, index, subindex, op))
     }
 
     /// Encodes the request.
@@ -287,12 +294,25 @@ impl SdoRequest {
             SdoRequestOp::Upload => (0x40, [0; 4]),
             SdoRequestOp::Abort(code) => (0x80, code.to_le_bytes()),
         };
-        let id = CobId::of(Function::SdoRx, self.node).unwrap_or(CobId::NMT);
-        join(id, cs, self.index, self.subindex, d)
+        join(
+            Function::SdoRx,
+            (self.node, cs, self.index, self.subindex, d),
+        )
     }
 }
 
 impl SdoResponse {
+    /// The answer `op` from `node` about `index`/`subindex`.
+    #[must_use]
+    pub const fn new(node: NodeId, index: u16, subindex: u8, op: SdoResponseOp) -> Self {
+        SdoResponse {
+            node,
+            index,
+            subindex,
+            op,
+        }
+    }
+
     /// Decodes an SDO response.
     ///
     /// # Errors
@@ -301,8 +321,7 @@ impl SdoResponse {
     /// 0x581..=0x5FF, a length other than 8 or an unsupported command specifier
     /// (segmented and block transfers included).
     pub fn parse(f: &CanFrame) -> Result<Self, ParseError> {
-        let (node, data) = node_frame(f, Function::SdoTx)?;
-        let (cs, index, subindex, d) = split(data)?;
+        let (node, cs, index, subindex, d) = split(f, Function::SdoTx)?;
         let op = match cs {
             0x60 => SdoResponseOp::Download,
             0x80 => SdoResponseOp::Abort(u32::from_le_bytes(d)),
@@ -315,12 +334,7 @@ impl SdoResponse {
                 SdoResponseOp::Upload(SdoData::read(n, d).ok_or(ParseError::InvalidSdoCommand(cs))?)
             }
         };
-        Ok(SdoResponse {
-            node,
-            index,
-            subindex,
-            op,
-        })
+        Ok(Self::new(node, index, subindex, op))
     }
 
     /// Encodes the response.
@@ -331,8 +345,10 @@ impl SdoResponse {
             SdoResponseOp::Upload(data) => (expedited_cs(0x43, data.len()), data.bytes),
             SdoResponseOp::Abort(code) => (0x80, code.to_le_bytes()),
         };
-        let id = CobId::of(Function::SdoTx, self.node).unwrap_or(CobId::NMT);
-        join(id, cs, self.index, self.subindex, d)
+        join(
+            Function::SdoTx,
+            (self.node, cs, self.index, self.subindex, d),
+        )
     }
 
     /// Whether this answers `request` (same node, index and subindex, matching kind or an
@@ -379,15 +395,8 @@ pub fn interpolation_period_for(period_us: u32) -> Option<(u8, i8)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::wire::{test_frame as f, test_node as node};
     use embedded_can::Frame;
-
-    fn f(id: u16, data: &[u8]) -> CanFrame {
-        CanFrame::new_standard(id, data).unwrap()
-    }
-
-    fn node(n: u8) -> NodeId {
-        NodeId::new(n).unwrap()
-    }
 
     #[test]
     fn mode_csp_bytes() {

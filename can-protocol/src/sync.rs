@@ -3,7 +3,7 @@
 use seam_hal::CanFrame;
 
 use crate::id::CobId;
-use crate::wire::{frame, standard, ParseError};
+use crate::wire::{fixed_id_frame, frame, ParseError};
 
 /// A SYNC counter value, 1..=240 (CiA 301).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -64,10 +64,7 @@ impl SyncFrame {
     /// A [`ParseError`] for a non-standard or remote frame, a COB-ID other than 0x080, a
     /// length other than 0 or 1, or a counter outside 1..=240.
     pub fn parse(f: &CanFrame) -> Result<Self, ParseError> {
-        let (id, data) = standard(f)?;
-        if id != CobId::SYNC {
-            return Err(ParseError::UnexpectedCobId(id.raw()));
-        }
+        let data = fixed_id_frame(f, CobId::SYNC)?;
         match *data {
             [] => Ok(SyncFrame { counter: None }),
             [c] => Ok(SyncFrame {
@@ -93,10 +90,7 @@ impl SyncFrame {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn f(id: u16, data: &[u8]) -> CanFrame {
-        CanFrame::new_standard(id, data).unwrap()
-    }
+    use crate::wire::{assert_refused, test_frame as f};
 
     #[test]
     fn sync_without_counter() {
@@ -116,24 +110,21 @@ mod tests {
 
     #[test]
     fn sync_rejects_bad_frames() {
-        assert_eq!(
-            SyncFrame::parse(&f(0x080, &[0])),
-            Err(ParseError::InvalidSyncCounter(0))
-        );
-        assert_eq!(
-            SyncFrame::parse(&f(0x080, &[241])),
-            Err(ParseError::InvalidSyncCounter(241))
-        );
-        assert_eq!(
-            SyncFrame::parse(&f(0x080, &[1, 2])),
-            Err(ParseError::BadLength {
-                expected: 1,
-                actual: 2
-            })
-        );
-        assert_eq!(
-            SyncFrame::parse(&f(0x081, &[])),
-            Err(ParseError::UnexpectedCobId(0x081))
+        assert_refused(
+            SyncFrame::parse,
+            &[
+                (0x080, &[0], ParseError::InvalidSyncCounter(0)),
+                (0x080, &[241], ParseError::InvalidSyncCounter(241)),
+                (
+                    0x080,
+                    &[1, 2],
+                    ParseError::BadLength {
+                        expected: 1,
+                        actual: 2,
+                    },
+                ),
+                (0x081, &[], ParseError::UnexpectedCobId(0x081)),
+            ],
         );
     }
 

@@ -1,7 +1,5 @@
 //! Joint units (rad, m, ...) to drive counts and back.
 
-use core::fmt;
-
 /// Counts per joint unit for position, and counts per second per unit per second for
 /// velocity, both finite and nonzero (negative inverts the direction).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -11,47 +9,29 @@ pub struct JointScale {
 }
 
 /// A scale factor is unusable.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ScaleError {
     /// The factor is NaN or infinite.
+    #[error("counts per unit is not finite")]
     NonFinite,
     /// The factor is zero.
+    #[error("counts per unit is zero")]
     Zero,
 }
 
-impl fmt::Display for ScaleError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            ScaleError::NonFinite => "counts per unit is not finite",
-            ScaleError::Zero => "counts per unit is zero",
-        })
-    }
-}
-
-impl core::error::Error for ScaleError {}
-
 /// A value cannot be expressed in counts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum RangeError {
     /// The value is NaN.
+    #[error("value is NaN")]
     NotANumber,
     /// The value is infinite.
+    #[error("value is infinite")]
     Infinite,
     /// The value in counts lies outside the i32 range.
+    #[error("value in counts is outside the i32 range")]
     OutOfRange,
 }
-
-impl fmt::Display for RangeError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            RangeError::NotANumber => "value is NaN",
-            RangeError::Infinite => "value is infinite",
-            RangeError::OutOfRange => "value in counts is outside the i32 range",
-        })
-    }
-}
-
-impl core::error::Error for RangeError {}
 
 fn check_factor(k: f64) -> Result<f64, ScaleError> {
     if !k.is_finite() {

@@ -1,23 +1,27 @@
 //! The decoding error shared by every CANopen frame decoder, and frame helpers.
 
-use core::fmt;
 use embedded_can::Frame;
 use seam_hal::CanFrame;
 
 use crate::id::{CobId, Function, NodeId};
 
 /// A frame could not be decoded as the expected message.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ParseError {
     /// The frame has a 29-bit identifier; CANopen uses 11-bit ids.
+    #[error("extended (29-bit) identifier")]
     ExtendedFrame,
     /// The frame is a remote frame (RTR); seam neither sends nor answers them.
+    #[error("remote frame")]
     RemoteFrame,
     /// The frame is a CAN FD frame; seam's CANopen is classic CAN (CiA 301).
+    #[error("CAN FD frame (CANopen here is classic CAN)")]
     FdFrame,
     /// The COB-ID is not the one this decoder handles (the raw COB-ID).
+    #[error("unexpected COB-ID 0x{0:03X}")]
     UnexpectedCobId(u16),
     /// The data length is wrong for the message.
+    #[error("data length {actual}, expected {expected}")]
     BadLength {
         /// The length the message has.
         expected: u8,
@@ -25,40 +29,22 @@ pub enum ParseError {
         actual: u8,
     },
     /// A node id field is outside 1..=127 (0 is allowed only where it means "all").
+    #[error("invalid node id {0}")]
     InvalidNodeId(u8),
     /// The NMT command specifier is not start, stop, pre-operational, reset node or reset
     /// communication.
+    #[error("invalid NMT command 0x{0:02X}")]
     InvalidNmtCommand(u8),
     /// The heartbeat state is not boot-up, stopped, operational or pre-operational.
+    #[error("invalid heartbeat state 0x{0:02X}")]
     InvalidNmtState(u8),
     /// The SYNC counter is outside 1..=240.
+    #[error("SYNC counter {0} outside 1..=240")]
     InvalidSyncCounter(u8),
     /// The SDO command specifier is not an expedited transfer or abort seam understands.
+    #[error("unsupported SDO command specifier 0x{0:02X}")]
     InvalidSdoCommand(u8),
 }
-
-impl fmt::Display for ParseError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ParseError::ExtendedFrame => f.write_str("extended (29-bit) identifier"),
-            ParseError::RemoteFrame => f.write_str("remote frame"),
-            ParseError::FdFrame => f.write_str("CAN FD frame (CANopen here is classic CAN)"),
-            ParseError::UnexpectedCobId(id) => write!(f, "unexpected COB-ID 0x{id:03X}"),
-            ParseError::BadLength { expected, actual } => {
-                write!(f, "data length {actual}, expected {expected}")
-            }
-            ParseError::InvalidNodeId(n) => write!(f, "invalid node id {n}"),
-            ParseError::InvalidNmtCommand(c) => write!(f, "invalid NMT command 0x{c:02X}"),
-            ParseError::InvalidNmtState(s) => write!(f, "invalid heartbeat state 0x{s:02X}"),
-            ParseError::InvalidSyncCounter(c) => write!(f, "SYNC counter {c} outside 1..=240"),
-            ParseError::InvalidSdoCommand(c) => {
-                write!(f, "unsupported SDO command specifier 0x{c:02X}")
-            }
-        }
-    }
-}
-
-impl core::error::Error for ParseError {}
 
 /// The COB-ID and data of a classic data frame with an 11-bit id.
 pub fn standard(frame: &CanFrame) -> Result<(CobId, &[u8]), ParseError> {
@@ -74,6 +60,14 @@ pub fn standard(frame: &CanFrame) -> Result<(CobId, &[u8]), ParseError> {
     let raw = frame.standard_id().ok_or(ParseError::ExtendedFrame)?;
     let id = CobId::new(raw).ok_or(ParseError::UnexpectedCobId(raw))?;
     Ok((id, frame.data()))
+}
+
+/// The data of a frame that must be on the fixed COB-ID `id` (NMT, SYNC).
+pub(crate) fn fixed_id_frame(frame: &CanFrame, id: CobId) -> Result<&[u8], ParseError> {
+    match standard(frame)? {
+        (got, data) if got == id => Ok(data),
+        (got, _) => Err(ParseError::UnexpectedCobId(got.raw())),
+    }
 }
 
 /// The node of a frame that must carry the per-node `function`, and its data.
@@ -109,6 +103,34 @@ pub(crate) fn frame(id: CobId, data: &[u8]) -> CanFrame {
             return f;
         }
         n = n.saturating_sub(1);
+    }
+}
+
+/// The classic frame on 11-bit `id` with `data`, for the decoders' unit tests.
+#[cfg(test)]
+pub(crate) fn test_frame(id: u16, data: &[u8]) -> CanFrame {
+    CanFrame::new_standard(id, data).unwrap()
+}
+
+/// Node `n`, for the unit tests.
+#[cfg(test)]
+pub(crate) fn test_node(n: u8) -> NodeId {
+    NodeId::new(n).unwrap()
+}
+
+/// Asserts that `parse` refuses each frame `(id, data)` with its error, for the decoders'
+/// unit tests.
+#[cfg(test)]
+pub(crate) fn assert_refused<T: core::fmt::Debug>(
+    parse: impl Fn(&CanFrame) -> Result<T, ParseError>,
+    cases: &[(u16, &[u8], ParseError)],
+) {
+    for &(id, data, error) in cases {
+        assert_eq!(
+            parse(&test_frame(id, data)).err(),
+            Some(error),
+            "{id:03X}#{data:02X?}"
+        );
     }
 }
 

@@ -113,30 +113,18 @@ fn message() -> impl Strategy<Value = Message> {
     ]
 }
 
+/// Whatever each of the message types decodes from frame `$f` re-encodes to it exactly.
+macro_rules! assert_exact_reencoding {
+    ($f:expr, $($message:ty),+) => {$(
+        if let Ok(m) = <$message>::parse($f) {
+            assert_eq!(&m.emit(), $f, "{}", stringify!($message));
+        }
+    )+};
+}
+
 /// Runs `f` through every decoder; checks the re-encoding of whatever decodes.
 fn decode_everything(f: &CanFrame) {
-    let exact = |g: CanFrame| assert_eq!(&g, f);
-    if let Ok(m) = Nmt::parse(f) {
-        exact(m.emit());
-    }
-    if let Ok(m) = SyncFrame::parse(f) {
-        exact(m.emit());
-    }
-    if let Ok(m) = Rpdo1::parse(f) {
-        exact(m.emit());
-    }
-    if let Ok(m) = Tpdo1::parse(f) {
-        exact(m.emit());
-    }
-    if let Ok(m) = Tpdo2::parse(f) {
-        exact(m.emit());
-    }
-    if let Ok(m) = Emcy::parse(f) {
-        exact(m.emit());
-    }
-    if let Ok(m) = Heartbeat::parse(f) {
-        exact(m.emit());
-    }
+    assert_exact_reencoding!(f, Nmt, SyncFrame, Rpdo1, Tpdo1, Tpdo2, Emcy, Heartbeat);
     // SDO frames carry don't-care bytes: compare the decoded form.
     if let Ok(m) = SdoRequest::parse(f) {
         assert_eq!(SdoRequest::parse(&m.emit()), Ok(m));

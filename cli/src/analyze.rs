@@ -210,41 +210,29 @@ pub fn main(args: Args) -> Result<(), String> {
         let Source::Reference(spec) = &source else {
             return Err("--sweep-delay and --sweep-s draw from the reference model; they cannot be used with --input".into());
         };
+        // Each sweep: its table for the terminal, and NAME.csv and NAME.svg.
+        let mut add = |name: &str, table: String, csv: String, figure: Figure| {
+            sweeps.push_str(&table);
+            let (csv_name, svg_name) = (format!("{name}.csv"), format!("{name}.svg"));
+            let files = [
+                (csv_name.as_str(), csv),
+                (svg_name.as_str(), figure.render()),
+            ];
+            write_files(&args.out, &files).map(|w| written.extend(w))
+        };
         if args.sweep_delay {
-            let points = sweep::delay_sweep(spec, &analysis)?;
-            sweeps.push_str(&delay_table(&points));
-            written.extend(write_files(
-                &args.out,
-                &[
-                    ("delay_sweep.csv", sweep::delay_csv(&points)),
-                    (
-                        "delay_sweep.svg",
-                        sweep::delay_figure(&points, spec.d_est).render(),
-                    ),
-                ],
-            )?);
+            let p = sweep::delay_sweep(spec, &analysis)?;
+            let figure = sweep::delay_figure(&p, spec.d_est);
+            add("delay_sweep", delay_table(&p), sweep::delay_csv(&p), figure)?;
         }
         if args.sweep_s {
-            let points = sweep::horizon_sweep(spec, analysis.h)?;
-            sweeps.push_str(&horizon_table(&points));
-            written.extend(write_files(
-                &args.out,
-                &[
-                    ("s_sweep.csv", sweep::horizon_csv(&points)),
-                    (
-                        "s_sweep.svg",
-                        sweep::horizon_figure(&points, spec.d_est).render(),
-                    ),
-                ],
-            )?);
+            let p = sweep::horizon_sweep(spec, analysis.h)?;
+            let figure = sweep::horizon_figure(&p, spec.d_est);
+            add("s_sweep", horizon_table(&p), sweep::horizon_csv(&p), figure)?;
         }
     }
     if args.json {
-        let v = to_json(&analysis, &source);
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?
-        );
+        seam_daemon::print_json(&to_json(&analysis, &source))?;
     } else {
         print!("{}", table(&analysis, &source));
         print!("{sweeps}");
@@ -545,12 +533,7 @@ fn write_files(dir: &Path, files: &[(&str, String)]) -> Result<Vec<PathBuf>, Str
 /// d_est fixed / adaptive.
 fn delay_table(points: &[sweep::DelayPoint]) -> String {
     let arm: Vec<&sweep::DelayPoint> = points.iter().filter(|p| p.component == "arm").collect();
-    let mut methods: Vec<&str> = Vec::new();
-    for p in &arm {
-        if !methods.contains(&p.method.as_str()) {
-            methods.push(&p.method);
-        }
-    }
+    let methods = sweep::methods(arm.iter().map(|p| p.method.as_str()));
     let mut s = String::from(
         "\narm, seam at the switch (mean |Δ|, rad) against the true delay d: d_est fixed / d_est = d\n",
     );

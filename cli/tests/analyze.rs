@@ -8,8 +8,8 @@ use seam_cli::analyze::{
     table, to_json, ReferenceSpec, Source,
 };
 use seam_policy::analysis::analyze_pairs;
-use std::path::PathBuf;
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("seam-analyze-{}-{name}", std::process::id()));
@@ -188,22 +188,31 @@ fn outputs_are_complete_and_the_figure_is_well_formed() {
     assert!(svg.contains("arm: MAE") && svg.contains("gripper: max"));
 }
 
+/// Runs `seam analyze` with `args`, writing its files into `dir`.
+fn analyze(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_seam"))
+        .arg("analyze")
+        .args(args)
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .unwrap()
+}
+
+/// The stdout of a run that succeeded (its stderr shown if it did not).
+fn succeeded(out: Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
 #[test]
 fn the_command_writes_its_files_and_is_deterministic() {
-    let exe = env!("CARGO_BIN_EXE_seam");
-    let run = |dir: &PathBuf, seed: &str| {
-        let out = Command::new(exe)
-            .args(["analyze", "--pairs", "3", "--seed", seed, "--out"])
-            .arg(dir)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
-    };
+    let run =
+        |dir: &PathBuf, seed: &str| succeeded(analyze(dir, &["--pairs", "3", "--seed", seed]));
     let d1 = scratch("a");
     let d2 = scratch("b");
     let d3 = scratch("c");
@@ -232,37 +241,18 @@ fn the_command_writes_its_files_and_is_deterministic() {
         std::fs::read(d3.join("errors.csv")).unwrap()
     );
     // --json prints the analysis.
-    let out = Command::new(exe)
-        .args(["analyze", "--pairs", "2", "--json", "--out"])
-        .arg(&d3)
-        .output()
-        .unwrap();
-    assert!(out.status.success());
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let json = succeeded(analyze(&d3, &["--pairs", "2", "--json"]));
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["methods"].as_array().map(Vec::len), Some(4));
 
     // --write-pairs then --input gives the same numbers as the model run.
     let pairs = d1.join("pairs.jsonl");
-    let out = Command::new(exe)
-        .args(["analyze", "--pairs", "3", "--seed", "9", "--out"])
-        .arg(&d3)
-        .arg("--write-pairs")
-        .arg(&pairs)
-        .output()
-        .unwrap();
-    assert!(out.status.success());
-    let out = Command::new(exe)
-        .args(["analyze", "--out"])
-        .arg(&d3)
-        .arg("--input")
-        .arg(&pairs)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let pairs = pairs.to_str().unwrap();
+    succeeded(analyze(
+        &d3,
+        &["--pairs", "3", "--seed", "9", "--write-pairs", pairs],
+    ));
+    succeeded(analyze(&d3, &["--input", pairs]));
     assert_eq!(
         std::fs::read(d3.join("errors.csv")).unwrap(),
         std::fs::read(d1.join("errors.csv")).unwrap()
@@ -271,13 +261,7 @@ fn the_command_writes_its_files_and_is_deterministic() {
     // A malformed file: a message, exit status 1, no panic.
     let bad = d1.join("bad.jsonl");
     std::fs::write(&bad, "{\"h\":3}\n").unwrap();
-    let out = Command::new(exe)
-        .args(["analyze", "--out"])
-        .arg(&d3)
-        .arg("--input")
-        .arg(&bad)
-        .output()
-        .unwrap();
+    let out = analyze(&d3, &["--input", bad.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.jsonl: line 1: missing \"dof\""), "{err}");

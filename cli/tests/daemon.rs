@@ -13,7 +13,7 @@ use seam_link_protocol::{
 use serde_json::Value;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, UdpSocket};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
 
@@ -32,6 +32,26 @@ impl Scratch {
     fn key(&self) -> PathBuf {
         self.0.join("key")
     }
+    /// The e-stop input file, written with `asserted`'s state.
+    fn estop(&self, asserted: bool) -> PathBuf {
+        let path = self.0.join("estop");
+        set_estop(&path, asserted);
+        path
+    }
+}
+
+/// A UDP port on the loopback interface that nothing listens on (free when asked).
+fn free_udp_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Writes the e-stop input file `path`: `1` asserted, `0` released.
+fn set_estop(path: &Path, asserted: bool) {
+    std::fs::write(path, if asserted { "1\n" } else { "0\n" }).unwrap();
 }
 
 impl Drop for Scratch {
@@ -501,11 +521,7 @@ fn check_policy_run(s: &Value, run: &PolicyRun) {
 /// address.
 fn run_with_a_udp_policy(scratch: &Scratch, extra: &[&str]) -> (Value, SocketAddr) {
     // A free port for the daemon.
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = free_udp_port();
     let daemon = format!("127.0.0.1:{port}");
     let args: Vec<&str> = ["--duration", "5"].iter().chain(extra).copied().collect();
     let mut child = seam_run(scratch, &format!("udp:{daemon}"), &args);
@@ -588,15 +604,14 @@ fn a_policy_over_serial_gets_its_chunks_executed_within_limits() {
 #[test]
 fn the_estop_input_latches_the_fault() {
     let scratch = Scratch::new("estop");
-    let estop = scratch.0.join("estop");
-    std::fs::write(&estop, "0\n").unwrap();
+    let estop = scratch.estop(false);
     let child = seam_run(
         &scratch,
         "udp:127.0.0.1:0",
         &["--duration", "3", "--estop", estop.to_str().unwrap()],
     );
     std::thread::sleep(std::time::Duration::from_millis(1500));
-    std::fs::write(&estop, "1\n").unwrap();
+    set_estop(&estop, true);
     let s = summary(&child.wait_with_output().unwrap());
     assert_eq!(u(&s, "/controller/estops"), 1, "{s}");
     assert_eq!(s["stop"]["final_state"], "fault (e-stop)", "{s}");
@@ -609,8 +624,7 @@ fn the_estop_input_latches_the_fault() {
 #[test]
 fn a_released_estop_is_reset_by_sigusr1() {
     let scratch = Scratch::new("estop-reset");
-    let estop = scratch.0.join("estop");
-    std::fs::write(&estop, "1\n").unwrap();
+    let estop = scratch.estop(true);
     let child = seam_run_logging(
         &scratch,
         "udp:127.0.0.1:0",
@@ -633,7 +647,7 @@ fn a_released_estop_is_reset_by_sigusr1() {
     std::thread::sleep(std::time::Duration::from_millis(1500));
     usr1(child.id()); // still asserted: refused
     std::thread::sleep(std::time::Duration::from_millis(500));
-    std::fs::write(&estop, "0\n").unwrap();
+    set_estop(&estop, false);
     std::thread::sleep(std::time::Duration::from_millis(300));
     usr1(child.id()); // released: reset
     let out = child.wait_with_output().unwrap();
@@ -654,11 +668,7 @@ fn a_released_estop_is_reset_by_sigusr1() {
 #[test]
 fn serve_against_a_robot_of_another_shape_exits_with_an_error() {
     let scratch = Scratch::new("serve-shape");
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = free_udp_port();
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/single-arm.toml");
     let daemon = seam_run(
         &scratch,
@@ -692,11 +702,7 @@ fn serve_against_a_robot_of_another_shape_exits_with_an_error() {
 fn the_first_hello_is_answered() {
     let config = RobotConfig::bimanual();
     let scratch = Scratch::new("first-hello");
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = free_udp_port();
     let child = seam_run(
         &scratch,
         &format!("udp:127.0.0.1:{port}"),

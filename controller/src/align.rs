@@ -6,7 +6,6 @@
 //! k ≥ H − s, or older than a configured bound, is stale; one whose t_obs lies in the
 //! future beyond the clock-sync tolerance is refused.
 
-use core::fmt;
 use seam_hal::{Duration, Instant};
 
 /// The bounds a chunk's timing must meet.
@@ -25,32 +24,21 @@ pub struct AlignBounds {
 }
 
 /// Why a chunk cannot be aligned.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum AlignError {
     /// t_obs lies in the future beyond the tolerance.
+    #[error("t_obs lies {ahead_us} us in the future")]
     Future {
         /// How far ahead, in microseconds.
         ahead_us: i64,
     },
     /// The robot is already past the chunk's overlap (k ≥ H − s) or the chunk is too old.
+    #[error("stale chunk: robot already at frame {k:.2}")]
     Stale {
         /// The switch frame it would have had.
         k: f64,
     },
 }
-
-impl fmt::Display for AlignError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            AlignError::Future { ahead_us } => {
-                write!(f, "t_obs lies {ahead_us} us in the future")
-            }
-            AlignError::Stale { k } => write!(f, "stale chunk: robot already at frame {k:.2}"),
-        }
-    }
-}
-
-impl core::error::Error for AlignError {}
 
 /// The switch frame k = (t_arr − t_obs)/Δ of a chunk, checked against `bounds`.
 /// A t_obs within the tolerance after t_arr aligns to k = 0.

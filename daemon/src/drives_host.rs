@@ -314,10 +314,7 @@ pub fn main(args: Args) -> Result<(), String> {
     flush_logging();
     let summary = summary?;
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?
-        );
+        crate::print_json(&summary)?;
     } else {
         println!(
             "seam drives: {:.3} s, {} passes, {} more than {LATE_US} µs late; lateness after a deadline {}",

@@ -216,6 +216,18 @@ pub fn flush_logging() {
     logwriter::drain();
 }
 
+/// Prints `value` as pretty JSON on stdout (`--json`).
+///
+/// # Errors
+/// A message if it cannot be encoded.
+pub fn print_json(value: &impl serde::Serialize) -> Result<(), String> {
+    println!(
+        "{}",
+        serde_json::to_string_pretty(value).map_err(|e| e.to_string())?
+    );
+    Ok(())
+}
+
 /// A generator seeded from the kernel's (`getrandom`): the entropy of the handshake's
 /// nonces and of the first request id.
 ///
@@ -1039,10 +1051,7 @@ pub fn main(args: Args) -> Result<(), String> {
     flush_logging();
     let summary = summary?;
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?
-        );
+        print_json(&summary)?;
     } else {
         print!("{}", summary.text());
     }

@@ -27,14 +27,10 @@ const SPACING: f64 = crate::rt::MIN_INTERVAL.0 as f64 / crate::rt::MIN_INTERVAL.
 /// What the checks found.
 #[derive(Clone, Copy, Debug, Default, Serialize, PartialEq)]
 pub struct LimitStats {
-    /// Samples where a limit (position, v, a or j) was exceeded.
-    pub violations: u64,
-    /// Largest |v|/vmax.
-    pub max_v_ratio: f64,
-    /// Largest |a|/amax.
-    pub max_a_ratio: f64,
-    /// Largest |j|/jmax.
-    pub max_j_ratio: f64,
+    /// At the nominal period, as `seam sim` reports them: violations (position, v, a or j)
+    /// and the largest ratios (their fields stand at this level in the JSON).
+    #[serde(flatten)]
+    pub at_period: seam_world::sim::LimitStats,
     /// Samples checked (DoF × ticks).
     pub samples: u64,
     /// The same ratios at the times the commands were sent.
@@ -111,9 +107,7 @@ impl LimitCheck {
             let [p0, p1, p2, p3] = diff.window();
             let rv = self.tally.record(lim, p3, d).v;
             let s = &mut self.stats;
-            (s.samples, s.violations) = (self.tally.samples, self.tally.violations);
-            (s.max_v_ratio, s.max_a_ratio, s.max_j_ratio) =
-                (self.tally.worst.v, self.tally.worst.a, self.tally.worst.j);
+            (s.samples, s.at_period) = (self.tally.samples, self.tally.into());
             speed = speed.max(rv);
             if timed {
                 let (v3, v2, v1) = ((p3 - p2) / d3, (p2 - p1) / d2, (p1 - p0) / d1);
@@ -155,22 +149,22 @@ mod tests {
         for k in 0..10 {
             chk.push(at(k, p), &mid, SafetyState::Running);
         }
-        assert_eq!(chk.stats.violations, 0);
+        assert_eq!(chk.stats.at_period.violations, 0);
         assert_eq!(chk.stats.samples, 7 * c.dof() as u64);
         assert_eq!(chk.last_speed_ratio, 0.0);
         let mut jumped = mid.clone();
         jumped[0] += 0.01;
         chk.push(at(10, p), &jumped, SafetyState::Running);
-        assert!(chk.stats.violations >= 1);
-        assert!(chk.stats.max_j_ratio > 1.0);
+        assert!(chk.stats.at_period.violations >= 1);
+        assert!(chk.stats.at_period.max_j_ratio > 1.0);
         assert!(chk.stats.by_send_time.speed_beyond >= 1);
         // Enabling restarts the differences: a jump across it is not measured.
-        let before = chk.stats.violations;
+        let before = chk.stats.at_period.violations;
         chk.push(at(11, p), &mid, SafetyState::Enabling);
         for k in 12..17 {
             chk.push(at(k, p), &jumped, SafetyState::Running);
         }
-        assert_eq!(chk.stats.violations, before);
+        assert_eq!(chk.stats.at_period.violations, before);
     }
 
     /// A ramp at the speed limit: fine at the nominal period whatever the send times;
@@ -191,7 +185,7 @@ mod tests {
                 let t = Instant::from_micros(1_000_000 + k * p * spacing_permille / 1000);
                 chk.push(t, &ramp(k), SafetyState::Running);
             }
-            assert_eq!(chk.stats.violations, 0, "{spacing_permille}");
+            assert_eq!(chk.stats.at_period.violations, 0, "{spacing_permille}");
             let w = chk.stats.by_send_time;
             assert_eq!(w.speed_beyond > 0, beyond, "{spacing_permille}: {w:?}");
             let expected = 0.999 * 1000.0 / spacing_permille as f64;

@@ -342,22 +342,23 @@ impl Upstream {
 
     /// Sends (UDP) or queues (serial) one datagram.
     pub fn send(&mut self, datagram: &[u8]) {
-        let ok = match &mut self.transport {
-            Transport::Udp { link, .. } => matches!(link.try_send(datagram), Ok(true)),
-            Transport::Serial(s) => s.queue(datagram),
-        };
-        if ok {
-            self.counters.tx += 1;
-        } else {
-            self.counters.tx_failed += 1;
-        }
+        self.send_by(datagram, UdpLink::try_send);
     }
 
     /// Sends (UDP: to the source of the last datagram, not the peer) or queues (serial) one
     /// datagram: the answer to a datagram that does not move the peer.
     pub fn send_to_source(&mut self, datagram: &[u8]) {
+        self.send_by(datagram, UdpLink::try_send_to_source);
+    }
+
+    /// Sends `datagram` with `udp_send` (UDP) or queues it (serial), and counts it.
+    fn send_by(
+        &mut self,
+        datagram: &[u8],
+        udp_send: fn(&mut UdpLink, &[u8]) -> Result<bool, LinkError>,
+    ) {
         let ok = match &mut self.transport {
-            Transport::Udp { link, .. } => matches!(link.try_send_to_source(datagram), Ok(true)),
+            Transport::Udp { link, .. } => matches!(udp_send(link, datagram), Ok(true)),
             Transport::Serial(s) => s.queue(datagram),
         };
         if ok {

@@ -116,12 +116,18 @@ impl CanFrame {
     #[must_use]
     pub fn new_fd(id: impl Into<Id>, data: &[u8], brs: bool) -> Option<Self> {
         dlc_of_len(data.len())?;
+        Self::data_frame(id.into(), data, true, brs)
+    }
+
+    /// A data frame carrying `data` (at most [`MAX_DATA`] bytes; the callers check the
+    /// lengths their kind of frame has).
+    fn data_frame(id: Id, data: &[u8], fd: bool, brs: bool) -> Option<Self> {
         let mut buf = [0u8; MAX_DATA];
         buf.get_mut(..data.len())?.copy_from_slice(data);
         Some(CanFrame {
-            id: id.into(),
+            id,
             remote: false,
-            fd: true,
+            fd,
             brs,
             len: data.len() as u8,
             data: buf,
@@ -262,16 +268,7 @@ impl Frame for CanFrame {
         if data.len() > 8 {
             return None;
         }
-        let mut buf = [0u8; MAX_DATA];
-        buf.get_mut(..data.len())?.copy_from_slice(data);
-        Some(CanFrame {
-            id: id.into(),
-            remote: false,
-            fd: false,
-            brs: false,
-            len: data.len() as u8,
-            data: buf,
-        })
+        Self::data_frame(id.into(), data, false, false)
     }
 
     fn new_remote(id: impl Into<Id>, dlc: usize) -> Option<Self> {
@@ -393,28 +390,25 @@ impl core::str::FromStr for CanFrame {
 }
 
 /// The text is not a frame in candump's compact notation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("not a CAN frame in candump notation (ID#DATA)")]
 pub struct ParseFrameError;
 
-impl fmt::Display for ParseFrameError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("not a CAN frame in candump notation (ID#DATA)")
-    }
-}
-
-impl core::error::Error for ParseFrameError {}
-
 /// An error on a CAN bus.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum BusError {
     /// The controller went bus-off after too many transmit errors; it sends nothing until
     /// it recovers.
+    #[error("CAN controller is bus-off")]
     BusOff,
     /// Received frames were lost because the receive queue was full.
+    #[error("CAN receive overrun")]
     Overrun,
     /// A protocol error reported by the controller (bit, stuff, CRC, form, acknowledge).
+    #[error("CAN protocol error: {0}")]
     Protocol(ErrorKind),
     /// The operating system reported an error on the interface.
+    #[error("CAN interface I/O error")]
     Io,
 }
 
@@ -427,19 +421,6 @@ impl embedded_can::Error for BusError {
         }
     }
 }
-
-impl fmt::Display for BusError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            BusError::BusOff => f.write_str("CAN controller is bus-off"),
-            BusError::Overrun => f.write_str("CAN receive overrun"),
-            BusError::Protocol(k) => write!(f, "CAN protocol error: {k}"),
-            BusError::Io => f.write_str("CAN interface I/O error"),
-        }
-    }
-}
-
-impl core::error::Error for BusError {}
 
 /// A non-blocking CAN bus carrying [`CanFrame`]s.
 ///

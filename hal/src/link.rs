@@ -2,33 +2,22 @@
 //!
 //! A UDP socket is one; a serial port with COBS framing (see `link-protocol`) is another.
 
-use core::fmt;
-
 /// An error on the upstream link.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum LinkError {
     /// A received datagram was larger than the buffer offered; it was discarded.
+    #[error("datagram larger than the receive buffer")]
     Truncated,
     /// The datagram is larger than the link can carry.
+    #[error("datagram larger than the link carries")]
     TooLarge,
     /// The peer is unreachable or the link is down.
+    #[error("peer unreachable")]
     Unreachable,
     /// The operating system reported an error.
+    #[error("link I/O error")]
     Io,
 }
-
-impl fmt::Display for LinkError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            LinkError::Truncated => "datagram larger than the receive buffer",
-            LinkError::TooLarge => "datagram larger than the link carries",
-            LinkError::Unreachable => "peer unreachable",
-            LinkError::Io => "link I/O error",
-        })
-    }
-}
-
-impl core::error::Error for LinkError {}
 
 /// A non-blocking datagram link.
 pub trait DatagramLink {

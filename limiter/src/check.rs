@@ -256,13 +256,7 @@ pub fn first_violation(l: &JointLimits, p: &[f64], dt: f64) -> Option<Violation>
 mod tests {
     use super::*;
 
-    const L: JointLimits = JointLimits {
-        min: -1.0,
-        max: 1.0,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    };
+    const L: JointLimits = crate::limits::TEST_JOINT;
     const DT: f64 = 0.004;
 
     #[test]

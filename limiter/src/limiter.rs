@@ -85,15 +85,19 @@ pub struct LimiterStats {
 }
 
 /// Why [`Limiter::new`] refused its arguments.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum LimiterError {
     /// No joint limits were given.
+    #[error("no joint limits given")]
     NoDof,
     /// More joints than the group's capacity `N`.
+    #[error("more joints than the limiter's capacity")]
     TooManyDof,
     /// The servo period is not a finite positive number.
+    #[error("servo period must be finite and positive")]
     InvalidPeriod,
     /// The limits of one joint are invalid.
+    #[error("joint {dof}: {error}")]
     InvalidLimits {
         /// Index of the joint.
         dof: usize,
@@ -101,19 +105,6 @@ pub enum LimiterError {
         error: LimitsError,
     },
 }
-
-impl fmt::Display for LimiterError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::NoDof => f.write_str("no joint limits given"),
-            Self::TooManyDof => f.write_str("more joints than the limiter's capacity"),
-            Self::InvalidPeriod => f.write_str("servo period must be finite and positive"),
-            Self::InvalidLimits { dof, error } => write!(f, "joint {dof}: {error}"),
-        }
-    }
-}
-
-impl core::error::Error for LimiterError {}
 
 /// Ruckig and its buffers for the group's stops, allocated once in [`Limiter::new`].
 struct Planner<const N: usize> {
@@ -422,32 +413,29 @@ impl<const N: usize> Limiter<N> {
     /// A reference of the wrong length or with a non-finite value counts as no reference:
     /// the group stops (Stopping, then Holding) and the event is counted.
     pub fn step(&mut self, reference: &[f64]) -> &[f64] {
-        let ok = reference.len() == self.dof && reference.iter().all(|x| x.is_finite());
-        if !ok {
-            return self.refuse();
-        }
-        let dt = self.dt;
-        let mut ticks = [RefTick::default(); N];
-        for ((d, x), t) in self.dofs.iter_mut().zip(reference).zip(ticks.iter_mut()) {
-            let l = d.bounds.lim;
-            let x = l.clamp_position(*x);
-            let seen = d
-                .tracker
-                .observe(x, l.jmax * (1.0 + 1e-9), l.amax * dt * dt, dt);
-            d.tracker.commit(x);
-            let s = d.tracker.state(dt);
-            *t = RefTick {
-                state: State {
-                    p: x,
-                    v: s.continuous_velocity(dt),
-                    a: s.a,
-                },
-                jerk: d.tracker.jerk(),
-                seam: matches!(seen, RefEvent::Jump(j) if libm::fabs(j) > l.amax * dt * dt),
-            };
-        }
-        self.follow(&ticks, None);
-        self.finish()
+        self.tick(
+            reference,
+            |x| x.is_finite(),
+            None,
+            |d, x, dt| {
+                let l = d.bounds.lim;
+                let x = l.clamp_position(*x);
+                let seen = d
+                    .tracker
+                    .observe(x, l.jmax * (1.0 + 1e-9), l.amax * dt * dt, dt);
+                d.tracker.commit(x);
+                let s = d.tracker.state(dt);
+                RefTick {
+                    state: State {
+                        p: x,
+                        v: s.continuous_velocity(dt),
+                        a: s.a,
+                    },
+                    jerk: d.tracker.jerk(),
+                    seam: matches!(seen, RefEvent::Jump(j) if libm::fabs(j) > l.amax * dt * dt),
+                }
+            },
+        )
     }
 
     /// One servo tick from the reference's continuous *state* at the next tick (position,
@@ -477,23 +465,38 @@ impl<const N: usize> Limiter<N> {
         seam: bool,
         ahead: Option<&dyn Lookahead>,
     ) -> &[f64] {
-        let ok = reference.len() == self.dof && reference.iter().all(State::is_finite);
+        self.tick(reference, State::is_finite, ahead, |d, r, dt| {
+            let l = d.bounds.lim;
+            let p = l.clamp_position(r.p);
+            let state = if p == r.p { *r } else { State::rest(p) };
+            // Kept for a later `step`: the positions-only path reads the samples' history.
+            d.tracker.commit(p);
+            RefTick {
+                state,
+                jerk: (state.a.clamp(-l.amax, l.amax) - d.last.a) / dt,
+                seam,
+            }
+        })
+    }
+
+    /// One tick from a reference of one `R` per DoF: refused (the group stops) unless it
+    /// has `dof` values that are all `finite`; else `per_dof` turns each DoF's value into
+    /// its reference tick (given the DoF and the servo period), and the follower runs.
+    fn tick<R>(
+        &mut self,
+        reference: &[R],
+        finite: impl Fn(&R) -> bool,
+        ahead: Option<&dyn Lookahead>,
+        mut per_dof: impl FnMut(&mut Dof, &R, f64) -> RefTick,
+    ) -> &[f64] {
+        let ok = reference.len() == self.dof && reference.iter().all(finite);
         if !ok {
             return self.refuse();
         }
         let dt = self.dt;
         let mut ticks = [RefTick::default(); N];
         for ((d, r), t) in self.dofs.iter_mut().zip(reference).zip(ticks.iter_mut()) {
-            let l = d.bounds.lim;
-            let p = l.clamp_position(r.p);
-            let state = if p == r.p { *r } else { State::rest(p) };
-            // Kept for a later `step`: the positions-only path reads the samples' history.
-            d.tracker.commit(p);
-            *t = RefTick {
-                state,
-                jerk: (state.a.clamp(-l.amax, l.amax) - d.last.a) / dt,
-                seam,
-            };
+            *t = per_dof(d, r, dt);
         }
         self.follow(&ticks, ahead);
         self.finish()
@@ -783,13 +786,7 @@ mod tests {
     use super::*;
 
     const DT: f64 = 0.004;
-    const J: JointLimits = JointLimits {
-        min: -1.0,
-        max: 1.0,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    };
+    const J: JointLimits = crate::limits::TEST_JOINT;
 
     #[test]
     fn new_refuses_bad_arguments() {

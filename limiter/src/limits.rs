@@ -1,7 +1,5 @@
 //! Per-joint kinematic limits.
 
-use core::fmt;
-
 /// Kinematic limits of one joint (one DoF), in the joint's unit (rad or m) and seconds.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct JointLimits {
@@ -18,27 +16,18 @@ pub struct JointLimits {
 }
 
 /// Why a [`JointLimits`] was refused by [`JointLimits::validate`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum LimitsError {
     /// A field is NaN or infinite.
+    #[error("joint limit is not a finite number")]
     NonFinite,
     /// `vmax`, `amax` or `jmax` is zero or negative.
+    #[error("velocity, acceleration and jerk limits must be positive")]
     NonPositiveRate,
     /// `min` is not strictly below `max`.
+    #[error("position range is empty (min must be below max)")]
     EmptyRange,
 }
-
-impl fmt::Display for LimitsError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Self::NonFinite => "joint limit is not a finite number",
-            Self::NonPositiveRate => "velocity, acceleration and jerk limits must be positive",
-            Self::EmptyRange => "position range is empty (min must be below max)",
-        })
-    }
-}
-
-impl core::error::Error for LimitsError {}
 
 impl JointLimits {
     /// Checks that every field is finite, the rate limits are positive and `min < max`.
@@ -63,17 +52,21 @@ impl JointLimits {
     }
 }
 
+/// The joint of the crate's unit tests: ±1, vmax 2, amax 10, jmax 100.
+#[cfg(test)]
+pub(crate) const TEST_JOINT: JointLimits = JointLimits {
+    min: -1.0,
+    max: 1.0,
+    vmax: 2.0,
+    amax: 10.0,
+    jmax: 100.0,
+};
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    const OK: JointLimits = JointLimits {
-        min: -1.0,
-        max: 1.0,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    };
+    const OK: JointLimits = TEST_JOINT;
 
     #[test]
     fn accepts_sane_limits() {

@@ -296,13 +296,7 @@ mod tests {
     use super::*;
 
     const DT: f64 = 0.004;
-    const LIM: JointLimits = JointLimits {
-        min: -1.0,
-        max: 1.0,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    };
+    const LIM: JointLimits = crate::limits::TEST_JOINT;
     const B: Bounds = Bounds { lim: LIM, dt: DT };
 
     #[test]

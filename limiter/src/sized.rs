@@ -124,13 +124,7 @@ mod tests {
     use super::*;
     use crate::JointLimits;
 
-    const J: JointLimits = JointLimits {
-        min: -1.0,
-        max: 1.0,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    };
+    const J: JointLimits = crate::limits::TEST_JOINT;
 
     #[test]
     fn the_smallest_capacity_that_holds_the_group() {

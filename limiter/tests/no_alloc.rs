@@ -1,61 +1,29 @@
 //! Real-time hygiene: `step`, `step_stop` and `reset` allocate nothing after `new`.
 //!
 //! A counting global allocator counts allocations made by the current thread while
-//! counting is switched on (a const thread-local flag, so other threads of the test
+//! counting is switched on (a thread-local flag and count, so other threads of the test
 //! harness do not disturb the count).
 
 mod common;
 
 use common::*;
 use seam_limiter::{JointLimits, Limiter, Mode};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn note() {
-    if COUNTING.with(Cell::get) {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-    }
-}
-
-#[allow(unsafe_code)]
-// SAFETY: forwards every call unchanged to the system allocator.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+/// The counting allocator of the world's no-allocation tests.
+#[path = "../../world/tests/common/counting.rs"]
+mod counting;
+use counting::{allocs, count, Counting};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
 /// Counts the allocations made by `f` on this thread.
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
-    COUNTING.with(|c| c.set(true));
+fn allocations_in(f: impl FnOnce()) -> u64 {
+    let before = allocs();
+    count(true);
     f();
-    COUNTING.with(|c| c.set(false));
-    ALLOCATIONS.load(Ordering::SeqCst) - before
+    count(false);
+    allocs() - before
 }
 
 #[test]

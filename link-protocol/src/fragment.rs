@@ -5,29 +5,20 @@
 //! is released when every fragment has arrived. A message still incomplete after the
 //! timeout, or evicted to make room for a newer one, is dropped and counted.
 
-use core::fmt;
-
 use seam_hal::{Duration, Instant};
 
 use crate::header::{Header, Kind};
 use crate::{MAX_BODY, MAX_FRAGMENT_PAYLOAD};
 
 /// Why a fragment was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum FragmentError {
     /// The fragment's kind, count or body length disagrees with the message being
     /// reassembled under the same sender and base counter, or the fragment was already
     /// received.
+    #[error("fragment disagrees with the message being reassembled")]
     Mismatch,
 }
-
-impl fmt::Display for FragmentError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("fragment disagrees with the message being reassembled")
-    }
-}
-
-impl core::error::Error for FragmentError {}
 
 #[derive(Clone, Copy)]
 struct Slot {

@@ -12,8 +12,6 @@
 //!  14   2 body length of the whole message, u16 little-endian
 //! ```
 
-use core::fmt;
-
 use crate::{MAX_BODY, MAX_FRAGMENTS, MAX_FRAGMENT_PAYLOAD};
 
 /// First byte of every datagram.
@@ -81,34 +79,25 @@ pub struct Header {
 }
 
 /// Why a header was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum HeaderError {
     /// Fewer than [`HEADER_LEN`] bytes.
+    #[error("header truncated")]
     Truncated,
     /// Byte 0 is not [`MAGIC`].
+    #[error("bad magic byte")]
     BadMagic,
     /// Byte 1 is not [`VERSION`].
+    #[error("unsupported protocol version")]
     BadVersion,
     /// Byte 2 names no known [`Kind`].
+    #[error("unknown message kind")]
     UnknownKind,
     /// Fragment index, count and body length are inconsistent, or the counter is smaller
     /// than the fragment index.
+    #[error("inconsistent fragment fields")]
     BadFragment,
 }
-
-impl fmt::Display for HeaderError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            HeaderError::Truncated => "header truncated",
-            HeaderError::BadMagic => "bad magic byte",
-            HeaderError::BadVersion => "unsupported protocol version",
-            HeaderError::UnknownKind => "unknown message kind",
-            HeaderError::BadFragment => "inconsistent fragment fields",
-        })
-    }
-}
-
-impl core::error::Error for HeaderError {}
 
 /// Number of fragments a body of `body_len` bytes needs (at least 1).
 #[must_use]

@@ -99,24 +99,15 @@ impl Key {
 }
 
 /// Why a key text was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum KeyError {
     /// Not 64 characters once surrounding whitespace is removed.
+    #[error("key must be 64 hexadecimal digits (32 bytes)")]
     Length,
     /// A character is not a hexadecimal digit.
+    #[error("key contains a character that is not a hexadecimal digit")]
     NotHex,
 }
-
-impl core::fmt::Display for KeyError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.write_str(match self {
-            KeyError::Length => "key must be 64 hexadecimal digits (32 bytes)",
-            KeyError::NotHex => "key contains a character that is not a hexadecimal digit",
-        })
-    }
-}
-
-impl core::error::Error for KeyError {}
 
 impl core::fmt::Debug for Key {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {

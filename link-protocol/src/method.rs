@@ -154,16 +154,9 @@ fn linear(i: usize, start: usize, end: usize) -> f64 {
 }
 
 /// A schedule name that [`Schedule::from_str`](core::str::FromStr) does not know.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("unknown weight schedule (expected ones, step, linear or exp)")]
 pub struct UnknownSchedule;
-
-impl fmt::Display for UnknownSchedule {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("unknown weight schedule (expected ones, step, linear or exp)")
-    }
-}
-
-impl core::error::Error for UnknownSchedule {}
 
 impl core::str::FromStr for Schedule {
     type Err = UnknownSchedule;

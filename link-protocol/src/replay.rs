@@ -1,32 +1,21 @@
 //! Replay protection: a sliding 64-counter window per sender (as in IPsec and WireGuard).
 
-use core::fmt;
-
 /// Width of the replay window in counters.
 pub const WINDOW: u64 = 64;
 
 /// Why a counter was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ReplayError {
     /// The counter lies inside the window and was already accepted.
+    #[error("counter already seen")]
     Duplicate,
     /// The counter is older than the window (64 or more below the highest accepted).
+    #[error("counter older than the replay window")]
     TooOld,
     /// The table has no room for another sender id.
+    #[error("no room for another sender")]
     TooManySenders,
 }
-
-impl fmt::Display for ReplayError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            ReplayError::Duplicate => "counter already seen",
-            ReplayError::TooOld => "counter older than the replay window",
-            ReplayError::TooManySenders => "no room for another sender",
-        })
-    }
-}
-
-impl core::error::Error for ReplayError {}
 
 /// The window of one sender: the highest counter accepted and a bitmap of the 64 counters
 /// at and below it (bit `i` set: `highest − i` was accepted).

@@ -1,37 +1,26 @@
 //! Encoding messages into authenticated datagrams.
 
-use core::fmt;
-
 use crate::header::{fragment_count_for, fragment_payload_len, Header, HEADER_LEN};
 use crate::mac::{Key, MAC_LEN};
 use crate::message::Message;
 use crate::{MAX_BODY, MAX_DATAGRAM, MAX_FRAGMENT_PAYLOAD};
 
 /// Why a message could not be encoded.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum EncodeError {
     /// The output buffer cannot hold the datagrams.
+    #[error("output buffer too small")]
     BufferTooSmall,
     /// The body exceeds [`MAX_BODY`] bytes.
+    #[error("message body too large")]
     BodyTooLarge,
     /// The counter would pass `u64::MAX`.
+    #[error("datagram counter exhausted")]
     CounterExhausted,
     /// No session is open to send in (only Hellos go out before the handshake).
+    #[error("no session open")]
     NoSession,
 }
-
-impl fmt::Display for EncodeError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            EncodeError::BufferTooSmall => "output buffer too small",
-            EncodeError::BodyTooLarge => "message body too large",
-            EncodeError::CounterExhausted => "datagram counter exhausted",
-            EncodeError::NoSession => "no session open",
-        })
-    }
-}
-
-impl core::error::Error for EncodeError {}
 
 /// The sending side of one sender id: key, id and the next counter.
 #[derive(Clone, Debug)]

@@ -4,8 +4,6 @@
 //! overlong frame; empty frames (two delimiters in a row) are skipped, so a sender may
 //! precede each frame with a delimiter to flush line noise.
 
-use core::fmt;
-
 use crate::MAX_DATAGRAM;
 
 /// Largest COBS encoding of a [`MAX_DATAGRAM`]-byte datagram, delimiter excluded: the
@@ -15,28 +13,19 @@ pub const MAX_ENCODED: usize = cobs::max_encoding_length(MAX_DATAGRAM);
 pub const MAX_FRAME: usize = MAX_ENCODED + 1;
 
 /// Why a frame could not be encoded or was dropped.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum FrameError {
     /// Encoding: the output buffer is too small.
+    #[error("frame buffer too small")]
     BufferTooSmall,
     /// Decoding: more bytes than the buffer holds arrived before a delimiter; they were
     /// discarded up to the next delimiter.
+    #[error("frame longer than the buffer")]
     Overlong,
     /// Decoding: the bytes between two delimiters are not valid COBS.
+    #[error("invalid COBS encoding")]
     BadEncoding,
 }
-
-impl fmt::Display for FrameError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            FrameError::BufferTooSmall => "frame buffer too small",
-            FrameError::Overlong => "frame longer than the buffer",
-            FrameError::BadEncoding => "invalid COBS encoding",
-        })
-    }
-}
-
-impl core::error::Error for FrameError {}
 
 /// Writes `datagram` COBS-encoded plus the `0x00` delimiter into `out`; returns the length.
 pub fn encode_frame(datagram: &[u8], out: &mut [u8]) -> Result<usize, FrameError> {

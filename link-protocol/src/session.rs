@@ -219,24 +219,15 @@ impl Responder {
 }
 
 /// Why a controller Hello opened no session.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum HandshakeError {
     /// It echoes another nonce than this attempt's: an old Hello, replayed or late.
+    #[error("controller Hello answering another handshake")]
     Unsolicited,
     /// It offers no session ([`NO_SESSION`]): the controller refused the policy's Hello.
+    #[error("the controller refused the Hello")]
     Refused,
 }
-
-impl core::fmt::Display for HandshakeError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.write_str(match self {
-            HandshakeError::Unsolicited => "controller Hello answering another handshake",
-            HandshakeError::Refused => "the controller refused the Hello",
-        })
-    }
-}
-
-impl core::error::Error for HandshakeError {}
 
 /// The policy's half of the handshake: one attempt at a time, under its own nonce.
 #[derive(Clone, Debug)]

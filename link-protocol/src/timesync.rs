@@ -10,8 +10,6 @@
 //! Limitation, inherent to two-way time transfer: a constant asymmetry between the two
 //! directions' minimum delays biases the offset by half the asymmetry.
 
-use core::fmt;
-
 use seam_hal::Instant;
 
 /// One clock-sync exchange, reduced.
@@ -26,27 +24,18 @@ pub struct Sample {
 }
 
 /// Why an exchange was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum SyncError {
     /// `t4` precedes `t1` or `t3` precedes `t2`.
+    #[error("timestamps run backwards")]
     Backwards,
     /// The peer's turnaround exceeds the round trip: the timestamps are inconsistent.
+    #[error("turnaround longer than the round trip")]
     NegativeDelay,
     /// A timestamp difference does not fit in 63 bits.
+    #[error("timestamps out of range")]
     OutOfRange,
 }
-
-impl fmt::Display for SyncError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            SyncError::Backwards => "timestamps run backwards",
-            SyncError::NegativeDelay => "turnaround longer than the round trip",
-            SyncError::OutOfRange => "timestamps out of range",
-        })
-    }
-}
-
-impl core::error::Error for SyncError {}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Fit {

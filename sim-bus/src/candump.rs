@@ -41,53 +41,37 @@ pub fn format_log(entries: &[LogEntry]) -> String {
 }
 
 /// Why a log line could not be read.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ParseLogError {
     /// The line does not start with a `(sec.usec)` timestamp.
+    #[error("line does not start with a (sec.usec) timestamp")]
     MissingTimestamp,
     /// The timestamp is not `digits.six-digits`.
+    #[error("timestamp is not sec.usec with six fractional digits")]
     BadTimestamp,
     /// No interface name after the timestamp.
+    #[error("no interface name after the timestamp")]
     MissingIface,
     /// No frame after the interface name.
+    #[error("no frame after the interface name")]
     MissingFrame,
     /// The frame is not in `ID#DATA` notation.
+    #[error("frame is not in ID#DATA notation")]
     BadFrame,
     /// Text follows the frame.
+    #[error("unexpected text after the frame")]
     TrailingText,
 }
 
-impl fmt::Display for ParseLogError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            ParseLogError::MissingTimestamp => "line does not start with a (sec.usec) timestamp",
-            ParseLogError::BadTimestamp => "timestamp is not sec.usec with six fractional digits",
-            ParseLogError::MissingIface => "no interface name after the timestamp",
-            ParseLogError::MissingFrame => "no frame after the interface name",
-            ParseLogError::BadFrame => "frame is not in ID#DATA notation",
-            ParseLogError::TrailingText => "unexpected text after the frame",
-        })
-    }
-}
-
-impl core::error::Error for ParseLogError {}
-
 /// A malformed line in a log, with its 1-based line number.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("candump log line {line}: {error}")]
 pub struct LogLineError {
     /// 1-based line number.
     pub line: usize,
     /// What is wrong with it.
     pub error: ParseLogError,
 }
-
-impl fmt::Display for LogLineError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "candump log line {}: {}", self.line, self.error)
-    }
-}
-
-impl core::error::Error for LogLineError {}
 
 /// Parses one `(sec.usec) iface ID#DATA` line (surrounding whitespace is ignored).
 ///

@@ -124,6 +124,10 @@ impl NmtState {
 }
 
 /// CiA 402 power state machine state.
+///
+/// The drive's own model, deliberately not `seam_can_protocol::PowerState` (the master's
+/// reading of statuswords), though they name the same states: an independent oracle (see
+/// the module documentation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PowerState {
     /// Initialising; no communication of the state yet.
@@ -645,19 +649,8 @@ impl Cia402Drive {
         self.plant.position
     }
 
-    /// True velocity (unit/s).
-    #[must_use]
-    pub fn velocity(&self) -> f64 {
-        self.plant.velocity
-    }
-
-    /// Motor torque in the last plant step (N·m).
-    #[must_use]
-    pub fn torque(&self) -> f64 {
-        self.plant.torque
-    }
-
-    /// The full plant state.
+    /// The full plant state: true velocity (unit/s), and the motor torque in the last plant
+    /// step (N·m).
     #[must_use]
     pub fn plant(&self) -> &Plant {
         &self.plant
@@ -1759,7 +1752,7 @@ mod tests {
         d.poll(ms(400), &mut |_| {});
         assert!((d.position() - 0.1).abs() < 2e-5, "{}", d.position());
         assert_eq!(d.position_actual(), 1000);
-        assert!(d.torque().abs() < 1.0);
+        assert!(d.plant().torque.abs() < 1.0);
     }
 
     #[test]

@@ -144,25 +144,39 @@ impl DriveHost {
 mod tests {
     use super::*;
     use crate::drive::{DriveConfig, NmtState};
-    use crate::SimWorld;
+    use crate::{SimPort, SimWorld};
     use seam_hal::Duration;
 
-    #[test]
-    fn drives_served_through_an_embedded_can_bus() {
+    /// Runs `host` on a bus `vcan0`, serviced through an embedded-can port every 250 µs
+    /// until `end`, calling `step` after each service with the time, the host and a master's
+    /// port; returns what the master received.
+    fn serve(
+        host: &mut DriveHost,
+        end: Instant,
+        mut step: impl FnMut(Instant, &mut DriveHost, &SimPort),
+    ) -> Vec<(Instant, CanFrame)> {
         let mut w = SimWorld::new(0);
         let bus = w.add_bus("vcan0", 1_000_000);
         let mut can = w.port(bus).into_can();
         let master = w.port(bus);
+        let mut t = Instant::ZERO;
+        while t < end {
+            w.run_until(t);
+            host.service(&mut can, t).unwrap();
+            step(t, host, &master);
+            t += Duration::from_micros(250);
+        }
+        master.drain()
+    }
+
+    #[test]
+    fn drives_served_through_an_embedded_can_bus() {
         let mut host = DriveHost::new(vec![
             Cia402Drive::new(DriveConfig::new(1)),
             Cia402Drive::new(DriveConfig::new(2)),
         ]);
-        let mut t = Instant::ZERO;
-        let step = Duration::from_micros(250);
         let mut sdo_sent = false;
-        while t < Instant::from_millis(250) {
-            w.run_until(t);
-            host.service(&mut can, t).unwrap();
+        let rx = serve(&mut host, Instant::from_millis(250), |t, _, master| {
             if t >= Instant::from_millis(10) && !sdo_sent {
                 master.send("000#0100".parse().unwrap()).unwrap();
                 master
@@ -170,9 +184,8 @@ mod tests {
                     .unwrap();
                 sdo_sent = true;
             }
-            t += step;
-        }
-        let rx: Vec<String> = master.drain().iter().map(|(_, f)| f.to_string()).collect();
+        });
+        let rx: Vec<String> = rx.iter().map(|(_, f)| f.to_string()).collect();
         assert_eq!(rx.first().map(String::as_str), Some("701#00"));
         assert!(rx.contains(&"702#00".to_string()));
         assert!(rx.contains(&"582#4B41600040020000".to_string()), "{rx:?}");
@@ -189,10 +202,6 @@ mod tests {
         use crate::mit::{MitDriveConfig, MitFault};
         use seam_can_protocol::{DamiaoCommand, DamiaoState, MitRanges, MitReply};
 
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("vcan0", 1_000_000);
-        let mut can = w.port(bus).into_can();
-        let master = w.port(bus);
         let r = MitRanges::DM4310;
         let mut host = DriveHost::with_mit(
             vec![Cia402Drive::new(DriveConfig::new(1))],
@@ -202,11 +211,7 @@ mod tests {
             ],
         );
         let enable = |id| CanFrame::new_standard(id, &DamiaoCommand::Enable.data()).unwrap();
-        let mut t = Instant::ZERO;
-        let step = Duration::from_micros(250);
-        while t < Instant::from_millis(20) {
-            w.run_until(t);
-            host.service(&mut can, t).unwrap();
+        let rx = serve(&mut host, Instant::from_millis(20), |t, host, master| {
             if t == Instant::from_millis(5) {
                 master.send(enable(0x011)).unwrap();
                 master.send(enable(0x012)).unwrap();
@@ -215,10 +220,8 @@ mod tests {
                 host.mit_drives_mut()[1].inject(t, MitFault::Error(DamiaoState::Overload));
                 master.send(enable(0x012)).unwrap();
             }
-            t += step;
-        }
-        let replies: Vec<(u32, u8)> = master
-            .drain()
+        });
+        let replies: Vec<(u32, u8)> = rx
             .iter()
             .filter(|(_, f)| f.raw_id() & 0xFF0 == 0x020)
             .map(|(_, f)| {

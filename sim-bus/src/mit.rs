@@ -172,19 +172,8 @@ impl MitDrive {
         self.plant.position - self.offset
     }
 
-    /// True velocity (rad/s).
-    #[must_use]
-    pub fn velocity(&self) -> f64 {
-        self.plant.velocity
-    }
-
-    /// Motor torque in the last plant step (N·m); 0 from the moment the torque goes off.
-    #[must_use]
-    pub fn torque(&self) -> f64 {
-        self.plant.torque
-    }
-
-    /// The full plant state.
+    /// The full plant state: true velocity (rad/s), and the motor torque in the last plant
+    /// step (N·m), 0 from the moment the torque goes off.
     #[must_use]
     pub fn plant(&self) -> &Plant {
         &self.plant
@@ -490,6 +479,6 @@ mod tests {
         send(&mut d, us(0), &c.pack(&R).unwrap());
         d.advance_to(Instant::from_millis(1_000));
         assert!((d.position() - 1.0).abs() < 1e-3, "{}", d.position());
-        assert!(d.torque().abs() < 0.05, "{}", d.torque());
+        assert!(d.plant().torque.abs() < 0.05, "{}", d.plant().torque);
     }
 }

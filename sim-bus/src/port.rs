@@ -9,7 +9,6 @@
 //! live on one thread, and every test owns its own world.
 
 use core::cell::{Cell, RefCell};
-use core::fmt;
 use seam_hal::can::{BusError, CanFrame};
 use seam_hal::Instant;
 use std::collections::VecDeque;
@@ -66,24 +65,15 @@ pub struct SimPort {
 }
 
 /// Why a port could not send a frame.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum SendError {
     /// The port is bus-off (a fault window is in force).
+    #[error("port is bus-off")]
     BusOff,
     /// The port's transmit queue is full; advance the world and try again.
+    #[error("port transmit queue is full")]
     QueueFull,
 }
-
-impl fmt::Display for SendError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            SendError::BusOff => "port is bus-off",
-            SendError::QueueFull => "port transmit queue is full",
-        })
-    }
-}
-
-impl core::error::Error for SendError {}
 
 impl SimPort {
     pub(crate) fn new(bus: BusId, clock: Rc<Cell<Instant>>) -> Self {

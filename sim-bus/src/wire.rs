@@ -59,30 +59,40 @@ const FD_TAIL_BITS: u32 = 12;
 /// and the 3-bit interframe space.
 pub const ERROR_FRAME_BITS: u32 = 17;
 
+/// Writes the identifier bits after SOF as `(value, width)` fields, in order: for a
+/// standard `id` the 11 bits, `rtr` (RTR; RRS in CAN FD) and IDE = 0; for an extended one
+/// the 11 base bits, SRR = 1, IDE = 1, the 18 extension bits and `rtr`.
+fn arbitration(id: Id, rtr: bool, mut field: impl FnMut(u32, u32)) {
+    match id {
+        Id::Standard(s) => {
+            field(u32::from(s.as_raw()), 11);
+            field(u32::from(rtr), 1);
+            field(0, 1); // IDE
+        }
+        Id::Extended(e) => {
+            let raw = e.as_raw();
+            field(raw >> 18, 11);
+            field(1, 1); // SRR
+            field(1, 1); // IDE
+            field(raw & 0x3_FFFF, 18);
+            field(u32::from(rtr), 1);
+        }
+    }
+}
+
 /// The exact number of bits `frame` occupies on the wire, stuff bits and interframe space
 /// included.
 #[must_use]
 pub fn exact_bits(frame: &CanFrame) -> u32 {
     let mut bits = BitWriter::default();
     bits.push(false); // SOF
-    match frame.id() {
-        Id::Standard(s) => {
-            bits.push_value(u32::from(s.as_raw()), 11);
-            bits.push(frame.is_remote_frame()); // RTR
-            bits.push(false); // IDE
-            bits.push(false); // r0
-        }
-        Id::Extended(e) => {
-            let raw = e.as_raw();
-            bits.push_value(raw >> 18, 11);
-            bits.push(true); // SRR
-            bits.push(true); // IDE
-            bits.push_value(raw & 0x3_FFFF, 18);
-            bits.push(frame.is_remote_frame()); // RTR
-            bits.push(false); // r1
-            bits.push(false); // r0
-        }
+    arbitration(frame.id(), frame.is_remote_frame(), |v, n| {
+        bits.push_value(v, n)
+    });
+    if frame.is_extended() {
+        bits.push(false); // r1
     }
+    bits.push(false); // r0
     bits.push_value(frame.dlc() as u32, 4);
     for &b in frame.data() {
         bits.push_value(u32::from(b), 8);
@@ -115,21 +125,7 @@ pub fn exact_fd_bits(frame: &CanFrame) -> WireBits {
     }
     let mut bits = BitWriter::default();
     bits.stuff_bit(false); // SOF
-    match frame.id() {
-        Id::Standard(s) => {
-            bits.stuff_value(u32::from(s.as_raw()), 11);
-            bits.stuff_bit(false); // RRS
-            bits.stuff_bit(false); // IDE
-        }
-        Id::Extended(e) => {
-            let raw = e.as_raw();
-            bits.stuff_value(raw >> 18, 11);
-            bits.stuff_bit(true); // SRR
-            bits.stuff_bit(true); // IDE
-            bits.stuff_value(raw & 0x3_FFFF, 18);
-            bits.stuff_bit(false); // RRS
-        }
-    }
+    arbitration(frame.id(), false, |v, n| bits.stuff_value(v, n)); // RRS: 0
     bits.stuff_bit(true); // FDF
     bits.stuff_bit(false); // res
     bits.stuff_bit(frame.bit_rate_switch()); // BRS

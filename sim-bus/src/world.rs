@@ -946,12 +946,24 @@ mod tests {
         assert_eq!(a.lines().count() as u64, sa.delivered);
     }
 
+    /// A world of `seed` with one bus `can0` at 1 Mbit/s (`fd_bus`: CAN FD, its data phase
+    /// at 5 Mbit/s) and the faults `faults` on it.
+    fn faulty_bus(seed: u64, fd_bus: bool, faults: FaultConfig) -> (SimWorld, BusId) {
+        let mut w = SimWorld::new(seed);
+        let bus = if fd_bus {
+            w.add_fd_bus("can0", 1_000_000, 5_000_000)
+        } else {
+            w.add_bus("can0", 1_000_000)
+        };
+        w.set_faults(bus, faults);
+        (w, bus)
+    }
+
     #[test]
     fn corruption_is_retransmitted_then_given_up() {
-        let mut w = SimWorld::new(3);
-        let bus = w.add_bus("can0", 1_000_000);
-        w.set_faults(
-            bus,
+        let (mut w, bus) = faulty_bus(
+            3,
+            false,
             FaultConfig {
                 corrupt_probability: 1.0,
                 max_attempts: 3,
@@ -971,14 +983,9 @@ mod tests {
     /// Sends `sent` through a bus that delivers every frame with one bit flipped, and
     /// returns what arrived and how many data bits differ.
     fn through_a_flipping_bus(fd_bus: bool, sent: CanFrame) -> (CanFrame, u32) {
-        let mut w = SimWorld::new(3);
-        let bus = if fd_bus {
-            w.add_fd_bus("can0", 1_000_000, 5_000_000)
-        } else {
-            w.add_bus("can0", 1_000_000)
-        };
-        w.set_faults(
-            bus,
+        let (mut w, bus) = faulty_bus(
+            3,
+            fd_bus,
             FaultConfig {
                 corrupt_probability: 1.0,
                 corrupt_model: CorruptModel::DeliverFlipped,
@@ -1063,10 +1070,9 @@ mod tests {
 
     #[test]
     fn corrupted_babbler_stops_with_its_window() {
-        let mut w = SimWorld::new(5);
-        let bus = w.add_bus("can0", 1_000_000);
-        w.set_faults(
-            bus,
+        let (mut w, bus) = faulty_bus(
+            5,
+            false,
             FaultConfig {
                 corrupt_probability: 0.5,
                 ..FaultConfig::NONE
@@ -1137,11 +1143,23 @@ mod tests {
         r.receive().unwrap().0
     }
 
+    /// A world with one CAN FD bus `can0`, 1 Mbit/s nominal and 5 Mbit/s data.
+    fn fd_world() -> (SimWorld, BusId) {
+        let mut w = SimWorld::new(0);
+        let bus = w.add_fd_bus("can0", 1_000_000, 5_000_000);
+        (w, bus)
+    }
+
+    /// [`delivery_time`] on a fresh [`fd_world`].
+    fn fd_delivery_time(frame: CanFrame) -> Instant {
+        let (mut w, bus) = fd_world();
+        delivery_time(&mut w, bus, frame)
+    }
+
     #[test]
     fn fd_data_phase_runs_at_the_data_bitrate() {
         let frame = fd(0x001, &[0; 8], true);
-        let mut w = SimWorld::new(0);
-        let fast = w.add_fd_bus("can0", 1_000_000, 5_000_000);
+        let (mut w, fast) = fd_world();
         assert_eq!(w.data_bitrate(fast), Some(5_000_000));
         assert_eq!(w.bitrate(fast), Some(1_000_000));
         // Worst case: 33 nominal bits (33 µs) + 114 data bits (22.8 µs), rounded up.
@@ -1149,28 +1167,17 @@ mod tests {
         assert_eq!(w.stats(fast).busy, Duration::from_micros(56));
 
         // Without bit-rate switch, or on a bus without a data rate, all 147 bits are nominal.
-        let mut w = SimWorld::new(0);
-        let fast = w.add_fd_bus("can0", 1_000_000, 5_000_000);
-        assert_eq!(
-            delivery_time(&mut w, fast, fd(0x001, &[0; 8], false)),
-            us(147)
-        );
+        assert_eq!(fd_delivery_time(fd(0x001, &[0; 8], false)), us(147));
         let mut w = SimWorld::new(0);
         let classic = w.add_bus("can0", 1_000_000);
         assert_eq!(w.data_bitrate(classic), None);
         assert_eq!(delivery_time(&mut w, classic, frame), us(147));
 
         // 64 bytes at 1/5 Mbit/s: 33 µs + 679 data bits / 5 = 168.8 µs, rounded up.
-        let mut w = SimWorld::new(0);
-        let fast = w.add_fd_bus("can0", 1_000_000, 5_000_000);
-        assert_eq!(
-            delivery_time(&mut w, fast, fd(0x001, &[0; 64], true)),
-            us(169)
-        );
+        assert_eq!(fd_delivery_time(fd(0x001, &[0; 64], true)), us(169));
 
         // Exact timing of an unstuffed frame: 29 µs + 97 / 5 µs = 48.4 µs.
-        let mut w = SimWorld::new(0);
-        let fast = w.add_fd_bus("can0", 1_000_000, 5_000_000);
+        let (mut w, fast) = fd_world();
         w.set_bit_timing(fast, BitTiming::Exact);
         assert_eq!(
             delivery_time(&mut w, fast, fd(0x555, &[0x55; 8], true)),
@@ -1180,10 +1187,9 @@ mod tests {
 
     #[test]
     fn fd_error_frames_are_nominal() {
-        let mut w = SimWorld::new(3);
-        let bus = w.add_fd_bus("can0", 1_000_000, 5_000_000);
-        w.set_faults(
-            bus,
+        let (mut w, bus) = faulty_bus(
+            3,
+            true,
             FaultConfig {
                 corrupt_probability: 1.0,
                 max_attempts: 2,
@@ -1204,22 +1210,26 @@ mod tests {
         assert_eq!(flipped, 1);
     }
 
+    /// The world's log as candump text, checked to read back as the log.
+    fn log_text_read_back(w: &SimWorld) -> String {
+        let text = w.log_text();
+        assert_eq!(crate::candump::parse_log(&text).unwrap(), w.log());
+        text
+    }
+
     #[test]
     fn fd_frames_in_the_log() {
-        let mut w = SimWorld::new(0);
-        let bus = w.add_fd_bus("can0", 1_000_000, 5_000_000);
+        let (mut w, bus) = fd_world();
         w.enable_log();
         let p = w.port(bus);
         p.send(fd(0x001, &[0x80, 0, 0x80, 0, 0, 0, 0x08, 0], true))
             .unwrap();
         p.send(f(0x002, &[1])).unwrap();
         w.run_until(us(1_000));
-        let text = w.log_text();
         assert_eq!(
-            text,
+            log_text_read_back(&w),
             "(0.000056) can0 001##18000800000000800\n(0.000121) can0 002#01\n"
         );
-        assert_eq!(crate::candump::parse_log(&text).unwrap(), w.log());
     }
 
     #[test]
@@ -1231,12 +1241,10 @@ mod tests {
         let p = w.port(bus);
         p.send(f(0x080, &[])).unwrap();
         w.run_until(us(1_000));
-        let text = w.log_text();
         assert_eq!(
-            text,
+            log_text_read_back(&w),
             "(0.000055) arm 080#\n(0.000170) arm 181#000000000000\n"
         );
-        assert_eq!(crate::candump::parse_log(&text).unwrap(), w.log());
         assert_eq!(w.take_log().len(), 2);
         assert!(w.log().is_empty());
     }

@@ -165,6 +165,10 @@ fn drive(w: &SimWorld, h: NodeHandle) -> &Cia402Drive {
     w.node::<Cia402Drive>(h).unwrap()
 }
 
+fn drive_mut(w: &mut SimWorld, h: NodeHandle) -> &mut Cia402Drive {
+    w.node_mut::<Cia402Drive>(h).unwrap()
+}
+
 #[test]
 fn enable_sequence_follows_the_controlwords() {
     let (mut w, _, mut m, h) = world(2, 1_000_000);
@@ -223,11 +227,7 @@ fn following_error_faults_and_resets() {
     let (mut w, _, mut m, h) = world(1, 1_000_000);
     m.enable(&mut w);
     // Block the axis harder than the motor can push.
-    let now = w.now();
-    w.node_mut::<Cia402Drive>(h[0])
-        .unwrap()
-        .set_external_torque(-50.0);
-    let _ = now;
+    drive_mut(&mut w, h[0]).set_external_torque(-50.0);
     for _ in 0..50 {
         m.cycle(&mut w);
     }
@@ -238,11 +238,9 @@ fn following_error_faults_and_resets() {
     let d = drive(&w, h[0]);
     assert_eq!(d.fault_code(), Some(EMCY_FOLLOWING_ERROR));
     assert_ne!(d.statusword() & 0x2000, 0);
-    assert_eq!(d.torque(), 0.0);
+    assert_eq!(d.plant().torque, 0.0);
     // Remove the load; fault reset then enable again.
-    w.node_mut::<Cia402Drive>(h[0])
-        .unwrap()
-        .set_external_torque(0.0);
+    drive_mut(&mut w, h[0]).set_external_torque(0.0);
     for _ in 0..100 {
         m.cycle(&mut w); // coast to rest
     }
@@ -256,12 +254,8 @@ fn injected_faults_send_their_emcy() {
     let (mut w, _, mut m, h) = world(2, 1_000_000);
     m.enable(&mut w);
     let now = w.now();
-    w.node_mut::<Cia402Drive>(h[0])
-        .unwrap()
-        .inject(now, InjectedFault::OverTemperature);
-    w.node_mut::<Cia402Drive>(h[1])
-        .unwrap()
-        .inject(now, InjectedFault::EncoderLoss);
+    drive_mut(&mut w, h[0]).inject(now, InjectedFault::OverTemperature);
+    drive_mut(&mut w, h[1]).inject(now, InjectedFault::EncoderLoss);
     for _ in 0..3 {
         m.cycle(&mut w);
     }
@@ -279,12 +273,8 @@ fn injected_faults_send_their_emcy() {
     m.cycle(&mut w);
     assert_eq!(m.state, vec![Some(PowerState::Fault); 2]);
     let now = w.now();
-    w.node_mut::<Cia402Drive>(h[0])
-        .unwrap()
-        .clear(now, InjectedFault::OverTemperature);
-    w.node_mut::<Cia402Drive>(h[1])
-        .unwrap()
-        .clear(now, InjectedFault::EncoderLoss);
+    drive_mut(&mut w, h[0]).clear(now, InjectedFault::OverTemperature);
+    drive_mut(&mut w, h[1]).clear(now, InjectedFault::EncoderLoss);
     m.enable(&mut w);
 }
 
@@ -304,9 +294,7 @@ fn heartbeat_stops_when_a_node_goes_silent() {
     };
     assert_eq!(count(&m, 1, t0), 2);
     let t1 = w.now();
-    w.node_mut::<Cia402Drive>(h[0])
-        .unwrap()
-        .inject(t1, InjectedFault::Silent);
+    drive_mut(&mut w, h[0]).inject(t1, InjectedFault::Silent);
     for _ in 0..125 {
         m.cycle(&mut w); // 500 ms
     }
@@ -318,9 +306,7 @@ fn heartbeat_stops_when_a_node_goes_silent() {
     assert_eq!(m.state[0], None);
     assert!(m.state[1].is_some());
     let t2 = w.now();
-    w.node_mut::<Cia402Drive>(h[0])
-        .unwrap()
-        .clear(t2, InjectedFault::Silent);
+    drive_mut(&mut w, h[0]).clear(t2, InjectedFault::Silent);
     m.cycle(&mut w);
     assert_eq!(count(&m, 1, t2), 1);
 }
@@ -337,7 +323,7 @@ fn quick_stop_decelerates_then_disables() {
         m.target[0] = (speed * t * cpu).round() as i32;
         m.cycle(&mut w);
     }
-    let v0 = drive(&w, h[0]).velocity();
+    let v0 = drive(&w, h[0]).plant().velocity;
     assert!((v0 - speed).abs() < 0.05, "{v0}");
     let x0 = drive(&w, h[0]).position();
     m.controlword[0] = Controlword::QUICK_STOP;
@@ -353,7 +339,7 @@ fn quick_stop_decelerates_then_disables() {
     // Stopping distance v²/2a = 4/100 = 0.04 unit (plus the period before the ramp).
     let travelled = d.position() - x0;
     assert!(travelled > 0.03 && travelled < 0.06, "{travelled}");
-    assert!(d.velocity().abs() < 0.05);
+    assert!(d.plant().velocity.abs() < 0.05);
 }
 
 /// Seven drives at 250 Hz on 1 Mbit/s, with the figures the bus-load budget predicts:

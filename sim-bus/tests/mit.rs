@@ -69,6 +69,29 @@ impl Rig {
         self.world.run_for(Duration::from_millis(ms));
     }
 
+    /// The standard motor enabled and holding `hold(p, kp, kd)` for `ms`, the replies so
+    /// far taken.
+    fn holding(p: f32, kp: f32, kd: f32, ms: i64) -> Self {
+        let mut rig = Rig::standard();
+        rig.special(DamiaoCommand::Enable);
+        rig.command(hold(p, kp, kd));
+        rig.run_ms(ms);
+        rig.frames();
+        rig
+    }
+
+    /// Injects `fault` into the motor now.
+    fn inject(&mut self, fault: MitFault) {
+        let now = self.world.now();
+        self.motor_mut().inject(now, fault);
+    }
+
+    /// Clears `fault`'s condition now.
+    fn clear(&mut self, fault: MitFault) {
+        let now = self.world.now();
+        self.motor_mut().clear(now, fault);
+    }
+
     /// Everything the master received, as delivered.
     fn frames(&self) -> Vec<(Instant, CanFrame)> {
         self.master.drain()
@@ -181,7 +204,7 @@ fn torque_saturates_at_t_max() {
     rig.command(hold(10.0, 500.0, 0.0));
     rig.run_ms(1);
     // kp · 10 rad = 5000 N·m asked, 10 N·m (the DM4310's t_max) given.
-    assert_eq!(rig.motor().torque(), 10.0);
+    assert_eq!(rig.motor().plant().torque, 10.0);
     let replies = rig.replies();
     assert_eq!(replies.len(), 2);
     assert_eq!(replies[1].t, 10.0);
@@ -196,18 +219,14 @@ fn torque_saturates_at_t_max() {
     };
     rig.send(&blocked.pack(&wide).unwrap());
     rig.run_ms(1);
-    assert_eq!(rig.motor().torque(), -20.0);
+    assert_eq!(rig.motor().plant().torque, -20.0);
 }
 
 #[test]
 fn disable_turns_the_torque_off() {
-    let mut rig = Rig::standard();
-    rig.special(DamiaoCommand::Enable);
-    rig.command(hold(1.0, 20.0, 0.2));
-    rig.run_ms(50);
-    rig.frames();
-    assert!(rig.motor().torque().abs() > 0.1);
-    let moving = rig.motor().velocity();
+    let mut rig = Rig::holding(1.0, 20.0, 0.2, 50);
+    assert!(rig.motor().plant().torque.abs() > 0.1);
+    let moving = rig.motor().plant().velocity;
     assert!(moving.abs() > 0.1, "{moving}");
 
     let reply = rig.exchange(&DamiaoCommand::Disable.data());
@@ -220,8 +239,8 @@ fn disable_turns_the_torque_off() {
     assert_eq!(reply.id, 0x03);
     // J/b = 0.1 s: after 1 s the speed is e^-10 of what it was.
     rig.run_ms(1_000);
-    assert_eq!(rig.motor().torque(), 0.0);
-    assert!(rig.motor().velocity().abs() < 1e-3);
+    assert_eq!(rig.motor().plant().torque, 0.0);
+    assert!(rig.motor().plant().velocity.abs() < 1e-3);
     assert!(rig.motor().last_command().is_some());
     // Enabled again, the stored command takes over.
     rig.special(DamiaoCommand::Enable);
@@ -231,11 +250,7 @@ fn disable_turns_the_torque_off() {
 
 #[test]
 fn set_zero_shifts_the_reported_position() {
-    let mut rig = Rig::standard();
-    rig.special(DamiaoCommand::Enable);
-    rig.command(hold(1.0, 20.0, 1.0));
-    rig.run_ms(1_000);
-    rig.frames();
+    let mut rig = Rig::holding(1.0, 20.0, 1.0, 1_000);
     let before = rig.motor().position();
     assert!((before - 1.0).abs() < 1e-3, "{before}");
 
@@ -255,15 +270,9 @@ fn set_zero_shifts_the_reported_position() {
 
 #[test]
 fn injected_over_current_latches_until_cleared() {
-    let mut rig = Rig::standard();
-    rig.special(DamiaoCommand::Enable);
-    rig.command(hold(1.0, 20.0, 1.0));
-    rig.run_ms(20);
-    rig.frames();
-    let now = rig.world.now();
-    rig.motor_mut()
-        .inject(now, MitFault::Error(DamiaoState::OverCurrent));
-    assert_eq!(rig.motor().torque(), 0.0);
+    let mut rig = Rig::holding(1.0, 20.0, 1.0, 20);
+    rig.inject(MitFault::Error(DamiaoState::OverCurrent));
+    assert_eq!(rig.motor().plant().torque, 0.0);
 
     let reply = rig.exchange(&hold(1.0, 20.0, 1.0).pack(&R).unwrap());
     assert_eq!(reply.id, 0xA3);
@@ -271,15 +280,13 @@ fn injected_over_current_latches_until_cleared() {
     // Enable and clear error are refused while the condition is there.
     assert_eq!(rig.exchange(&DamiaoCommand::Enable.data()).id, 0xA3);
     assert_eq!(rig.exchange(&DamiaoCommand::ClearError.data()).id, 0xA3);
-    let now = rig.world.now();
-    rig.motor_mut()
-        .clear(now, MitFault::Error(DamiaoState::OverCurrent));
+    rig.clear(MitFault::Error(DamiaoState::OverCurrent));
     // Still latched until the clear-error command, which now leaves it disabled.
     assert_eq!(rig.motor().state(), DamiaoState::OverCurrent);
     assert_eq!(rig.exchange(&DamiaoCommand::ClearError.data()).id, 0x03);
     assert_eq!(rig.exchange(&DamiaoCommand::Enable.data()).id, 0x13);
     rig.run_ms(100);
-    assert!(rig.motor().torque().abs() > 0.0);
+    assert!(rig.motor().plant().torque.abs() > 0.0);
 }
 
 #[test]
@@ -304,9 +311,9 @@ fn communication_timeout_latches() {
     assert_eq!(rig.motor().state(), DamiaoState::Enabled);
     rig.world.run_until(last + Duration::from_millis(10));
     assert_eq!(rig.motor().state(), DamiaoState::CommunicationLost);
-    assert_eq!(rig.motor().torque(), 0.0);
+    assert_eq!(rig.motor().plant().torque, 0.0);
     rig.run_ms(100);
-    assert_eq!(rig.motor().torque(), 0.0);
+    assert_eq!(rig.motor().plant().torque, 0.0);
 
     let reply = rig.exchange(&hold(0.5, 20.0, 1.0).pack(&R).unwrap());
     assert_eq!(reply.id, 0xD3);
@@ -316,8 +323,7 @@ fn communication_timeout_latches() {
 #[test]
 fn a_silent_motor_still_moves() {
     let mut rig = Rig::standard();
-    let now = rig.world.now();
-    rig.motor_mut().inject(now, MitFault::Silent);
+    rig.inject(MitFault::Silent);
     rig.special(DamiaoCommand::Enable);
     rig.command(hold(1.0, 20.0, 1.0));
     rig.run_ms(1_000);
@@ -325,8 +331,7 @@ fn a_silent_motor_still_moves() {
     assert!((rig.motor().position() - 1.0).abs() < 1e-3);
     assert_eq!(rig.motor().counters().replies, 0);
     assert_eq!(rig.motor().counters().specials, 1);
-    let now = rig.world.now();
-    rig.motor_mut().clear(now, MitFault::Silent);
+    rig.clear(MitFault::Silent);
     assert_eq!(
         rig.exchange(&hold(1.0, 20.0, 1.0).pack(&R).unwrap()).id,
         0x13
@@ -357,8 +362,7 @@ fn bad_lengths_are_counted_and_not_answered() {
     assert_eq!(rig.motor().state(), DamiaoState::Disabled);
 
     // Replies cut to five bytes.
-    let now = rig.world.now();
-    rig.motor_mut().inject(now, MitFault::BadReplyLength);
+    rig.inject(MitFault::BadReplyLength);
     rig.special(DamiaoCommand::Enable);
     rig.run_ms(1);
     let rx = rig.frames();

@@ -15,7 +15,7 @@ pub mod vcan {
     use embedded_can::nb::Can;
     use seam_hal::time::{Clock, SystemClock};
     use seam_hal::{BusError, CanBus, CanFrame, Duration, Instant};
-    use std::fmt::{self, Write as _};
+    use std::fmt::Write as _;
     use std::path::PathBuf;
 
     /// The environment variable naming the directory the sent-frame logs go to.
@@ -94,6 +94,27 @@ pub mod vcan {
         }
     }
 
+    /// Writes each sender's log as `<test>-<who>` ([`Recording::write_log`]) and prints it
+    /// under `sent by <who> (<path>):`.
+    ///
+    /// # Errors
+    ///
+    /// A file could not be written.
+    pub fn write_and_print_logs<B: CanBus>(
+        test: &str,
+        senders: &[(&str, &Recording<B>)],
+    ) -> std::io::Result<()> {
+        for (who, sender) in senders {
+            let path = sender.write_log(&format!("{test}-{who}"))?;
+            println!(
+                "sent by {who} ({}):\n{}",
+                path.display(),
+                sender.candump_log()
+            );
+        }
+        Ok(())
+    }
+
     impl<B: CanBus> Can for Recording<B> {
         type Frame = CanFrame;
         type Error = BusError;
@@ -111,24 +132,15 @@ pub mod vcan {
     }
 
     /// Why a blocking wait on a bus ended without success.
-    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
     pub enum WaitError {
         /// Nothing happened before the deadline.
+        #[error("timed out")]
         Timeout,
         /// The bus reported an error.
+        #[error("bus error: {0}")]
         Bus(BusError),
     }
-
-    impl fmt::Display for WaitError {
-        fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-            match self {
-                WaitError::Timeout => f.write_str("timed out"),
-                WaitError::Bus(e) => write!(f, "bus error: {e}"),
-            }
-        }
-    }
-
-    impl std::error::Error for WaitError {}
 
     /// Transmits `frame`, retrying while the transmit queue is full, for at most `timeout`.
     ///

@@ -10,7 +10,9 @@ use embedded_can::{ExtendedId, Frame, StandardId};
 use seam_hal::socketcan::SocketCanBus;
 use seam_hal::time::{Clock, SystemClock};
 use seam_hal::{BusError, CanFrame, Duration};
-use seam_tests::vcan::{receive_within, transmit_within, Recording, WaitError};
+use seam_tests::vcan::{
+    receive_within, transmit_within, write_and_print_logs, Recording, WaitError,
+};
 use socketcan::CanInterface;
 
 /// A classic CAN interface (mtu 16, `CAN_MTU`).
@@ -117,10 +119,7 @@ fn frames_cross_between_two_sockets_unchanged_and_in_order() {
     assert_eq!(a.inner_mut().discarded, 0);
     assert_eq!(b.inner_mut().discarded, 0);
 
-    let pa = a.write_log("vcan_bus-shapes-a").unwrap();
-    let pb = b.write_log("vcan_bus-shapes-b").unwrap();
-    println!("sent by a ({}):\n{}", pa.display(), a.candump_log());
-    println!("sent by b ({}):\n{}", pb.display(), b.candump_log());
+    write_and_print_logs("vcan_bus-shapes", &[("a", &a), ("b", &b)]).unwrap();
 }
 
 #[test]
@@ -293,10 +292,7 @@ fn fd_frames_cross_an_fd_interface_unchanged_beside_classic_ones() {
         );
         assert_eq!(bus.inner_mut().discarded, 0);
     }
-    let pa = a.write_log("vcan_bus-fd-a").unwrap();
-    let pb = b.write_log("vcan_bus-fd-b").unwrap();
-    println!("sent by a ({}):\n{}", pa.display(), a.candump_log());
-    println!("sent by b ({}):\n{}", pb.display(), b.candump_log());
+    write_and_print_logs("vcan_bus-fd", &[("a", &a), ("b", &b)]).unwrap();
 }
 
 #[test]

@@ -12,7 +12,6 @@ use seam_controller::config::{
 };
 use seam_limiter::JointLimits;
 use serde::{Deserialize, Serialize};
-use std::fmt;
 use std::path::Path;
 
 /// The file's top level.
@@ -329,30 +328,21 @@ impl PdoFile {
 }
 
 /// Why a configuration file could not be used.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The file could not be read.
+    #[error("cannot read configuration: {0}")]
     Io(std::io::Error),
     /// The file is not valid TOML of this shape.
+    #[error("configuration is not valid: {0}")]
     Toml(toml::de::Error),
     /// A value is of the right type but not acceptable (names, units, table sizes).
+    #[error("configuration is not valid: {0}")]
     Value(String),
     /// The configuration is refused.
+    #[error("configuration refused: {0}")]
     Invalid(seam_controller::config::ConfigError),
 }
-
-impl fmt::Display for LoadError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            LoadError::Io(e) => write!(f, "cannot read configuration: {e}"),
-            LoadError::Toml(e) => write!(f, "configuration is not valid: {e}"),
-            LoadError::Value(s) => write!(f, "configuration is not valid: {s}"),
-            LoadError::Invalid(e) => write!(f, "configuration refused: {e}"),
-        }
-    }
-}
-
-impl std::error::Error for LoadError {}
 
 fn name(s: &str) -> Result<Name, LoadError> {
     Name::new(s).ok_or_else(|| LoadError::Value(format!("name {s:?} is longer than 23 bytes")))

@@ -127,11 +127,11 @@ pub fn attach_drive(
 pub fn true_state(world: &SimWorld, h: NodeHandle) -> Option<(f64, f64)> {
     world
         .node::<Cia402Drive>(h)
-        .map(|d| (d.position(), d.velocity()))
+        .map(|d| (d.position(), d.plant().velocity))
         .or_else(|| {
             world
                 .node::<MitDrive>(h)
-                .map(|m| (m.position(), m.velocity()))
+                .map(|m| (m.position(), m.plant().velocity))
         })
 }
 

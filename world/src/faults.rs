@@ -18,7 +18,6 @@
 //! `BUS` is a bus's name or index, `JOINT` a joint's name or index (`seam config show`).
 //! The reaction to each is documented in the README's fault table; `seam faults` runs them.
 
-use core::fmt;
 use core::str::FromStr;
 
 use seam_controller::config::RobotConfig;
@@ -104,16 +103,9 @@ pub struct FaultSpec {
 }
 
 /// Why a fault spec was refused.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
 pub struct FaultError(String);
-
-impl fmt::Display for FaultError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for FaultError {}
 
 fn err(s: impl Into<String>) -> FaultError {
     FaultError(s.into())

@@ -1012,6 +1012,15 @@ impl Playback<'_> {
         }
     }
 
+    /// Notes that the node reads `read` where the tape has `found` (`None`: the call's end).
+    fn unexpected(&mut self, read: &str, found: Option<&Io>) {
+        let what = format!(
+            "the node reads {read} where the recording has {}",
+            found.map_or("the end of the call", |o| o.name())
+        );
+        self.differ(what);
+    }
+
     /// Compares an output with the tape.
     fn expect(&mut self, got: Io) {
         match self.next().cloned() {
@@ -1081,11 +1090,7 @@ impl NodeIo for Playback<'_> {
             },
             Some(Io::RxFramesEnd) => None,
             other => {
-                let what = format!(
-                    "the node reads a CAN frame where the recording has {}",
-                    other.map_or("the end of the call", |o| o.name())
-                );
-                self.differ(what);
+                self.unexpected("a CAN frame", other.as_ref());
                 None
             }
         }
@@ -1107,11 +1112,7 @@ impl NodeIo for Playback<'_> {
             }
             Some(Io::RxDatagramsEnd) => None,
             other => {
-                let what = format!(
-                    "the node reads a datagram where the recording has {}",
-                    other.map_or("the end of the call", |o| o.name())
-                );
-                self.differ(what);
+                self.unexpected("a datagram", other.as_ref());
                 None
             }
         }
@@ -1129,11 +1130,7 @@ impl NodeIo for Playback<'_> {
         match self.next().cloned() {
             Some(Io::Estop(e)) => e,
             other => {
-                let what = format!(
-                    "the node reads the e-stop where the recording has {}",
-                    other.map_or("the end of the call", |o| o.name())
-                );
-                self.differ(what);
+                self.unexpected("the e-stop", other.as_ref());
                 false
             }
         }

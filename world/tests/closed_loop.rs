@@ -11,6 +11,9 @@ use seam_world::linked::NetConfig;
 use seam_world::sim::{run, ChunkSource, Request, Response, SimOptions, SimReport};
 use seam_world::source::{ReferenceChunks, ScriptedChunks, DEFAULT_STEPS};
 
+mod common;
+use common::{quick_timeout_robot, Broken, Silent, Spoil};
+
 fn cfg() -> RobotConfig {
     RobotConfig::bimanual()
 }
@@ -133,20 +136,6 @@ fn same_seed_same_can_log_byte_for_byte() {
     }
 }
 
-/// Answers like the scripted source until `until_us`, then never again.
-struct Silent {
-    inner: ScriptedChunks,
-    until_us: u64,
-}
-
-impl ChunkSource for Silent {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        (req.t_obs_us < self.until_us)
-            .then(|| self.inner.respond(req))
-            .flatten()
-    }
-}
-
 fn ends_at_rest(r: &SimReport) {
     assert_within_limits(r);
     assert!(
@@ -154,6 +143,17 @@ fn ends_at_rest(r: &SimReport) {
         "{}: still moving: {r:#?}",
         r.method
     );
+}
+
+/// The run ended in a state whose name starts with `state`, at rest within limits.
+fn ends_at_rest_in(r: &SimReport, state: &str) {
+    assert!(
+        r.final_state.starts_with(state),
+        "{}: ends in {}, not {state}",
+        r.method,
+        r.final_state
+    );
+    ends_at_rest(r);
 }
 
 #[test]
@@ -165,19 +165,13 @@ fn underrun_stops_and_holds_within_limits() {
     };
     let r = run(&c, &SimOptions::new(Method::Async, 9.0, 5), &mut src).report;
     assert_eq!(r.underruns, 1, "{r:#?}");
-    assert!(
-        r.final_state.starts_with("holding (Underrun)"),
-        "{}",
-        r.final_state
-    );
-    ends_at_rest(&r);
+    ends_at_rest_in(&r, "holding (Underrun)");
 }
 
 #[test]
 fn silent_source_is_an_underrun_not_a_timeout() {
     // The policy host keeps syncing its clock, so the link stays alive: the plan runs out.
-    let mut c = cfg();
-    c.upstream_timeout_ms = 600;
+    let c = quick_timeout_robot();
     let mut src = Silent {
         inner: ScriptedChunks::new(&c, 6),
         until_us: 4_000_000,
@@ -190,27 +184,20 @@ fn silent_source_is_an_underrun_not_a_timeout() {
 #[test]
 fn upstream_timeout_stops_within_limits() {
     // The link goes down at 3 s (the policy host falls silent) and stays down.
-    let mut c = cfg();
-    c.upstream_timeout_ms = 600;
+    let c = quick_timeout_robot();
     let mut src = ScriptedChunks::new(&c, 6);
     let mut o = SimOptions::new(Method::AsyncBlend, 9.0, 6);
     o.link_down = Some((3.0, 100.0));
     let r = run(&c, &o, &mut src).report;
     assert_eq!(r.timeouts, 1, "{r:#?}");
-    assert!(
-        r.final_state.starts_with("holding (UpstreamTimeout)"),
-        "{}",
-        r.final_state
-    );
-    ends_at_rest(&r);
+    ends_at_rest_in(&r, "holding (UpstreamTimeout)");
 }
 
 #[test]
 fn a_link_back_after_the_session_timeout_opens_a_new_session_and_runs_again() {
     // Down from 3 s to 7 s: the controller holds (upstream timeout); the policy, silent
     // for 3 s, closes its session and handshakes again once the link is back.
-    let mut c = cfg();
-    c.upstream_timeout_ms = 600;
+    let c = quick_timeout_robot();
     let mut o = SimOptions::new(Method::AsyncBlend, 14.0, 6);
     o.link_down = Some((3.0, 7.0));
     let before = run(
@@ -246,12 +233,7 @@ fn drive_fault_stops_all_groups_and_latches() {
         o.drive_fault = Some((4.0, 3, fault));
         let r = run(&c, &o, &mut src).report;
         assert_eq!(r.faults, 1, "{fault:?}: {r:#?}");
-        assert!(
-            r.final_state.starts_with("fault (dof 3"),
-            "{fault:?}: {}",
-            r.final_state
-        );
-        ends_at_rest(&r);
+        ends_at_rest_in(&r, "fault (dof 3");
     }
 }
 
@@ -263,12 +245,7 @@ fn estop_stops_immediately_within_limits() {
     o.estop = Some((4.0, 4.5));
     let r = run(&c, &o, &mut src).report;
     assert_eq!(r.estops, 1, "{r:#?}");
-    assert!(
-        r.final_state.starts_with("fault (e-stop)"),
-        "{}",
-        r.final_state
-    );
-    ends_at_rest(&r);
+    ends_at_rest_in(&r, "fault (e-stop)");
 }
 
 /// Chunks chosen by the property test: each frame a random point anywhere within limits
@@ -367,36 +344,20 @@ fn lossy_link_loses_chunks_not_limits() {
     assert_eq!(l.controller_dropped, 0, "loss is not a refusal: {l:#?}");
 }
 
-/// A source whose chunks are broken in every way the link checks: wrong length, NaN, out of
-/// limits. None of them reaches the scheduler, and every one is answered with a Reject.
-struct Broken {
-    inner: ScriptedChunks,
-    n: usize,
-}
-
-impl ChunkSource for Broken {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        let mut r = self.inner.respond(req)?;
-        self.n += 1;
-        match self.n % 4 {
-            1 => {
-                r.frames.pop();
-            }
-            2 => r.frames[7] = f32::NAN,
-            3 => r.frames[3] = 50.0,
-            _ => {}
-        }
-        Some(r)
-    }
-}
-
 #[test]
 fn broken_chunks_are_refused_at_the_link() {
     let c = cfg();
-    let mut src = Broken {
-        inner: ScriptedChunks::new(&c, 14),
-        n: 0,
-    };
+    // Chunks broken in every way the link checks: wrong length, NaN, out of limits. None
+    // of them reaches the scheduler, and every one is answered with a Reject.
+    let mut src = Broken::new(
+        ScriptedChunks::new(&c, 14),
+        4,
+        &[
+            (1, Spoil::Short),
+            (2, Spoil::Set(7, f32::NAN)),
+            (3, Spoil::Set(3, 50.0)),
+        ],
+    );
     let r = run(&c, &SimOptions::new(Method::Async, 10.0, 14), &mut src).report;
     assert_within_limits(&r);
     let l = &r.link;

@@ -10,12 +10,13 @@ use seam_controller::config::RobotConfig;
 use seam_controller::Method;
 use seam_sim_bus::InjectedFault;
 use seam_world::linked::NetConfig;
-use seam_world::sim::{run, Call, ChunkSource, Request, Response, SimOptions};
+use seam_world::sim::{run, Call, SimOptions};
 use seam_world::source::ScriptedChunks;
 use std::cell::Cell;
 
 mod common;
-use common::{allocs, count, Counting};
+use common::counting::{allocs, count, Counting};
+use common::{quick_timeout_robot, Broken, Silent, Spoil};
 
 thread_local! {
     /// Completed calls per kind: Frame, Datagram, Chunk, Tick, Poll.
@@ -43,49 +44,13 @@ fn scope(call: Call, inside: bool) {
     }
 }
 
-/// Every fifth chunk broken in one of the ways the link refuses.
-struct Broken {
-    inner: ScriptedChunks,
-    n: usize,
-}
-
-impl ChunkSource for Broken {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        let mut r = self.inner.respond(req)?;
-        self.n += 1;
-        match self.n % 15 {
-            1 => {
-                r.frames.pop();
-            }
-            6 => r.frames[5] = f32::NAN,
-            11 => r.frames[2] = 99.0,
-            _ => {}
-        }
-        Some(r)
-    }
-}
-
-struct Silent {
-    inner: ScriptedChunks,
-    until_us: u64,
-}
-
-impl ChunkSource for Silent {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        (req.t_obs_us < self.until_us)
-            .then(|| self.inner.respond(req))
-            .flatten()
-    }
-}
-
 #[test]
 fn control_path_allocates_nothing() {
     let mut ticks = 0u64;
     let mut paths = 0;
     let (mut incomplete, mut rejects, mut timeouts, mut reopened) = (0u64, 0u64, 0u64, 0u64);
     for m in Method::ALL {
-        let mut c = RobotConfig::bimanual();
-        c.upstream_timeout_ms = 600;
+        let c = quick_timeout_robot();
         // Normal running, then no chunks (an underrun; `sync` waits instead), then the
         // link goes down (an upstream timeout where still running).
         let mut o = SimOptions::new(m, 40.0, 21);
@@ -119,8 +84,7 @@ fn control_path_allocates_nothing() {
         // A lossy link (incomplete reassemblies), refused chunks (Rejects), then the link
         // goes down for longer than the policy's session timeout: upstream timeout, and a
         // new handshake (keys derived on the control path) once it is back.
-        let mut c = RobotConfig::bimanual();
-        c.upstream_timeout_ms = 600;
+        let c = quick_timeout_robot();
         let mut o = SimOptions::new(m, 12.0, 24);
         o.control_scope = Some(scope);
         o.net = NetConfig {
@@ -128,10 +92,16 @@ fn control_path_allocates_nothing() {
             ..NetConfig::default()
         };
         o.link_down = Some((5.0, 9.0));
-        let mut src = Broken {
-            inner: ScriptedChunks::new(&c, 24),
-            n: 0,
-        };
+        // Every fifth chunk broken, in each of the ways the link refuses in turn.
+        let mut src = Broken::new(
+            ScriptedChunks::new(&c, 24),
+            15,
+            &[
+                (1, Spoil::Short),
+                (6, Spoil::Set(5, f32::NAN)),
+                (11, Spoil::Set(2, 99.0)),
+            ],
+        );
         let r = run(&c, &o, &mut src).report;
         incomplete += r.link.incomplete;
         rejects += u64::from(r.link.rejects_sent);

@@ -11,7 +11,7 @@ use seam_world::source::ScriptedChunks;
 use std::io::Cursor;
 
 mod common;
-use common::{allocs, count, Counting};
+use common::counting::{allocs, count, Counting};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;

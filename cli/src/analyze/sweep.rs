@@ -148,7 +148,8 @@ pub fn horizon_csv(points: &[HorizonPoint]) -> String {
     s
 }
 
-fn methods<'a>(names: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
+/// The distinct `names`, in the order they first appear.
+pub(crate) fn methods<'a>(names: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
     let mut v: Vec<&str> = Vec::new();
     for n in names {
         if !v.contains(&n) {

@@ -1,51 +1,79 @@
-//! The counting global allocator of the tests that prove a path allocates nothing: it
-//! forwards to the system allocator and counts, on the calling thread, the allocations made
-//! while counting is on.
+//! What the world's integration tests share: the counting global allocator of the tests
+//! that prove a path allocates nothing, and chunk sources that misbehave on purpose.
+#![allow(dead_code)]
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
+pub mod counting;
 
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+use seam_controller::config::RobotConfig;
+use seam_world::sim::{ChunkSource, Request, Response};
+use seam_world::source::ScriptedChunks;
+
+/// The default robot with a 600 ms upstream timeout: a silent link stops it soon.
+pub fn quick_timeout_robot() -> RobotConfig {
+    let mut c = RobotConfig::bimanual();
+    c.upstream_timeout_ms = 600;
+    c
 }
 
-/// Turns counting on or off for this thread.
-pub fn count(on: bool) {
-    COUNTING.with(|c| c.set(on));
+/// Answers as `inner` for requests observed before `until_us`, then never again.
+pub struct Silent {
+    /// The source answering until then.
+    pub inner: ScriptedChunks,
+    /// Observation time from which it falls silent, µs.
+    pub until_us: u64,
 }
 
-/// Allocations this thread made while counting.
-pub fn allocs() -> u64 {
-    ALLOCS.with(Cell::get)
-}
-
-fn note() {
-    // `try_with`: the thread-locals may be gone while a thread shuts down.
-    if COUNTING.try_with(Cell::get).unwrap_or(false) {
-        let _ = ALLOCS.try_with(|n| n.set(n.get() + 1));
+impl ChunkSource for Silent {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        (req.t_obs_us < self.until_us)
+            .then(|| self.inner.respond(req))
+            .flatten()
     }
 }
 
-/// Install with `#[global_allocator] static GLOBAL: Counting = Counting;`.
-pub struct Counting;
+/// How [`Broken`] spoils a chunk in one of the ways the link refuses.
+#[derive(Clone, Copy, Debug)]
+pub enum Spoil {
+    /// One value short: the wrong shape.
+    Short,
+    /// Value `.0` (frame-major) set to `.1`: NaN is not finite, a value far beyond every
+    /// joint's range is outside the limits.
+    Set(usize, f32),
+}
 
-// SAFETY: forwards to the system allocator unchanged; only counts.
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
+/// Answers as `inner`, but spoils its `n`-th chunk (counted from 1) as `spoils` says for
+/// `n % period`; chunks at the other remainders go out as they are.
+pub struct Broken {
+    inner: ScriptedChunks,
+    period: usize,
+    spoils: Vec<(usize, Spoil)>,
+    n: usize,
+}
+
+impl Broken {
+    /// `inner`'s chunks, spoiled at the remainders of `spoils`.
+    pub fn new(inner: ScriptedChunks, period: usize, spoils: &[(usize, Spoil)]) -> Self {
+        Broken {
+            inner,
+            period,
+            spoils: spoils.to_vec(),
+            n: 0,
+        }
     }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
+}
+
+impl ChunkSource for Broken {
+    fn respond(&mut self, req: &Request) -> Option<Response> {
+        let mut r = self.inner.respond(req)?;
+        self.n += 1;
+        let at = self.n % self.period;
+        match self.spoils.iter().find(|(k, _)| *k == at) {
+            Some((_, Spoil::Short)) => {
+                r.frames.pop();
+            }
+            Some(&(_, Spoil::Set(i, x))) => r.frames[i] = x,
+            None => {}
+        }
+        Some(r)
     }
 }
