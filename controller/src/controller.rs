@@ -22,7 +22,9 @@ use crate::config::{ConfigError, RobotConfig, MAX_DOF, MAX_GROUPS, MAX_GROUP_DOF
 use crate::drives::{DriveCounters, DriveFault, DriveMaster, MasterSettings, Stage};
 use crate::mit::{MitMaster, MitTarget};
 use crate::safety::{FaultReason, Observations, SafetyState, Supervisor};
-use crate::schedule::{Accepted, ChunkError, ChunkIn, Method, PlanStatus, RequestView, Scheduler};
+use crate::schedule::{
+    Accepted, ChunkError, Method, PlanStatus, RequestView, Scheduler, ValidChunk,
+};
 use core::fmt;
 use heapless::Vec;
 use seam_can_protocol::{Heartbeat, JointScale, Nmt, NmtState, NodeId, SyncFrame};
@@ -30,24 +32,15 @@ use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::{LimiterError, Lookahead, Mode, SizedLimiter, State, Usage};
 
 /// Why a controller could not be made.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum InitError {
     /// The configuration is invalid.
+    #[error("invalid configuration: {0}")]
     Config(ConfigError),
     /// A jerk limiter refused its limits.
+    #[error("jerk limiter: {0}")]
     Limiter(LimiterError),
 }
-
-impl fmt::Display for InitError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            InitError::Config(e) => write!(f, "invalid configuration: {e}"),
-            InitError::Limiter(e) => write!(f, "jerk limiter: {e}"),
-        }
-    }
-}
-
-impl core::error::Error for InitError {}
 
 impl From<ConfigError> for InitError {
     fn from(e: ConfigError) -> Self {
@@ -458,8 +451,9 @@ impl Controller {
         }
     }
 
-    /// Offers a chunk (authenticated and decoded by the link) that arrived at `now`.
-    pub fn on_chunk(&mut self, now: Instant, chunk: &ChunkIn<'_>) -> Result<Accepted, ChunkError> {
+    /// Offers a chunk that arrived at `now`, checked once (by the link's receiver, or
+    /// [`Scheduler::check`]): [`Scheduler::on_chunk`].
+    pub fn on_chunk(&mut self, now: Instant, chunk: &ValidChunk) -> Result<Accepted, ChunkError> {
         let r = self.scheduler.on_chunk(now, chunk);
         if r.is_ok() {
             self.last_upstream = now;

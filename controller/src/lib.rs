@@ -10,11 +10,14 @@
     )
 )]
 
+extern crate alloc;
+
 pub mod align;
 pub mod config;
 pub mod controller;
 pub mod delay;
 pub mod drives;
+pub mod harness;
 pub mod mit;
 pub mod node;
 pub mod ring;
@@ -27,5 +30,5 @@ pub use config::RobotConfig;
 pub use controller::{Controller, InitError, TickInput};
 pub use node::{HalIo, Node, NodeError, NodeIo, Outcome};
 pub use safety::SafetyState;
-pub use schedule::{ChunkIn, Method};
+pub use schedule::{Method, ValidChunk};
 pub use uplink::{Uplink, UplinkConfig};

@@ -99,24 +99,15 @@ pub trait NodeIo {
 }
 
 /// Why a [`Node`] could not be made.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum NodeError {
     /// The controller refused the configuration.
+    #[error("controller: {0}")]
     Controller(InitError),
     /// The uplink refused it.
+    #[error("uplink: {0}")]
     Uplink(SetupError),
 }
-
-impl fmt::Display for NodeError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            NodeError::Controller(e) => write!(f, "controller: {e}"),
-            NodeError::Uplink(e) => write!(f, "uplink: {e}"),
-        }
-    }
-}
-
-impl core::error::Error for NodeError {}
 
 /// What one [`Node::poll`] (or [`Node::servo`]) did.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -293,14 +293,48 @@ mod tests {
         }
     }
 
+    /// A new plan, the drives enabled and at rest.
+    fn new_plan() -> Observations {
+        Observations {
+            new_plan: true,
+            ..obs()
+        }
+    }
+
+    /// The upstream silent past its timeout, the robot moving.
+    fn silent() -> Observations {
+        Observations {
+            upstream_silent: true,
+            at_rest: false,
+            ..obs()
+        }
+    }
+
+    /// Drive `dof` lost its heartbeat, and the fault state that latches.
+    fn heartbeat_lost(dof: u8) -> (Observations, SafetyState) {
+        let fault = DriveFault::HeartbeatLost;
+        let o = Observations {
+            drive_fault: Some((dof, fault)),
+            ..obs()
+        };
+        (o, SafetyState::Fault(FaultReason::Drive { dof, fault }))
+    }
+
     /// A supervisor that has enabled and runs a plan.
     fn running() -> Supervisor {
         let mut s = Supervisor::new();
         s.update(&obs());
-        s.update(&Observations {
-            new_plan: true,
-            ..obs()
-        });
+        s.update(&new_plan());
+        s
+    }
+
+    /// A running supervisor that timed out: stopping for it.
+    fn timed_out() -> Supervisor {
+        let mut s = running();
+        assert_eq!(
+            s.update(&silent()),
+            SafetyState::Stopping(StopReason::UpstreamTimeout)
+        );
         s
     }
 
@@ -309,10 +343,7 @@ mod tests {
         let mut s = Supervisor::new();
         assert_eq!(s.update(&Observations::default()), SafetyState::Enabling);
         assert_eq!(s.update(&obs()), SafetyState::Holding(StopReason::Startup));
-        let run = Observations {
-            new_plan: true,
-            ..obs()
-        };
+        let run = new_plan();
         assert_eq!(s.update(&run), SafetyState::Running);
         let out = Observations {
             plan_exhausted: true,
@@ -335,19 +366,10 @@ mod tests {
             SafetyState::Holding(StopReason::Requested),
             "from startup"
         );
-        let mut s = running();
-        let silent = Observations {
-            upstream_silent: true,
-            at_rest: false,
-            ..obs()
-        };
-        assert_eq!(
-            s.update(&silent),
-            SafetyState::Stopping(StopReason::UpstreamTimeout)
-        );
+        let mut s = timed_out();
         assert!(s.request_stop());
         assert_eq!(
-            s.update(&silent),
+            s.update(&silent()),
             SafetyState::Stopping(StopReason::UpstreamTimeout)
         );
         assert_eq!(
@@ -355,10 +377,7 @@ mod tests {
             SafetyState::Holding(StopReason::UpstreamTimeout)
         );
         assert_eq!(
-            s.update(&Observations {
-                new_plan: true,
-                ..obs()
-            }),
+            s.update(&new_plan()),
             SafetyState::Holding(StopReason::UpstreamTimeout),
             "no chunk runs while the stop stands"
         );
@@ -370,38 +389,16 @@ mod tests {
 
     #[test]
     fn timeout_stops() {
-        let mut s = running();
-        let silent = Observations {
-            upstream_silent: true,
-            at_rest: false,
-            ..obs()
-        };
-        assert_eq!(
-            s.update(&silent),
-            SafetyState::Stopping(StopReason::UpstreamTimeout)
-        );
+        assert_eq!(timed_out().counters().timeouts, 1);
     }
 
     #[test]
     fn faults_latch_until_reset() {
         let mut s = Supervisor::new();
         s.update(&obs());
-        let f = Observations {
-            drive_fault: Some((3, DriveFault::HeartbeatLost)),
-            ..obs()
-        };
-        let want = SafetyState::Fault(FaultReason::Drive {
-            dof: 3,
-            fault: DriveFault::HeartbeatLost,
-        });
+        let (f, want) = heartbeat_lost(3);
         assert_eq!(s.update(&f), want);
-        assert_eq!(
-            s.update(&Observations {
-                new_plan: true,
-                ..obs()
-            }),
-            want
-        );
+        assert_eq!(s.update(&new_plan()), want);
         assert!(s.reset(false));
         assert_eq!(s.state(), SafetyState::Enabling);
     }
@@ -424,10 +421,7 @@ mod tests {
     fn requested_stop_holds_until_resumed() {
         let mut s = Supervisor::new();
         s.update(&obs());
-        let run = Observations {
-            new_plan: true,
-            ..obs()
-        };
+        let run = new_plan();
         let moving = Observations {
             at_rest: false,
             ..obs()
@@ -487,14 +481,7 @@ mod tests {
         assert_eq!(s.state(), SafetyState::Holding(StopReason::Requested));
 
         // Faults and the e-stop still win, and latch.
-        let f = Observations {
-            drive_fault: Some((1, DriveFault::HeartbeatLost)),
-            ..obs()
-        };
-        let want = SafetyState::Fault(FaultReason::Drive {
-            dof: 1,
-            fault: DriveFault::HeartbeatLost,
-        });
+        let (f, want) = heartbeat_lost(1);
         assert_eq!(s.update(&f), want);
         assert!(s.stop_requested());
         assert_eq!(s.update(&obs()), want, "the fault latches");

@@ -38,6 +38,13 @@
 //!
 //! `tests/schedule_pipeline.rs` measures both, and `docs/design.md` ("Requests in flight")
 //! the schemes that were measured and not kept.
+//!
+//! # Chunks in
+//! The scheduler takes a chunk only as a [`ValidChunk`]: checked once, against the robot's
+//! DoF, H and joint position limits with no margin ([`link_config`]), by the uplink's
+//! receiver for a chunk from the link, by [`Scheduler::check`] for any other. It does not
+//! look at the positions again; it refuses a chunk another configuration checked
+//! ([`ChunkError::OtherConfiguration`]). `docs/design.md`, "One check per chunk".
 
 use crate::align::{switch_frame, AlignBounds, AlignError};
 use crate::config::{RobotConfig, MAX_DOF, MAX_H};
@@ -47,6 +54,9 @@ use crate::weights::{Schedule, Weights};
 use core::fmt;
 use seam_hal::{Duration, Instant};
 use seam_limiter::{State, Usage};
+use seam_link_protocol::{Chunk as WireChunk, ConfigError, LinkConfig};
+
+pub use seam_link_protocol::validate::{InvalidChunk, ValidChunk};
 
 /// Slots in the chunk ring.
 pub const RING_SLOTS: usize = 4;
@@ -94,82 +104,61 @@ impl fmt::Display for Pipeline {
     }
 }
 
-/// A chunk as it arrives from the link (already authenticated and decoded).
-#[derive(Clone, Copy, Debug)]
-pub struct ChunkIn<'a> {
-    /// The request it answers.
-    pub request_id: u32,
-    /// Observation time, controller clock.
-    pub t_obs: Instant,
-    /// Frames in it.
-    pub h: usize,
-    /// DoF per frame.
-    pub dof: usize,
-    /// H × DoF positions, frame-major, in joint units.
-    pub frames: &'a [f32],
-    /// The policy sampled it without the committed plan, which it found implausible under
-    /// the new observation (the link's `DIVERGED` flag; see [`Scheduler::on_chunk`]).
-    pub diverged: bool,
+/// The one check a chunk passes before the scheduler takes it: `robot`'s DoF and H, and its
+/// joints' position limits (as `f32`) with no margin. The uplink's receiver checks with it,
+/// and [`Scheduler::check`].
+///
+/// # Errors
+/// [`ConfigError`] if the robot does not fit the link protocol (DoF or H above 32, limits
+/// that are NaN or inverted).
+pub fn link_config(robot: &RobotConfig) -> Result<LinkConfig, ConfigError> {
+    let dof = u8::try_from(robot.dof()).map_err(|_| ConfigError::BadShape)?;
+    let h = u8::try_from(robot.h).map_err(|_| ConfigError::BadShape)?;
+    let mut lower = [0.0f32; MAX_DOF];
+    let mut upper = [0.0f32; MAX_DOF];
+    for (j, (lo, hi)) in robot.joints().zip(lower.iter_mut().zip(upper.iter_mut())) {
+        *lo = j.joint.limits.min as f32;
+        *hi = j.joint.limits.max as f32;
+    }
+    let n = usize::from(dof);
+    LinkConfig::new(dof, h).and_then(|c| {
+        c.with_limits(
+            lower.get(..n).unwrap_or(&[]),
+            upper.get(..n).unwrap_or(&[]),
+            0.0,
+        )
+    })
 }
 
 /// Why a chunk was not executed.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum ChunkError {
-    /// H or DoF differ from the configuration, or the data length does not match them.
-    Shape,
-    /// A value is NaN or infinite.
-    NonFinite {
-        /// The frame.
-        frame: usize,
-        /// The DoF.
-        dof: usize,
-    },
-    /// A value lies beyond the joint's position limits.
-    OutOfLimits {
-        /// The frame.
-        frame: usize,
-        /// The DoF.
-        dof: usize,
-    },
+    /// The check refused it ([`Scheduler::check`]; on the link, the receiver's check): shape
+    /// or values.
+    #[error("{0}")]
+    Invalid(InvalidChunk),
+    /// A configuration other than this scheduler's checked it (another robot, other
+    /// limits, a margin): its positions were never checked against this robot's limits.
+    #[error("chunk checked against another configuration")]
+    OtherConfiguration,
     /// No request with this id is in flight (never sent, answered already, or given up).
+    #[error("no such request in flight")]
     UnknownRequest,
     /// The chunk's t_obs is not its request's: it answers no request in flight (told
     /// upstream as [`UnknownRequest`](ChunkError::UnknownRequest)); the request stays in
     /// flight.
+    #[error("t_obs differs from its request's: answers no request in flight")]
     ObservationMismatch,
     /// Not executed because the plan in force supersedes it: an older observation than the
     /// plan in force (a late chunk overtaken by a newer one), or, with
     /// [`Pipeline::Conditioned`], a chunk conditioned on a plan no longer in force while one
     /// conditioned on the plan in force is on its way.
+    #[error("older than the plan in force")]
     Superseded,
     /// The timing does not align (stale or from the future).
+    #[error("{0}")]
     Align(AlignError),
 }
-
-impl fmt::Display for ChunkError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ChunkError::Shape => f.write_str("chunk shape differs from the configuration"),
-            ChunkError::NonFinite { frame, dof } => {
-                write!(f, "non-finite value at frame {frame}, dof {dof}")
-            }
-            ChunkError::OutOfLimits { frame, dof } => {
-                write!(
-                    f,
-                    "value beyond position limits at frame {frame}, dof {dof}"
-                )
-            }
-            ChunkError::UnknownRequest => f.write_str("no such request in flight"),
-            ChunkError::ObservationMismatch => {
-                f.write_str("t_obs differs from its request's: answers no request in flight")
-            }
-            ChunkError::Superseded => f.write_str("older than the plan in force"),
-            ChunkError::Align(e) => fmt::Display::fmt(e, f),
-        }
-    }
-}
-
-impl core::error::Error for ChunkError {}
 
 /// What became of an accepted chunk.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -194,7 +183,9 @@ pub struct ScheduleCounters {
     /// Chunks not executed because they were conditioned on a plan no longer in force while
     /// one conditioned on the plan in force was expected ([`Pipeline::Conditioned`]).
     pub skipped: u32,
-    /// Chunks refused for shape, values, timing in the future or unknown request.
+    /// Chunks refused: timing in the future, unknown request, or checked against another
+    /// configuration (shape and values are the check's: a chunk it refuses is never
+    /// offered).
     pub rejected: u32,
     /// Requests dropped from the in-flight table unanswered.
     pub lost_requests: u32,
@@ -266,8 +257,9 @@ pub struct Scheduler {
     in_flight: InFlightTable<MAX_IN_FLIGHT>,
     bounds: AlignBounds,
     dof: usize,
-    min: [f32; MAX_DOF],
-    max: [f32; MAX_DOF],
+    /// The check a chunk must have passed ([`link_config`]); `None` if the robot does not
+    /// fit it, and then every chunk is refused.
+    check: Option<LinkConfig>,
     next_id: u32,
     next_request: Option<Instant>,
     /// `sync`: set while its request is in flight.
@@ -300,14 +292,6 @@ impl Scheduler {
     #[must_use]
     pub fn with_pipeline(config: &RobotConfig, method: Method, pipeline: Pipeline) -> Scheduler {
         let (h, s, d_est) = (config.h, config.s, config.d_est);
-        let mut min = [0.0f32; MAX_DOF];
-        let mut max = [0.0f32; MAX_DOF];
-        for j in config.joints() {
-            if let (Some(lo), Some(hi)) = (min.get_mut(j.index), max.get_mut(j.index)) {
-                *lo = j.joint.limits.min as f32;
-                *hi = j.joint.limits.max as f32;
-            }
-        }
         let frame = Duration::from_micros(config.frame_period_us() as i64);
         Scheduler {
             method,
@@ -333,8 +317,7 @@ impl Scheduler {
                 future_tolerance: Duration::from_millis(i64::from(config.future_tolerance_ms)),
             },
             dof: config.dof(),
-            min,
-            max,
+            check: link_config(config).ok(),
             next_id: 1,
             next_request: None,
             sync_pending: false,
@@ -639,41 +622,67 @@ impl Scheduler {
         })
     }
 
-    fn validate(&self, c: &ChunkIn<'_>) -> Result<(), ChunkError> {
-        if c.h != self.bounds.h || c.dof != self.dof || c.frames.len() != c.h * c.dof {
-            return Err(ChunkError::Shape);
+    /// The one check ([`link_config`]: the robot's DoF, H and position limits, no margin)
+    /// of a chunk that does not come from the link (on the link the receiver makes the
+    /// [`ValidChunk`]). Counts nothing: a refused chunk was never offered.
+    ///
+    /// # Errors
+    /// [`ChunkError::Invalid`] (or, for a robot that does not fit the link protocol,
+    /// [`ChunkError::OtherConfiguration`]).
+    pub fn check(&self, chunk: WireChunk) -> Result<ValidChunk, ChunkError> {
+        match &self.check {
+            Some(c) => c.check_chunk(chunk).map_err(ChunkError::Invalid),
+            None => Err(ChunkError::OtherConfiguration),
         }
-        for (frame, row) in c.frames.chunks_exact(c.dof).enumerate() {
-            for (dof, v) in row.iter().enumerate() {
-                if !v.is_finite() {
-                    return Err(ChunkError::NonFinite { frame, dof });
-                }
-                let lo = self.min.get(dof).copied().unwrap_or(0.0);
-                let hi = self.max.get(dof).copied().unwrap_or(0.0);
-                if *v < lo || *v > hi {
-                    return Err(ChunkError::OutOfLimits { frame, dof });
-                }
-            }
-        }
-        Ok(())
+    }
+
+    /// [`Scheduler::check`] of a chunk of this robot's shape made of its parts: the answer
+    /// to request `request_id` observed at `t_obs`, H × DoF positions frame-major.
+    ///
+    /// # Errors
+    /// As [`Scheduler::check`]; more positions than a chunk carries are a wrong shape.
+    pub fn check_frames(
+        &self,
+        request_id: u32,
+        t_obs: Instant,
+        frames: &[f32],
+        diverged: bool,
+    ) -> Result<ValidChunk, ChunkError> {
+        let shape = ChunkError::Invalid(InvalidChunk::WrongShape);
+        let chunk = WireChunk {
+            request_id,
+            t_obs_us: t_obs.as_micros(),
+            dof: u8::try_from(self.dof).map_err(|_| shape)?,
+            h: u8::try_from(self.bounds.h).map_err(|_| shape)?,
+            flags: if diverged { WireChunk::DIVERGED } else { 0 },
+            frames: heapless::Vec::from_slice(frames).map_err(|_| shape)?,
+        };
+        self.check(chunk)
     }
 
     /// Offers a chunk that arrived at `now`. On success it is the plan from now on.
     ///
-    /// A diverged chunk ([`ChunkIn::diverged`]) is switched in at its aligned frame like any
-    /// other, and never skipped for one conditioned on the plan in force (that plan is what
-    /// the policy found obsolete); its switch is counted as a divergence seam, and from it
-    /// until a chunk observed since is executed unmarked, requests commit only the delay
+    /// The chunk's positions are not looked at: its [`ValidChunk`] says they passed the
+    /// check of this scheduler's configuration ([`link_config`]); one checked against
+    /// another is refused ([`ChunkError::OtherConfiguration`]).
+    ///
+    /// A diverged chunk ([`ValidChunk::diverged`]) is switched in at its aligned frame like
+    /// any other, and never skipped for one conditioned on the plan in force (that plan is
+    /// what the policy found obsolete); its switch is counted as a divergence seam, and from
+    /// it until a chunk observed since is executed unmarked, requests commit only the delay
     /// region of the plan ([`Scheduler::recovering`]).
-    pub fn on_chunk(&mut self, now: Instant, c: &ChunkIn<'_>) -> Result<Accepted, ChunkError> {
+    pub fn on_chunk(&mut self, now: Instant, c: &ValidChunk) -> Result<Accepted, ChunkError> {
         self.counters.received = self.counters.received.saturating_add(1);
         match self.accept(now, c) {
             Ok(a) => {
                 self.counters.executed = self.counters.executed.saturating_add(1);
-                if c.diverged {
+                if c.diverged() {
                     self.counters.diverged = self.counters.diverged.saturating_add(1);
                     self.recovering_since = Some(now);
-                } else if self.recovering_since.is_some_and(|t| c.t_obs >= t) {
+                } else if self
+                    .recovering_since
+                    .is_some_and(|t| Instant::from_micros(c.t_obs_us()) >= t)
+                {
                     self.recovering_since = None;
                 }
                 Ok(a)
@@ -695,28 +704,31 @@ impl Scheduler {
         }
     }
 
-    fn accept(&mut self, now: Instant, c: &ChunkIn<'_>) -> Result<Accepted, Refusal> {
-        self.validate(c)?;
-        // Shape, values and a future t_obs are checked before the request is consumed, so a
-        // broken chunk cannot cancel a genuine request; a stale answer does consume it.
-        let k = switch_frame(c.t_obs, now, &self.bounds);
+    fn accept(&mut self, now: Instant, c: &ValidChunk) -> Result<Accepted, Refusal> {
+        if !self.check.as_ref().is_some_and(|k| c.checked_by(k)) {
+            return Err(ChunkError::OtherConfiguration.into());
+        }
+        let (request_id, t_obs) = (c.request_id(), Instant::from_micros(c.t_obs_us()));
+        // The check and a future t_obs come before the request is consumed, so a broken
+        // chunk cannot cancel a genuine request; a stale answer does consume it.
+        let k = switch_frame(t_obs, now, &self.bounds);
         if let Err(e @ AlignError::Future { .. }) = k {
             return Err(ChunkError::Align(e).into());
         }
-        match self.in_flight.get(c.request_id) {
+        match self.in_flight.get(request_id) {
             None => return Err(ChunkError::UnknownRequest.into()),
-            Some(r) if r.t_obs != c.t_obs => return Err(ChunkError::ObservationMismatch.into()),
+            Some(r) if r.t_obs != t_obs => return Err(ChunkError::ObservationMismatch.into()),
             Some(_) => {}
         }
-        let _ = self.in_flight.take(c.request_id);
-        let base = match self.pending.iter().position(|p| p.id == c.request_id) {
+        let _ = self.in_flight.take(request_id);
+        let base = match self.pending.iter().position(|p| p.id == request_id) {
             Some(i) => Some(self.pending.remove(i).base),
             None => None,
         };
         if self.method == Method::Sync {
             self.sync_pending = false;
         }
-        let delay_frames = (now - c.t_obs).as_micros() as f64 / self.frame_us() as f64;
+        let delay_frames = (now - t_obs).as_micros() as f64 / self.frame_us() as f64;
         if delay_frames.is_finite() && delay_frames >= 0.0 && self.delay.record(delay_frames as f32)
         {
             let d = self.delay.d_est();
@@ -727,12 +739,12 @@ impl Scheduler {
         }
         let k = k.map_err(ChunkError::Align)?;
         if let Some(active) = self.ring.active() {
-            if self.method.is_aligned() && c.t_obs <= active.t_obs {
+            if self.method.is_aligned() && t_obs <= active.t_obs {
                 return Err(ChunkError::Superseded.into());
             }
             if self.pipeline == Pipeline::Conditioned
                 && self.upstream.is_some()
-                && !c.diverged
+                && !c.diverged()
                 && base.is_some_and(|b| b != active.request_id)
                 && self.conditioned_expected(now, active)
             {
@@ -743,16 +755,17 @@ impl Scheduler {
         let blend = self.blend;
         let frame_us = self.frame_us();
         let (staging, active) = self.ring.staging_and_active();
+        let shape = ChunkError::Invalid(InvalidChunk::WrongShape);
         let Some(slot) = staging else {
-            return Err(ChunkError::Shape.into());
+            return Err(shape.into());
         };
-        if !slot.fill(c.h, c.dof, c.frames) {
-            return Err(ChunkError::Shape.into());
+        if !slot.fill(c.h(), c.dof(), c.frames()) {
+            return Err(shape.into());
         }
-        slot.request_id = c.request_id;
-        slot.t_obs = c.t_obs;
+        slot.request_id = request_id;
+        slot.t_obs = t_obs;
         slot.arrival = now;
-        slot.t0 = if method.is_aligned() { c.t_obs } else { now };
+        slot.t0 = if method.is_aligned() { t_obs } else { now };
         if method == Method::AsyncBlend {
             if let Some(old) = active {
                 blend_into(slot, old, &blend, frame_us);
@@ -814,10 +827,41 @@ mod tests {
         (0..h * dof).map(|_| value).collect()
     }
 
+    /// Every DoF of frame j at 0.01·j.
+    fn ramp(dof: usize, h: usize) -> heapless::Vec<f32, { MAX_H * MAX_DOF }> {
+        (0..h * dof).map(|i| (i / dof) as f32 * 0.01).collect()
+    }
+
     fn request(s: &mut Scheduler, now: Instant) -> (u32, Instant) {
         s.poll(now, true);
         let r = s.take_request().expect("request due");
         (r.id, r.t_obs)
+    }
+
+    /// Offers `f` at `at` as the answer to request `id` observed at `t_obs`, checked as
+    /// every chunk is ([`Scheduler::check_frames`]).
+    fn offer_at(
+        s: &mut Scheduler,
+        at: Instant,
+        (id, t_obs): (u32, Instant),
+        f: &[f32],
+        diverged: bool,
+    ) -> Result<Accepted, ChunkError> {
+        let chunk = s
+            .check_frames(id, t_obs, f, diverged)
+            .expect("a valid chunk");
+        s.on_chunk(at, &chunk)
+    }
+
+    /// [`offer_at`] at `at_ms`, unmarked.
+    fn offer(
+        s: &mut Scheduler,
+        at_ms: u64,
+        id: u32,
+        t_obs: Instant,
+        f: &[f32],
+    ) -> Result<Accepted, ChunkError> {
+        offer_at(s, Instant::from_millis(at_ms), (id, t_obs), f, false)
     }
 
     #[test]
@@ -826,18 +870,10 @@ mod tests {
         for d in (c.d_est - 3)..=(c.d_est + 6) {
             let mut s = Scheduler::new(&c, Method::Async);
             let t0 = Instant::from_millis(1_000);
-            let (id, t_obs) = request(&mut s, t0);
+            let r = request(&mut s, t0);
             let f = frames(0.1, c.dof(), c.h);
-            let arr = t_obs + Duration::from_millis(100 * d as i64);
-            let chunk = ChunkIn {
-                request_id: id,
-                t_obs,
-                h: c.h,
-                dof: c.dof(),
-                frames: &f,
-                diverged: false,
-            };
-            let a = s.on_chunk(arr, &chunk).unwrap();
+            let arr = r.1 + Duration::from_millis(100 * d as i64);
+            let a = offer_at(&mut s, arr, r, &f, false).unwrap();
             assert!((a.k - d as f64).abs() < 1e-9, "d = {d}: k = {}", a.k);
         }
     }
@@ -849,29 +885,20 @@ mod tests {
     fn a_diverged_chunk_switches_and_shortens_the_committed_plan() {
         let c = cfg();
         let mut s = Scheduler::new(&c, Method::Train);
-        let dof = c.dof();
-        let f = frames(0.1, dof, c.h);
-        let chunk = |id, t_obs, diverged| ChunkIn {
-            request_id: id,
-            t_obs,
-            h: c.h,
-            dof,
-            frames: &f,
-            diverged,
-        };
+        let f = frames(0.1, c.dof(), c.h);
         let ms = Instant::from_millis;
-        let (id0, t0) = request(&mut s, ms(0));
-        assert!(s.on_chunk(ms(800), &chunk(id0, t0, false)).is_ok());
+        let r0 = request(&mut s, ms(0));
+        assert!(offer_at(&mut s, ms(800), r0, &f, false).is_ok());
         // Two requests committed to chunk 0; the first goes out before the second is answered.
-        let (id1, t1) = request(&mut s, ms(800));
+        let r1 = request(&mut s, ms(800));
         let full = s.plan_frames;
         assert!(full > c.d_est);
-        let (id2, t2) = request(&mut s, ms(1_200));
-        assert!(s.on_chunk(ms(1_600), &chunk(id1, t1, false)).is_ok());
+        let r2 = request(&mut s, ms(1_200));
+        assert!(offer_at(&mut s, ms(1_600), r1, &f, false).is_ok());
         // Chunk 2 answers a plan no longer in force; a request committed to chunk 1 is due
         // in time, so unmarked it would be skipped. Marked diverged it is executed.
-        let (id3, t3) = request(&mut s, ms(1_600));
-        let a = s.on_chunk(ms(2_000), &chunk(id2, t2, true)).unwrap();
+        let r3 = request(&mut s, ms(1_600));
+        let a = offer_at(&mut s, ms(2_000), r2, &f, true).unwrap();
         assert!((a.k - 8.0).abs() < 1e-9);
         assert_eq!(s.counters().diverged, 1);
         assert_eq!(s.counters().skipped, 0);
@@ -885,12 +912,12 @@ mod tests {
         assert_eq!(r.plan_frames, d.min(full));
         assert!(r.weights[..d].iter().all(|w| *w == 1.0));
         assert!(r.weights[d..].iter().all(|w| *w == 0.0));
-        let (id4, t4) = (r.id, r.t_obs);
+        let r4 = (r.id, r.t_obs);
         // Chunk 3 was observed before the switch: recovery goes on.
-        let _ = s.on_chunk(ms(2_400), &chunk(id3, t3, false));
+        let _ = offer_at(&mut s, ms(2_400), r3, &f, false);
         assert!(s.recovering());
         // Chunk 4, observed after it, ends it: the plan is committed whole again.
-        assert!(s.on_chunk(ms(2_800), &chunk(id4, t4, false)).is_ok());
+        assert!(offer_at(&mut s, ms(2_800), r4, &f, false).is_ok());
         assert!(!s.recovering());
         s.poll(ms(2_800), true);
         assert_eq!(s.take_request().unwrap().plan_frames, full);
@@ -943,51 +970,59 @@ mod tests {
         let (id, t_obs) = request(&mut s, Instant::from_millis(0));
         let arr = Instant::from_millis(800);
         let mut f = frames(0.0, c.dof(), c.h);
-        let offer = |s: &mut Scheduler, f: &[f32], id: u32, t_obs: Instant, h: usize| {
-            s.on_chunk(
-                arr,
-                &ChunkIn {
-                    request_id: id,
-                    t_obs,
-                    h,
-                    dof: c.dof(),
-                    frames: f,
-                    diverged: false,
-                },
-            )
-        };
+        // The check refuses shape and values; nothing was offered, nothing counted.
+        let invalid = |e| Err(ChunkError::Invalid(e));
+        let short = &f[..f.len() - c.dof()];
         assert_eq!(
-            offer(&mut s, &f, id, t_obs, c.h - 1),
-            Err(ChunkError::Shape)
+            s.check_frames(id, t_obs, short, false),
+            invalid(InvalidChunk::WrongShape)
         );
         f[5] = f32::NAN;
+        f[30] = 100.0;
         assert_eq!(
-            offer(&mut s, &f, id, t_obs, c.h),
-            Err(ChunkError::NonFinite { frame: 0, dof: 5 })
-        );
-        f[5] = 100.0;
-        assert_eq!(
-            offer(&mut s, &f, id, t_obs, c.h),
-            Err(ChunkError::OutOfLimits { frame: 0, dof: 5 })
+            s.check_frames(id, t_obs, &f, false),
+            invalid(InvalidChunk::NonFinite { frame: 0, dof: 5 })
         );
         f[5] = 0.0;
         assert_eq!(
-            offer(&mut s, &f, id + 7, t_obs, c.h),
+            s.check_frames(id, t_obs, &f, false),
+            invalid(InvalidChunk::OutOfLimits { frame: 1, dof: 10 })
+        );
+        f[30] = 0.0;
+        assert_eq!(s.counters().received, 0);
+        // A chunk another configuration checked (here: the robot's limits with a margin)
+        // is refused as such, without consuming the request.
+        let margin = link_config(&c).and_then(|k| {
+            let lo: heapless::Vec<f32, MAX_DOF> =
+                c.joints().map(|j| j.joint.limits.min as f32).collect();
+            let hi: heapless::Vec<f32, MAX_DOF> =
+                c.joints().map(|j| j.joint.limits.max as f32).collect();
+            k.with_limits(&lo, &hi, 0.1)
+        });
+        let foreign = margin
+            .unwrap()
+            .check_chunk(s.check_frames(id, t_obs, &f, false).unwrap().into_chunk())
+            .unwrap();
+        assert_eq!(
+            s.on_chunk(arr, &foreign),
+            Err(ChunkError::OtherConfiguration)
+        );
+        let offer =
+            |s: &mut Scheduler, id: u32, t_obs: Instant| offer_at(s, arr, (id, t_obs), &f, false);
+        assert_eq!(
+            offer(&mut s, id + 7, t_obs),
             Err(ChunkError::UnknownRequest)
         );
         assert!(matches!(
-            offer(&mut s, &f, id, Instant::from_millis(900), c.h),
+            offer(&mut s, id, Instant::from_millis(900)),
             Err(ChunkError::Align(AlignError::Future { .. }))
         ));
         // None of that consumed the request: the genuine chunk is still executed.
-        assert_eq!(offer(&mut s, &f, id, t_obs, c.h).map(|a| a.k), Ok(8.0));
+        assert_eq!(offer(&mut s, id, t_obs).map(|a| a.k), Ok(8.0));
         // A replay of it is unknown now.
-        assert_eq!(
-            offer(&mut s, &f, id, t_obs, c.h),
-            Err(ChunkError::UnknownRequest)
-        );
+        assert_eq!(offer(&mut s, id, t_obs), Err(ChunkError::UnknownRequest));
         let n = s.counters();
-        assert_eq!((n.received, n.executed, n.rejected, n.stale), (7, 1, 6, 0));
+        assert_eq!((n.received, n.executed, n.rejected, n.stale), (5, 1, 4, 0));
     }
 
     #[test]
@@ -997,24 +1032,14 @@ mod tests {
         let (id0, t0) = request(&mut s, Instant::from_millis(0));
         let (id1, t1) = request(&mut s, Instant::from_millis(400));
         let f = frames(0.0, c.dof(), c.h);
-        let chunk = |id, t_obs| ChunkIn {
-            request_id: id,
-            t_obs,
-            h: c.h,
-            dof: c.dof(),
-            frames: &f,
-            diverged: false,
-        };
-        assert!(s
-            .on_chunk(Instant::from_millis(1_200), &chunk(id1, t1))
-            .is_ok());
+        assert!(offer(&mut s, 1_200, id1, t1, &f).is_ok());
         assert_eq!(
-            s.on_chunk(Instant::from_millis(1_300), &chunk(id0, t0)),
+            offer(&mut s, 1_300, id0, t0, &f),
             Err(ChunkError::Superseded)
         );
-        let (id2, t2) = request(&mut s, Instant::from_millis(1_300));
+        let r2 = request(&mut s, Instant::from_millis(1_300));
         assert!(matches!(
-            s.on_chunk(t2 + Duration::from_millis(2_000), &chunk(id2, t2)),
+            offer_at(&mut s, r2.1 + Duration::from_millis(2_000), r2, &f, false),
             Err(ChunkError::Align(AlignError::Stale { .. }))
         ));
         assert_eq!(s.counters().stale, 2);
@@ -1027,27 +1052,9 @@ mod tests {
         let mut s = Scheduler::new(&c, Method::AsyncBlend);
         let dof = c.dof();
         let (id0, t0) = request(&mut s, Instant::from_millis(0));
-        let zeros = frames(0.0, dof, c.h);
-        let ch = ChunkIn {
-            request_id: id0,
-            t_obs: t0,
-            h: c.h,
-            dof,
-            frames: &zeros,
-            diverged: false,
-        };
-        s.on_chunk(Instant::from_millis(800), &ch).unwrap();
+        offer(&mut s, 800, id0, t0, &frames(0.0, dof, c.h)).unwrap();
         let (id1, t1) = request(&mut s, Instant::from_millis(1_200));
-        let ones = frames(0.4, dof, c.h);
-        let ch = ChunkIn {
-            request_id: id1,
-            t_obs: t1,
-            h: c.h,
-            dof,
-            frames: &ones,
-            diverged: false,
-        };
-        s.on_chunk(Instant::from_millis(2_000), &ch).unwrap();
+        offer(&mut s, 2_000, id1, t1, &frames(0.4, dof, c.h)).unwrap();
         let plan = s.plan().unwrap();
         let w = s.blend_weights();
         // Old plan is 0 where it reaches (new frames 0..=11, old frames 12..=23): new = 1 − w.
@@ -1066,18 +1073,9 @@ mod tests {
         let (id, t_obs) = request(&mut s, Instant::from_millis(0));
         s.poll(Instant::from_millis(10), true);
         assert!(s.take_request().is_none(), "one request at a time");
-        let ramp: heapless::Vec<f32, { MAX_H * MAX_DOF }> =
-            (0..c.h * dof).map(|i| (i / dof) as f32 * 0.01).collect();
+        let ramp = ramp(dof, c.h);
         let arr = Instant::from_millis(900);
-        let ch = ChunkIn {
-            request_id: id,
-            t_obs,
-            h: c.h,
-            dof,
-            frames: &ramp,
-            diverged: false,
-        };
-        assert_eq!(s.on_chunk(arr, &ch).unwrap().k, 0.0);
+        assert_eq!(offer(&mut s, 900, id, t_obs, &ramp).unwrap().k, 0.0);
         let mut out = [0.0; MAX_DOF];
         assert_eq!(s.reference(arr, &[], &mut out), PlanStatus::Active);
         assert!(out[0].abs() < 1e-6);
@@ -1086,27 +1084,6 @@ mod tests {
         assert!((out[0] - 0.04).abs() < 1e-6, "holds frame s = 4");
         s.poll(late, true);
         assert!(s.take_request().is_some());
-    }
-
-    fn offer(
-        s: &mut Scheduler,
-        at_ms: u64,
-        id: u32,
-        t_obs: Instant,
-        f: &[f32],
-    ) -> Result<Accepted, ChunkError> {
-        let c = cfg();
-        s.on_chunk(
-            Instant::from_millis(at_ms),
-            &ChunkIn {
-                request_id: id,
-                t_obs,
-                h: c.h,
-                dof: c.dof(),
-                frames: f,
-                diverged: false,
-            },
-        )
     }
 
     #[test]
@@ -1177,17 +1154,8 @@ mod tests {
         let dof = c.dof();
         let mut s = Scheduler::new(&c, Method::Train);
         let (id, t_obs) = request(&mut s, Instant::from_millis(0));
-        let ramp: heapless::Vec<f32, { MAX_H * MAX_DOF }> =
-            (0..c.h * dof).map(|i| (i / dof) as f32 * 0.01).collect();
-        let ch = ChunkIn {
-            request_id: id,
-            t_obs,
-            h: c.h,
-            dof,
-            frames: &ramp,
-            diverged: false,
-        };
-        s.on_chunk(Instant::from_millis(800), &ch).unwrap();
+        let ramp = ramp(dof, c.h);
+        offer(&mut s, 800, id, t_obs, &ramp).unwrap();
         s.poll(Instant::from_millis(1_200), true);
         let r = s.take_request().unwrap();
         assert_eq!(r.method, Method::Train);

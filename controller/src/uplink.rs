@@ -6,7 +6,7 @@
 //!                 │ Hello            ──► the controller's Hello: a session offered (or refused)
 //!                 │ first datagram under an offered key ──► that session is open
 //!                 │ TimeSyncRequest  ──► TimeSyncReply (t2 = t3 = controller time)
-//!                 │ Chunk            ──► Controller::on_chunk ──► Reject if refused
+//!                 │ ValidChunk       ──► Controller::on_chunk ──► Reject if refused
 //!                 │ any refusal      ──► counted; Reject if in the session (rate-limited)
 //! poll ──► Controller::take_request ──► InferenceRequest (fragmented) ; Status every period
 //! ```
@@ -27,19 +27,19 @@ use rand_chacha::rand_core::{RngCore, SeedableRng};
 use rand_chacha::ChaCha20Rng;
 use seam_hal::{CryptoRng, Duration, Instant};
 use seam_link_protocol::header::Kind;
+use seam_link_protocol::receiver::Checked;
 use seam_link_protocol::session::{hello_key, Answer, Responder, Role};
 use seam_link_protocol::{
-    datagrams, Chunk, DecodeError, EncodeError, Hello, InferenceRequest, Key, LinkConfig,
-    LinkCounters, Message, Receiver, Reject, RejectReason, RunState, Sender, Status,
-    StatusCounters, Telemetry, TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, NO_SESSION,
-    REJECT_REASONS, VERSION,
+    datagrams, DecodeError, EncodeError, Hello, InferenceRequest, Key, LinkCounters, Message,
+    Receiver, Reject, RejectReason, RunState, Sender, Status, StatusCounters, Telemetry,
+    TimeSyncReply, MAX_DATAGRAM, MAX_FRAGMENTS, NO_SESSION, REJECT_REASONS, VERSION,
 };
 
 use crate::align::AlignError;
-use crate::config::{RobotConfig, MAX_DOF};
+use crate::config::RobotConfig;
 use crate::controller::Controller;
 use crate::safety::{FaultReason, SafetyState};
-use crate::schedule::{Accepted, ChunkError, ChunkIn};
+use crate::schedule::{link_config, Accepted, ChunkError, ValidChunk};
 
 /// Bytes of the transmit buffer: the largest message, fragmented.
 pub const TX_BUFFER: usize = MAX_FRAGMENTS * MAX_DATAGRAM;
@@ -69,24 +69,15 @@ impl Default for UplinkConfig {
 }
 
 /// Why an [`Uplink`] could not be made.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum SetupError {
     /// The robot's DoF, H or position limits do not fit the link protocol.
+    #[error("link configuration: {0}")]
     Link(seam_link_protocol::ConfigError),
     /// The frame or servo period, or s, does not fit its field in [`Hello`].
+    #[error("frame period, servo period or s out of range")]
     Timing,
 }
-
-impl fmt::Display for SetupError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            SetupError::Link(e) => write!(f, "link configuration: {e}"),
-            SetupError::Timing => f.write_str("frame period, servo period or s out of range"),
-        }
-    }
-}
-
-impl core::error::Error for SetupError {}
 
 /// Where a datagram the uplink sends goes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -161,8 +152,8 @@ pub struct UplinkCounters {
     pub time_syncs: u32,
     /// Chunk messages delivered by the link (accepted or refused by the scheduler).
     pub chunks: u32,
-    /// Chunk messages the link refused for their shape or values (never offered to the
-    /// scheduler).
+    /// Chunk messages the link refused for their shape or values, the one check of a chunk
+    /// (never offered to the scheduler).
     pub chunks_invalid: u32,
     /// Status messages received.
     pub statuses_received: u32,
@@ -222,9 +213,8 @@ impl fmt::Debug for Uplink {
 #[must_use]
 pub const fn chunk_reason(e: &ChunkError) -> RejectReason {
     match e {
-        ChunkError::Shape => RejectReason::WrongShape,
-        ChunkError::NonFinite { .. } => RejectReason::NonFinite,
-        ChunkError::OutOfLimits { .. } => RejectReason::OutOfLimits,
+        ChunkError::Invalid(e) => e.error().reason(),
+        ChunkError::OtherConfiguration => RejectReason::WrongShape,
         ChunkError::UnknownRequest | ChunkError::ObservationMismatch => {
             RejectReason::UnknownRequest
         }
@@ -284,7 +274,8 @@ impl Uplink {
     /// An uplink for `robot` on the link key `key`, drawing its handshake nonces from a
     /// generator seeded once from `entropy` (the board's hardware random number generator;
     /// `getrandom` on Linux). Chunks are checked against the robot's DoF, H and per-joint
-    /// position limits (no margin: the scheduler's bounds).
+    /// position limits, no margin ([`link_config`]): the one check, whose [`ValidChunk`]
+    /// the scheduler takes as it is.
     ///
     /// # Errors
     /// [`SetupError`] if the robot does not fit the protocol.
@@ -299,22 +290,7 @@ impl Uplink {
         let h = u8::try_from(robot.h)
             .map_err(|_| SetupError::Link(seam_link_protocol::ConfigError::BadShape))?;
         let s = u8::try_from(robot.s).map_err(|_| SetupError::Timing)?;
-        let mut lower = [0.0f32; MAX_DOF];
-        let mut upper = [0.0f32; MAX_DOF];
-        for (j, (lo, hi)) in robot.joints().zip(lower.iter_mut().zip(upper.iter_mut())) {
-            *lo = j.joint.limits.min as f32;
-            *hi = j.joint.limits.max as f32;
-        }
-        let n = usize::from(dof);
-        let link = LinkConfig::new(dof, h)
-            .and_then(|c| {
-                c.with_limits(
-                    lower.get(..n).unwrap_or(&[]),
-                    upper.get(..n).unwrap_or(&[]),
-                    0.0,
-                )
-            })
-            .map_err(SetupError::Link)?;
+        let link = link_config(robot).map_err(SetupError::Link)?;
         let frame_period_us =
             u32::try_from(robot.frame_period_us()).map_err(|_| SetupError::Timing)?;
         let servo_period_us =
@@ -429,7 +405,7 @@ impl Uplink {
         ctl: &mut Controller,
         tx: &mut dyn FnMut(To, &[u8]),
     ) -> Result<Event, Dropped> {
-        let result = self.receiver.receive(now, datagram);
+        let result = self.receiver.receive_checked(now, datagram);
         if let Some(slot) = self.receiver.opened() {
             if let Some(keys) = self.responder.take_up(slot) {
                 // Counters restart with every session: its key is new.
@@ -444,11 +420,16 @@ impl Uplink {
                 Ok(Event::Fragment)
             }
             Ok(Some(rx)) => {
-                if rx.header.kind != Kind::Hello {
+                let header = *rx.header();
+                if header.kind != Kind::Hello {
                     ctl.on_upstream_alive(now);
                 }
-                let counter = rx.header.counter;
-                self.handle(now, counter, &rx.message, ctl, tx)
+                match rx {
+                    Checked::Chunk { chunk, .. } => {
+                        self.on_chunk(now, header.counter, &chunk, ctl, tx)
+                    }
+                    Checked::Message(m) => self.handle(now, &m.message, tx),
+                }
             }
             Err(e) => {
                 let fresh = is_fresh(e) && kind != Some(Kind::Hello);
@@ -547,12 +528,11 @@ impl Uplink {
         ok
     }
 
+    /// Handles an authenticated message other than a chunk.
     fn handle(
         &mut self,
         now: Instant,
-        counter: u64,
         msg: &Message,
-        ctl: &mut Controller,
         tx: &mut dyn FnMut(To, &[u8]),
     ) -> Result<Event, Dropped> {
         match msg {
@@ -568,13 +548,6 @@ impl Uplink {
                 self.emit(&reply, To::Source, tx);
                 Ok(Event::TimeSync)
             }
-            Message::Chunk(c) => {
-                bump(&mut self.counters.chunks);
-                match ctl.on_chunk(now, &chunk_in(c)) {
-                    Ok(a) => Ok(Event::Chunk(a)),
-                    Err(e) => Err(self.refuse(now, chunk_reason(&e), counter, c.request_id, tx)),
-                }
-            }
             Message::Status(s) => {
                 bump(&mut self.counters.statuses_received);
                 Ok(Event::Status(*s))
@@ -583,10 +556,31 @@ impl Uplink {
                 bump(&mut self.counters.rejects_received);
                 Ok(Event::Reject(*r))
             }
-            Message::InferenceRequest(_) | Message::TimeSyncReply(_) | Message::Telemetry(_) => {
+            // A chunk comes checked, as `Checked::Chunk` (`Uplink::on_chunk`), never here.
+            Message::Chunk(_)
+            | Message::InferenceRequest(_)
+            | Message::TimeSyncReply(_)
+            | Message::Telemetry(_) => {
                 bump(&mut self.counters.ignored);
                 Ok(Event::Ignored(msg.kind()))
             }
+        }
+    }
+
+    /// Offers a chunk the receiver checked to the scheduler; a refusal is counted and
+    /// answered.
+    fn on_chunk(
+        &mut self,
+        now: Instant,
+        counter: u64,
+        chunk: &ValidChunk,
+        ctl: &mut Controller,
+        tx: &mut dyn FnMut(To, &[u8]),
+    ) -> Result<Event, Dropped> {
+        bump(&mut self.counters.chunks);
+        match ctl.on_chunk(now, chunk) {
+            Ok(a) => Ok(Event::Chunk(a)),
+            Err(e) => Err(self.refuse(now, chunk_reason(&e), counter, chunk.request_id(), tx)),
         }
     }
 
@@ -773,87 +767,29 @@ fn tracking_error(ctl: &Controller) -> f64 {
         .fold(0.0, f64::max)
 }
 
-fn chunk_in(c: &Chunk) -> ChunkIn<'_> {
-    ChunkIn {
-        request_id: c.request_id,
-        t_obs: Instant::from_micros(c.t_obs_us),
-        h: usize::from(c.h),
-        dof: usize::from(c.dof),
-        frames: &c.frames,
-        diverged: c.diverged(),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::node::{Node, NodeIo};
+    use crate::harness::MemoryIo;
+    use crate::node::Node;
     use crate::schedule::Method;
     use rand_chacha::rand_core::SeedableRng;
     use seam_can_protocol::{
         accepting_answer, Direction, Heartbeat, Message as Can, NmtState, NodeId, PowerState, Tpdo1,
     };
-    use seam_hal::CanFrame;
     use seam_link_protocol::session::{Initiator, SessionKeys};
-    use seam_link_protocol::{Received, TimeSyncRequest};
-    use std::collections::VecDeque;
+    use seam_link_protocol::{Chunk, LinkConfig, Received, TimeSyncRequest};
     use std::vec::Vec;
 
     const KEY: [u8; 32] = [0x5e; 32];
     /// The policy's handshake nonce.
     const NP: [u8; 16] = [0x51; 16];
 
-    /// The node's devices in memory: frames from the fake drives, datagrams from the
-    /// policy, and what the node sent.
-    #[derive(Default)]
-    struct RigIo {
-        frames_in: VecDeque<(u8, CanFrame)>,
-        can_out: Vec<(u8, CanFrame)>,
-        datagrams_in: VecDeque<Vec<u8>>,
-        sent: Vec<Vec<u8>>,
-        results: Vec<Result<Event, Dropped>>,
-        opened: u32,
-    }
-
-    impl NodeIo for RigIo {
-        fn receive_frame(&mut self, now: Instant) -> Option<(u8, Instant, CanFrame)> {
-            self.frames_in.pop_front().map(|(b, f)| (b, now, f))
-        }
-        fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
-            self.can_out.push((bus, *frame));
-        }
-        fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
-            let d = self.datagrams_in.pop_front()?;
-            // As a transport does, an oversized datagram is cut to the buffer.
-            let n = d.len().min(buf.len());
-            buf[..n].copy_from_slice(&d[..n]);
-            Some((now, n))
-        }
-        fn send_datagram(&mut self, _t: Instant, _to: To, datagram: &[u8]) {
-            self.sent.push(datagram.to_vec());
-        }
-        fn estop(&mut self, _now: Instant) -> bool {
-            false
-        }
-        fn session_opened(&mut self, _t: Instant) {
-            self.opened += 1;
-        }
-        fn after_datagram(
-            &mut self,
-            _ctl: &Controller,
-            _t: Instant,
-            _datagram: &[u8],
-            result: &Result<Event, Dropped>,
-        ) {
-            self.results.push(*result);
-        }
-    }
-
     /// A node (the controller and its uplink), fake drives that answer SDOs and report
     /// operation enabled, and the policy's end of the link.
     struct Rig {
         node: Node,
-        io: RigIo,
+        io: MemoryIo,
         /// The policy's sender: its hello key until the session is open, then its
         /// session key.
         policy: Sender,
@@ -890,7 +826,7 @@ mod tests {
             let link = Key::new(KEY);
             Rig {
                 node,
-                io: RigIo::default(),
+                io: MemoryIo::default(),
                 policy: Sender::new(hello_key(&link, Role::Policy), 1, 0),
                 policy_rx: Receiver::new(
                     hello_key(&link, Role::Controller),

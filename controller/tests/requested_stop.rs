@@ -12,11 +12,12 @@ use seam_can_protocol::{
     Tpdo1,
 };
 use seam_controller::config::RobotConfig;
-use seam_controller::node::{Node, NodeIo};
+use seam_controller::harness::MemoryIo;
+use seam_controller::node::Node;
 use seam_controller::safety::{SafetyState, StopReason};
-use seam_controller::uplink::{Dropped, Event, To};
+use seam_controller::uplink::{Dropped, Event};
 use seam_controller::{Controller, Method, UplinkConfig};
-use seam_hal::{CanFrame, Duration, Instant};
+use seam_hal::{Duration, Instant};
 use seam_limiter::check::first_violation;
 use seam_limiter::JointLimits;
 use seam_link_protocol::session::{hello_key, Initiator, Role};
@@ -24,59 +25,23 @@ use seam_link_protocol::{
     datagrams, Chunk, Hello, Key, LinkConfig, Message as Link, Receiver, RejectReason, Sender,
     TimeSyncRequest, NO_SESSION,
 };
-use std::collections::VecDeque;
 
 const KEY: [u8; 32] = [0x3c; 32];
 
-/// The node's devices in memory: the fake drives' frames, the policy's datagrams, and what
-/// the node sent; the e-stop input.
-#[derive(Default)]
-struct RigIo {
-    frames_in: VecDeque<(u8, CanFrame)>,
-    can_out: Vec<(u8, CanFrame)>,
-    datagrams_in: VecDeque<Vec<u8>>,
-    sent: Vec<Vec<u8>>,
-    chunk_results: Vec<Result<(), RejectReason>>,
-    estop: bool,
-}
-
-impl NodeIo for RigIo {
-    fn receive_frame(&mut self, now: Instant) -> Option<(u8, Instant, CanFrame)> {
-        self.frames_in.pop_front().map(|(b, f)| (b, now, f))
-    }
-    fn transmit_frame(&mut self, _now: Instant, bus: u8, frame: &CanFrame) {
-        self.can_out.push((bus, *frame));
-    }
-    fn receive_datagram(&mut self, now: Instant, buf: &mut [u8]) -> Option<(Instant, usize)> {
-        let d = self.datagrams_in.pop_front()?;
-        buf[..d.len()].copy_from_slice(&d);
-        Some((now, d.len()))
-    }
-    fn send_datagram(&mut self, _t: Instant, _to: To, datagram: &[u8]) {
-        self.sent.push(datagram.to_vec());
-    }
-    fn estop(&mut self, _now: Instant) -> bool {
-        self.estop
-    }
-    fn after_datagram(
-        &mut self,
-        _ctl: &Controller,
-        _t: Instant,
-        _datagram: &[u8],
-        r: &Result<Event, Dropped>,
-    ) {
-        match r {
-            Ok(Event::Chunk(_)) => self.chunk_results.push(Ok(())),
-            Err(d)
-                if matches!(
-                    d.reason,
-                    RejectReason::UnknownRequest | RejectReason::Stale | RejectReason::FromFuture
-                ) =>
-            {
-                self.chunk_results.push(Err(d.reason))
-            }
-            _ => {}
+/// What the node made of a chunk delivered, `None` for any other datagram: executed, or
+/// refused by the scheduler (unknown request, stale, from the future).
+fn chunk_outcome(r: &Result<Event, Dropped>) -> Option<Result<(), RejectReason>> {
+    match r {
+        Ok(Event::Chunk(_)) => Some(Ok(())),
+        Err(d)
+            if matches!(
+                d.reason,
+                RejectReason::UnknownRequest | RejectReason::Stale | RejectReason::FromFuture
+            ) =>
+        {
+            Some(Err(d.reason))
         }
+        _ => None,
     }
 }
 
@@ -132,7 +97,7 @@ impl Wave {
 
 struct Rig {
     node: Node,
-    io: RigIo,
+    io: MemoryIo,
     policy: Sender,
     policy_rx: Receiver,
     cfg: RobotConfig,
@@ -157,7 +122,7 @@ struct Rig {
 /// Returns the policy's sender and receiver in the session.
 fn open_session(
     node: &mut Node,
-    io: &mut RigIo,
+    io: &mut MemoryIo,
     now: Instant,
     link: LinkConfig,
 ) -> (Sender, Receiver) {
@@ -221,7 +186,7 @@ impl Rig {
         )
         .unwrap();
         let link = LinkConfig::new(cfg.dof() as u8, cfg.h as u8).unwrap();
-        let mut io = RigIo::default();
+        let mut io = MemoryIo::default();
         let (policy, policy_rx) = open_session(&mut node, &mut io, now, link);
         let drives = cfg
             .joints()
@@ -352,7 +317,10 @@ impl Rig {
         self.io.frames_in.extend(replies);
         self.deliver_due();
         self.node.poll(self.now, &mut self.io);
-        let results = std::mem::take(&mut self.io.chunk_results);
+        let results: Vec<_> = std::mem::take(&mut self.io.results)
+            .iter()
+            .filter_map(chunk_outcome)
+            .collect();
         self.results.extend_from_slice(&results);
         for (id, t_obs) in self.requests() {
             if self.answer {

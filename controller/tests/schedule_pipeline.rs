@@ -15,7 +15,7 @@
 //! schedule_pipeline -- --nocapture` prints the comparison.
 
 use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
-use seam_controller::schedule::{ChunkIn, Method, Pipeline, PlanStatus, Scheduler};
+use seam_controller::schedule::{Method, Pipeline, PlanStatus, Scheduler};
 use seam_hal::{Duration, Instant};
 
 /// SplitMix64: small, seeded, portable.
@@ -321,15 +321,10 @@ fn run(case: Case, seed: u64, seconds: f64) -> Stats {
             let (t_arr, id, t_obs, frames) = pending.remove(0);
             let had_plan = sched.plan().is_some();
             let _ = sched.reference(now, &hold, &mut before);
-            let chunk = ChunkIn {
-                request_id: id,
-                t_obs,
-                h: cfg.h,
-                dof,
-                frames: &frames,
-                diverged: false,
-            };
-            let ok = sched.on_chunk(t_arr, &chunk).is_ok();
+            let ok = sched
+                .check_frames(id, t_obs, &frames, false)
+                .and_then(|chunk| sched.on_chunk(t_arr, &chunk))
+                .is_ok();
             // The reference jumps when the first plan replaces the hold: not a jerk sample.
             switched |= ok;
             if ok && had_plan {

@@ -1,5 +1,5 @@
 #![no_main]
-//! The link datagram decoder (`seam_link_protocol::Receiver::receive`).
+//! The link datagram decoder (`seam_link_protocol::Receiver::receive_checked`).
 //!
 //! Byte 0 selects the mode. Even: the rest is one raw datagram, which must be refused
 //! (the fuzzer does not know the key). Odd: the rest is a sequence of records
@@ -7,7 +7,8 @@
 //! keys (the hello key, the open session's, an offered session's; chosen by the record's
 //! length) so the fuzzer reaches the handshake's key choice, the opening of an offered
 //! session, replay, reassembly, body decoding and validation. Any message the receiver
-//! accepts must pass validation and survive encode → receive unchanged.
+//! accepts must pass validation (a chunk: come checked by the receiver's configuration) and
+//! survive encode → receive unchanged.
 
 use libfuzzer_sys::fuzz_target;
 use seam_hal::Instant;
@@ -47,7 +48,11 @@ fuzz_target!(|data: &[u8]| {
         let tag = key.tag(&d);
         d.extend_from_slice(&tag);
         now += 10_000;
-        if let Ok(Some(rx)) = r.receive(Instant::from_micros(now), &d) {
+        if let Ok(Some(checked)) = r.receive_checked(Instant::from_micros(now), &d) {
+            if let receiver::Checked::Chunk { chunk, .. } = &checked {
+                assert!(chunk.checked_by(&config()));
+            }
+            let rx = checked.into_received();
             assert_eq!(config().validate(&rx.message), Ok(()));
             let mut out = vec![0u8; 8192];
             let mut s = Sender::new(Key::new(KEY), 200, 1);

@@ -9,37 +9,23 @@
 
 use libfuzzer_sys::fuzz_target;
 use seam_controller::config::RobotConfig;
-use seam_controller::schedule::{ChunkIn, Method, Scheduler};
+use seam_controller::harness::{mid_range_frames, next_request};
+use seam_controller::schedule::{Method, Scheduler, ValidChunk};
 use seam_hal::{Duration, Instant};
-
-fn next_request(s: &mut Scheduler, now: &mut Instant, servo: Duration) -> (u32, Instant) {
-    for _ in 0..10_000 {
-        s.poll(*now, true);
-        if let Some(r) = s.take_request() {
-            return (r.id, r.t_obs);
-        }
-        *now += servo;
-    }
-    panic!("no request in 10,000 ticks");
-}
 
 fuzz_target!(|data: &[u8]| {
     let config = RobotConfig::bimanual();
     let method = Method::ALL[usize::from(data.first().copied().unwrap_or(0)) % 6];
     let mut s = Scheduler::new(&config, method);
     let servo = Duration::from_micros(config.servo_period_us() as i64);
-    let mid: Vec<f32> = config
-        .joints()
-        .map(|j| (0.5 * (j.joint.limits.min + j.joint.limits.max)) as f32)
-        .collect();
-    let frames: Vec<f32> = (0..config.h).flat_map(|_| mid.iter().copied()).collect();
-    let chunk = |id, t_obs| ChunkIn {
-        request_id: id,
-        t_obs,
-        h: config.h,
-        dof: config.dof(),
-        frames: &frames,
-        diverged: false,
+    let frames = mid_range_frames(&config);
+    // Every chunk goes through the one check, as a chunk from the link does.
+    let chunk = |s: &Scheduler, id, t_obs| -> ValidChunk {
+        s.check_frames(id, t_obs, &frames, false)
+            .expect("mid-range frames pass the check")
+    };
+    let request = |s: &mut Scheduler, now: &mut Instant| {
+        next_request(s, now, servo, 10_000).expect("a request in 10,000 ticks")
     };
     let mut now = Instant::from_millis(1_000);
     let mut pending = None;
@@ -48,7 +34,7 @@ fuzz_target!(|data: &[u8]| {
         let wait = u32::from_le_bytes(r[8..12].try_into().unwrap()).min(2_000_000);
         let flag = r[12];
         if flag & 2 != 0 || pending.is_none() {
-            pending = Some(next_request(&mut s, &mut now, servo));
+            pending = Some(request(&mut s, &mut now));
         }
         let (id, t_obs) = if flag & 1 != 0 {
             let (id, t_obs) = pending.unwrap();
@@ -57,17 +43,19 @@ fuzz_target!(|data: &[u8]| {
             (t as u32, Instant::from_micros(t))
         };
         now += Duration::from_micros(i64::from(wait));
-        let _ = s.on_chunk(now, &chunk(id, t_obs));
+        let c = chunk(&s, id, t_obs);
+        let _ = s.on_chunk(now, &c);
     }
     let executed = s.counters().executed;
     let mut ok = false;
     for _ in 0..3 {
-        let (id, t_obs) = next_request(&mut s, &mut now, servo);
+        let (id, t_obs) = request(&mut s, &mut now);
         let arrive = t_obs + Duration::from_micros(2 * config.frame_period_us() as i64);
         if arrive > now {
             now = arrive;
         }
-        if s.on_chunk(now, &chunk(id, t_obs)).is_ok() {
+        let c = chunk(&s, id, t_obs);
+        if s.on_chunk(now, &c).is_ok() {
             ok = true;
             break;
         }

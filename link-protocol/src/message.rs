@@ -156,8 +156,8 @@ pub struct StatusCounters {
     /// Chunks not executed because they answer a request committed to a plan no longer in
     /// force while one committed to the plan in force is on its way (policy-side methods).
     pub chunks_skipped: u32,
-    /// Chunks refused by the scheduler (future observation time, unknown request, shape
-    /// or values).
+    /// Chunks refused by the scheduler (future observation time, unknown request); shape
+    /// and values are the link's to refuse, once, before a chunk is offered.
     pub chunks_rejected: u32,
     /// Requests given up unanswered.
     pub requests_lost: u32,
@@ -184,7 +184,7 @@ pub struct StatusCounters {
     /// [`Reject`] messages received from the peer.
     pub rejects_received: u32,
     /// Refusals per [`RejectReason`] (indexed by its wire number): drops by the link
-    /// (0–14) and refusals of chunks by the scheduler (12–17).
+    /// (0–14) and refusals of chunks by the scheduler (15–17).
     pub dropped: [u32; REJECT_REASONS],
 }
 
@@ -224,93 +224,115 @@ pub struct Telemetry {
     pub servo_overruns: u32,
 }
 
-/// Why a datagram or message was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum RejectReason {
-    /// Datagram shorter than its header and MAC, or than its header declares.
-    Truncated,
-    /// Datagram longer than the maximum or than its header declares.
-    Oversized,
-    /// Bad magic byte.
-    BadMagic,
-    /// Unsupported protocol version.
-    BadVersion,
-    /// Unknown message kind.
-    UnknownKind,
-    /// Inconsistent fragment fields.
-    BadFragment,
-    /// MAC did not verify.
-    BadMac,
-    /// Counter already seen.
-    Duplicate,
-    /// Counter older than the replay window.
-    TooOld,
-    /// No room for another sender.
-    TooManySenders,
-    /// A fragment disagreed with the message being reassembled.
-    FragmentMismatch,
-    /// The body did not decode.
-    Malformed,
-    /// DoF, H or counts do not match the configuration.
-    WrongShape,
-    /// A value is NaN or infinite.
-    NonFinite,
-    /// A value is outside its limits.
-    OutOfLimits,
-    /// The chunk arrived too late to execute.
-    Stale,
-    /// The chunk's observation time lies in the future.
-    FromFuture,
-    /// The chunk answers no outstanding request.
-    UnknownRequest,
+/// Declares [`RejectReason`] and [`DecodeError`](crate::receiver::DecodeError) from one
+/// table, so that they cannot drift apart: the reasons a receiver drops a datagram for
+/// (`docs/protocol.md` section 10, in check order), each a `DecodeError` and the
+/// `RejectReason` of the same name and wire number, with its meaning and the `DecodeError`'s
+/// text; then the reasons only the controller's scheduler refuses a chunk for.
+macro_rules! reasons {
+    (
+        receiver: { $($(#[doc = $doc:tt])+ $name:ident => $text:tt,)+ }
+        scheduler: { $($(#[doc = $sdoc:tt])+ $sname:ident,)+ }
+    ) => {
+        /// Why a datagram or message was refused.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+        pub enum RejectReason {
+            $($(#[doc = $doc])+ $name,)+
+            $($(#[doc = $sdoc])+ $sname,)+
+        }
+
+        impl RejectReason {
+            /// Every reason, in wire order (index = wire number).
+            pub const ALL: [RejectReason; REJECT_REASONS] =
+                [$(RejectReason::$name,)+ $(RejectReason::$sname,)+];
+
+            /// Short name (the variant's).
+            #[must_use]
+            pub const fn as_str(self) -> &'static str {
+                match self {
+                    $(RejectReason::$name => stringify!($name),)+
+                    $(RejectReason::$sname => stringify!($sname),)+
+                }
+            }
+        }
+
+        /// Why the receiver dropped a datagram: the [`RejectReason`] of the same name.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        pub enum DecodeError {
+            $($(#[doc = $doc])+ $name,)+
+        }
+
+        impl DecodeError {
+            /// All variants, in check order.
+            pub const ALL: [DecodeError; DECODE_ERRORS] = [$(DecodeError::$name),+];
+
+            /// The reason to tell the peer.
+            #[must_use]
+            pub const fn reason(self) -> RejectReason {
+                match self {
+                    $(DecodeError::$name => RejectReason::$name,)+
+                }
+            }
+        }
+
+        impl core::fmt::Display for DecodeError {
+            fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+                f.write_str(match self {
+                    $(DecodeError::$name => $text,)+
+                })
+            }
+        }
+
+        impl core::error::Error for DecodeError {}
+    };
 }
 
-impl RejectReason {
-    /// Every reason, in wire order (index = wire number).
-    pub const ALL: [RejectReason; REJECT_REASONS] = [
-        RejectReason::Truncated,
-        RejectReason::Oversized,
-        RejectReason::BadMagic,
-        RejectReason::BadVersion,
-        RejectReason::UnknownKind,
-        RejectReason::BadFragment,
-        RejectReason::BadMac,
-        RejectReason::Duplicate,
-        RejectReason::TooOld,
-        RejectReason::TooManySenders,
-        RejectReason::FragmentMismatch,
-        RejectReason::Malformed,
-        RejectReason::WrongShape,
-        RejectReason::NonFinite,
-        RejectReason::OutOfLimits,
-        RejectReason::Stale,
-        RejectReason::FromFuture,
-        RejectReason::UnknownRequest,
-    ];
+/// Number of [`DecodeError`]s: the reasons a receiver finds, the first of [`RejectReason`].
+pub const DECODE_ERRORS: usize = 15;
 
-    /// Short name (the variant's).
-    #[must_use]
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            RejectReason::Truncated => "Truncated",
-            RejectReason::Oversized => "Oversized",
-            RejectReason::BadMagic => "BadMagic",
-            RejectReason::BadVersion => "BadVersion",
-            RejectReason::UnknownKind => "UnknownKind",
-            RejectReason::BadFragment => "BadFragment",
-            RejectReason::BadMac => "BadMac",
-            RejectReason::Duplicate => "Duplicate",
-            RejectReason::TooOld => "TooOld",
-            RejectReason::TooManySenders => "TooManySenders",
-            RejectReason::FragmentMismatch => "FragmentMismatch",
-            RejectReason::Malformed => "Malformed",
-            RejectReason::WrongShape => "WrongShape",
-            RejectReason::NonFinite => "NonFinite",
-            RejectReason::OutOfLimits => "OutOfLimits",
-            RejectReason::Stale => "Stale",
-            RejectReason::FromFuture => "FromFuture",
-            RejectReason::UnknownRequest => "UnknownRequest",
-        }
+reasons! {
+    receiver: {
+        /// Shorter than header and MAC, or than the header declares.
+        Truncated => "datagram truncated",
+        /// Longer than [`MAX_DATAGRAM`](crate::MAX_DATAGRAM) or than the header declares.
+        Oversized => "datagram oversized",
+        /// Byte 0 is not the magic byte.
+        BadMagic => "bad magic byte",
+        /// Unsupported protocol version.
+        BadVersion => "unsupported protocol version",
+        /// Unknown message kind.
+        UnknownKind => "unknown message kind",
+        /// Fragment index, count and body length are inconsistent.
+        BadFragment => "inconsistent fragment fields",
+        /// The MAC did not verify (under the hello key for a Hello; under the open or an
+        /// offered session's key otherwise).
+        BadMac => "MAC did not verify",
+        /// Authenticated, but the counter was already accepted (duplicate or replay inside
+        /// the window).
+        Duplicate => "duplicate counter",
+        /// Authenticated, but the counter is older than the replay window (replay, or
+        /// reordering by 64 or more).
+        TooOld => "counter older than the replay window",
+        /// Authenticated, but no replay window is free for this sender id.
+        TooManySenders => "too many senders",
+        /// A fragment disagrees with the message reassembled under its base counter.
+        FragmentMismatch => "fragment mismatch",
+        /// The body does not decode, or bytes are left over.
+        Malformed => "malformed body",
+        /// DoF, H or counts do not match the configuration.
+        WrongShape => "wrong shape",
+        /// A value is NaN or infinite.
+        NonFinite => "non-finite value",
+        /// A value is outside its limits.
+        OutOfLimits => "value out of limits",
+    }
+    scheduler: {
+        /// The chunk arrived too late to execute.
+        Stale,
+        /// The chunk's observation time lies in the future.
+        FromFuture,
+        /// The chunk answers no outstanding request.
+        UnknownRequest,
     }
 }
 

@@ -4,7 +4,8 @@
 //! length → header (magic, version, kind, fragment fields) → payload length → MAC
 //! (constant time) → replay window → reassembly → body (postcard) → shape → values.
 //! The replay window advances only once the MAC verified, so forged datagrams cannot
-//! move it.
+//! move it. A chunk's shape and values are checked by [`LinkConfig::check_chunk`], once:
+//! [`Receiver::receive_checked`] delivers it as the [`ValidChunk`] that check made.
 //!
 //! A Hello is verified with the static hello key of the peer's direction and skips the
 //! replay window (its freshness is its nonce); every other kind with the key of the open
@@ -12,128 +13,22 @@
 //! that verifies under an offered key opens that session ([`Receiver::opened`]), with
 //! fresh replay windows and reassembly buffers.
 
-use core::fmt;
-
 use seam_hal::Instant;
 
 use crate::fragment::{FragmentError, Reassembler};
 use crate::header::{Header, HeaderError, Kind, HEADER_LEN};
 use crate::mac::{Key, MAC_LEN};
-use crate::message::{BodyError, Message, Reject, RejectReason};
+pub use crate::message::DecodeError;
+use crate::message::{BodyError, Message, Reject, DECODE_ERRORS};
 use crate::replay::{ReplayError, ReplayTable};
 use crate::session::CANDIDATES;
-use crate::validate::{LinkConfig, ValidationError};
+use crate::validate::{LinkConfig, ValidChunk, ValidationError};
 use crate::MAX_DATAGRAM;
 
 /// Sender ids a [`Receiver`] keeps replay windows for.
 pub const MAX_SENDERS: usize = 4;
 /// Fragmented messages a [`Receiver`] reassembles at once.
 pub const REASSEMBLY_SLOTS: usize = 2;
-
-/// Why a datagram was dropped.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum DecodeError {
-    /// Shorter than header and MAC, or than the header declares.
-    Truncated,
-    /// Longer than [`MAX_DATAGRAM`] or than the header declares.
-    Oversized,
-    /// Byte 0 is not the magic byte.
-    BadMagic,
-    /// Unsupported protocol version.
-    BadVersion,
-    /// Unknown message kind.
-    UnknownKind,
-    /// Fragment index, count and body length are inconsistent.
-    BadFragment,
-    /// The MAC did not verify (under the hello key for a Hello; under the open or an
-    /// offered session's key otherwise).
-    BadMac,
-    /// Authenticated, but the counter was already accepted (duplicate or replay inside
-    /// the window).
-    Duplicate,
-    /// Authenticated, but the counter is older than the replay window (replay, or
-    /// reordering by 64 or more).
-    TooOld,
-    /// Authenticated, but no replay window is free for this sender id.
-    TooManySenders,
-    /// A fragment disagrees with the message reassembled under its base counter.
-    FragmentMismatch,
-    /// The body does not decode, or bytes are left over.
-    Malformed,
-    /// DoF, H or counts do not match the configuration.
-    WrongShape,
-    /// A value is NaN or infinite.
-    NonFinite,
-    /// A value is outside its limits.
-    OutOfLimits,
-}
-
-impl DecodeError {
-    /// All variants, in check order.
-    pub const ALL: [DecodeError; 15] = [
-        DecodeError::Truncated,
-        DecodeError::Oversized,
-        DecodeError::BadMagic,
-        DecodeError::BadVersion,
-        DecodeError::UnknownKind,
-        DecodeError::BadFragment,
-        DecodeError::BadMac,
-        DecodeError::Duplicate,
-        DecodeError::TooOld,
-        DecodeError::TooManySenders,
-        DecodeError::FragmentMismatch,
-        DecodeError::Malformed,
-        DecodeError::WrongShape,
-        DecodeError::NonFinite,
-        DecodeError::OutOfLimits,
-    ];
-
-    /// The reason to tell the peer.
-    #[must_use]
-    pub const fn reason(self) -> RejectReason {
-        match self {
-            DecodeError::Truncated => RejectReason::Truncated,
-            DecodeError::Oversized => RejectReason::Oversized,
-            DecodeError::BadMagic => RejectReason::BadMagic,
-            DecodeError::BadVersion => RejectReason::BadVersion,
-            DecodeError::UnknownKind => RejectReason::UnknownKind,
-            DecodeError::BadFragment => RejectReason::BadFragment,
-            DecodeError::BadMac => RejectReason::BadMac,
-            DecodeError::Duplicate => RejectReason::Duplicate,
-            DecodeError::TooOld => RejectReason::TooOld,
-            DecodeError::TooManySenders => RejectReason::TooManySenders,
-            DecodeError::FragmentMismatch => RejectReason::FragmentMismatch,
-            DecodeError::Malformed => RejectReason::Malformed,
-            DecodeError::WrongShape => RejectReason::WrongShape,
-            DecodeError::NonFinite => RejectReason::NonFinite,
-            DecodeError::OutOfLimits => RejectReason::OutOfLimits,
-        }
-    }
-}
-
-impl fmt::Display for DecodeError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            DecodeError::Truncated => "datagram truncated",
-            DecodeError::Oversized => "datagram oversized",
-            DecodeError::BadMagic => "bad magic byte",
-            DecodeError::BadVersion => "unsupported protocol version",
-            DecodeError::UnknownKind => "unknown message kind",
-            DecodeError::BadFragment => "inconsistent fragment fields",
-            DecodeError::BadMac => "MAC did not verify",
-            DecodeError::Duplicate => "duplicate counter",
-            DecodeError::TooOld => "counter older than the replay window",
-            DecodeError::TooManySenders => "too many senders",
-            DecodeError::FragmentMismatch => "fragment mismatch",
-            DecodeError::Malformed => "malformed body",
-            DecodeError::WrongShape => "wrong shape",
-            DecodeError::NonFinite => "non-finite value",
-            DecodeError::OutOfLimits => "value out of limits",
-        })
-    }
-}
-
-impl core::error::Error for DecodeError {}
 
 impl From<HeaderError> for DecodeError {
     fn from(e: HeaderError) -> Self {
@@ -189,7 +84,7 @@ pub struct LinkCounters {
     /// Fragmented messages dropped incomplete (timeout or eviction).
     pub incomplete_dropped: u64,
     /// Drops per [`DecodeError`], indexed as [`DecodeError::ALL`].
-    pub dropped: [u64; 15],
+    pub dropped: [u64; DECODE_ERRORS],
 }
 
 impl LinkCounters {
@@ -199,8 +94,8 @@ impl LinkCounters {
         self.dropped.get(e as usize).copied().unwrap_or(0)
     }
 
-    /// Drops per [`RejectReason`] (indexed by its wire number): each [`DecodeError`]
-    /// counted under the reason it is told as.
+    /// Drops per [`RejectReason`](crate::message::RejectReason) (indexed by its wire
+    /// number): each [`DecodeError`] counted under the reason it is told as.
     #[must_use]
     pub fn by_reason(&self) -> [u64; crate::message::REJECT_REASONS] {
         let mut out = [0u64; crate::message::REJECT_REASONS];
@@ -233,6 +128,43 @@ pub struct Received {
     pub header: Header,
     /// The message.
     pub message: Message,
+}
+
+/// A message that passed every check, a chunk as the [`ValidChunk`] its check made.
+#[allow(clippy::large_enum_variant)] // no allocator: held by value, as `Message` is
+#[derive(Clone, Debug, PartialEq)]
+pub enum Checked {
+    /// A chunk.
+    Chunk {
+        /// Header of the datagram that completed it.
+        header: Header,
+        /// The chunk, checked.
+        chunk: ValidChunk,
+    },
+    /// Any other message.
+    Message(Received),
+}
+
+impl Checked {
+    /// Header of the datagram that completed the message.
+    #[must_use]
+    pub const fn header(&self) -> &Header {
+        match self {
+            Checked::Chunk { header, .. } | Checked::Message(Received { header, .. }) => header,
+        }
+    }
+
+    /// The message as [`Receiver::receive`] delivers it.
+    #[must_use]
+    pub fn into_received(self) -> Received {
+        match self {
+            Checked::Chunk { header, chunk } => Received {
+                header,
+                message: Message::Chunk(chunk.into_chunk()),
+            },
+            Checked::Message(r) => r,
+        }
+    }
 }
 
 /// The receiving side: keys, replay windows, reassembly, configuration and counters.
@@ -355,6 +287,17 @@ impl Receiver {
         now: Instant,
         datagram: &[u8],
     ) -> Result<Option<Received>, DecodeError> {
+        self.receive_checked(now, datagram)
+            .map(|m| m.map(Checked::into_received))
+    }
+
+    /// [`Receiver::receive`], a chunk delivered as the [`ValidChunk`] its check made (the
+    /// same checks, counters and Rejects).
+    pub fn receive_checked(
+        &mut self,
+        now: Instant,
+        datagram: &[u8],
+    ) -> Result<Option<Checked>, DecodeError> {
         self.poll(now);
         self.last_reject = None;
         self.pending_request_id = None;
@@ -385,7 +328,7 @@ impl Receiver {
         now: Instant,
         datagram: &[u8],
         authenticated: &mut Option<Header>,
-    ) -> Result<Option<Received>, DecodeError> {
+    ) -> Result<Option<Checked>, DecodeError> {
         if datagram.len() < HEADER_LEN + MAC_LEN {
             return Err(DecodeError::Truncated);
         }
@@ -438,8 +381,7 @@ impl Receiver {
                 Some((kind, body)) => Message::decode_body(kind, body)?,
             }
         };
-        self.check(&message)?;
-        Ok(Some(Received { header, message }))
+        self.check(header, message).map(Some)
     }
 
     /// A Hello: one fragment, the hello key, no replay window (its nonces make it fresh),
@@ -450,20 +392,32 @@ impl Receiver {
         signed: &[u8],
         tag: &[u8],
         payload: &[u8],
-    ) -> Result<Received, DecodeError> {
+    ) -> Result<Checked, DecodeError> {
         if !self.hello_key.verify(signed, tag) {
             return Err(DecodeError::BadMac);
         }
         self.counters.datagrams_accepted = self.counters.datagrams_accepted.saturating_add(1);
         let message = Message::decode_body(Kind::Hello, payload)?;
-        self.check(&message)?;
-        Ok(Received { header, message })
+        self.check(header, message)
     }
 
-    fn check(&mut self, message: &Message) -> Result<(), DecodeError> {
-        self.config.validate(message).map_err(|e| {
-            self.pending_request_id = message.request_id();
-            self.refused_kind = Some(message.kind());
+    /// Shape and values: a chunk by [`LinkConfig::check_chunk`], any other message by
+    /// [`LinkConfig::validate`].
+    fn check(&mut self, header: Header, message: Message) -> Result<Checked, DecodeError> {
+        let (request_id, kind) = (message.request_id(), message.kind());
+        let checked = match message {
+            Message::Chunk(c) => match self.config.check_chunk(c) {
+                Ok(chunk) => Ok(Checked::Chunk { header, chunk }),
+                Err(e) => Err(e.error()),
+            },
+            message => match self.config.validate(&message) {
+                Ok(()) => Ok(Checked::Message(Received { header, message })),
+                Err(e) => Err(e),
+            },
+        };
+        checked.map_err(|e| {
+            self.pending_request_id = request_id;
+            self.refused_kind = Some(kind);
             e.into()
         })
     }

@@ -1,10 +1,15 @@
-//! Shape and value validation of decoded messages against the robot configuration.
-
-use core::fmt;
+//! Shape and value validation of decoded messages against the robot configuration, and
+//! [`ValidChunk`], the one checked form of a chunk.
+//!
+//! A chunk is checked once, by [`LinkConfig::check_chunk`]: the receiver runs it on every
+//! chunk it delivers ([`crate::Receiver::receive_checked`]), and whoever feeds a chunk to
+//! a consumer by another way (a test, a fuzz target, a simulation) runs it too, since a
+//! [`ValidChunk`] is made nowhere else. What it certifies, and against which
+//! configuration, is in `docs/design.md` ("One check per chunk").
 
 use seam_hal::Duration;
 
-use crate::message::{Chunk, Hello, InferenceRequest, Message, Telemetry};
+use crate::message::{Chunk, Hello, InferenceRequest, Message, RejectReason, Telemetry};
 use crate::{MAX_DOF, MAX_H};
 
 /// The configuration a receiver checks messages against.
@@ -15,53 +20,160 @@ pub struct LinkConfig {
     lower: [f32; MAX_DOF],
     upper: [f32; MAX_DOF],
     margin: f32,
+    /// A fingerprint of `dof`, `h`, the limits and the margin: what a [`ValidChunk`]
+    /// records of the check that made it.
+    fingerprint: u64,
     /// How long a partly received fragmented message is kept before it is dropped.
     pub reassembly_timeout: Duration,
 }
 
 /// Why a [`LinkConfig`] could not be built.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ConfigError {
     /// DoF is 0 or above [`MAX_DOF`], or H is 0 or above [`MAX_H`].
+    #[error("dof or H out of range")]
     BadShape,
     /// The limit slices are not `dof` long, a limit is NaN, a lower limit exceeds its
     /// upper limit, or the margin is negative or not finite.
+    #[error("invalid position limits or margin")]
     BadLimits,
 }
 
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            ConfigError::BadShape => "dof or H out of range",
-            ConfigError::BadLimits => "invalid position limits or margin",
-        })
-    }
-}
-
-impl core::error::Error for ConfigError {}
-
 /// Why a decoded message was refused.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ValidationError {
     /// DoF, H or a count does not match the configuration or the other fields.
+    #[error("shape does not match the configuration")]
     WrongShape,
     /// A float is NaN or infinite.
+    #[error("non-finite value")]
     NonFinite,
     /// A position is outside its limits ± margin, or a weight outside `[0, 1]`.
+    #[error("value outside its limits")]
     OutOfLimits,
 }
 
-impl fmt::Display for ValidationError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            ValidationError::WrongShape => "shape does not match the configuration",
-            ValidationError::NonFinite => "non-finite value",
-            ValidationError::OutOfLimits => "value outside its limits",
-        })
+impl ValidationError {
+    /// The reason to tell the peer.
+    #[must_use]
+    pub const fn reason(self) -> RejectReason {
+        match self {
+            ValidationError::WrongShape => RejectReason::WrongShape,
+            ValidationError::NonFinite => RejectReason::NonFinite,
+            ValidationError::OutOfLimits => RejectReason::OutOfLimits,
+        }
     }
 }
 
-impl core::error::Error for ValidationError {}
+/// Why [`LinkConfig::check_chunk`] refused a chunk, and where.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum InvalidChunk {
+    /// DoF or H differ from the configuration, or the positions are not H × DoF.
+    #[error("chunk shape differs from the configuration")]
+    WrongShape,
+    /// A position is NaN or infinite (the first, frame-major).
+    #[error("non-finite value at frame {frame}, dof {dof}")]
+    NonFinite {
+        /// The frame.
+        frame: usize,
+        /// The DoF.
+        dof: usize,
+    },
+    /// A position lies beyond its DoF's limits ± the margin (the first, frame-major; only
+    /// once every position is finite).
+    #[error("value beyond position limits at frame {frame}, dof {dof}")]
+    OutOfLimits {
+        /// The frame.
+        frame: usize,
+        /// The DoF.
+        dof: usize,
+    },
+}
+
+impl InvalidChunk {
+    /// The message-level error it is counted and told upstream as.
+    #[must_use]
+    pub const fn error(self) -> ValidationError {
+        match self {
+            InvalidChunk::WrongShape => ValidationError::WrongShape,
+            InvalidChunk::NonFinite { .. } => ValidationError::NonFinite,
+            InvalidChunk::OutOfLimits { .. } => ValidationError::OutOfLimits,
+        }
+    }
+}
+
+impl From<InvalidChunk> for ValidationError {
+    fn from(e: InvalidChunk) -> Self {
+        e.error()
+    }
+}
+
+/// A chunk that passed [`LinkConfig::check_chunk`], made by nothing else: its DoF and H
+/// are the configuration's, its H × DoF positions are finite and within the per-DoF limits
+/// ± the margin of the configuration that checked it, which it records
+/// ([`ValidChunk::checked_by`]). A consumer that requires its own limits (the controller's
+/// scheduler: the robot's, no margin) takes it without looking at the positions again.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValidChunk {
+    chunk: Chunk,
+    fingerprint: u64,
+}
+
+impl ValidChunk {
+    /// The chunk.
+    #[must_use]
+    pub const fn chunk(&self) -> &Chunk {
+        &self.chunk
+    }
+
+    /// The chunk, for its fields (the certificate is gone with it).
+    #[must_use]
+    pub fn into_chunk(self) -> Chunk {
+        self.chunk
+    }
+
+    /// Id of the request it answers.
+    #[must_use]
+    pub const fn request_id(&self) -> u32 {
+        self.chunk.request_id
+    }
+
+    /// Observation time, the controller's clock, µs.
+    #[must_use]
+    pub const fn t_obs_us(&self) -> u64 {
+        self.chunk.t_obs_us
+    }
+
+    /// Degrees of freedom per frame.
+    #[must_use]
+    pub const fn dof(&self) -> usize {
+        self.chunk.dof as usize
+    }
+
+    /// Frames.
+    #[must_use]
+    pub const fn h(&self) -> usize {
+        self.chunk.h as usize
+    }
+
+    /// The H × DoF positions, frame-major.
+    #[must_use]
+    pub fn frames(&self) -> &[f32] {
+        &self.chunk.frames
+    }
+
+    /// `true` if the chunk is marked [`Chunk::DIVERGED`].
+    #[must_use]
+    pub const fn diverged(&self) -> bool {
+        self.chunk.diverged()
+    }
+
+    /// `true` if `config`'s check made it, or one with the same DoF, H, limits and margin.
+    #[must_use]
+    pub fn checked_by(&self, config: &LinkConfig) -> bool {
+        self.fingerprint == config.fingerprint
+    }
+}
 
 impl LinkConfig {
     /// A configuration for `dof` degrees of freedom and `h` frames per chunk, with no
@@ -76,8 +188,10 @@ impl LinkConfig {
             lower: [f32::NEG_INFINITY; MAX_DOF],
             upper: [f32::INFINITY; MAX_DOF],
             margin: 0.0,
+            fingerprint: 0,
             reassembly_timeout: Duration::from_millis(50),
-        })
+        }
+        .fingerprinted())
     }
 
     /// The same configuration with per-DoF position limits: a position `p` of DoF `i`
@@ -102,7 +216,30 @@ impl LinkConfig {
             }
         }
         self.margin = margin;
-        Ok(self)
+        Ok(self.fingerprinted())
+    }
+
+    /// FNV-1a (64 bits) over DoF, H, the limits and the margin.
+    fn fingerprinted(mut self) -> Self {
+        const PRIME: u64 = 0x0000_0100_0000_01b3;
+        let words = [
+            u32::from(self.dof),
+            u32::from(self.h),
+            self.margin.to_bits(),
+        ]
+        .into_iter()
+        .chain(
+            self.lower
+                .iter()
+                .chain(self.upper.iter())
+                .map(|v| v.to_bits()),
+        );
+        self.fingerprint = words
+            .flat_map(u32::to_le_bytes)
+            .fold(0xcbf2_9ce4_8422_2325, |h, b| {
+                (h ^ u64::from(b)).wrapping_mul(PRIME)
+            });
+        self
     }
 
     /// Degrees of freedom.
@@ -122,13 +259,28 @@ impl LinkConfig {
         match msg {
             Message::Hello(m) => self.hello(m),
             Message::InferenceRequest(m) => self.request(m),
-            Message::Chunk(m) => self.chunk(m),
+            Message::Chunk(m) => self.chunk(m).map_err(ValidationError::from),
             Message::Telemetry(m) => telemetry(m),
             Message::TimeSyncRequest(_)
             | Message::TimeSyncReply(_)
             | Message::Status(_)
             | Message::Reject(_) => Ok(()),
         }
+    }
+
+    /// The one check of a chunk (what [`LinkConfig::validate`] does to one), keeping it
+    /// as a [`ValidChunk`]: DoF and H equal to the configuration's and exactly H × DoF
+    /// positions, then every position finite, then every position within its DoF's limits
+    /// ± the margin.
+    ///
+    /// # Errors
+    /// [`InvalidChunk`], the first check that failed (and where).
+    pub fn check_chunk(&self, chunk: Chunk) -> Result<ValidChunk, InvalidChunk> {
+        self.chunk(&chunk)?;
+        Ok(ValidChunk {
+            chunk,
+            fingerprint: self.fingerprint,
+        })
     }
 
     fn hello(&self, m: &Hello) -> Result<(), ValidationError> {
@@ -164,34 +316,50 @@ impl LinkConfig {
         all_finite(&m.state)?;
         all_finite(&m.plan)?;
         all_finite(&m.weights)?;
-        self.positions(&m.state)?;
-        self.positions(&m.plan)?;
-        if m.weights.iter().any(|w| !(0.0..=1.0).contains(w)) {
+        if self.beyond_limits(&m.state).is_some()
+            || self.beyond_limits(&m.plan).is_some()
+            || m.weights.iter().any(|w| !(0.0..=1.0).contains(w))
+        {
             return Err(ValidationError::OutOfLimits);
         }
         Ok(())
     }
 
-    fn chunk(&self, m: &Chunk) -> Result<(), ValidationError> {
+    fn chunk(&self, m: &Chunk) -> Result<(), InvalidChunk> {
         let expected = usize::from(self.dof) * usize::from(self.h);
         if m.dof != self.dof || m.h != self.h || m.frames.len() != expected {
-            return Err(ValidationError::WrongShape);
+            return Err(InvalidChunk::WrongShape);
         }
-        all_finite(&m.frames)?;
-        self.positions(&m.frames)
+        if let Some((frame, dof)) = self.find(&m.frames, |p, _, _| !p.is_finite()) {
+            return Err(InvalidChunk::NonFinite { frame, dof });
+        }
+        match self.beyond_limits(&m.frames) {
+            Some((frame, dof)) => Err(InvalidChunk::OutOfLimits { frame, dof }),
+            None => Ok(()),
+        }
     }
 
-    /// Checks frame-major positions (`values[j·dof + i]`) against the limits of DoF `i`.
-    fn positions(&self, values: &[f32]) -> Result<(), ValidationError> {
-        let dof = usize::from(self.dof);
-        for frame in values.chunks(dof) {
-            for ((p, lo), hi) in frame.iter().zip(self.lower.iter()).zip(self.upper.iter()) {
-                if *p < lo - self.margin || *p > hi + self.margin {
-                    return Err(ValidationError::OutOfLimits);
-                }
-            }
-        }
-        Ok(())
+    /// The first frame-major position (`values[j·dof + i]`) beyond the limits of DoF `i`
+    /// ± the margin, as (frame, DoF).
+    fn beyond_limits(&self, values: &[f32]) -> Option<(usize, usize)> {
+        self.find(values, |p, lo, hi| {
+            p < lo - self.margin || p > hi + self.margin
+        })
+    }
+
+    /// The first frame-major position for which `bad(position, lower, upper)` holds, as
+    /// (frame, DoF).
+    fn find(&self, values: &[f32], bad: impl Fn(f32, f32, f32) -> bool) -> Option<(usize, usize)> {
+        let limits = self.lower.iter().zip(self.upper.iter());
+        values
+            .chunks(usize::from(self.dof).max(1))
+            .enumerate()
+            .find_map(|(frame, row)| {
+                row.iter()
+                    .zip(limits.clone())
+                    .position(|(p, (lo, hi))| bad(*p, *lo, *hi))
+                    .map(|dof| (frame, dof))
+            })
     }
 }
 
@@ -271,6 +439,51 @@ mod tests {
             c.validate(&chunk(&[0.0, 0.0, 0.0, 0.0, 0.0])),
             Err(ValidationError::WrongShape)
         );
+    }
+
+    #[test]
+    fn check_chunk_says_where_and_records_its_configuration() {
+        let c = cfg();
+        let Message::Chunk(ok) = chunk(&[-1.1, 2.1, 0.0, 0.0, 1.0, 1.0]) else {
+            unreachable!()
+        };
+        let valid = c.check_chunk(ok.clone()).unwrap();
+        assert_eq!(valid.chunk(), &ok);
+        assert!(valid.checked_by(&c));
+        // Another margin, other limits, no limits: another configuration.
+        let strict = LinkConfig::new(2, 3)
+            .unwrap()
+            .with_limits(&[-1.0, 0.0], &[1.0, 2.0], 0.0)
+            .unwrap();
+        assert!(!valid.checked_by(&strict));
+        assert!(!valid.checked_by(&LinkConfig::new(2, 3).unwrap()));
+        assert!(valid.checked_by(&cfg()));
+        assert_eq!(
+            strict.check_chunk(ok),
+            Err(InvalidChunk::OutOfLimits { frame: 0, dof: 0 })
+        );
+        // Finiteness is checked over the whole chunk before any limit.
+        let Message::Chunk(bad) = chunk(&[9.0, 0.0, 0.0, 0.0, 0.0, f32::NAN]) else {
+            unreachable!()
+        };
+        assert_eq!(
+            c.check_chunk(bad),
+            Err(InvalidChunk::NonFinite { frame: 2, dof: 1 })
+        );
+        let Message::Chunk(bad) = chunk(&[0.0, 0.0, 0.0, 0.0, 0.0, -0.2]) else {
+            unreachable!()
+        };
+        let e = c.check_chunk(bad).unwrap_err();
+        assert_eq!(e, InvalidChunk::OutOfLimits { frame: 2, dof: 1 });
+        assert_eq!(
+            e.to_string(),
+            "value beyond position limits at frame 2, dof 1"
+        );
+        assert_eq!(ValidationError::from(e), ValidationError::OutOfLimits);
+        let Message::Chunk(short) = chunk(&[0.0; 5]) else {
+            unreachable!()
+        };
+        assert_eq!(c.check_chunk(short), Err(InvalidChunk::WrongShape));
     }
 
     #[test]
