@@ -730,6 +730,24 @@ def mit_reply(r, byte0, p, v, t, mos=35, rotor=30):
     return bytes([byte0, pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (tu >> 8), tu & 0xFF, mos, rotor])
 
 
+def candump_lines(frames, iface):
+    """The self-tests' candump -L lines of (time in µs, "ID#DATA") frames on iface."""
+    return [f"({t // 1_000_000}.{t % 1_000_000:06d}) {iface} {fr}" for t, fr in frames]
+
+
+def jerk_pulse(jerk, up, down, dt, n=750):
+    """A self-test's edit of DoF 0's targets: the offset of a jerk pulse from rest, jerk over
+    the cycles in `up`, -jerk over those in `down` (n cycles dt apart), added at each cycle."""
+    off, p, v, a = {}, 0.0, 0.0, 0.0
+    for k in range(n):
+        j = jerk if k in up else -jerk if k in down else 0.0
+        a += j * dt
+        v += a * dt
+        p += v * dt
+        off[k] = p
+    return lambda i, k, x: x + (off[k] if i == 0 else 0.0)
+
+
 def self_test_mit(dbc, cia_db):
     """The MIT cases: the checker passes a smooth MIT log and fails each kind of break."""
     db = load_dbc(dbc)
@@ -784,7 +802,7 @@ def self_test_mit(dbc, cia_db):
                 px, pv = traj(m, max(0.0, t - dt))
                 rep = mit_reply(r, (state(m, k, enabled) << 4) | motor_id(node), px, pv, 0.0)
                 lines.append((t0 + 500 + 56 * m, f"{0x10 + node:03X}{flags}{rep.hex().upper()}"))
-        return [f"({t // 1_000_000}.{t % 1_000_000:06d}) {iface} {fr}" for t, fr in sorted(lines)]
+        return candump_lines(sorted(lines), iface)
 
     def run(lines, c=cfg, d=db, **kw):
         return check(read_log(lines), c, d, {}, out=lambda *_: None, **kw)
@@ -817,14 +835,7 @@ def self_test_mit(dbc, cia_db):
     # vmax): the position quantum is 32 times coarser than the CiA 402 case's count, so it
     # hides up to m = 4 and shows at m = 8. The same pulse at 0.9 jmax passes.
     def pulse(jerk):
-        off, p, v, a = {}, 0.0, 0.0, 0.0
-        for k in range(750):
-            j = jerk if 400 <= k < 415 else -jerk if 425 <= k < 440 else 0.0
-            a += j * dt
-            v += a * dt
-            p += v * dt
-            off[k] = p
-        return lambda m, k, x: x + (off[k] if m == 0 else 0.0)
+        return jerk_pulse(jerk, range(400, 415), range(425, 440), dt)
 
     ok, s = run(log(edit=pulse(150.0)))
     by_m = s["dofs"][0]["violations_by_spacing"]
@@ -907,7 +918,7 @@ def self_test_mit(dbc, cia_db):
         cia.append((t0, f"201#0F00{int(counts).to_bytes(4, 'little', signed=True).hex().upper()}"))
         cia.append((t0 + 10, "080#"))
         cia.append((t0 + 100, f"181#3700{int(counts).to_bytes(4, 'little', signed=True).hex().upper()}"))
-    cia_lines = [f"({t // 1_000_000}.{t % 1_000_000:06d}) vcan0 {fr}" for t, fr in cia]
+    cia_lines = candump_lines(cia, "vcan0")
     both = sorted(log() + cia_lines, key=lambda line: line.split(")")[0])
     ok, s = run(both, c=mixed, d={"can0": db, "vcan0": cia_db})
     assert ok, s["failures"]
@@ -962,7 +973,7 @@ def self_test(dbc, mit_dbc):
                 counts = round(traj(node - 1, max(0.0, t - dt)) * d["counts_per_unit"])
                 data = int(sw).to_bytes(2, "little") + int(counts).to_bytes(4, "little", signed=True)
                 lines.append((t0 + k * 4000 + 100 + node, f"{0x180 + node:03X}#{data.hex().upper()}"))
-        return [f"({t // 1_000_000}.{t % 1_000_000:06d}) {iface} {fr}" for t, fr in lines]
+        return candump_lines(lines, iface)
 
     def run(lines, **kw):
         return check(read_log(lines), cfg, db, {"vcan0": "can0"}, out=lambda *_: None, **kw)
@@ -1000,14 +1011,7 @@ def self_test(dbc, mit_dbc):
     # in the quantisation allowance at m = 1 (4 counts/delta^3 is 7.5 jmax here), seen at
     # larger spacings. The same pulse at 0.9 jmax passes.
     def pulse(jerk):
-        off, p, v, a = {}, 0.0, 0.0, 0.0
-        for k in range(750):
-            j = jerk if 400 <= k < 410 else -jerk if 410 <= k < 420 else 0.0
-            a += j * dt
-            v += a * dt
-            p += v * dt
-            off[k] = p
-        return lambda d, k, x: x + (off[k] if d == 0 else 0.0)
+        return jerk_pulse(jerk, range(400, 410), range(410, 420), dt)
 
     ok, s = run(log(edit=pulse(150.0)))
     assert not ok and s["violations"] > 0, "a jerk of 1.5 jmax passed"

@@ -238,9 +238,10 @@ def quantile(values: list[float], q: float) -> float:
 
 
 class OneDaemonCase(unittest.TestCase):
-    """A test class around one daemon run: ``setUpClass`` starts ``seam run`` for
-    ``DURATION_S`` (with ``EXTRA`` arguments) and calls ``_run(robot, daemon)`` once, the
-    daemon is closed whatever happens; the tests then read what ``_run`` kept."""
+    """A test class around one daemon run: ``setUpClass`` starts the daemon under test
+    (``_start``: ``seam run`` for ``DURATION_S`` with ``EXTRA`` arguments) and calls
+    ``_run(robot, daemon)`` once, the daemon is closed whatever happens; the tests then read
+    what ``_run`` kept."""
 
     DURATION_S = 9.0
     EXTRA: list = []
@@ -249,12 +250,17 @@ class OneDaemonCase(unittest.TestCase):
     def setUpClass(cls) -> None:
         binary = seam_bin()
         cls.robot = r = robot_config(binary)
-        cls.daemon = d = Daemon(binary, cls.DURATION_S, extra=list(cls.EXTRA))
+        cls.daemon = d = cls._start(binary, r)
         try:
             cls._run(r, d)
         except BaseException:
             d.close()
             raise
+
+    @classmethod
+    def _start(cls, binary: str, robot: Robot) -> Daemon:
+        """The daemon under test."""
+        return Daemon(binary, cls.DURATION_S, extra=list(cls.EXTRA))
 
     @classmethod
     def tearDownClass(cls) -> None:

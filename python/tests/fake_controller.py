@@ -235,22 +235,15 @@ class ControllerPeer(Generic[A]):
 class FakeController:
     """A :class:`ControllerPeer` on a loopback UDP socket, run on a thread."""
 
-    def __init__(
-        self,
-        key: bytes,
-        dof: int = 20,
-        h: int = 24,
-        s: int = 4,
-        *,
-        telemetry_period_s: Optional[float] = 0.1,
-        **kw,
-    ) -> None:
+    def __init__(self, key: bytes, *, telemetry_period_s: Optional[float] = 0.1, **kw) -> None:
+        """``key`` and ``kw`` (the robot's shape, how Hellos are answered) as
+        :class:`ControllerPeer` takes them."""
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.02)
         self.addr = self.sock.getsockname()
-        self.peer_state: ControllerPeer[tuple[str, int]] = ControllerPeer(key, dof, h, s, **kw)
-        self.dof, self.h = dof, h
+        self.peer_state: ControllerPeer[tuple[str, int]] = ControllerPeer(key, **kw)
+        self.dof, self.h = self.peer_state.dof, self.peer_state.h
         self.telemetry_period_s = telemetry_period_s
         self.silent = False
         """True: nothing is received or sent (a controller gone)."""

@@ -7,9 +7,9 @@ import unittest
 
 import numpy as np
 
-from seam_client import Client, Request, RobotShape, RunState, serve
+from seam_client import Client, Request, RunState, serve
 
-from .daemon_harness import Daemon, connect, quantile, robot_config, seam_bin, sine_policy
+from .daemon_harness import Daemon, OneDaemonCase, Robot, connect, quantile, robot_shape, sine_policy
 
 DURATION_S = 7.0
 # Chunks until 1 s before the end of --duration: the last one covers the plan past the
@@ -22,25 +22,15 @@ def figures(name: str, values_us: list[float]) -> str:
     return f"{name}: median {quantile(values_us, 0.5):.0f} µs, p99 {quantile(values_us, 0.99):.0f} µs, max {max(values_us):.0f} µs (n {len(values_us)})"
 
 
-class ClosedLoop(unittest.TestCase):
+class ClosedLoop(OneDaemonCase):
     """Hello, clock sync, ~5 s of async-blend with a slow sine around the start position."""
 
-    @classmethod
-    def setUpClass(cls) -> None:
-        binary = seam_bin()
-        cls.robot = robot_config(binary)
-        r = cls.robot
-        cls.shape = RobotShape(r.dof, r.h, r.s, 1_000_000 // r.frame_hz, 1_000_000 // r.servo_hz)
-        cls.daemon = Daemon(binary, DURATION_S, extra=["--rt"])
-        try:
-            cls._run()
-        except BaseException:
-            cls.daemon.close()
-            raise
+    DURATION_S = DURATION_S  # the module's (SERVE_S is counted from it)
+    EXTRA = ["--rt"]
 
     @classmethod
-    def _run(cls) -> None:
-        r, d = cls.robot, cls.daemon
+    def _run(cls, r: Robot, d: Daemon) -> None:
+        cls.shape = robot_shape(r)
         client = Client(d.addr, d.key, shape=cls.shape, bind=("127.0.0.1", 0))
         cls.client = client
         cls.connect_ok = connect(client, d.port)
@@ -68,10 +58,6 @@ class ClosedLoop(unittest.TestCase):
         client.poll(0.2)
         cls.final_status = client.latest_status
         client.close()
-
-    @classmethod
-    def tearDownClass(cls) -> None:
-        cls.daemon.close()
 
     def test_connect_and_sync(self) -> None:
         self.assertGreaterEqual(self.connect_ok, 24)

@@ -29,24 +29,15 @@ from seam_client.constants import NO_SESSION, Kind
 from seam_client.session import Role, fresh_nonce, hello_key
 
 from .daemon_harness import Daemon, OneDaemonCase, connect, robot_config, robot_shape, seam_bin, udp_bound
-from .test_daemon_session import Recording, hold_policy, kind_of, nonzero
+from .test_daemon_session import hold_policy, kind_of, nonzero, recorded_client
 
 
-class Refusals(unittest.TestCase):
+class Refusals(OneDaemonCase):
+    DURATION_S = 4.0
+
     @classmethod
-    def setUpClass(cls) -> None:
-        binary = seam_bin()
-        cls.robot = r = robot_config(binary)
+    def _run(cls, r, d: Daemon) -> None:
         cls.shape = robot_shape(r)
-        cls.daemon = d = Daemon(binary, 4.0)
-        try:
-            cls._run(d)
-        except BaseException:
-            d.close()
-            raise
-
-    @classmethod
-    def _run(cls, d: Daemon) -> None:
         while not udp_bound(d.port):
             time.sleep(0.01)
         # A policy of another shape (s one more than the robot's).
@@ -86,10 +77,6 @@ class Refusals(unittest.TestCase):
             cls.answers[name] = got
         sock.close()
         cls.summary = d.wait(timeout=30)
-
-    @classmethod
-    def tearDownClass(cls) -> None:
-        cls.daemon.close()
 
     def decode(self, datagram: bytes) -> Hello:
         r = Receiver(hello_key(self.daemon.key, Role.CONTROLLER), LinkConfig(self.robot.dof, self.robot.h))
@@ -143,9 +130,7 @@ class PolicyRestart(OneDaemonCase):
 
     @classmethod
     def _run(cls, r, d: Daemon) -> None:
-        first_tx = Recording(d.addr)
-        first = Client(d.addr, d.key, shape=robot_shape(r), transport=first_tx)
-        connect(first, d.port)
+        first, first_tx = recorded_client(d, r)
         cls.first_stats = serve(first, hold_policy, duration_s=2.0, resync_interval_s=0.1)
         cls.first_nonce = first.nonce
         cls.first_addr = first_tx.local_addr

@@ -31,7 +31,7 @@ from seam_client.codec import LinkConfig
 from seam_client.constants import NO_SESSION, Kind
 from seam_client.session import Role, hello_key
 
-from .daemon_harness import Daemon, OneDaemonCase, connect, robot_config, robot_shape, rpdo1_targets, seam_bin, sine_policy, udp_bound
+from .daemon_harness import Daemon, OneDaemonCase, Robot, connect, robot_shape, rpdo1_targets, sine_policy, udp_bound
 
 
 class Recording(UdpTransport):
@@ -51,6 +51,14 @@ class Recording(UdpTransport):
         if d is not None:
             self.received.append(bytes(d))
         return d
+
+
+def recorded_client(d: Daemon, robot: Robot) -> tuple[Client, Recording]:
+    """A client of ``d`` on a :class:`Recording` transport, connected."""
+    tx = Recording(d.addr)
+    client = Client(d.addr, d.key, shape=robot_shape(robot), transport=tx)
+    connect(client, d.port)
+    return client, tx
 
 
 def hold_policy(req: Request) -> np.ndarray:
@@ -74,9 +82,7 @@ class Reflection(OneDaemonCase):
 
     @classmethod
     def _run(cls, r, d: Daemon) -> None:
-        tx = Recording(d.addr)
-        client = Client(d.addr, d.key, shape=robot_shape(r), transport=tx)
-        connect(client, d.port)
+        client, tx = recorded_client(d, r)
         serve(client, hold_policy, duration_s=1.5, resync_interval_s=0.05)
         cls.policy_addr = tx.local_addr
         cls.legit_sent = len(tx.sent)
@@ -161,16 +167,16 @@ class Reflection(OneDaemonCase):
         self.assertGreater(sum(1 for x in self.reflected_at if x > t), 200, "and after")
 
 
-class ReplayAcrossRestart(unittest.TestCase):
+class ReplayAcrossRestart(OneDaemonCase):
+    DURATION_S = 5.0
+
     @classmethod
-    def setUpClass(cls) -> None:
-        binary = seam_bin()
-        r = cls.robot = robot_config(binary)
+    def _start(cls, binary: str, r: Robot) -> Daemon:
+        """A first daemon serves the session that is recorded; the daemon under test is a
+        fresh run with the same key."""
         first = Daemon(binary, 5.0)
         try:
-            tx = Recording(first.addr)
-            client = Client(first.addr, first.key, shape=robot_shape(r), transport=tx)
-            connect(client, first.port)
+            client, tx = recorded_client(first, r)
             cls.recorded_nonces = client.session_nonces
             cls.recorded_stats = serve(client, sine_policy(r), duration_s=3.0, resync_interval_s=0.05)
             cls.first = first.wait(timeout=30)
@@ -178,34 +184,30 @@ class ReplayAcrossRestart(unittest.TestCase):
             client.close()
         finally:
             first.close()
-        cls.recording = recording = tx.sent
-        # A fresh daemon, same key; the recorded session is replayed into it with its own
-        # timing, from an attacker's socket, before any real policy connects.
-        cls.daemon = d = Daemon(binary, 5.0, key=first.key)
-        try:
-            while not udp_bound(d.port):
-                time.sleep(0.01)
-            attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            attacker.bind(("127.0.0.1", 0))
-            t0, start = recording[0][0], time.monotonic()
-            for t, dg in recording:
-                wait = (t - t0) - (time.monotonic() - start)
-                if wait > 0:
-                    time.sleep(wait)
-                attacker.sendto(dg, d.addr)
-            cls.answers: list[bytes] = []
-            while select.select([attacker], [], [], 0.5)[0]:
-                cls.answers.append(attacker.recv(2048))
-            attacker.close()
-            cls.summary = d.wait(timeout=30)
-            cls.targets = rpdo1_targets(d.can_log, r)
-        except BaseException:
-            d.close()
-            raise
+        cls.recording = tx.sent
+        return Daemon(binary, cls.DURATION_S, key=first.key)
 
     @classmethod
-    def tearDownClass(cls) -> None:
-        cls.daemon.close()
+    def _run(cls, r, d: Daemon) -> None:
+        # The recorded session is replayed into the fresh daemon with its own timing, from
+        # an attacker's socket, before any real policy connects.
+        recording = cls.recording
+        while not udp_bound(d.port):
+            time.sleep(0.01)
+        attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        attacker.bind(("127.0.0.1", 0))
+        t0, start = recording[0][0], time.monotonic()
+        for t, dg in recording:
+            wait = (t - t0) - (time.monotonic() - start)
+            if wait > 0:
+                time.sleep(wait)
+            attacker.sendto(dg, d.addr)
+        cls.answers: list[bytes] = []
+        while select.select([attacker], [], [], 0.5)[0]:
+            cls.answers.append(attacker.recv(2048))
+        attacker.close()
+        cls.summary = d.wait(timeout=30)
+        cls.targets = rpdo1_targets(d.can_log, r)
 
     def hellos_replayed(self) -> int:
         return sum(1 for _, d in self.recording if kind_of(d) == Kind.HELLO)

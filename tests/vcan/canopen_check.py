@@ -51,6 +51,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import canopen_spec as spec  # noqa: E402
+from check import limits_failures, load_json, read_text, report, run_cli  # noqa: E402 (the checkers' shared helpers)
 
 MIN_ENABLED = 800
 MIN_AFTER_RESET = 400
@@ -86,22 +87,6 @@ def master_settings(path=CANOPEN_TOML):
     except OSError:
         pass
     return out
-
-
-def load(path):
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f), None
-    except (OSError, ValueError) as e:
-        return None, f"{os.path.basename(path)}: {e}"
-
-
-def read_text(path):
-    try:
-        with open(path, encoding="utf-8", errors="replace") as f:
-            return f.read()
-    except OSError:
-        return None
 
 
 def dedupe(sdo):
@@ -354,38 +339,47 @@ def check_events(text, fail, figs):
 
 
 
+REFUSED_READS = ["r 1000:00", "r 6502:00"]
+
+
+def refused_requests(d):
+    """The SDO requests (retries folded) and the NMT commands a drive of the refused run saw."""
+    sdo, _ = dedupe(d.get("sdo", []))
+    return [s["req"] for s in sdo], [n["cmd"] for n in d.get("nmt", [])]
+
+
+def check_not_started(d, node, nmt, fail):
+    """The refused run's drive of NODE was neither started (NMT 0x01) nor enabled."""
+    if "0x01" in nmt:
+        fail.append(f"refused run: node {node} was started (NMT 0x01)")
+    if d.get("enabled_cycles") or d.get("first_enabled_t") is not None:
+        fail.append(f"refused run: node {node} was enabled")
+
+
 def check_nocsp(d1, d2, run, log, status, fail, figs, cfg):
     if d2 is None:
         fail.append("no summary from the drive without CSP")
     else:
         d = d2["drives"][0]
-        sdo, _ = dedupe(d.get("sdo", []))
-        reqs = [s["req"] for s in sdo]
+        reqs, nmt = refused_requests(d)
         figs.append(f"refused run, node 2 (no CSP, 0x6502 = {d.get('supported_modes')}): SDO {reqs}, "
-                    f"NMT {[n['cmd'] for n in d.get('nmt', [])]}, state {d.get('state')}")
+                    f"NMT {nmt}, state {d.get('state')}")
         if d.get("csp_supported"):
             fail.append("the refused run's node 2 drive supports CSP")
-        if reqs != ["r 1000:00", "r 6502:00"]:
+        if reqs != REFUSED_READS:
             fail.append(f"refused run: node 2's drive saw {reqs}, expected only the reads of 0x1000 and 0x6502")
-        if any(n["cmd"] == "0x01" for n in d.get("nmt", [])):
-            fail.append("refused run: node 2 was started (NMT 0x01)")
-        if d.get("enabled_cycles") or d.get("first_enabled_t") is not None:
-            fail.append("refused run: node 2 was enabled")
+        check_not_started(d, 2, nmt, fail)
     if d1 is not None:
         d = d1["drives"][0]
-        sdo, _ = dedupe(d.get("sdo", []))
-        reqs = [s["req"] for s in sdo]
+        reqs, nmt = refused_requests(d)
         aborts = [s["result"] for s in d.get("sdo_aborts", [])]
         figs.append(f"refused run, node 1 (no 0x6502 object): SDO {reqs}, aborts {aborts}, "
-                    f"NMT {[n['cmd'] for n in d.get('nmt', [])]}, state {d.get('state')}")
-        if reqs != ["r 1000:00", "r 6502:00"]:
+                    f"NMT {nmt}, state {d.get('state')}")
+        if reqs != REFUSED_READS:
             fail.append(f"refused run: node 1's drive saw {reqs}, expected only the reads of 0x1000 and 0x6502")
         if not aborts or not all("06020000" in a for a in aborts):
             fail.append(f"refused run: node 1's drive did not abort the 0x6502 read with 0x06020000 ({aborts})")
-        if any(n["cmd"] == "0x01" for n in d.get("nmt", [])):
-            fail.append("refused run: node 1 was started (NMT 0x01)")
-        if d.get("enabled_cycles") or d.get("first_enabled_t") is not None:
-            fail.append("refused run: node 1 was enabled")
+        check_not_started(d, 1, nmt, fail)
     else:
         fail.append("no summary from the refused run's node 1 drive")
     st = None if status is None else status.strip()
@@ -399,25 +393,18 @@ def check_nocsp(d1, d2, run, log, status, fail, figs, cfg):
         if c.get("chunks_executed") or c.get("running_ticks"):
             fail.append(f"refused run: seam run executed {c.get('chunks_executed')} chunks, "
                         f"{c.get('running_ticks')} running ticks")
-        r1 = [r for r in run.get("drives") or [] if r.get("node") == 1]
-        if not r1:
-            fail.append("refused run: the summary has no drive node 1")
-        else:
-            r = r1[0]
-            figs.append(f"refused run, seam's report of node 1: {r.get('fault')!r}")
-            text = r.get("fault") or ""
-            if not r.get("commissioning_failed") or "0x6502" not in text or "0x06020000" not in text:
-                fail.append(f"refused run: node 1 reported {r!r}; expected a failed commissioning naming 0x6502 "
-                            "and the abort code 0x06020000")
-        r2 = [r for r in run.get("drives") or [] if r.get("node") == 2]
-        if not r2:
-            fail.append("refused run: the summary has no drive node 2")
-        else:
-            r = r2[0]
-            figs.append(f"refused run, seam's report of node 2: {r.get('fault')!r}")
-            text = r.get("fault") or ""
-            if not r.get("commissioning_failed") or "6502" not in text or not re.search(r"CSP|cyclic synchronous", text, re.I):
-                fail.append(f"refused run: node 2 reported {r!r}; expected a failed commissioning naming 0x6502 and CSP")
+        # seam's report of each drive: its commissioning failed, naming 0x6502 and why.
+        for node, names_why, want in (
+            (1, lambda t: "0x6502" in t and "0x06020000" in t, "naming 0x6502 and the abort code 0x06020000"),
+            (2, lambda t: "6502" in t and re.search(r"CSP|cyclic synchronous", t, re.I), "naming 0x6502 and CSP"),
+        ):
+            r = next((r for r in run.get("drives") or [] if r.get("node") == node), None)
+            if r is None:
+                fail.append(f"refused run: the summary has no drive node {node}")
+                continue
+            figs.append(f"refused run, seam's report of node {node}: {r.get('fault')!r}")
+            if not r.get("commissioning_failed") or not names_why(r.get("fault") or ""):
+                fail.append(f"refused run: node {node} reported {r!r}; expected a failed commissioning {want}")
     if log is None:
         fail.append("no log from the refused seam run")
     else:
@@ -438,11 +425,11 @@ def check_nocsp(d1, d2, run, log, status, fail, figs, cfg):
 
 def check(out):
     fail, figs = [], []
-    cfg, e = load(os.path.join(out, "canopen-config.json"))
+    cfg, e = load_json(os.path.join(out, "canopen-config.json"))
     if cfg is None:
         return [f"cannot read {e}"], figs
     cfg = {**master_settings(), **cfg}
-    drive, e = load(os.path.join(out, "canopen-drive.json"))
+    drive, e = load_json(os.path.join(out, "canopen-drive.json"))
     if drive is None:
         fail.append(f"cannot read {e}")
     else:
@@ -462,35 +449,27 @@ def check(out):
     retries = {}
     if drive is not None:
         retries = {d["node"]: dedupe(d.get("sdo", []))[1] for d in drive.get("drives", [])}
-    run, _ = load(os.path.join(out, "canopen-run.json"))
-    check_daemon(run, read_text(os.path.join(out, "canopen-run.log")), fail, figs, cfg, retries)
-    policy, _ = load(os.path.join(out, "canopen-policy.json"))
+    run, _ = load_json(os.path.join(out, "canopen-run.json"))
+    check_daemon(run, read_text(os.path.join(out, "canopen-run.log"))[0], fail, figs, cfg, retries)
+    policy, _ = load_json(os.path.join(out, "canopen-policy.json"))
     if policy is None or not policy.get("connected") or (policy.get("chunks_sent") or 0) < 3:
         fail.append(f"the policy client: {policy}")
     else:
         figs.append(f"policy client: requests {policy.get('requests')}, chunks sent {policy.get('chunks_sent')}")
-    limits, _ = load(os.path.join(out, "canopen-limits.json"))
-    if limits is None:
-        fail.append("no figures from tools/can_limits.py")
-    elif limits.get("failures"):
-        fail.append("tools/can_limits.py: " + "; ".join(limits["failures"]))
-    check_events(read_text(os.path.join(out, "canopen-events.txt")), fail, figs)
-    d1, _ = load(os.path.join(out, "canopen-nocsp-drive1.json"))
-    d2, _ = load(os.path.join(out, "canopen-nocsp-drive2.json"))
-    nrun, _ = load(os.path.join(out, "canopen-nocsp-run.json"))
-    check_nocsp(d1, d2, nrun, read_text(os.path.join(out, "canopen-nocsp-run.log")),
-                read_text(os.path.join(out, "canopen-nocsp-run.status")), fail, figs, cfg)
+    limits, _ = load_json(os.path.join(out, "canopen-limits.json"))
+    fail += limits_failures(limits)
+    check_events(read_text(os.path.join(out, "canopen-events.txt"))[0], fail, figs)
+    d1, _ = load_json(os.path.join(out, "canopen-nocsp-drive1.json"))
+    d2, _ = load_json(os.path.join(out, "canopen-nocsp-drive2.json"))
+    nrun, _ = load_json(os.path.join(out, "canopen-nocsp-run.json"))
+    check_nocsp(d1, d2, nrun, read_text(os.path.join(out, "canopen-nocsp-run.log"))[0],
+                read_text(os.path.join(out, "canopen-nocsp-run.status"))[0], fail, figs, cfg)
     return fail, figs
 
 
 def main(out):
     fail, figs = check(out)
-    for f in figs:
-        print(f"[canopen] {f}")
-    for f in fail:
-        print(f"[canopen] FAIL: {f}")
-    print(f"VCAN CANOPEN CHECK: {'PASS' if not fail else 'FAIL'}")
-    return 0 if not fail else 1
+    return report("canopen", "CANOPEN", fail, figs)
 
 
 # --- self-test ----------------------------------------------------------------------------
@@ -580,13 +559,18 @@ def _good(tmp):
              "sigusr1", "drive-reset", "moving-again", "sigterm")))
         + "\n20 seam-exit status 0\n21 drive-exit status 0, policy 0\n22 nocsp-seam-exit status 1\n23 done x\n",
     }
-    for name, obj in files.items():
-        with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
-            json.dump(obj, f)
-    for name, text in texts.items():
-        with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
-            f.write(text)
+    for name, content in {**files, **texts}.items():
+        _write(tmp, name, content)
     return files, texts
+
+
+def _write(tmp, name, content):
+    """Writes tmp/NAME: a str as it is, anything else as JSON."""
+    with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
+        if isinstance(content, str):
+            f.write(content)
+        else:
+            json.dump(content, f)
 
 
 def self_test():
@@ -702,12 +686,10 @@ def self_test():
         for name, mutate in mutations:
             x = copy.deepcopy(files[name])
             mutate(x)
-            with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
-                json.dump(x, f)
+            _write(tmp, name, x)
             fail, _ = check(tmp)
             assert fail, f"{name}: {getattr(mutate, '__name__', 'lambda')} passed"
-            with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
-                json.dump(files[name], f)
+            _write(tmp, name, files[name])
         text_mutations = [
             ("canopen-run.log", "INFO all fine\n"),
             ("canopen-nocsp-run.log", "ERROR something failed\n"),
@@ -717,12 +699,10 @@ def self_test():
             ("canopen-events.txt", texts["canopen-events.txt"].replace("seam-exit status 0", "seam-exit status 1")),
         ]
         for name, text in text_mutations:
-            with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
-                f.write(text)
+            _write(tmp, name, text)
             fail, _ = check(tmp)
             assert fail, f"{name}: {text[:40]!r} passed"
-            with open(os.path.join(tmp, name), "w", encoding="utf-8") as f:
-                f.write(texts[name])
+            _write(tmp, name, texts[name])
         os.unlink(os.path.join(tmp, "canopen-drive.json"))
         assert check(tmp)[0]
     print(f"[canopen] self-test passed ({len(mutations) + len(text_mutations) + 1} broken cases caught)")
@@ -730,8 +710,4 @@ def self_test():
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["--self-test"]:
-        sys.exit(self_test())
-    if len(sys.argv) != 2:
-        sys.exit(__doc__)
-    sys.exit(main(sys.argv[1]))
+    run_cli(__doc__, main, self_test)

@@ -11,9 +11,15 @@ sent: the same frames, each sender's in the order it sent them, nothing missing,
 extra. CAN FD frames (`ID##FDATA`) count as the same when their data and their flags F less
 CANFD_FDF (bit-rate switch, error state indicator) are. Prints a summary (frames per interface and COB-ID, first lines) and exits 0 only if
 the VM's result line is PASS and the check holds.
+
+Also the module the host-side summary checkers (motion_check.py, mit_check.py,
+canopen_check.py) share: reading their files, tools/can_limits.py's verdict, the report and
+the command line.
 """
 
 import collections
+import json
+import os
 import re
 import sys
 
@@ -91,8 +97,7 @@ def interleaves(seen, senders):
     return full in frontier, len(seen)
 
 
-def main():
-    console_path, out_dir = sys.argv[1], sys.argv[2]
+def main(console_path, out_dir):
     with open(console_path, errors="replace") as f:
         console = f.read()
     candump_lines, sent_lines, result = blocks(console)
@@ -204,9 +209,57 @@ def self_test():
     return 0
 
 
-if __name__ == "__main__":
+# --- Shared by the summary checkers ---------------------------------------------------------
+
+def read_file(path, parse=lambda text: text, errors="strict"):
+    """(parse(the text of path), None), or (None, "NAME: why") when it cannot be read or
+    parse raises ValueError; `errors` as open() takes it."""
+    try:
+        with open(path, encoding="utf-8", errors=errors) as f:
+            return parse(f.read()), None
+    except (OSError, ValueError) as e:
+        return None, f"{os.path.basename(path)}: {e}"
+
+
+def load_json(path):
+    """The JSON value in path: (value, None) or (None, "NAME: why")."""
+    return read_file(path, json.loads)
+
+
+def read_text(path):
+    """The text of path, bytes that are not UTF-8 replaced: (text, None) or (None, "NAME: why")."""
+    return read_file(path, errors="replace")
+
+
+def limits_failures(limits):
+    """What fails in tools/can_limits.py's figures (its --json; None when it wrote none)."""
+    if limits is None:
+        return ["no figures from tools/can_limits.py"]
+    if limits.get("failures"):
+        return ["tools/can_limits.py: " + "; ".join(limits["failures"])]
+    return []
+
+
+def report(tag, title, fail, figs):
+    """Prints the figures, the failures and "VCAN <title> CHECK: PASS" (no failure) or
+    "... FAIL"; returns the exit status, 0 on PASS."""
+    for f in figs:
+        print(f"[{tag}] {f}")
+    for f in fail:
+        print(f"[{tag}] FAIL: {f}")
+    print(f"VCAN {title} CHECK: {'PASS' if not fail else 'FAIL'}")
+    return 0 if not fail else 1
+
+
+def run_cli(usage, main, self_test, nargs=1):
+    """A checker's command line: `--self-test`, or `nargs` arguments for main; exits with
+    their status, or with the usage."""
     if sys.argv[1:] == ["--self-test"]:
         sys.exit(self_test())
-    if len(sys.argv) != 3:
-        sys.exit(__doc__)
-    sys.exit(main())
+    if len(sys.argv) != nargs + 1:
+        sys.exit(usage)
+    sys.exit(main(*sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    run_cli(__doc__, main, self_test, nargs=2)

@@ -33,25 +33,17 @@ Prints the figures and "VCAN MIT CHECK: PASS" or "VCAN MIT CHECK: FAIL"; exits 0
 """
 
 import collections
-import json
 import os
 import re
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import motion_check  # noqa: E402 (the CiA 402 run's checks of the same summaries)
+from check import load_json, read_file, read_text, report, run_cli  # noqa: E402 (the checkers' shared helpers)
 
 LINE = re.compile(r"^\((\d+)\.(\d{6})\)\s+(\S+)\s+([0-9A-F]{3}|[0-9A-F]{8})(#|##([0-9A-F]))([0-9A-FR]*)$")
 FD_BRS, FD_ESI = 0x1, 0x2
 MIT_LEN = 8
-
-
-def load_json(path):
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f), None
-    except (OSError, ValueError) as e:
-        return None, f"{os.path.basename(path)}: {e}"
 
 
 def motors(cfg):
@@ -225,11 +217,8 @@ def check(status, run, drives, policy, limits, cfg, log_lines):
 
 
 def read_status(path):
-    try:
-        with open(path, encoding="utf-8") as f:
-            return dict(kv.split("=", 1) for kv in f.read().split()), None
-    except (OSError, ValueError) as e:
-        return None, f"{os.path.basename(path)}: {e}"
+    """mit-status.txt's `prog=status` words as a dict: (statuses, None) or (None, "NAME: why")."""
+    return read_file(path, lambda text: dict(kv.split("=", 1) for kv in text.split()))
 
 
 def main(out):
@@ -241,23 +230,15 @@ def main(out):
                       ("limits", "mit-limits.json"), ("cfg", "mit-config.json")):
         loaded[key], e = load_json(os.path.join(out, name))
         errors.append(e)
-    try:
-        with open(os.path.join(out, "mit-candump.log"), encoding="utf-8", errors="replace") as f:
-            log_lines = f.read().splitlines()
-    except OSError as e:
-        log_lines = None
-        errors.append(f"mit-candump.log: {e}")
+    log, e = read_text(os.path.join(out, "mit-candump.log"))
+    log_lines = None if log is None else log.splitlines()
+    errors.append(e)
     for e in errors:
         if e:
             print(f"[mit] cannot read {e}")
     fail, figs = check(status, loaded["run"], loaded["drives"], loaded["policy"], loaded["limits"],
                        loaded["cfg"], log_lines)
-    for f in figs:
-        print(f"[mit] {f}")
-    for f in fail:
-        print(f"[mit] FAIL: {f}")
-    print(f"VCAN MIT CHECK: {'PASS' if not fail else 'FAIL'}")
-    return 0 if not fail else 1
+    return report("mit", "MIT", fail, figs)
 
 
 def self_test():
@@ -336,8 +317,4 @@ def self_test():
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["--self-test"]:
-        sys.exit(self_test())
-    if len(sys.argv) != 2:
-        sys.exit(__doc__)
-    sys.exit(main(sys.argv[1]))
+    run_cli(__doc__, main, self_test)

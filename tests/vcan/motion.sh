@@ -23,6 +23,50 @@
 # Seconds since boot, for the phase timings.
 up() { cut -d' ' -f1 /proc/uptime; }
 
+# The policy client (tests/vcan/policy.py) of one run, its files in MOTION_OUT named after
+# the run's NAME (NAME.ready, NAME.stop, NAME.json, NAME.log):
+# policy_start H NAME PORT CONFIG_JSON DURATION CONNECT_TIMEOUT starts it in the background
+# (H: the environment command of the chroot); POLICY_PID = its pid.
+policy_start() {
+	local H="$1" O="$MOTION_OUT"
+	rm -f "/host$O/$2.ready" "/host$O/$2.stop"
+	chroot /host $H "$MOTION_PY" "$MOTION_POLICY" --addr "127.0.0.1:$3" --key "$MOTION_KEY" \
+		--config "$4" --duration "$5" \
+		--ready "$O/$2.ready" --stop-file "$O/$2.stop" --connect-timeout "$6" \
+		--out "$O/$2.json" >"/host$O/$2.log" 2>&1 &
+	POLICY_PID=$!
+}
+# policy_ready TAG NAME PID: waits up to MOTION_READY_TIMEOUT s (0.5 s polls) for NAME.ready,
+# while the client lives; on a timeout kills it. TAG names the run in the messages.
+policy_ready() {
+	local n=0
+	while [ ! -f "/host$MOTION_OUT/$2.ready" ]; do
+		if ! kill -0 $3 2>/dev/null; then
+			echo "VCAN $1: the policy client exited before it was ready"
+			return 1
+		fi
+		n=$((n + 1))
+		if [ $n -gt $((MOTION_READY_TIMEOUT * 2)) ]; then
+			echo "VCAN $1: the policy client was not ready within ${MOTION_READY_TIMEOUT} s"
+			kill $3
+			return 1
+		fi
+		sleep 0.5
+	done
+}
+# policy_stop NAME PID: NAME.stop, up to 10 s for the client to exit, then SIGTERM; returns
+# its exit status.
+policy_stop() {
+	local n=0
+	touch "/host$MOTION_OUT/$1.stop"
+	while kill -0 $2 2>/dev/null && [ $n -lt 40 ]; do
+		sleep 0.25
+		n=$((n + 1))
+	done
+	kill $2 2>/dev/null
+	wait $2
+}
+
 motion() {
 	. /motion.env
 	local m t0 ok=0
@@ -55,28 +99,11 @@ motion() {
 
 	local H="/usr/bin/env -i PATH=/usr/local/bin:/usr/bin:/bin HOME=$scratch TMPDIR=$scratch RUST_LOG=info OPENBLAS_NUM_THREADS=1"
 	local O="$MOTION_OUT"
-	rm -f "/host$O/policy.ready" "/host$O/policy.stop"
 
 	# The client first: importing numpy takes a while on an emulated CPU.
-	chroot /host $H "$MOTION_PY" "$MOTION_POLICY" --addr "127.0.0.1:$MOTION_PORT" --key "$MOTION_KEY" \
-		--config "$MOTION_CONFIG_JSON" --duration $((MOTION_SECONDS + 120)) \
-		--ready "$O/policy.ready" --stop-file "$O/policy.stop" --connect-timeout $((MOTION_READY_TIMEOUT + 60)) \
-		--out "$O/policy.json" >"/host$O/policy.log" 2>&1 &
-	local policy_pid=$!
-	local n=0
-	while [ ! -f "/host$O/policy.ready" ]; do
-		if ! kill -0 $policy_pid 2>/dev/null; then
-			echo "VCAN MOTION: the policy client exited before it was ready"
-			return 1
-		fi
-		n=$((n + 1))
-		if [ $n -gt $((MOTION_READY_TIMEOUT * 2)) ]; then
-			echo "VCAN MOTION: the policy client was not ready within ${MOTION_READY_TIMEOUT} s"
-			kill $policy_pid
-			return 1
-		fi
-		sleep 0.5
-	done
+	policy_start "$H" policy "$MOTION_PORT" "$MOTION_CONFIG_JSON" $((MOTION_SECONDS + 120)) $((MOTION_READY_TIMEOUT + 60))
+	local policy_pid=$POLICY_PID
+	policy_ready MOTION policy $policy_pid || return 1
 	echo "VCAN MOTION: policy client ready at $(up) s ($(cat "/host$O/policy.ready"))"
 
 	candump -L $MOTION_IFACES >/log/motion.log 2>/log/motion-candump.err &
@@ -98,14 +125,7 @@ motion() {
 	local run_rc=$?
 	echo "VCAN MOTION: seam run exited with $run_rc at $(up) s"
 
-	touch "/host$O/policy.stop"
-	n=0
-	while kill -0 $policy_pid 2>/dev/null && [ $n -lt 40 ]; do
-		sleep 0.25
-		n=$((n + 1))
-	done
-	kill $policy_pid 2>/dev/null
-	wait $policy_pid
+	policy_stop policy $policy_pid
 	local policy_rc=$?
 	sleep 0.5
 	kill $candump_pid
@@ -173,34 +193,19 @@ motion() {
 # The exit statuses go to mit-status.txt, the summaries and logs to MOTION_OUT as mit-*;
 # tools/can_limits.py and tests/vcan/mit_check.py judge them on the host.
 mit_motion() {
-	local H="$1" O="$MOTION_OUT" I="$MIT_IFACE" n=0
+	local H="$1" O="$MOTION_OUT" I="$MIT_IFACE"
 	local policy_rc=255 drives_rc=255 run_rc=255 candump_pid policy_pid drives_pid
 	echo "VCAN MIT: start at $(up) s, iface $I, config $(basename "$MIT_CONFIG")"
-	rm -f "/host$O/mit-policy.ready" "/host$O/mit-policy.stop" "/host$O/mit-status.txt"
+	rm -f "/host$O/mit-status.txt"
 	ip link add dev "$I" type vcan && ip link set dev "$I" mtu 72 && ip link set "$I" up ||
 		{ echo "VCAN MIT: creating $I (vcan, mtu 72) failed"; return 1; }
 	[ "$(cat "/sys/class/net/$I/mtu")" = 72 ] ||
 		{ echo "VCAN MIT: $I has mtu $(cat "/sys/class/net/$I/mtu"), not 72 (CAN FD)"; return 1; }
 	ip link show "$I"
 
-	chroot /host $H "$MOTION_PY" "$MOTION_POLICY" --addr "127.0.0.1:$MIT_PORT" --key "$MOTION_KEY" \
-		--config "$MIT_CONFIG_JSON" --duration $((MOTION_SECONDS + 120)) \
-		--ready "$O/mit-policy.ready" --stop-file "$O/mit-policy.stop" --connect-timeout $((MOTION_READY_TIMEOUT + 60)) \
-		--out "$O/mit-policy.json" >"/host$O/mit-policy.log" 2>&1 &
-	policy_pid=$!
-	while [ ! -f "/host$O/mit-policy.ready" ]; do
-		if ! kill -0 $policy_pid 2>/dev/null; then
-			echo "VCAN MIT: the policy client exited before it was ready"
-			return 1
-		fi
-		n=$((n + 1))
-		if [ $n -gt $((MOTION_READY_TIMEOUT * 2)) ]; then
-			echo "VCAN MIT: the policy client was not ready within ${MOTION_READY_TIMEOUT} s"
-			kill $policy_pid
-			return 1
-		fi
-		sleep 0.5
-	done
+	policy_start "$H" mit-policy "$MIT_PORT" "$MIT_CONFIG_JSON" $((MOTION_SECONDS + 120)) $((MOTION_READY_TIMEOUT + 60))
+	policy_pid=$POLICY_PID
+	policy_ready MIT mit-policy $policy_pid || return 1
 	echo "VCAN MIT: policy client ready at $(up) s"
 
 	candump -L "$I" >/log/mit.log 2>/log/mit-candump.err &
@@ -224,14 +229,7 @@ mit_motion() {
 		echo "VCAN MIT: seam drives exited at once: $(tail -n 5 "/host$O/mit-drives.log")"
 	fi
 
-	touch "/host$O/mit-policy.stop"
-	n=0
-	while kill -0 $policy_pid 2>/dev/null && [ $n -lt 40 ]; do
-		sleep 0.25
-		n=$((n + 1))
-	done
-	kill $policy_pid 2>/dev/null
-	wait $policy_pid
+	policy_stop mit-policy $policy_pid
 	policy_rc=$?
 	kill -TERM $drives_pid 2>/dev/null
 	wait $drives_pid
@@ -358,13 +356,8 @@ canopen_motion() {
 	local candump_pid=$!
 	renice -n -10 -p $candump_pid >/dev/null
 	# The client and the drive import (numpy, python-canopen) side by side.
-	rm -f "/host$O/canopen-policy.ready" "/host$O/canopen-policy.stop"
-	chroot /host $H "$MOTION_PY" "$MOTION_POLICY" --addr "127.0.0.1:$CANOPEN_PORT" --key "$MOTION_KEY" \
-		--config "$CANOPEN_CONFIG_JSON" --duration 600 \
-		--ready "$O/canopen-policy.ready" --stop-file "$O/canopen-policy.stop" \
-		--connect-timeout $((MOTION_READY_TIMEOUT + 120)) \
-		--out "$O/canopen-policy.json" >"/host$O/canopen-policy.log" 2>&1 &
-	CO_POLICY_PID=$!
+	policy_start "$H" canopen-policy "$CANOPEN_PORT" "$CANOPEN_CONFIG_JSON" 600 $((MOTION_READY_TIMEOUT + 120))
+	CO_POLICY_PID=$POLICY_PID
 	chroot /host $H "$MOTION_PY" "$CANOPEN_DRIVE" --channel "$I" --node 1,2 \
 		--fault-file "$scratch/canopen.fault" --fault-node 2 --status "$scratch/canopen-status.txt" \
 		--realtime 10 --out "$O/canopen-drive.json" 2>"/host$O/canopen-drive.log" &
@@ -417,14 +410,7 @@ canopen_motion() {
 		co_event seam-exit "status $seam_rc"
 		CO_SEAM_PID=
 	fi
-	touch "/host$O/canopen-policy.stop"
-	n=0
-	while kill -0 $CO_POLICY_PID 2>/dev/null && [ $n -lt 40 ]; do
-		sleep 0.25
-		n=$((n + 1))
-	done
-	kill $CO_POLICY_PID 2>/dev/null
-	wait $CO_POLICY_PID
+	policy_stop canopen-policy $CO_POLICY_PID
 	local policy_rc=$?
 	co_stop $CO_DRIVE_PID "the drive"
 	local drive_rc=$?

@@ -18,20 +18,14 @@ simulated drive latched a fault; that the client connected and sent chunks. Prin
 the figures and "VCAN MOTION CHECK: PASS" or "VCAN MOTION CHECK: FAIL"; exits 0 on PASS.
 """
 
-import json
 import os
 import sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from check import limits_failures, load_json, report, run_cli  # noqa: E402 (the checkers' shared helpers)
+
 MIN_EXECUTED = 3
 MIN_RUNNING_S = 2.0
-
-
-def load(path):
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f), None
-    except (OSError, ValueError) as e:
-        return None, f"{os.path.basename(path)}: {e}"
 
 
 def check(run, drives, policy, limits):
@@ -106,10 +100,7 @@ def check(run, drives, policy, limits):
             fail.append("the policy client did not connect")
         if (policy.get("chunks_sent") or 0) < MIN_EXECUTED:
             fail.append(f"the policy client sent {policy.get('chunks_sent')} chunks (need {MIN_EXECUTED})")
-    if limits is None:
-        fail.append("no figures from tools/can_limits.py")
-    elif limits.get("failures"):
-        fail.append("tools/can_limits.py: " + "; ".join(limits["failures"]))
+    fail += limits_failures(limits)
     return fail, figs
 
 
@@ -147,17 +138,17 @@ def check_estop(runs):
 
 
 def main(out):
-    run, e1 = load(os.path.join(out, "run.json"))
-    drives, e2 = load(os.path.join(out, "drives.json"))
-    policy, e3 = load(os.path.join(out, "policy.json"))
-    limits, e4 = load(os.path.join(out, "limits.json"))
+    run, e1 = load_json(os.path.join(out, "run.json"))
+    drives, e2 = load_json(os.path.join(out, "drives.json"))
+    policy, e3 = load_json(os.path.join(out, "policy.json"))
+    limits, e4 = load_json(os.path.join(out, "limits.json"))
     for e in (e1, e2, e3, e4):
         if e:
             print(f"[motion] cannot read {e}")
     fail, figs = check(run, drives, policy, limits)
     estops = {}
     for case in ESTOP_CASES:
-        r, e = load(os.path.join(out, f"estop-{case}.json"))
+        r, e = load_json(os.path.join(out, f"estop-{case}.json"))
         if e:
             print(f"[motion] cannot read {e}")
         if r is not None:
@@ -165,12 +156,7 @@ def main(out):
     f2, g2 = check_estop(estops)
     fail += f2
     figs += g2
-    for f in figs:
-        print(f"[motion] {f}")
-    for f in fail:
-        print(f"[motion] FAIL: {f}")
-    print(f"VCAN MOTION CHECK: {'PASS' if not fail else 'FAIL'}")
-    return 0 if not fail else 1
+    return report("motion", "MOTION", fail, figs)
 
 
 def self_test():
@@ -220,8 +206,4 @@ def self_test():
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["--self-test"]:
-        sys.exit(self_test())
-    if len(sys.argv) != 2:
-        sys.exit(__doc__)
-    sys.exit(main(sys.argv[1]))
+    run_cli(__doc__, main, self_test)

@@ -101,6 +101,16 @@ elapsed() {
 	local ms=$((($(date +%s%N) - ${1:-$START_NS}) / 1000000))
 	printf '%d.%03d' $((ms / 1000)) $((ms % 1000))
 }
+# cargo_messages JSON: the compiler's messages in cargo's --message-format=json output JSON,
+# in the usual form, to stderr (after a failed build).
+cargo_messages() {
+	python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    try: m = json.loads(l)
+    except ValueError: continue
+    r = (m.get("message") or {}).get("rendered")
+    if m.get("reason") == "compiler-message" and r: sys.stderr.write(r)' "$1" || true
+}
 
 mkdir -p "$BUILD" "$DEBS"
 
@@ -226,13 +236,7 @@ say "$(basename "$CANUTILS_DEB"), $(basename "$BUSYBOX_DEB") ($(elapsed) s so fa
 say "cargo test -p seam-tests --no-run (profile $PROFILE)"
 CARGO_JSON="$BUILD/cargo-build.json"
 if ! (cd "$ROOT" && cargo test -p seam-tests --profile "$PROFILE" --no-run --message-format=json >"$CARGO_JSON"); then
-	# Show the compiler's messages in the usual form.
-	python3 -c 'import json,sys
-for l in open(sys.argv[1]):
-    try: m = json.loads(l)
-    except ValueError: continue
-    r = (m.get("message") or {}).get("rendered")
-    if m.get("reason") == "compiler-message" and r: sys.stderr.write(r)' "$CARGO_JSON" || true
+	cargo_messages "$CARGO_JSON"
 	die "cargo test -p seam-tests --no-run failed"
 fi
 mapfile -t TEST_BINS < <(python3 - "$CARGO_JSON" <<'EOF'
@@ -274,12 +278,7 @@ fi
 say "cargo build -p seam-cli --bin seam ${SEAM_FEATURES[*]} (profile $PROFILE)"
 SEAM_JSON="$BUILD/cargo-seam.json"
 if ! (cd "$ROOT" && cargo build -p seam-cli --bin seam "${SEAM_FEATURES[@]}" --profile "$PROFILE" --message-format=json >"$SEAM_JSON"); then
-	python3 -c 'import json,sys
-for l in open(sys.argv[1]):
-    try: m = json.loads(l)
-    except ValueError: continue
-    r = (m.get("message") or {}).get("rendered")
-    if m.get("reason") == "compiler-message" and r: sys.stderr.write(r)' "$SEAM_JSON" || true
+	cargo_messages "$SEAM_JSON"
 	die "cargo build -p seam-cli --bin seam failed"
 fi
 SEAM_BIN=$(python3 -c 'import json,sys
@@ -492,39 +491,40 @@ if ! python3 "$HERE/check.py" "$CONSOLE" "$BUILD"; then
 	die "host-side checks failed (console: $CONSOLE)"
 fi
 
+# Every check that fails joins FAILED, by name (their FAIL lines say why).
+FAILED=()
+# host_check WHAT COMMAND...: runs COMMAND; WHAT joins FAILED if it fails.
+host_check() {
+	local what=$1
+	shift
+	"$@" || FAILED+=("$what")
+}
+# limits_check DBC CONFIG BUS JSON LOG: tools/can_limits.py on the candump log OUT/LOG against
+# the limits of OUT/CONFIG, its figures to OUT/JSON.
+limits_check() {
+	python3 "$ROOT/tools/can_limits.py" --dbc "$1" --config "$OUT/$2" --bus "$3" --json "$OUT/$4" "$OUT/$5"
+}
+# summary_check CHECKER: tests/vcan/CHECKER's self-test, then CHECKER on OUT.
+summary_check() {
+	python3 "$HERE/$1" --self-test && python3 "$HERE/$1" "$OUT"
+}
+
 # The motion run: the commanded targets on the bus against the joint limits (the DBC via
 # cantools, after the checker's self-test), then the summaries.
 DBC="$ROOT/can-protocol/cia402_csp.dbc"
 python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --self-test || die "tools/can_limits.py failed its self-test"
-LIMITS_RC=0
-python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --config "$OUT/config.json" \
-	--bus "$(IFS=,; echo "${BUS_MAP[*]}")" --json "$OUT/limits.json" "$OUT/motion-candump.log" ||
-	LIMITS_RC=$?
-MOTION_RC=0
-python3 "$HERE/motion_check.py" --self-test && python3 "$HERE/motion_check.py" "$OUT" || MOTION_RC=$?
+host_check "the motion run's commanded targets on the bus (tools/can_limits.py, log $OUT/motion-candump.log)" \
+	limits_check "$DBC" config.json "$(IFS=,; echo "${BUS_MAP[*]}")" limits.json motion-candump.log
+host_check "the motion run's summaries (tests/vcan/motion_check.py, $OUT)" summary_check motion_check.py
 # The MIT run: its CAN FD bus log against the limits with the robot's DBC, then the frames'
 # format and the summaries.
-MIT_LIMITS_RC=0
-python3 "$ROOT/tools/can_limits.py" --dbc "$OUT/mit.dbc" --config "$OUT/mit-config.json" \
-	--bus "$MIT_IFACE=$MIT_IFACE" --json "$OUT/mit-limits.json" "$OUT/mit-candump.log" ||
-	MIT_LIMITS_RC=$?
-MIT_RC=0
-python3 "$HERE/mit_check.py" --self-test && python3 "$HERE/mit_check.py" "$OUT" || MIT_RC=$?
+host_check "the MIT run's frames and targets on the bus (tools/can_limits.py, log $OUT/mit-candump.log)" \
+	limits_check "$OUT/mit.dbc" mit-config.json "$MIT_IFACE=$MIT_IFACE" mit-limits.json mit-candump.log
+host_check "the MIT run's CAN FD frames and summaries (tests/vcan/mit_check.py, $OUT/mit-*)" summary_check mit_check.py
 # The CANopen scenario: its bus log against the limits of canopen.toml, then its summaries.
-CO_LIMITS_RC=0
-python3 "$ROOT/tools/can_limits.py" --dbc "$DBC" --config "$OUT/canopen-config.json" \
-	--bus "$CANOPEN_IFACE=$CANOPEN_BUS" --json "$OUT/canopen-limits.json" "$OUT/canopen-candump.log" ||
-	CO_LIMITS_RC=$?
-CO_RC=0
-python3 "$HERE/canopen_check.py" --self-test && python3 "$HERE/canopen_check.py" "$OUT" || CO_RC=$?
-# Every check that failed, by name (their FAIL lines above say why).
-FAILED=()
-[ "$LIMITS_RC" -eq 0 ] || FAILED+=("the motion run's commanded targets on the bus (tools/can_limits.py, log $OUT/motion-candump.log)")
-[ "$MOTION_RC" -eq 0 ] || FAILED+=("the motion run's summaries (tests/vcan/motion_check.py, $OUT)")
-[ "$MIT_LIMITS_RC" -eq 0 ] || FAILED+=("the MIT run's frames and targets on the bus (tools/can_limits.py, log $OUT/mit-candump.log)")
-[ "$MIT_RC" -eq 0 ] || FAILED+=("the MIT run's CAN FD frames and summaries (tests/vcan/mit_check.py, $OUT/mit-*)")
-[ "$CO_LIMITS_RC" -eq 0 ] || FAILED+=("the CANopen scenario's targets (tools/can_limits.py, log $OUT/canopen-candump.log)")
-[ "$CO_RC" -eq 0 ] || FAILED+=("the CANopen scenario (tests/vcan/canopen_check.py, $OUT)")
+host_check "the CANopen scenario's targets (tools/can_limits.py, log $OUT/canopen-candump.log)" \
+	limits_check "$DBC" canopen-config.json "$CANOPEN_IFACE=$CANOPEN_BUS" canopen-limits.json canopen-candump.log
+host_check "the CANopen scenario (tests/vcan/canopen_check.py, $OUT)" summary_check canopen_check.py
 if [ ${#FAILED[@]} -gt 0 ]; then
 	for f in "${FAILED[@]}"; do say "check failed: $f"; done
 	die "${#FAILED[@]} host-side check(s) failed, the FAIL lines above say why: $(IFS=';'; echo "${FAILED[*]}")"

@@ -59,15 +59,13 @@ ENUMS = {
 
 
 def varint(n):
+    """Unsigned LEB128: seven bits a byte, the lowest first, the top bit set on all but the last."""
     out = bytearray()
-    while True:
-        b = n & 0x7F
+    while n > 0x7F:
+        out.append(0x80 | (n & 0x7F))
         n >>= 7
-        if n:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
+    out.append(n)
+    return bytes(out)
 
 
 def encode(kind, fields):

@@ -323,13 +323,19 @@ class Client:
         self.peer_hello = None
         self._last_heard_us = None
         self.stats.sessions_lost += 1
-        self.stats.requests_orphaned += len(self._requests)
-        self._requests.clear()
-        self._sync_outstanding.clear()
+        self._drop_session_requests()
         self.initiator.restart(fresh_nonce(self._nonce_source))
         self.stats.handshakes += 1
         self._handshaking = True
         self._next_hello_us = None
+
+    def _drop_session_requests(self) -> None:
+        """The queued requests and the outstanding time-sync requests were the session's
+        that is over (closed, or replaced by a new one): dropped, the requests counted as
+        orphaned."""
+        self.stats.requests_orphaned += len(self._requests)
+        self._requests.clear()
+        self._sync_outstanding.clear()
 
     def _open_session(self, keys: SessionKeys, theirs: Hello, now: int) -> None:
         """A controller Hello answered this attempt: the session opens here, and the first
@@ -341,9 +347,7 @@ class Client:
         self._last_heard_us = now
         self._handshaking = False
         self.stats.sessions += 1
-        self.stats.requests_orphaned += len(self._requests)
-        self._requests.clear()
-        self._sync_outstanding.clear()
+        self._drop_session_requests()
         self._chunk_counters.clear()
         self._reject_sent_at.clear()
         # The controller's clock may have restarted with it: its samples start afresh.
