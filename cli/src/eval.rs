@@ -4,7 +4,7 @@ pub mod plots;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use seam_controller::config::RobotConfig;
-use seam_policy::{Body, LatencyShape};
+use seam_policy::{Body, Divergence, LatencyShape};
 use seam_world::config_file;
 pub use seam_world::eval::*;
 use std::path::PathBuf;
@@ -12,7 +12,7 @@ use std::path::PathBuf;
 /// Arguments of `seam eval`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// conveyor, placement, sequence, or all.
+    /// conveyor, placement, sequence, all (the three), or obstacle.
     #[arg(long, default_value = "all")]
     pub task: String,
     /// sync, async, async-blend, simple, infer, train, or all.
@@ -75,7 +75,8 @@ pub struct Args {
     /// Record every trial to DIR/TASK-METHOD-SEED.mcap (`seam replay` reads them).
     #[arg(long)]
     pub record_dir: Option<PathBuf>,
-    /// Divergence handling of the policy (docs/design.md): on or off.
+    /// Divergence handling of the policy (docs/design.md): off, on, on:MARGIN_M, or both
+    /// (every trial with and without).
     #[arg(long, default_value = "off")]
     pub divergence: String,
 }
@@ -156,20 +157,21 @@ pub fn main(args: Args) -> Result<(), String> {
         infer_cost: args.infer_cost,
         offset_frames: 0,
     };
-    let faults = args
-        .fault
+    let faults = seam_world::faults::resolve_all(&args.fault, &config)?;
+    let handling = match args.divergence.as_str() {
+        "both" => vec![Divergence::Off, Divergence::ON],
+        d => vec![Divergence::from_name(d).ok_or("--divergence: off, on, on:MARGIN_M or both")?],
+    };
+    let mut all: Vec<TrialSpec> = handling
         .iter()
-        .map(|f| {
-            f.parse::<seam_world::faults::FaultSpec>()
-                .and_then(|s| s.resolve(&config))
-                .map_err(|e| format!("--fault {f}: {e}"))
+        .flat_map(|d| {
+            all.iter().map(|s| TrialSpec {
+                divergence: *d,
+                ..s.clone()
+            })
         })
-        .collect::<Result<Vec<_>, _>>()?;
-    let divergence =
-        seam_policy::Divergence::from_name(&args.divergence).ok_or("--divergence: on or off")?;
-    let mut all = all;
+        .collect();
     for s in &mut all {
-        s.divergence = divergence;
         s.latency = latency;
         s.faults.clone_from(&faults);
         s.adaptive_d_est = adaptive;
@@ -216,6 +218,11 @@ pub fn main(args: Args) -> Result<(), String> {
         std::fs::write(&p, &json).map_err(|e| format!("{}: {e}", p.display()))?;
         let fig = plots::summary_figure("seam eval: closed-loop tasks", &results.summaries);
         fig.write(&dir.join("eval.svg"))?;
+        if ts.contains(&seam_policy::TaskKind::Obstacle) {
+            let frame_s = config.frame_period_us() as f64 * 1e-6;
+            let rows = obstacle::rows(&trials, frame_s);
+            plots::obstacle_figure(&rows, &trials).write(&dir.join("obstacle.svg"))?;
+        }
         eprintln!(
             "wrote {} and {}",
             p.display(),

@@ -81,7 +81,7 @@ pub fn main(a: Args) -> Result<(), String> {
     }
     let mut runs = Vec::new();
     for spec in catalogue(&c, a.at) {
-        let mut source = SourceKind::Reference.build(&c, a.seed, Default::default())?;
+        let mut source = SourceKind::Reference.build(&c, a.seed)?;
         runs.push(
             run_fault(&c, method, a.seed, a.seconds, &spec, source.as_mut())
                 .map_err(|e| e.to_string())?,

@@ -5,7 +5,6 @@ use seam_cli::report::{emit, sim_table};
 use seam_controller::Method;
 use seam_world::config_file;
 use seam_world::sim::{run, SimOptions};
-use seam_world::source::ScriptedChunks;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -66,9 +65,6 @@ enum Command {
         /// with `all`, the method name is inserted before the extension.
         #[arg(long)]
         record: Option<PathBuf>,
-        /// Divergence handling of the reference model: on or off (docs/design.md).
-        #[arg(long, default_value = "off")]
-        divergence: String,
     },
     /// Replay a recorded session into a new controller in virtual time and compare every
     /// frame and datagram it sends with the recording, bit for bit.
@@ -126,15 +122,6 @@ enum ConfigAction {
     },
 }
 
-fn methods(name: &str) -> Result<Vec<Method>, String> {
-    if name == "all" {
-        return Ok(Method::ALL.to_vec());
-    }
-    Method::from_name(name).map(|m| vec![m]).ok_or_else(|| {
-        format!("unknown method {name:?}: sync, async, async-blend, simple, infer, train or all")
-    })
-}
-
 fn log_path(base: &std::path::Path, method: Method, many: bool) -> PathBuf {
     if !many {
         return base.to_path_buf();
@@ -173,12 +160,9 @@ fn main() -> ExitCode {
             loss,
             fault,
             record,
-            divergence,
         } => (|| {
-            let divergence =
-                seam_policy::Divergence::from_name(&divergence).ok_or("--divergence: on or off")?;
             let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
-            let ms = methods(&method)?;
+            let ms = seam_world::eval::methods(&method)?;
             let kind = seam_world::source::SourceKind::from_name(&source)
                 .ok_or_else(|| format!("unknown source {source:?}: reference or scripted"))?;
             if !(seconds > 0.0 && seconds.is_finite()) {
@@ -187,14 +171,7 @@ fn main() -> ExitCode {
             if !(0.0..=1.0).contains(&loss) {
                 return Err("--loss must be within [0, 1]".to_string());
             }
-            let faults = fault
-                .iter()
-                .map(|f| {
-                    f.parse::<seam_world::faults::FaultSpec>()
-                        .and_then(|s| s.resolve(&c))
-                        .map_err(|e| format!("--fault {f}: {e}"))
-                })
-                .collect::<Result<Vec<_>, _>>()?;
+            let faults = seam_world::faults::resolve_all(&fault, &c)?;
             let mut reports = Vec::new();
             for m in &ms {
                 let mut opts = SimOptions::new(*m, seconds, seed);
@@ -202,14 +179,7 @@ fn main() -> ExitCode {
                 opts.record = record.is_some();
                 opts.net.loss = loss;
                 opts.faults.clone_from(&faults);
-                let mut source: Box<dyn seam_world::sim::ChunkSource> = match kind {
-                    seam_world::source::SourceKind::Scripted => {
-                        Box::new(ScriptedChunks::new(&c, seed))
-                    }
-                    seam_world::source::SourceKind::Reference => {
-                        kind.build(&c, seed, divergence)?
-                    }
-                };
+                let mut source = kind.build(&c, seed)?;
                 let out = run(&c, &opts, source.as_mut());
                 if let (Some(base), Some(text)) = (&can_log, &out.can_log) {
                     let p = log_path(base, *m, ms.len() > 1);

@@ -20,11 +20,12 @@ pub struct Chunk {
     pub dof: usize,
     /// `h·dof` values, frame-major: frame `j`, DoF `d` at `j·dof + d`.
     pub frames: Vec<f64>,
-    /// The committed plan was found implausible and ignored ([`crate::divergence`]): the
-    /// chunk goes out marked diverged.
+    /// The committed plan was ruled out by the observation and ignored
+    /// ([`crate::divergence`]): the chunk goes out marked diverged.
     pub diverged: bool,
-    /// The committed plan's divergence statistic, when it was scored.
-    pub statistic: Option<f64>,
+    /// The committed plan's clearance from the obstacles the observation shows, m, when
+    /// it was checked ([`crate::divergence::clearance`]).
+    pub clearance_m: Option<f64>,
 }
 
 impl Chunk {
@@ -221,7 +222,7 @@ mod tests {
             dof: 3,
             frames: vec![0.0, 1.0, 2.0, 10.0, 11.0, 12.0],
             diverged: false,
-            statistic: None,
+            clearance_m: None,
         };
         assert_eq!(c.frame(1), Some(&[10.0, 11.0, 12.0][..]));
         assert_eq!(c.frame(2), None);

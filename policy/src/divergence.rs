@@ -1,49 +1,41 @@
-//! Divergence: a committed plan that the new observation makes implausible
-//! (docs/design.md, "Divergence").
+//! Divergence: a committed plan that the new observation rules out (docs/design.md,
+//! "Divergence").
 //!
 //! `simple`, `infer` and `train` assume the plan the controller committed is a useful guide
 //! for the next chunk. When the world changes between two observations (an obstacle
-//! appears across the arm's path, the target jumps), the plan heads where the policy would
-//! no longer go, and pulling the chunk onto it is harmful. The reference model knows the
-//! exact distribution of the new chunk: the delay region of the plan (`p = min(d_est, plan
-//! frames)` frames, the part `train` imposes bit for bit) is scored against every component
-//! of the new mixture by its squared Mahalanobis distance per value, over the arms' joints
-//! (the hands' path, which an obstacle or a moved target changes; grippers, head and torso
-//! follow the task's timing, about which consecutive chunks disagree with no change in the
-//! world), each arm on its own, with [`FLOOR`] added to every variance (the robot's actual
-//! state, which the new chunk starts from, lags the plan by the tracking error and the
-//! limiter's rejoin, which the model's tight first frames do not allow for). The statistic
-//! is the worse arm under the component that fits best ([`statistic`]); above the threshold
-//! the chunk is sampled without the plan and marked diverged.
+//! appears across the arm's path), the plan heads where the policy would no longer go, and
+//! pulling the chunk onto it is harmful.
+//!
+//! The reference world action model's chunks never bring a hand into an obstacle it has
+//! observed: under the new observation, the likelihood of a plan that does is zero, however
+//! well it fits the mixture's Gaussian modes (whose spread, measured, admits the obsolete
+//! plan as readily as the normal tasks' own disagreements, docs/design.md). The check is
+//! that support: the committed plan's [`clearance`], the smallest distance from either hand
+//! to the surface of an obstacle the observation shows, over every frame of the plan. A
+//! plan whose clearance falls below the threshold is diverged: the chunk is sampled without
+//! it and marked.
 
 use core::fmt;
 
-use crate::mixture::{MixtureError, TrajectoryMixture};
-
-/// The default threshold on [`statistic`]: a plan whose delay region lies farther than this
-/// (squared Mahalanobis distance per value, under the component that fits it best) from
-/// everything the new observation predicts is diverged. How it was chosen, on which seeds,
-/// is in docs/design.md ("Divergence").
-pub const THRESHOLD: f64 = 25.0;
-
-/// Variance added to every frame of every scored DoF, in the model's (normalised) units
-/// squared: one unit, 1 % of a joint's range for the tasks.
-pub const FLOOR: f64 = 1.0;
+/// The default threshold on the clearance, m: a plan that brings a hand within this
+/// distance of an observed obstacle's contact radius is diverged (0: only a plan that
+/// touches it). How it was chosen, on which seeds, is in docs/design.md ("Divergence").
+pub const MARGIN_M: f64 = 0.02;
 
 /// Whether a policy checks the committed plan, and against what threshold.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Divergence {
     /// Always follow the plan (the methods as published).
     Off,
-    /// Sample without the plan, and mark the chunk, when [`statistic`] exceeds `threshold`.
+    /// Sample without the plan, and mark the chunk, when its clearance is below
+    /// `margin_m`.
     On {
-        /// Threshold on the statistic.
-        threshold: f64,
+        /// Threshold on the clearance, m.
+        margin_m: f64,
     },
 }
 
-/// Off: the threshold does not yet separate a changed world from the normal tasks' own
-/// transitions (docs/design.md, "Divergence").
+/// Off: the methods as published.
 impl Default for Divergence {
     fn default() -> Self {
         Divergence::Off
@@ -51,18 +43,19 @@ impl Default for Divergence {
 }
 
 impl Divergence {
-    /// On, with [`THRESHOLD`].
-    pub const ON: Divergence = Divergence::On {
-        threshold: THRESHOLD,
-    };
+    /// On, with [`MARGIN_M`].
+    pub const ON: Divergence = Divergence::On { margin_m: MARGIN_M };
 
-    /// `on` ([`THRESHOLD`]) or `off`.
+    /// `on` ([`MARGIN_M`]), `on:M` (a margin of `M` m, finite and not negative) or `off`.
     #[must_use]
     pub fn from_name(name: &str) -> Option<Self> {
         match name {
             "on" => Some(Divergence::ON),
             "off" => Some(Divergence::Off),
-            _ => None,
+            _ => {
+                let margin_m: f64 = name.strip_prefix("on:")?.parse().ok()?;
+                (margin_m.is_finite() && margin_m >= 0.0).then_some(Divergence::On { margin_m })
+            }
         }
     }
 
@@ -75,13 +68,13 @@ impl Divergence {
         }
     }
 
-    /// `true` if a plan with statistic `stat` is diverged.
+    /// `true` if a plan of clearance `clearance_m` is diverged. `None` (the observation
+    /// shows nothing the plan could meet) and NaN are no evidence: follow the plan.
     #[must_use]
-    pub fn diverged(self, stat: f64) -> bool {
-        match self {
-            Divergence::Off => false,
-            // A NaN statistic (it cannot be computed) is no evidence: follow the plan.
-            Divergence::On { threshold } => stat > threshold,
+    pub fn diverged(self, clearance_m: Option<f64>) -> bool {
+        match (self, clearance_m) {
+            (Divergence::On { margin_m }, Some(c)) => c < margin_m,
+            _ => false,
         }
     }
 }
@@ -92,81 +85,73 @@ impl fmt::Display for Divergence {
     }
 }
 
-/// The statistic of a plan: the first `p` frames of `plan` (same units as `model`, the
-/// distribution of the new chunk) scored against every component of `model`
-/// ([`TrajectoryMixture::prefix_distances`] with [`FLOOR`]); per component, the largest
-/// over `groups` (sets of DoF indices; every DoF as one group when empty) of the group's
-/// squared distance per value; the smallest over the components. Below 1 for a plan that
-/// follows one of the components to within its spread; 0 for an empty prefix.
-///
-/// # Errors
-/// As [`TrajectoryMixture::prefix_distances`].
-pub fn statistic(
-    model: &TrajectoryMixture,
-    plan: &[f64],
-    p: usize,
-    groups: &[Vec<usize>],
-) -> Result<f64, MixtureError> {
-    if p == 0 {
-        return Ok(0.0);
+/// An obstacle as the observation shows it: a sphere the hands must not touch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sphere {
+    /// Centre, m.
+    pub centre: [f64; 3],
+    /// Contact radius, m: the obstacle's own radius plus the hand's.
+    pub radius: f64,
+}
+
+/// The clearance of a hand path: the smallest `|hand − centre| − radius` over every point
+/// of `hands` and every sphere of `obstacles`, m; negative where a hand enters one; `None`
+/// when either is empty.
+#[must_use]
+pub fn clearance(hands: impl IntoIterator<Item = [f64; 3]>, obstacles: &[Sphere]) -> Option<f64> {
+    if obstacles.is_empty() {
+        return None;
     }
-    let all: Vec<Vec<usize>> = vec![(0..model.dof()).collect()];
-    let groups = if groups.is_empty() { &all[..] } else { groups };
-    let fit = model.prefix_distances(plan, p, FLOOR)?;
-    Ok(fit
-        .iter()
-        .map(|per_dof| {
-            groups
-                .iter()
-                .filter(|g| !g.is_empty())
-                .map(|g| {
-                    let sum: f64 = g.iter().filter_map(|d| per_dof.get(*d)).sum();
-                    sum / (p * g.len()) as f64
-                })
-                .fold(0.0, f64::max)
+    hands
+        .into_iter()
+        .flat_map(|h| {
+            obstacles.iter().map(move |o| {
+                let d: f64 = h.iter().zip(&o.centre).map(|(a, b)| (a - b).powi(2)).sum();
+                d.sqrt() - o.radius
+            })
         })
-        .fold(f64::INFINITY, f64::min))
+        .reduce(f64::min)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mixture::GaussianComponent;
-    use nalgebra::DMatrix;
 
-    /// Two modes of a 1-DoF, 6-frame trajectory: up or down from 0.
-    fn model(frames: usize) -> TrajectoryMixture {
-        let kernel = DMatrix::from_fn(frames, frames, |i, j| {
-            let d = i as f64 - j as f64;
-            0.01 * (-0.5 * d * d / 4.0).exp() + if i == j { 1e-4 } else { 0.0 }
-        });
-        let mode = |slope: f64| GaussianComponent {
-            weight: 0.5,
-            mean: (0..frames).map(|j| slope * j as f64).collect(),
-            cov: vec![kernel.clone()],
-        };
-        TrajectoryMixture::new(frames, 1, &[mode(0.1), mode(-0.1)]).unwrap()
+    const BALL: Sphere = Sphere {
+        centre: [0.5, 0.0, 1.0],
+        radius: 0.07,
+    };
+
+    /// A hand moving along x at 1 cm a frame, from `x0`, `n` frames.
+    fn line(x0: f64, n: usize) -> impl Iterator<Item = [f64; 3]> {
+        (0..n).map(move |j| [x0 + 0.01 * j as f64, 0.0, 1.0])
     }
 
     #[test]
-    fn a_plan_of_either_mode_is_plausible_one_of_neither_is_not() {
-        let m = model(6);
-        let up: Vec<f64> = (0..3).map(|j| 0.1 * j as f64).collect();
-        let down: Vec<f64> = up.iter().map(|x| -x).collect();
-        // Far from both modes: a third way the new observation no longer allows.
-        let away: Vec<f64> = (0..3).map(|j| 5.0 + 4.0 * j as f64).collect();
+    fn a_plan_through_the_obstacle_is_diverged_one_that_stops_short_is_not() {
         let on = Divergence::ON;
-        for plan in [&up, &down] {
-            let s = statistic(&m, plan, 3, &[]).unwrap();
-            assert!(s < 1e-9, "{s}");
-            assert!(!on.diverged(s));
-        }
-        let s = statistic(&m, &away, 3, &[vec![0]]).unwrap();
-        assert!(s > THRESHOLD, "{s}");
-        assert!(on.diverged(s));
-        assert!(!Divergence::Off.diverged(s));
-        assert_eq!(statistic(&m, &[], 0, &[]).unwrap(), 0.0);
-        assert!(!on.diverged(f64::NAN));
+        // From 30 cm before the centre, 20 frames: ends 11 cm before it, 4 cm clear.
+        let short = clearance(line(0.2, 20), &[BALL]).unwrap();
+        assert!((short - 0.04).abs() < 1e-9, "{short}");
+        assert!(!on.diverged(Some(short)));
+        // 25 frames: reaches 6 cm before the centre, inside the contact radius.
+        let into = clearance(line(0.2, 26), &[BALL]).unwrap();
+        assert!(into < 0.0, "{into}");
+        assert!(on.diverged(Some(into)));
+        assert!(!Divergence::Off.diverged(Some(into)));
+        // Within the margin but not touching: diverged with the margin, not without.
+        let near = clearance(line(0.2, 23), &[BALL]).unwrap();
+        assert!(near > 0.0 && near < MARGIN_M, "{near}");
+        assert!(on.diverged(Some(near)));
+        assert!(!Divergence::On { margin_m: 0.0 }.diverged(Some(near)));
+    }
+
+    #[test]
+    fn nothing_observed_is_no_evidence() {
+        assert_eq!(clearance(line(0.0, 10), &[]), None);
+        assert_eq!(clearance(core::iter::empty(), &[BALL]), None);
+        assert!(!Divergence::ON.diverged(None));
+        assert!(!Divergence::ON.diverged(Some(f64::NAN)));
     }
 
     #[test]
@@ -174,6 +159,12 @@ mod tests {
         for d in [Divergence::Off, Divergence::ON] {
             assert_eq!(Divergence::from_name(d.as_str()), Some(d));
         }
-        assert_eq!(Divergence::from_name("maybe"), None);
+        assert_eq!(
+            Divergence::from_name("on:0.04"),
+            Some(Divergence::On { margin_m: 0.04 })
+        );
+        for bad in ["maybe", "on:", "on:-0.01", "on:NaN", "on:inf", "on0.02"] {
+            assert_eq!(Divergence::from_name(bad), None, "{bad}");
+        }
     }
 }

@@ -451,55 +451,6 @@ impl TrajectoryMixture {
         })
     }
 
-    /// How far the first `p` frames of `prefix` (at least `p·dof` values, frame-major) lie
-    /// from each component: per component and DoF, `(y − μₐ)ᵀ(Σₐₐ + floor·I)⁻¹(y − μₐ)`,
-    /// the squared Mahalanobis distance of the DoF's `p` values under the component's
-    /// marginal over those frames with `floor` added to every frame's variance.
-    ///
-    /// # Errors
-    /// [`MixtureError::Shape`] if the prefix is too short or `p` exceeds the frames,
-    /// [`MixtureError::NonFinite`] on a non-finite prefix or floor,
-    /// [`MixtureError::NotPositiveDefinite`] on a singular block.
-    pub fn prefix_distances(
-        &self,
-        prefix: &[f64],
-        p: usize,
-        floor: f64,
-    ) -> Result<Vec<Vec<f64>>, MixtureError> {
-        let (Some(prefix), true) = (prefix.get(..p * self.dof), p <= self.frames) else {
-            return Err(MixtureError::Shape);
-        };
-        if prefix.iter().any(|v| !v.is_finite()) || !floor.is_finite() || floor < 0.0 {
-            return Err(MixtureError::NonFinite);
-        }
-        let ya = split_dofs(prefix, p, self.dof);
-        let mut factors: Vec<(*const CovBlock, Cholesky<f64, Dyn>)> = Vec::new();
-        let mut out = Vec::with_capacity(self.components.len());
-        for c in &self.components {
-            let mut per_dof = Vec::with_capacity(self.dof);
-            for ((mu, blk), y) in c.mean.iter().zip(&c.cov).zip(&ya) {
-                let key = Arc::as_ptr(blk);
-                let i = match factors.iter().position(|(k, _)| *k == key) {
-                    Some(i) => i,
-                    None => {
-                        let saa = blk.cov.view((0, 0), (p, p)).into_owned()
-                            + DMatrix::<f64>::identity(p, p) * floor;
-                        let chol = Cholesky::new(saa).ok_or(MixtureError::NotPositiveDefinite)?;
-                        factors.push((key, chol));
-                        factors.len() - 1
-                    }
-                };
-                let Some((_, chol)) = factors.get(i) else {
-                    return Err(MixtureError::Shape);
-                };
-                let diff = DVector::from_iterator(p, y.iter().zip(mu).map(|(a, b)| a - b));
-                per_dof.push(diff.dot(&chol.solve(&diff)));
-            }
-            out.push(per_dof);
-        }
-        Ok(out)
-    }
-
     /// Column `d` of a flattened chunk into `out` (`frames` values).
     fn gather(&self, x: &[f64], d: usize, out: &mut [f64]) {
         for (o, frame) in out.iter_mut().zip(x.chunks_exact(self.dof)) {

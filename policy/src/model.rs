@@ -28,7 +28,6 @@ use core::fmt;
 use nalgebra::DMatrix;
 
 use crate::chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError};
-use crate::divergence::Divergence;
 use crate::mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
 use crate::sampler::{sample, Guidance, Prior, SampleError};
 use seam_controller::config::RobotConfig;
@@ -293,21 +292,6 @@ impl ModelConfig {
             .collect()
     }
 
-    /// The DoF indices of every group whose name starts with `arm`: the ones the divergence
-    /// check scores ([`crate::divergence`]).
-    #[must_use]
-    pub fn arm_groups(&self) -> Vec<Vec<usize>> {
-        let mut start = 0;
-        let mut out = Vec::new();
-        for g in &self.groups {
-            if g.name.starts_with("arm") {
-                out.push((start..start + g.dof).collect());
-            }
-            start += g.dof;
-        }
-        out
-    }
-
     /// Group index of every DoF in order.
     #[must_use]
     pub fn group_of_dof(&self) -> Vec<usize> {
@@ -517,17 +501,9 @@ pub struct ReferencePolicy {
     /// The same in normalised units.
     normalised: TrajectoryMixture,
     norm: ActionNormaliser,
-    divergence: Divergence,
 }
 
 impl ReferencePolicy {
-    /// The same policy checking committed plans as `divergence` says (on by default).
-    #[must_use]
-    pub fn with_divergence(mut self, divergence: Divergence) -> Self {
-        self.divergence = divergence;
-        self
-    }
-
     /// A policy sampling with `steps` Euler steps.
     ///
     /// # Errors
@@ -568,7 +544,6 @@ impl ReferencePolicy {
             template,
             normalised,
             norm,
-            divergence: Divergence::default(),
         })
     }
 
@@ -643,23 +618,14 @@ impl ReferencePolicy {
         let dof = self.config.dof();
         req.validate(h, dof)?;
         let model = self.normalised_mixture(&req.state, req.t_obs_us)?;
-        let groups = self.config.arm_groups();
-        let s = sample_method(
-            &model,
-            &self.norm,
-            req,
-            self.steps,
-            seed,
-            self.divergence,
-            &groups,
-        )?;
+        let frames = sample_method(&model, &self.norm, req, self.steps, seed, false)?;
         Ok(Chunk {
             t_obs_us: req.t_obs_us,
             h,
             dof,
-            frames: s.frames,
-            diverged: s.diverged,
-            statistic: s.statistic,
+            frames,
+            diverged: false,
+            clearance_m: None,
         })
     }
 }
@@ -667,21 +633,16 @@ impl ReferencePolicy {
 /// Draws the chunk `req` asks for from `model`, a mixture over chunks in the normalised
 /// units of `norm`, with `steps` Euler steps and noise seed `seed`: the prefix is mapped
 /// into those units for the guidance and the conditioning, and the chunk (joint units) is
-/// mapped back. `Train`'s fixed frames are the prefix itself, bit for bit.
-///
-/// The plan's delay region (`min(d_est, prefix frames)` frames) is scored under `model`
-/// first ([`crate::divergence::statistic`]); with `divergence` on, a plan above the
-/// threshold is ignored, the chunk sampled plainly (as `Async` would, with the same noise)
-/// and marked.
+/// mapped back. `Train`'s fixed frames are the prefix itself, bit for bit. A `diverged`
+/// plan is ignored: the chunk is sampled plainly (as `Async` would, with the same noise).
 pub(crate) fn sample_method(
     model: &TrajectoryMixture,
     norm: &ActionNormaliser,
     req: &ChunkRequest,
     steps: usize,
     seed: u64,
-    divergence: Divergence,
-    scored: &[Vec<usize>],
-) -> Result<Sampled, RespondError> {
+    diverged: bool,
+) -> Result<Vec<f64>, RespondError> {
     let h = model.frames();
     let dof = model.dof();
     let plan = norm.to_normalised(&req.prefix);
@@ -690,16 +651,6 @@ pub(crate) fn sample_method(
         weights: &req.weights,
         dof,
     };
-    // The delay region: what train imposes, and what the divergence check scores.
-    let p = req.d_est.min(req.prefix_frames()).min(h.saturating_sub(1));
-    let fixed = plan.get(..p * dof).unwrap_or(&[]);
-    // Scored whether or not handling is on: the statistic is reported either way.
-    let statistic = if req.method != DenoiseMethod::None && p > 0 {
-        Some(crate::divergence::statistic(model, fixed, p, scored)?)
-    } else {
-        None
-    };
-    let diverged = statistic.is_some_and(|s| divergence.diverged(s));
     let method = if diverged {
         DenoiseMethod::None
     } else {
@@ -712,36 +663,19 @@ pub(crate) fn sample_method(
             sample(model, steps, &Guidance::Infer { prior, beta }, seed)?
         }
         DenoiseMethod::Train => {
+            // The delay region: frames [0, p) are the prefix itself.
             let p = req.d_est.min(req.prefix_frames()).min(h);
             let mut out = req.prefix.get(..p * dof).unwrap_or(&[]).to_vec();
             if p < h {
+                let fixed = plan.get(..p * dof).unwrap_or(&[]);
                 let cond = model.condition_on_prefix(fixed, p)?;
                 out.extend(norm.to_joint(&sample(&cond, steps, &Guidance::None, seed)?));
             }
-            return Ok(Sampled {
-                frames: out,
-                statistic,
-                diverged,
-            });
+            return Ok(out);
         }
     };
     norm.to_joint_in_place(&mut frames);
-    Ok(Sampled {
-        frames,
-        statistic,
-        diverged,
-    })
-}
-
-/// A chunk's frames as [`sample_method`] drew them, with the divergence check's outcome.
-#[derive(Clone, Debug, PartialEq)]
-pub(crate) struct Sampled {
-    /// `h × dof` values, joint units.
-    pub frames: Vec<f64>,
-    /// The plan's statistic, when it was scored.
-    pub statistic: Option<f64>,
-    /// The plan was ignored.
-    pub diverged: bool,
+    Ok(frames)
 }
 
 #[cfg(test)]
@@ -832,39 +766,6 @@ mod tests {
         let chunk = p.respond(&req, 5).unwrap();
         for (i, (a, b)) in chunk.frames[..8 * 20].iter().zip(&req.prefix).enumerate() {
             assert!((a - b).abs() < 1e-6, "index {i}: {a} vs {b}");
-        }
-    }
-
-    /// A plan the new observation makes implausible (an arm's committed path bent 1.5 rad
-    /// off) is detected and the chunk sampled as `None` would, marked; the plan of the
-    /// previous chunk is followed. With handling off the statistic is still reported.
-    #[test]
-    fn an_implausible_plan_is_dropped_and_the_chunk_marked() {
-        let p = policy().with_divergence(Divergence::ON);
-        for method in [
-            DenoiseMethod::Simple,
-            DenoiseMethod::INFER,
-            DenoiseMethod::Train,
-        ] {
-            let normal = request(&p, method);
-            let kept = p.respond(&normal, 5).unwrap();
-            assert!(!kept.diverged, "{method:?}: {:?}", kept.statistic);
-            let mut moved = normal.clone();
-            for (i, x) in moved.prefix.iter_mut().enumerate() {
-                if i % 20 < 7 {
-                    *x += 1.5 * (i / 20) as f64 / 8.0;
-                }
-            }
-            let dropped = p.respond(&moved, 5).unwrap();
-            assert!(dropped.diverged, "{method:?}: {:?}", dropped.statistic);
-            let plain = ChunkRequest {
-                method: DenoiseMethod::None,
-                ..moved.clone()
-            };
-            assert_eq!(dropped.frames, p.respond(&plain, 5).unwrap().frames);
-            let off = policy().respond(&moved, 5).unwrap();
-            assert!(!off.diverged);
-            assert_eq!(off.statistic, dropped.statistic);
         }
     }
 

@@ -965,7 +965,7 @@ mod tests {
             dof: 3,
             frames: (0..18).map(|i| f64::from(i) / 32.0).collect(),
             diverged: false,
-            statistic: None,
+            clearance_m: None,
         };
         let w = wire_chunk(r.request_id, &c).unwrap();
         assert_eq!(w.flags, 0);
@@ -1047,7 +1047,7 @@ mod tests {
                     dof: 3,
                     frames: vec![0.25; 18],
                     diverged: false,
-                    statistic: None,
+                    clearance_m: None,
                 };
                 wire_chunk(r.request_id, &c).ok()
             };

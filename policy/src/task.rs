@@ -70,7 +70,7 @@ use core::fmt;
 use nalgebra::DMatrix;
 use rand::Rng;
 
-use crate::chunk::{Chunk, ChunkRequest};
+use crate::chunk::{Chunk, ChunkRequest, DenoiseMethod};
 use crate::mixture::{GaussianComponent, MixtureError, TrajectoryMixture};
 use crate::model::{sample_method, ActionNormaliser, RespondError};
 use crate::noise::rng_for;
@@ -1605,23 +1605,31 @@ impl TaskPolicy {
             .wrapping_mul(0x9e37_79b9_7f4a_7c15)
             .wrapping_add(u64::from(req.request_id));
         let norm = world.normaliser();
-        let arms: Vec<Vec<usize>> = world
-            .body()
-            .arms()
-            .iter()
-            .map(|a| a.joints.to_vec())
-            .collect();
-        let mut s = sample_method(&model, &norm, req, self.steps, seed, self.divergence, &arms)?;
-        for (i, x) in s.frames.iter_mut().enumerate() {
+        // The plan is checked against what the observation shows whether or not handling
+        // is on: the clearance is reported either way.
+        let clearance_m = if req.method == DenoiseMethod::None {
+            None
+        } else {
+            let arms = world.body().arms();
+            crate::divergence::clearance(
+                req.prefix
+                    .chunks_exact(dof)
+                    .flat_map(|q| arms.iter().map(|a| a.end_effector(q))),
+                &world.obstacles_seen(req.t_obs_us),
+            )
+        };
+        let diverged = self.divergence.diverged(clearance_m);
+        let mut frames = sample_method(&model, &norm, req, self.steps, seed, diverged)?;
+        for (i, x) in frames.iter_mut().enumerate() {
             *x = world.body().clamp(i % dof, *x);
         }
         Ok(Chunk {
             t_obs_us: req.t_obs_us,
             h,
             dof,
-            frames: s.frames,
-            diverged: s.diverged,
-            statistic: s.statistic,
+            frames,
+            diverged,
+            clearance_m,
         })
     }
 }
@@ -1629,7 +1637,6 @@ impl TaskPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::chunk::DenoiseMethod;
     use crate::weights::Schedule;
 
     fn world(kind: TaskKind, misdirected: bool, seed: u64) -> TaskWorld {

@@ -1,6 +1,7 @@
-//! The divergence statistic on the tuning seeds (docs/design.md, "Divergence"): every plan
-//! scored by `simple`, `infer` and `train` with handling off, on the three normal tasks and
-//! on `obstacle`, split by whether its observation showed a change the plan predates.
+//! The divergence check on the tuning seeds (docs/design.md, "Divergence"): every plan that
+//! `simple`, `infer` and `train` checked against an observed obstacle, with handling off,
+//! split by whether the plan was committed before the change (and so is obsolete) or after
+//! it, and the share of each a margin flags.
 //!
 //! `cargo run --release -p seam-world --example divergence_tuning -- [SEED] [TRIALS]`
 
@@ -45,66 +46,51 @@ fn main() -> Result<(), String> {
         seam_world::eval::default_jobs(),
         &|| {},
     )?;
-    let frame_s = config.frame_period_us() as f64 * 1e-6;
-    let d_est = config.d_est as f64;
     println!("seed {seed}, {trials} trial(s) per task and method, handling off");
-    println!(
-        "{:<10} {:<7} {:>6} {:>8} {:>8} {:>8} {:>8}",
-        "task", "plans", "kind", "p50", "p99", "max", "min"
-    );
-    if std::env::var_os("SHOW_TOP").is_some() {
-        let mut top: Vec<(f64, String)> = Vec::new();
-        for t in &done {
-            for &(t_obs, stat) in &t.statistics {
-                top.push((
-                    stat,
-                    format!(
-                        "{} {} {} t={t_obs:.2} d={:?} plans={}",
-                        t.spec.task.as_str(),
-                        t.spec.method.as_str(),
-                        t.spec.seed % 1000,
-                        t.obstacle.and_then(|o| o.change_s),
-                        t.plans_scored
-                    ),
-                ));
-            }
-        }
-        top.sort_by(|a, b| b.0.total_cmp(&a.0));
-        for (s, l) in top.iter().take(25) {
-            println!("{s:8.2} {l}");
-        }
-    }
     for task in &tasks {
-        let mut before = Vec::new();
-        let mut after = Vec::new();
-        for t in done.iter().filter(|t| t.spec.task == *task) {
-            let change = t.obstacle.and_then(|o| o.change_s);
-            for &(t_obs, stat) in &t.statistics {
-                // A plan committed before the change, scored under an observation after it:
-                // the plan was made at most d_est + s frames before its observation.
-                match change {
-                    Some(c) if t_obs >= c && t_obs < c + (d_est + 4.0) * frame_s => {
-                        after.push(stat)
-                    }
-                    Some(c) if t_obs >= c => {}
-                    _ => before.push(stat),
+        let ts: Vec<_> = done.iter().filter(|t| t.spec.task == *task).collect();
+        let mut obsolete = Vec::new();
+        let mut fresh = Vec::new();
+        for t in &ts {
+            // Until the hand leaves the path of the unchanged world, the controller still
+            // runs chunks observed before the change: the plans it commits are obsolete.
+            let o = t.obstacle;
+            let until = o.and_then(|o| Some(o.change_s? + o.reaction_s?));
+            for &(t_obs, c) in &t.clearances {
+                if until.is_none_or(|u| t_obs < u) {
+                    obsolete.push(c);
+                } else {
+                    fresh.push(c);
                 }
             }
         }
-        for (kind, xs) in [("normal", &mut before), ("change", &mut after)] {
+        println!(
+            "{:<10} {} trials, {} plans checked against an obstacle",
+            task.as_str(),
+            ts.len(),
+            obsolete.len() + fresh.len()
+        );
+        for (kind, xs) in [
+            ("before the reaction", &mut obsolete),
+            ("after it", &mut fresh),
+        ] {
             if xs.is_empty() {
                 continue;
             }
             xs.sort_by(f64::total_cmp);
+            let below = |m: f64| xs.iter().filter(|c| **c < m).count();
             println!(
-                "{:<10} {:<7} {:>6} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
-                task.as_str(),
+                "  {kind:<23} {:>4} plans, clearance cm min {:.1} p10 {:.1} p50 {:.1} max {:.1}; below 0/1/2/3/4 cm: {}/{}/{}/{}/{}",
                 xs.len(),
-                kind,
-                quantile(xs, 0.5),
-                quantile(xs, 0.99),
-                quantile(xs, 1.0),
-                quantile(xs, 0.0)
+                100.0 * quantile(xs, 0.0),
+                100.0 * quantile(xs, 0.1),
+                100.0 * quantile(xs, 0.5),
+                100.0 * quantile(xs, 1.0),
+                below(0.0),
+                below(0.01),
+                below(0.02),
+                below(0.03),
+                below(0.04),
             );
         }
     }

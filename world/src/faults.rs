@@ -134,6 +134,21 @@ pub const KINDS: [&str; 11] = [
     "reset",
 ];
 
+/// Every `--fault` argument of `specs` parsed and resolved against `config`.
+///
+/// # Errors
+/// The first one that does not parse or resolve, with what is wrong.
+pub fn resolve_all(specs: &[String], config: &RobotConfig) -> Result<Vec<Fault>, String> {
+    specs
+        .iter()
+        .map(|f| {
+            f.parse::<FaultSpec>()
+                .and_then(|s| s.resolve(config))
+                .map_err(|e| format!("--fault {f}: {e}"))
+        })
+        .collect()
+}
+
 impl FromStr for FaultSpec {
     type Err = FaultError;
 

@@ -21,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
 use seam_policy::{
-    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, Divergence, ModelConfig, ReferencePolicy,
+    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, ModelConfig, ReferencePolicy,
     RespondError,
 };
 
@@ -203,22 +203,8 @@ impl ReferenceChunks {
     /// # Errors
     /// A message if the model or the delay model refuses the configuration.
     pub fn new(robot: &RobotConfig, seed: u64, steps: usize) -> Result<Self, String> {
-        Self::with_divergence(robot, seed, steps, Divergence::default())
-    }
-
-    /// [`ReferenceChunks::new`], checking committed plans as `divergence` says.
-    ///
-    /// # Errors
-    /// As [`ReferenceChunks::new`].
-    pub fn with_divergence(
-        robot: &RobotConfig,
-        seed: u64,
-        steps: usize,
-        divergence: Divergence,
-    ) -> Result<Self, String> {
         let policy = ReferencePolicy::new(ModelConfig::for_robot(robot), steps)
-            .map_err(|e| format!("reference model: {e}"))?
-            .with_divergence(divergence);
+            .map_err(|e| format!("reference model: {e}"))?;
         let delay =
             DelayModel::new(delay_config(robot), seed).map_err(|e| format!("delay model: {e}"))?;
         let (lower, upper) = robot
@@ -322,26 +308,14 @@ impl SourceKind {
         }
     }
 
-    /// A fresh source of this kind for `robot`, seeded; the reference model checks
-    /// committed plans as `divergence` says (the scripted source has no model to check
-    /// them against).
+    /// A fresh source of this kind for `robot`, seeded.
     ///
     /// # Errors
     /// A message if the reference model refuses the robot.
-    pub fn build(
-        self,
-        robot: &RobotConfig,
-        seed: u64,
-        divergence: Divergence,
-    ) -> Result<Box<dyn ChunkSource>, String> {
+    pub fn build(self, robot: &RobotConfig, seed: u64) -> Result<Box<dyn ChunkSource>, String> {
         Ok(match self {
             SourceKind::Scripted => Box::new(ScriptedChunks::new(robot, seed)),
-            SourceKind::Reference => Box::new(ReferenceChunks::with_divergence(
-                robot,
-                seed,
-                DEFAULT_STEPS,
-                divergence,
-            )?),
+            SourceKind::Reference => Box::new(ReferenceChunks::new(robot, seed, DEFAULT_STEPS)?),
         })
     }
 }

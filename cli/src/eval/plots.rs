@@ -66,16 +66,8 @@ pub fn summary_figure(title: &str, summaries: &[Summary]) -> Figure {
     for (name, unit, f) in metrics {
         let mut p = Panel::bars(name, &tasks).y_label(unit);
         for m in &methods {
-            let est: Vec<Option<Estimate>> = tasks
-                .iter()
-                .map(|t| find(t, m).and_then(f).filter(|e| e.mean.is_finite()))
-                .collect();
-            let vals: Vec<f64> = est.iter().map(|e| e.map_or(0.0, |e| e.mean)).collect();
-            let ranges: Vec<(f64, f64)> = est
-                .iter()
-                .map(|e| e.map_or((f64::NAN, f64::NAN), |e| (e.lo, e.hi)))
-                .collect();
-            p = p.bar_series_with_intervals(m, &vals, &ranges);
+            let est: Vec<Option<Estimate>> = tasks.iter().map(|t| find(t, m).and_then(f)).collect();
+            p = estimate_bars(p, m, &est);
         }
         fig = fig.panel(p);
     }
@@ -269,4 +261,64 @@ pub fn sweep_figure(axis: super::SweepAxis, cells: &[super::SweepCell], d_est: u
         }
     }
     fig
+}
+
+/// Adds the bars of `name`, one per category, each with its 95 % interval (none: 0).
+fn estimate_bars(p: Panel, name: &str, est: &[Option<Estimate>]) -> Panel {
+    let est: Vec<Option<&Estimate>> = est
+        .iter()
+        .map(|e| e.as_ref().filter(|e| e.mean.is_finite()))
+        .collect();
+    let vals: Vec<f64> = est.iter().map(|e| e.map_or(0.0, |e| e.mean)).collect();
+    let ranges: Vec<(f64, f64)> = est
+        .iter()
+        .map(|e| e.map_or((f64::NAN, f64::NAN), |e| (e.lo, e.hi)))
+        .collect();
+    p.bar_series_with_intervals(name, &vals, &ranges)
+}
+
+/// `obstacle`: reaction time, score (95 % intervals as whiskers) and the share of trials
+/// that collided per method, without and with divergence handling; then a reaction of
+/// `train` ([`super::obstacle::reaction`]).
+#[must_use]
+pub fn obstacle_figure(rows: &[super::obstacle::Row], trials: &[Trial]) -> Figure {
+    let methods: Vec<&str> = METHOD_COLORS.iter().map(|(m, _)| *m).collect();
+    let collided = |r: &super::obstacle::Row| {
+        let mean = r.collisions as f64 / r.trials.max(1) as f64;
+        let (lo, hi, n) = (f64::NAN, f64::NAN, r.trials);
+        Some(Estimate { mean, lo, hi, n })
+    };
+    type RowMetric = fn(&super::obstacle::Row) -> Option<Estimate>;
+    let metrics: [(&str, &str, RowMetric); 3] = [
+        ("reaction time", "s", |r| r.reaction_s),
+        ("score", "fraction of milestones", |r| r.score),
+        ("collided", "share of trials", collided),
+    ];
+    let handling = [("handling off", ""), ("handling on", "+div")];
+    let mut fig = Figure::new("seam eval --task obstacle: the world changes under the plan")
+        .columns(2)
+        .color("handling off", "#aec7e8")
+        .color("handling on", "#1f77b4")
+        .color("unchanged world", "#7f7f7f");
+    for (name, unit, f) in metrics {
+        let mut p = Panel::bars(name, &methods).y_label(unit);
+        for (series, suffix) in handling {
+            let find = |m: &&str| rows.iter().find(|r| r.method == format!("{m}{suffix}"));
+            let est: Vec<Option<Estimate>> = methods.iter().map(|m| find(m).and_then(f)).collect();
+            p = estimate_bars(p, series, &est);
+        }
+        fig = fig.panel(p);
+    }
+    let mut p = Panel::lines("train: the hand and the obstacle")
+        .x_label("time since the obstacle appeared (s)")
+        .y_label("hand to the obstacle's centre (m)")
+        .hline(seam_policy::task::COLLISION_RADIUS_M, "contact", "#d62728");
+    let train = seam_controller::Method::Train;
+    if let Some([unchanged, off, on]) = super::obstacle::reaction(trials, train, -0.5, 4.0) {
+        p = p
+            .series(Series::new("unchanged world", &unchanged).dashed())
+            .series(Series::new("handling off", &off))
+            .series(Series::new("handling on", &on).width(2.0));
+    }
+    fig.panel(p)
 }

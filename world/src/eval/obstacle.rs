@@ -12,6 +12,7 @@
 use super::stats::{bootstrap_mean, seed_of, Estimate};
 use super::summary::interval;
 use super::trial::Trial;
+use seam_controller::Method;
 use seam_policy::TaskWorld;
 use serde::Serialize;
 use std::fmt::Write;
@@ -29,6 +30,8 @@ pub struct Outcome {
     /// From the change to the first tick the hand left the counterfactual by more than
     /// [`REACTION_TOL_M`], s.
     pub reaction_s: Option<f64>,
+    /// The obstacle's centre, m.
+    pub centre: Option<[f64; 3]>,
 }
 
 /// The outcome of `main` (whose world is `world`) against `counterfactual`, the same trial
@@ -55,7 +58,45 @@ pub fn outcome(world: &TaskWorld, main: &Trial, counterfactual: &Trial) -> Outco
             .failure
             .is_some_and(|f| f.what == "hand hit the obstacle"),
         reaction_s,
+        centre: change.map(|e| e.centre),
     }
+}
+
+/// A reaction: the right hand's distance from the obstacle's centre against the time since
+/// it appeared (s, m), from `from_s` to `to_s`, in the first trial of `method` among
+/// `trials` whose obstacle appeared with divergence handling off, in the same trial's
+/// unchanged world, and in the trial of the same seed with handling on: `[unchanged, off,
+/// on]`.
+#[must_use]
+pub fn reaction(
+    trials: &[Trial],
+    method: Method,
+    from_s: f64,
+    to_s: f64,
+) -> Option<[Vec<(f64, f64)>; 3]> {
+    let handled = |t: &Trial| matches!(t.spec.divergence, seam_policy::Divergence::On { .. });
+    let off = trials.iter().find(|t| {
+        t.spec.method == method && !handled(t) && t.obstacle.is_some_and(|o| o.change_s.is_some())
+    })?;
+    let on = trials
+        .iter()
+        .find(|t| t.spec.method == method && handled(t) && t.spec.seed == off.spec.seed)?;
+    let o = off.obstacle?;
+    let (t_c, c) = (o.change_s?, o.centre?);
+    let trace = |hand: &[(f64, [f64; 3])]| {
+        hand.iter()
+            .map(|(t, p)| {
+                let d: f64 = p.iter().zip(&c).map(|(a, b)| (a - b) * (a - b)).sum();
+                (t - t_c, d.sqrt())
+            })
+            .filter(|(t, _)| (from_s..=to_s).contains(t))
+            .collect()
+    };
+    Some([
+        trace(&off.counterfactual_hand),
+        trace(&off.hand),
+        trace(&on.hand),
+    ])
 }
 
 /// One method (and handling) over its `obstacle` trials.

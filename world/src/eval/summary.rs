@@ -83,7 +83,7 @@ pub struct TrialRecord {
     pub workspace_exits: u64,
     /// Executed chunks the policy had marked diverged.
     pub chunks_diverged: u32,
-    /// Committed plans the policy scored for divergence.
+    /// Committed plans the policy checked against an observed obstacle.
     pub plans_scored: u32,
     /// Of those, the ones it found diverged.
     pub plans_diverged: u32,

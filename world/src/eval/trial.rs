@@ -250,16 +250,18 @@ pub struct Trial {
     pub workspace_exits: u64,
     /// The trace, if asked for.
     pub trace: Option<Trace>,
-    /// Requests whose committed plan the policy scored for divergence.
+    /// Requests whose committed plan the policy checked against an observed obstacle.
     pub plans_scored: u32,
     /// Of those, the ones it found diverged (answered without the plan, marked).
     pub plans_diverged: u32,
-    /// The statistic of every plan scored, with the task time of its observation, s.
-    pub statistics: Vec<(f64, f64)>,
+    /// The clearance of every plan checked (m), with the task time of its observation, s.
+    pub clearances: Vec<(f64, f64)>,
     /// `obstacle`: the change, the collision and the reaction ([`super::obstacle`]).
     pub obstacle: Option<super::obstacle::Outcome>,
     /// `obstacle`: the right hand's actual position every servo tick (task time, s; m).
     pub hand: Vec<(f64, [f64; 3])>,
+    /// `obstacle`: the same in the counterfactual run, whose world does not change.
+    pub counterfactual_hand: Vec<(f64, [f64; 3])>,
 }
 
 /// The RMS translational jerk of one hand from its positions at the servo period.
@@ -310,7 +312,7 @@ struct TaskSource {
     frame_us: u64,
     /// The latest chunk produced: observation time and frames.
     last: Option<(u64, Vec<f64>)>,
-    /// Divergence statistics of the plans scored: (t_obs µs, statistic, diverged).
+    /// The plans checked for divergence: (t_obs µs, clearance m, diverged).
     scored: Vec<(u64, f64, bool)>,
 }
 
@@ -375,8 +377,8 @@ impl ChunkSource for TaskSource {
             }
         };
         self.last = Some((chunk.t_obs_us, chunk.frames.clone()));
-        if let Some(stat) = chunk.statistic {
-            self.scored.push((chunk.t_obs_us, stat, chunk.diverged));
+        if let Some(c) = chunk.clearance_m {
+            self.scored.push((chunk.t_obs_us, c, chunk.diverged));
         }
         let delay_us = self.delay.delay_us(req.id);
         self.arrivals_us.push(req.t_obs_us.saturating_add(delay_us));
@@ -520,13 +522,14 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         trace,
         plans_scored: source.scored.len() as u32,
         plans_diverged: source.scored.iter().filter(|s| s.2).count() as u32,
-        statistics: source
+        clearances: source
             .scored
             .iter()
             .map(|(t, stat, _)| ((*t as f64 - t0 as f64) * 1e-6, *stat))
             .collect(),
         obstacle: None,
         hand: hand_trace,
+        counterfactual_hand: Vec::new(),
     };
     drop(w);
     if spec.task == TaskKind::Obstacle && !spec.unchanged {
@@ -540,6 +543,7 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
             &trial,
             &counterfactual,
         ));
+        trial.counterfactual_hand = counterfactual.hand;
     }
     Ok(trial)
 }
