@@ -113,11 +113,13 @@ impl fmt::Display for Side {
 }
 
 /// Why a pair or layout cannot be analysed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum PairError {
     /// `h` or `dof` is zero.
+    #[error("h and dof must be at least 1")]
     Empty,
     /// `s` is not in `1 .. h`.
+    #[error("s = {s} must satisfy 1 <= s < h = {h}")]
     Horizon {
         /// Frames per chunk.
         h: usize,
@@ -125,6 +127,7 @@ pub enum PairError {
         s: usize,
     },
     /// `d_est` is not in `1 .. h − s`.
+    #[error("d_est = {d_est} must satisfy 1 <= d_est < h - s = {overlap}")]
     DelayRegion {
         /// Planned delay.
         d_est: usize,
@@ -132,11 +135,13 @@ pub enum PairError {
         overlap: usize,
     },
     /// A group has an empty name, no DoFs, or reaches beyond `dof`.
+    #[error("group {index} has an empty name, no DoFs, or reaches beyond dof")]
     Group {
         /// Index of the group in `groups`.
         index: usize,
     },
     /// A chunk does not hold `h·dof` values.
+    #[error("chunk {side} has {got} values, expected h*dof = {want}")]
     Length {
         /// Which chunk.
         side: Side,
@@ -146,6 +151,7 @@ pub enum PairError {
         want: usize,
     },
     /// A chunk holds a non-finite value.
+    #[error("chunk {side} frame {frame} dof {dof} is not finite")]
     NonFinite {
         /// Which chunk.
         side: Side,
@@ -155,36 +161,9 @@ pub enum PairError {
         dof: usize,
     },
     /// The pair's layout differs from the analysis' (every pair must share one layout).
+    #[error("h, dof, s, d_est or groups differ from the first pair's")]
     LayoutMismatch,
 }
-
-impl fmt::Display for PairError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match *self {
-            PairError::Empty => f.write_str("h and dof must be at least 1"),
-            PairError::Horizon { h, s } => write!(f, "s = {s} must satisfy 1 <= s < h = {h}"),
-            PairError::DelayRegion { d_est, overlap } => write!(
-                f,
-                "d_est = {d_est} must satisfy 1 <= d_est < h - s = {overlap}"
-            ),
-            PairError::Group { index } => write!(
-                f,
-                "group {index} has an empty name, no DoFs, or reaches beyond dof"
-            ),
-            PairError::Length { side, got, want } => {
-                write!(f, "chunk {side} has {got} values, expected h*dof = {want}")
-            }
-            PairError::NonFinite { side, frame, dof } => {
-                write!(f, "chunk {side} frame {frame} dof {dof} is not finite")
-            }
-            PairError::LayoutMismatch => {
-                f.write_str("h, dof, s, d_est or groups differ from the first pair's")
-            }
-        }
-    }
-}
-
-impl core::error::Error for PairError {}
 
 impl PairLayout {
     /// Overlap steps `H − s`.
@@ -640,24 +619,15 @@ impl ReferenceOptions {
 }
 
 /// Why a reference analysis failed.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum AnalysisError {
     /// The shape is unusable.
+    #[error("pair: {0}")]
     Pair(PairError),
     /// The policy refused a request.
+    #[error("policy: {0}")]
     Respond(RespondError),
 }
-
-impl fmt::Display for AnalysisError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            AnalysisError::Pair(e) => write!(f, "pair: {e}"),
-            AnalysisError::Respond(e) => write!(f, "policy: {e}"),
-        }
-    }
-}
-
-impl core::error::Error for AnalysisError {}
 
 impl From<PairError> for AnalysisError {
     fn from(e: PairError) -> Self {

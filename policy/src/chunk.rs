@@ -1,7 +1,5 @@
 //! The plain data exchanged between the controller and a policy: requests and chunks.
 
-use core::fmt;
-
 use crate::weights::Schedule;
 
 /// The RTC guidance cap β used when nothing else is configured (docs/design.md §2).
@@ -127,34 +125,25 @@ pub struct ChunkRequest {
 }
 
 /// Why a [`ChunkRequest`] cannot be answered.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum RequestError {
     /// `state` does not have one value per DoF of the policy.
+    #[error("state length differs from the policy's DoF count")]
     StateLength,
     /// `h` differs from the policy's chunk length, or is zero.
+    #[error("chunk length differs from the policy's")]
     Horizon,
     /// `prefix` is not a whole number of frames, or is longer than `h` frames.
+    #[error("prefix is not a whole number of frames within h")]
     PrefixLength,
     /// `weights` is neither empty nor `h` long.
+    #[error("weights are neither empty nor h long")]
     WeightsLength,
     /// A state, prefix or weight value is not finite, a weight lies outside `[0, 1]`, or
     /// `beta` is negative or not finite.
+    #[error("non-finite or out-of-range value in the request")]
     NonFinite,
 }
-
-impl fmt::Display for RequestError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            RequestError::StateLength => "state length differs from the policy's DoF count",
-            RequestError::Horizon => "chunk length differs from the policy's",
-            RequestError::PrefixLength => "prefix is not a whole number of frames within h",
-            RequestError::WeightsLength => "weights are neither empty nor h long",
-            RequestError::NonFinite => "non-finite or out-of-range value in the request",
-        })
-    }
-}
-
-impl core::error::Error for RequestError {}
 
 impl ChunkRequest {
     /// Checks the request against a policy producing `h × dof` chunks.

@@ -6,8 +6,6 @@
 //! generator seeded by `(seed, request_id)`, so a request's delay does not depend on the
 //! order in which requests are made; only the cold start counts calls.
 
-use core::fmt;
-
 use rand::Rng;
 
 use crate::noise::{rng_for, standard_normal};
@@ -112,30 +110,21 @@ impl Default for DelayConfig {
 }
 
 /// Why a [`DelayConfig`] is unusable.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum DelayConfigError {
     /// `inference_log_sigma` is negative or not finite.
+    #[error("inference log sigma negative or not finite")]
     Sigma,
     /// `late_probability` is outside `[0, 1]`.
+    #[error("late probability outside [0, 1]")]
     Probability,
     /// `late_extra_min_us > late_extra_max_us`.
+    #[error("late extra minimum above maximum")]
     LateRange,
     /// `inference_factor` is not a finite positive number.
+    #[error("inference factor not a finite positive number")]
     Factor,
 }
-
-impl fmt::Display for DelayConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            DelayConfigError::Sigma => "inference log sigma negative or not finite",
-            DelayConfigError::Probability => "late probability outside [0, 1]",
-            DelayConfigError::LateRange => "late extra minimum above maximum",
-            DelayConfigError::Factor => "inference factor not a finite positive number",
-        })
-    }
-}
-
-impl core::error::Error for DelayConfigError {}
 
 /// One drawn delay, by part.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -386,23 +375,21 @@ mod tests {
 
     #[test]
     fn config_errors_and_parts() {
-        let bad = DelayConfig {
+        let late_probability = DelayConfig {
             late_probability: 1.5,
             ..DelayConfig::default()
         };
-        assert_eq!(
-            DelayModel::new(bad, 0).unwrap_err(),
-            DelayConfigError::Probability
-        );
-        let bad = DelayConfig {
+        let late_range = DelayConfig {
             late_extra_min_us: 2,
             late_extra_max_us: 1,
             ..DelayConfig::default()
         };
-        assert_eq!(
-            DelayModel::new(bad, 0).unwrap_err(),
-            DelayConfigError::LateRange
-        );
+        for (bad, want) in [
+            (late_probability, DelayConfigError::Probability),
+            (late_range, DelayConfigError::LateRange),
+        ] {
+            assert_eq!(DelayModel::new(bad, 0).unwrap_err(), want);
+        }
         let d = Delay {
             uplink_us: 1,
             inference_us: 2,

@@ -1,32 +1,21 @@
 //! The model interface a sampler drives: a flow-matching velocity field over a flattened chunk.
 
-use core::fmt;
-
 /// Why a denoiser could not evaluate.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum DenoiseError {
     /// A slice's length differs from [`Denoiser::dim`].
+    #[error("slice length differs from the model dimension")]
     Shape,
     /// `tau` is not in `[0, 1]`.
+    #[error("tau outside [0, 1]")]
     Tau,
     /// The model has no vector–Jacobian product.
+    #[error("model has no vector-Jacobian product")]
     VjpUnsupported,
     /// The model produced a non-finite value.
+    #[error("model produced a non-finite value")]
     NonFinite,
 }
-
-impl fmt::Display for DenoiseError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            DenoiseError::Shape => "slice length differs from the model dimension",
-            DenoiseError::Tau => "tau outside [0, 1]",
-            DenoiseError::VjpUnsupported => "model has no vector-Jacobian product",
-            DenoiseError::NonFinite => "model produced a non-finite value",
-        })
-    }
-}
-
-impl core::error::Error for DenoiseError {}
 
 /// A flow-matching model over flattened chunks (frame-major, `dim()` values).
 ///

@@ -15,7 +15,6 @@
 //! blocks equal element for element (same kernel on several DoFs or modes) are stored once.
 //! The mixture weighs components by their responsibilities for `x_τ`, computed in log space.
 
-use core::fmt;
 use std::sync::Arc;
 
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn, SymmetricEigen};
@@ -40,36 +39,27 @@ pub struct GaussianComponent {
 }
 
 /// Why a mixture could not be built or conditioned.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum MixtureError {
     /// No components, or zero frames or DoFs.
+    #[error("mixture has no components, frames or DoFs")]
     Empty,
     /// A mean, covariance or prefix has the wrong size.
+    #[error("mean, covariance or prefix has the wrong size")]
     Shape,
     /// A weight is not positive and finite.
+    #[error("component weight not positive and finite")]
     Weight,
     /// A covariance block is not symmetric positive definite.
+    #[error("covariance block not positive definite")]
     NotPositiveDefinite,
     /// A mean, covariance or prefix value is not finite.
+    #[error("non-finite mean, covariance or prefix value")]
     NonFinite,
     /// The prefix covers every frame, so nothing is left to sample.
+    #[error("prefix covers every frame")]
     NothingLeft,
 }
-
-impl fmt::Display for MixtureError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            MixtureError::Empty => "mixture has no components, frames or DoFs",
-            MixtureError::Shape => "mean, covariance or prefix has the wrong size",
-            MixtureError::Weight => "component weight not positive and finite",
-            MixtureError::NotPositiveDefinite => "covariance block not positive definite",
-            MixtureError::NonFinite => "non-finite mean, covariance or prefix value",
-            MixtureError::NothingLeft => "prefix covers every frame",
-        })
-    }
-}
-
-impl core::error::Error for MixtureError {}
 
 /// A temporal covariance block with its eigendecomposition.
 #[derive(Clone, Debug)]
@@ -745,6 +735,23 @@ mod tests {
         max + terms.iter().map(|t| (t - max).exp()).sum::<f64>().ln()
     }
 
+    /// Every entry of `got` within `rel·√(σᵢ²σⱼ²)` of `want`'s, the σ² from `want`'s
+    /// diagonal.
+    fn assert_cov_close(got: &DMatrix<f64>, want: &DMatrix<f64>, rel: f64) {
+        assert_eq!(got.shape(), want.shape());
+        for i in 0..want.nrows() {
+            for j in 0..want.ncols() {
+                let tol = rel * (want[(i, i)] * want[(j, j)]).sqrt();
+                assert!(
+                    (got[(i, j)] - want[(i, j)]).abs() < tol,
+                    "cov {i},{j}: {} vs {}",
+                    got[(i, j)],
+                    want[(i, j)]
+                );
+            }
+        }
+    }
+
     fn probe_point(m: &TrajectoryMixture, tau: f64) -> Vec<f64> {
         let mu0 = m.component_mean(0).unwrap();
         let mu1 = m.component_mean(1).unwrap();
@@ -888,19 +895,7 @@ mod tests {
         for (got, want) in b.iter().zip(&mean) {
             assert!((got - want).abs() < 1e-9, "{got} vs {want}");
         }
-        let got = &a * a.transpose();
-        let want = m.covariance();
-        for i in 0..dim {
-            for j in 0..dim {
-                let tol = 1e-2 * (want[(i, i)] * want[(j, j)]).sqrt();
-                assert!(
-                    (got[(i, j)] - want[(i, j)]).abs() < tol,
-                    "{i},{j}: {} vs {}",
-                    got[(i, j)],
-                    want[(i, j)]
-                );
-            }
-        }
+        assert_cov_close(&(&a * a.transpose()), &m.covariance(), 1e-2);
     }
 
     #[test]
@@ -960,16 +955,8 @@ mod tests {
                 mean[i],
                 want_mean[i]
             );
-            for j in 0..dim {
-                let tol = 0.15 * (want_cov[(i, i)] * want_cov[(j, j)]).sqrt();
-                assert!(
-                    (cov[(i, j)] - want_cov[(i, j)]).abs() < tol,
-                    "cov {i},{j}: {} vs {}",
-                    cov[(i, j)],
-                    want_cov[(i, j)]
-                );
-            }
         }
+        assert_cov_close(&cov, &want_cov, 0.15);
     }
 
     #[test]

@@ -23,8 +23,6 @@
 //! and the prefix are mapped into `u`, and the chunk is mapped back to joint units. The
 //! data distribution in joint units is unchanged.
 
-use core::fmt;
-
 use nalgebra::DMatrix;
 
 use crate::chunk::{Chunk, ChunkRequest, DenoiseMethod, RequestError};
@@ -204,35 +202,24 @@ impl ActionNormaliser {
 }
 
 /// Why a [`ModelConfig`] is unusable.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum ConfigError {
     /// No frames, no DoFs or no modes.
+    #[error("model has no frames, DoFs or modes")]
     Empty,
     /// A range is empty or not finite, or an amplitude is not positive.
+    #[error("DoF group with a bad range or amplitude")]
     Group,
     /// A mode's weight is not positive or its offsets do not match the DoF count.
+    #[error("mode with a bad weight or offset count")]
     Mode,
     /// A kernel, timing or target parameter is out of range.
+    #[error("kernel, timing or target parameter out of range")]
     Parameter,
     /// The mixture could not be built.
+    #[error("mixture: {0}")]
     Mixture(MixtureError),
 }
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ConfigError::Empty => f.write_str("model has no frames, DoFs or modes"),
-            ConfigError::Group => f.write_str("DoF group with a bad range or amplitude"),
-            ConfigError::Mode => f.write_str("mode with a bad weight or offset count"),
-            ConfigError::Parameter => {
-                f.write_str("kernel, timing or target parameter out of range")
-            }
-            ConfigError::Mixture(e) => write!(f, "mixture: {e}"),
-        }
-    }
-}
-
-impl core::error::Error for ConfigError {}
 
 impl ModelConfig {
     /// The model of [`RobotConfig::bimanual`], seam's default robot: see
@@ -449,27 +436,18 @@ impl ModelConfig {
 }
 
 /// Why a request could not be answered.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum RespondError {
     /// The request is malformed for this policy.
+    #[error("request: {0}")]
     Request(RequestError),
     /// Conditioning the model on the prefix failed.
+    #[error("model: {0}")]
     Mixture(MixtureError),
     /// The sampler failed.
+    #[error("sampler: {0}")]
     Sample(SampleError),
 }
-
-impl fmt::Display for RespondError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            RespondError::Request(e) => write!(f, "request: {e}"),
-            RespondError::Mixture(e) => write!(f, "model: {e}"),
-            RespondError::Sample(e) => write!(f, "sampler: {e}"),
-        }
-    }
-}
-
-impl core::error::Error for RespondError {}
 
 impl From<RequestError> for RespondError {
     fn from(e: RequestError) -> Self {
@@ -694,20 +672,25 @@ mod tests {
             .collect()
     }
 
-    /// A request whose prefix is the previous chunk's frames `[s, H)`: the overlap.
-    fn request(p: &ReferencePolicy, method: DenoiseMethod) -> ChunkRequest {
-        let dof = p.config().dof();
-        let prev = ChunkRequest {
-            request_id: 1,
-            t_obs_us: 0,
-            state: state(dof),
+    /// A request with no committed plan (`d_est` 8, `s` 4, `H` 24, method `none`).
+    fn unplanned(request_id: u32, t_obs_us: u64, state: Vec<f64>) -> ChunkRequest {
+        ChunkRequest {
+            request_id,
+            t_obs_us,
+            state,
             d_est: 8,
             s: 4,
             h: 24,
             prefix: Vec::new(),
             weights: Vec::new(),
             method: DenoiseMethod::None,
-        };
+        }
+    }
+
+    /// A request whose prefix is the previous chunk's frames `[s, H)`: the overlap.
+    fn request(p: &ReferencePolicy, method: DenoiseMethod) -> ChunkRequest {
+        let dof = p.config().dof();
+        let prev = unplanned(1, 0, state(dof));
         let chunk = p.respond(&prev, 99).unwrap();
         let prefix = chunk.frames[4 * dof..24 * dof].to_vec();
         ChunkRequest {
@@ -974,18 +957,9 @@ mod tests {
         let mut sum = vec![0.0; n];
         let mut outer = DMatrix::<f64>::zeros(n, n);
         for seed in 0..samples {
-            let req = ChunkRequest {
-                request_id: 0,
-                t_obs_us: 2_000_000,
-                state: obs.clone(),
-                d_est: 8,
-                s: 4,
-                h: 24,
-                prefix: Vec::new(),
-                weights: Vec::new(),
-                method: DenoiseMethod::None,
-            };
-            let c = p.respond(&req, seed).unwrap();
+            let c = p
+                .respond(&unplanned(0, 2_000_000, obs.clone()), seed)
+                .unwrap();
             let v: Vec<f64> = idx.iter().map(|&i| c.frames[i]).collect();
             for (a, b) in sum.iter_mut().zip(&v) {
                 *a += b;

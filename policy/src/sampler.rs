@@ -2,8 +2,6 @@
 //! (docs/design.md §2). `train` changes the model, not the sampler: see
 //! [`TrajectoryMixture::condition_on_prefix`](crate::mixture::TrajectoryMixture::condition_on_prefix).
 
-use core::fmt;
-
 use crate::denoiser::{DenoiseError, Denoiser};
 use crate::noise::{fill_standard_normal, rng_for};
 
@@ -37,31 +35,22 @@ pub enum Guidance<'a> {
 }
 
 /// Why sampling failed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum SampleError {
     /// Zero denoising steps.
+    #[error("zero denoising steps")]
     NoSteps,
     /// The prior's `dof` is zero or does not divide the model dimension, or its plan is not
     /// a whole number of frames within the chunk.
+    #[error("prior plan does not fit the chunk")]
     PriorShape,
     /// `beta` is negative or not finite.
+    #[error("guidance cap beta negative or not finite")]
     Beta,
     /// The model failed.
+    #[error("model: {0}")]
     Model(DenoiseError),
 }
-
-impl fmt::Display for SampleError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            SampleError::NoSteps => f.write_str("zero denoising steps"),
-            SampleError::PriorShape => f.write_str("prior plan does not fit the chunk"),
-            SampleError::Beta => f.write_str("guidance cap beta negative or not finite"),
-            SampleError::Model(e) => write!(f, "model: {e}"),
-        }
-    }
-}
-
-impl core::error::Error for SampleError {}
 
 impl From<DenoiseError> for SampleError {
     fn from(e: DenoiseError) -> Self {

@@ -93,39 +93,29 @@ pub enum PolicyEvent {
 }
 
 /// Why a datagram was not used.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum EndpointError {
     /// The link refused it (see [`DecodeError`]).
+    #[error("link: {0}")]
     Decode(DecodeError),
     /// A time-sync reply to no request this endpoint has outstanding.
+    #[error("time-sync reply to no request")]
     UnsolicitedSync,
     /// A time-sync reply with inconsistent timestamps.
+    #[error("time sync: {0}")]
     Sync(SyncError),
     /// The controller's Hello names another robot (DoF, H, s, periods) or version: the
     /// controller refused ours, or would.
+    #[error(
+        "the controller is another robot: protocol {}, dof {}, h {}, s {}, frame period {} us, servo period {} us",
+        .0.protocol_version, .0.dof, .0.h, .0.s, .0.frame_period_us, .0.servo_period_us
+    )]
     HelloMismatch(Hello),
     /// A controller Hello that opened no session (it answers another handshake, or the
     /// controller refused without saying why).
+    #[error("handshake: {0}")]
     Handshake(HandshakeError),
 }
-
-impl fmt::Display for EndpointError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            EndpointError::Decode(e) => write!(f, "link: {e}"),
-            EndpointError::UnsolicitedSync => f.write_str("time-sync reply to no request"),
-            EndpointError::Sync(e) => write!(f, "time sync: {e}"),
-            EndpointError::HelloMismatch(h) => write!(
-                f,
-                "the controller is another robot: protocol {}, dof {}, h {}, s {}, frame period {} us, servo period {} us",
-                h.protocol_version, h.dof, h.h, h.s, h.frame_period_us, h.servo_period_us
-            ),
-            EndpointError::Handshake(e) => write!(f, "handshake: {e}"),
-        }
-    }
-}
-
-impl std::error::Error for EndpointError {}
 
 impl From<DecodeError> for EndpointError {
     fn from(e: DecodeError) -> Self {
@@ -502,24 +492,15 @@ pub fn chunk_request(r: &InferenceRequest, beta: f64) -> ChunkRequest {
 }
 
 /// Why a chunk cannot go on the wire.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum WireChunkError {
     /// DoF or H do not fit a byte, or the frames exceed the protocol's capacity.
+    #[error("chunk larger than the protocol carries")]
     TooLarge,
     /// The frame count does not match H × DoF.
+    #[error("frame count differs from H × DoF")]
     Shape,
 }
-
-impl fmt::Display for WireChunkError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            WireChunkError::TooLarge => "chunk larger than the protocol carries",
-            WireChunkError::Shape => "frame count differs from H × DoF",
-        })
-    }
-}
-
-impl std::error::Error for WireChunkError {}
 
 /// The wire chunk answering `request_id` (positions rounded to f32).
 ///

@@ -115,6 +115,10 @@ fn dist(a: V3, b: V3) -> f64 {
 fn hdist(a: V3, b: V3) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
+/// `p` moved by a uniform draw in `[−r, r)` along x, then one along y.
+fn jitter_xy(rng: &mut impl Rng, p: V3, r: f64) -> V3 {
+    add(p, [rng.gen_range(-r..r), rng.gen_range(-r..r), 0.0])
+}
 /// Element `i` (0 or 1) of a pair.
 fn pick(pair: &[V3; 2], i: usize) -> V3 {
     if i == 0 {
@@ -299,24 +303,15 @@ pub struct Body {
 }
 
 /// Why a [`Body`] or a task could not be built.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum TaskError {
     /// A range is empty or not finite.
+    #[error("a DoF range is empty or not finite")]
     Range,
     /// A joint or gripper index is outside the DoF vector, or used twice.
+    #[error("an arm, gripper or head index is out of range or repeated")]
     Index,
 }
-
-impl fmt::Display for TaskError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            TaskError::Range => "a DoF range is empty or not finite",
-            TaskError::Index => "an arm, gripper or head index is out of range or repeated",
-        })
-    }
-}
-
-impl core::error::Error for TaskError {}
 
 impl Body {
     /// A body with `ranges` (one `(min, max)` per DoF), the left and right arm, and the head
@@ -563,10 +558,7 @@ impl Placement {
     fn new(seed: u64) -> Self {
         let mut rng = rng_for(seed, 0x7a5c_0002);
         Placement {
-            slot: add(
-                SLOT,
-                [rng.gen_range(-0.04..0.04), rng.gen_range(-0.04..0.04), 0.0],
-            ),
+            slot: jitter_xy(&mut rng, SLOT, 0.04),
             roll: rng.gen_range(-0.5..0.5),
             dwell_s: 0.0,
         }
@@ -630,10 +622,7 @@ impl Sequence {
         Sequence {
             door: 0.0,
             door_held: false,
-            food: Food::OnTable(add(
-                FOOD,
-                [rng.gen_range(-0.03..0.03), rng.gen_range(-0.03..0.03), 0.0],
-            )),
+            food: Food::OnTable(jitter_xy(&mut rng, FOOD, 0.03)),
             button_s: 0.0,
         }
     }
@@ -1637,7 +1626,6 @@ impl TaskPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::weights::Schedule;
 
     fn world(kind: TaskKind, misdirected: bool, seed: u64) -> TaskWorld {
         let options = TaskOptions {
@@ -1727,9 +1715,19 @@ mod tests {
             .collect()
     }
 
+    /// Chunk length and execution horizon of the ideal robot's requests.
+    const H: usize = 24;
+    const S: usize = 4;
+
     /// An ideal robot that executes frames 0..s of every chunk, sampled every s frames
-    /// (no delay): checks that the task can be completed and scored.
-    fn ideal(mut w: TaskWorld, method: DenoiseMethod, seconds: f64) -> TaskScore {
+    /// (no delay), for `seconds` of task time; `before_request(w, t_us, q)` sees the world
+    /// after each observation that a request follows.
+    fn drive_ideal(
+        w: &mut TaskWorld,
+        method: DenoiseMethod,
+        seconds: f64,
+        mut before_request: impl FnMut(&TaskWorld, u64, &[f64]),
+    ) {
         let policy = TaskPolicy {
             steps: 6,
             seed: 3,
@@ -1739,39 +1737,39 @@ mod tests {
         let mut q = start(w.body());
         let dt_us = 4_000u64;
         let per_frame = 25;
-        let (h, s) = (24usize, 4usize);
         let mut t_us = 1_000_000u64;
         let mut prev: Option<Chunk> = None;
         let mut id = 0;
         while (t_us - 1_000_000) as f64 * 1e-6 < seconds {
             w.observe(t_us, &q);
+            before_request(w, t_us, &q);
             let prefix = prev
                 .as_ref()
-                .map(|c| c.frames[s * dof..].to_vec())
+                .map(|c| c.frames[S * dof..].to_vec())
                 .unwrap_or_default();
             let req = ChunkRequest {
                 request_id: id,
                 t_obs_us: t_us,
                 state: q.clone(),
                 d_est: 1,
-                s,
-                h,
+                s: S,
+                h: H,
                 weights: if prefix.is_empty() {
                     Vec::new()
                 } else {
-                    crate::weights::weights(method.default_schedule(), h, s, 1)
+                    crate::weights::weights(method.default_schedule(), H, S, 1)
                 },
                 prefix,
                 method,
             };
             id += 1;
-            let chunk = policy.respond(&w, &req).unwrap();
+            let chunk = policy.respond(w, &req).unwrap();
             assert!(chunk.is_well_formed());
             for (i, x) in chunk.frames.iter().enumerate() {
                 let (lo, hi) = w.body().ranges()[i % dof];
                 assert!(*x >= lo && *x <= hi);
             }
-            for j in 0..s {
+            for j in 0..S {
                 let (a, b) = (chunk.frame(j).unwrap(), chunk.frame(j + 1).unwrap());
                 for k in 0..per_frame {
                     let f = k as f64 / per_frame as f64;
@@ -1784,6 +1782,12 @@ mod tests {
             }
             prev = Some(chunk);
         }
+    }
+
+    /// The score of [`drive_ideal`]'s trial: checks that the task can be completed and
+    /// scored.
+    fn ideal(mut w: TaskWorld, method: DenoiseMethod, seconds: f64) -> TaskScore {
+        drive_ideal(&mut w, method, seconds, |_, _, _| {});
         w.score()
     }
 
@@ -1901,57 +1905,20 @@ mod tests {
         // placement, 2.2 sequence).
         for kind in TaskKind::ALL {
             let mut w = world(kind, false, 1);
-            let policy = TaskPolicy {
-                steps: 6,
-                seed: 3,
-                divergence: crate::divergence::Divergence::default(),
-            };
-            let dof = w.body().dof();
-            let mut q = start(w.body());
-            let (h, s) = (24usize, 4usize);
-            let mut t_us = 1_000_000u64;
-            let mut prev: Option<Chunk> = None;
             let mut var_u = 0.0;
             let mut n = 0u32;
-            while (t_us - 1_000_000) as f64 * 1e-6 < kind.duration_s() {
-                w.observe(t_us, &q);
-                let cu = w.normalised_mixture(t_us, &q, h).unwrap().covariance();
-                let diag = |c: &DMatrix<f64>| (0..h * dof).map(|i| c[(i, i)]).sum::<f64>();
-                var_u += diag(&cu) / (h * dof) as f64;
-                n += 1;
-                let prefix = prev
-                    .as_ref()
-                    .map(|c| c.frames[s * dof..].to_vec())
-                    .unwrap_or_default();
-                let req = ChunkRequest {
-                    request_id: n,
-                    t_obs_us: t_us,
-                    state: q.clone(),
-                    d_est: 1,
-                    s,
-                    h,
-                    weights: if prefix.is_empty() {
-                        Vec::new()
-                    } else {
-                        crate::weights::weights(Schedule::Step, h, s, 1)
-                    },
-                    prefix,
-                    method: DenoiseMethod::Train,
-                };
-                let chunk = policy.respond(&w, &req).unwrap();
-                for j in 0..s {
-                    let (a, b) = (chunk.frame(j).unwrap(), chunk.frame(j + 1).unwrap());
-                    for k in 0..25 {
-                        let f = f64::from(k) / 25.0;
-                        for d in 0..dof {
-                            q[d] = a[d] + f * (b[d] - a[d]);
-                        }
-                        t_us += 4_000;
-                        w.observe(t_us, &q);
-                    }
-                }
-                prev = Some(chunk);
-            }
+            drive_ideal(
+                &mut w,
+                DenoiseMethod::Train,
+                kind.duration_s(),
+                |w, t_us, q| {
+                    let dof = w.body().dof();
+                    let cu = w.normalised_mixture(t_us, q, H).unwrap().covariance();
+                    let diag = |c: &DMatrix<f64>| (0..H * dof).map(|i| c[(i, i)]).sum::<f64>();
+                    var_u += diag(&cu) / (H * dof) as f64;
+                    n += 1;
+                },
+            );
             let rms_u = (var_u / f64::from(n)).sqrt();
             assert!((0.3..3.0).contains(&rms_u), "{kind}: {rms_u}");
         }

@@ -234,16 +234,9 @@ fn reference_analysis_shows_the_methods_effect() {
     }
     // infer pulls toward the plan, but weakly on this model: its data spread (σ ≤ 0.05
     // units) is far below the unit noise scale, so ∂x̂₁/∂x_τ is small and β caps r(τ).
-    let (none, infer) = (
-        an.get("async", "arm").unwrap(),
-        an.get("infer", "arm").unwrap(),
-    );
-    assert!(
-        infer.delay_mae < 0.95 * none.delay_mae,
-        "infer {} async {}",
-        infer.delay_mae,
-        none.delay_mae
-    );
+    let delay_mae = |method: &str| an.get(method, "arm").unwrap().delay_mae;
+    let (none, infer) = (delay_mae("async"), delay_mae("infer"));
+    assert!(infer < 0.95 * none, "infer {infer} async {none}");
 }
 
 #[test]

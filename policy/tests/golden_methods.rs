@@ -83,8 +83,24 @@ impl Linear {
         self.a0[i * DIM + j] + tau * self.a1[i * DIM + j]
     }
 
-    fn check(x: &[f64], tau: f64, out: &[f64]) -> Result<(), DenoiseError> {
-        if x.len() != DIM || out.len() != DIM {
+    /// Component `i` of `(A₀ + τA₁)·x`, or of `(A₀ + τA₁)ᵀ·x` with `transpose`.
+    fn a_dot(&self, tau: f64, i: usize, x: &[f64], transpose: bool) -> f64 {
+        x.iter()
+            .enumerate()
+            .map(|(j, xj)| {
+                let a = if transpose {
+                    self.a(tau, j, i)
+                } else {
+                    self.a(tau, i, j)
+                };
+                a * xj
+            })
+            .sum()
+    }
+
+    /// Every vector is `DIM` long and `τ ∈ [0, 1]`.
+    fn check(tau: f64, vectors: &[&[f64]]) -> Result<(), DenoiseError> {
+        if vectors.iter().any(|v| v.len() != DIM) {
             return Err(DenoiseError::Shape);
         }
         if !(0.0..=1.0).contains(&tau) {
@@ -112,31 +128,18 @@ impl Denoiser for Linear {
     }
 
     fn velocity(&self, x: &[f64], tau: f64, v: &mut [f64]) -> Result<(), DenoiseError> {
-        Linear::check(x, tau, v)?;
+        Linear::check(tau, &[x, v])?;
         for (i, vi) in v.iter_mut().enumerate() {
-            let ax: f64 = x
-                .iter()
-                .enumerate()
-                .map(|(j, xj)| self.a(tau, i, j) * xj)
-                .sum();
-            *vi = ax + self.b0[i] + tau * self.b1[i];
+            *vi = self.a_dot(tau, i, x, false) + self.b0[i] + tau * self.b1[i];
         }
         Ok(())
     }
 
     /// `x̂₁ = x + (1 − τ)·v`, so `eᵀ∂x̂₁/∂x = e + (1 − τ)·(A₀ + τA₁)ᵀe`.
     fn vjp(&self, x: &[f64], tau: f64, e: &[f64], g: &mut [f64]) -> Result<(), DenoiseError> {
-        Linear::check(x, tau, g)?;
-        if e.len() != DIM {
-            return Err(DenoiseError::Shape);
-        }
+        Linear::check(tau, &[x, e, g])?;
         for (j, gj) in g.iter_mut().enumerate() {
-            let ate: f64 = e
-                .iter()
-                .enumerate()
-                .map(|(i, ei)| self.a(tau, i, j) * ei)
-                .sum();
-            *gj = e[j] + (1.0 - tau) * ate;
+            *gj = e[j] + (1.0 - tau) * self.a_dot(tau, j, e, true);
         }
         Ok(())
     }
@@ -312,126 +315,53 @@ fn run_case(c: &Case, linear: &Linear, mixture: &TrajectoryMixture) -> Value {
 }
 
 fn cases() -> Vec<Case> {
-    let mut out = Vec::new();
-    let mut seed = 100;
-    let mut push = |out: &mut Vec<Case>,
-                    model: &'static str,
-                    method: &'static str,
-                    schedule: Schedule,
-                    steps: usize,
-                    beta: f64,
-                    d_est: usize,
-                    plan_frames: usize,
-                    tag: &str| {
-        seed += 1;
-        out.push(Case {
-            name: format!("{model}/{method}/{schedule}{tag}"),
-            model,
-            method,
-            schedule,
-            steps,
-            beta,
-            d_est,
-            plan_frames,
-            seed,
-        });
-    };
     let full = H - S;
+    // (model, method, schedule, steps, β, d_est, plan frames, name tag), in the file's order.
+    let mut rows = Vec::new();
     for model in ["linear", "mixture"] {
-        push(
-            &mut out,
-            model,
-            "none",
-            Schedule::Ones,
-            8,
-            0.0,
-            D_EST,
-            0,
-            "",
-        );
+        rows.push((model, "none", Schedule::Ones, 8, 0.0, D_EST, 0, ""));
         for schedule in Schedule::ALL {
-            push(&mut out, model, "simple", schedule, 8, 0.0, D_EST, full, "");
-            push(&mut out, model, "infer", schedule, 8, 5.0, D_EST, full, "");
+            rows.push((model, "simple", schedule, 8, 0.0, D_EST, full, ""));
+            rows.push((model, "infer", schedule, 8, 5.0, D_EST, full, ""));
         }
-        // A committed plan shorter than the overlap: the ramp ends with it.
-        push(
-            &mut out,
-            model,
-            "simple",
-            Schedule::Linear,
-            5,
-            0.0,
-            D_EST,
-            4,
-            "/short-plan",
-        );
-        push(
-            &mut out,
-            model,
-            "infer",
-            Schedule::Exp,
-            5,
-            5.0,
-            D_EST,
-            4,
-            "/short-plan",
-        );
-        // β binding, one step (only τ = 0, where r = min(β, N·α)), many steps.
-        push(
-            &mut out,
-            model,
-            "infer",
-            Schedule::Exp,
-            10,
-            1.0,
-            D_EST,
-            full,
-            "/beta-1",
-        );
-        push(
-            &mut out,
-            model,
-            "infer",
-            Schedule::Ones,
-            1,
-            5.0,
-            D_EST,
-            full,
-            "/one-step",
-        );
-        push(
-            &mut out,
-            model,
-            "infer",
-            Schedule::Exp,
-            24,
-            5.0,
-            D_EST,
-            full,
-            "/24-steps",
-        );
+        #[rustfmt::skip]
+        let special = [
+            // A committed plan shorter than the overlap: the ramp ends with it.
+            (model, "simple", Schedule::Linear, 5, 0.0, D_EST, 4, "/short-plan"),
+            (model, "infer", Schedule::Exp, 5, 5.0, D_EST, 4, "/short-plan"),
+            // β binding, one step (only τ = 0, where r = min(β, N·α)), many steps.
+            (model, "infer", Schedule::Exp, 10, 1.0, D_EST, full, "/beta-1"),
+            (model, "infer", Schedule::Ones, 1, 5.0, D_EST, full, "/one-step"),
+            (model, "infer", Schedule::Exp, 24, 5.0, D_EST, full, "/24-steps"),
+        ];
+        rows.extend(special);
     }
     // train: p = min(d_est, plan frames).
-    for (d_est, plan_frames, tag) in [
-        (D_EST, full, ""),
-        (0, full, "/d0"),
-        (7, full, "/d-beyond-plan"),
-        (D_EST, 2, "/short-plan"),
-        (5, 4, "/d5-plan4"),
-    ] {
-        push(
-            &mut out,
-            "mixture",
-            "train",
-            Schedule::Step,
-            8,
-            0.0,
-            d_est,
-            plan_frames,
-            tag,
-        );
-    }
-    out
+    #[rustfmt::skip]
+    let train = [
+        ("mixture", "train", Schedule::Step, 8, 0.0, D_EST, full, ""),
+        ("mixture", "train", Schedule::Step, 8, 0.0, 0, full, "/d0"),
+        ("mixture", "train", Schedule::Step, 8, 0.0, 7, full, "/d-beyond-plan"),
+        ("mixture", "train", Schedule::Step, 8, 0.0, D_EST, 2, "/short-plan"),
+        ("mixture", "train", Schedule::Step, 8, 0.0, 5, 4, "/d5-plan4"),
+    ];
+    rows.extend(train);
+    rows.into_iter()
+        .zip(101..)
+        .map(
+            |((model, method, schedule, steps, beta, d_est, plan_frames, tag), seed)| Case {
+                name: format!("{model}/{method}/{schedule}{tag}"),
+                model,
+                method,
+                schedule,
+                steps,
+                beta,
+                d_est,
+                plan_frames,
+                seed,
+            },
+        )
+        .collect()
 }
 
 /// Every schedule's weights for a set of `(h, s, d_est, end)`, with `end` the committed
@@ -563,19 +493,10 @@ fn golden() -> Value {
 
 /// JSON with objects indented and arrays of numbers on one line each.
 fn render(v: &Value, indent: usize, out: &mut String) {
-    let pad = |n: usize| " ".repeat(n);
     match v {
         Value::Object(m) => {
-            out.push_str("{\n");
-            for (k, (key, val)) in m.iter().enumerate() {
-                out.push_str(&pad(indent + 2));
-                out.push_str(&Value::String(key.clone()).to_string());
-                out.push_str(": ");
-                render(val, indent + 2, out);
-                out.push_str(if k + 1 < m.len() { ",\n" } else { "\n" });
-            }
-            out.push_str(&pad(indent));
-            out.push('}');
+            let entries = m.iter().map(|(key, val)| (Some(key), val));
+            render_lines(('{', '}'), entries, indent, out);
         }
         Value::Array(a) if a.iter().all(|x| !x.is_object() && !x.is_array()) => {
             out.push('[');
@@ -587,18 +508,33 @@ fn render(v: &Value, indent: usize, out: &mut String) {
             }
             out.push(']');
         }
-        Value::Array(a) => {
-            out.push_str("[\n");
-            for (k, x) in a.iter().enumerate() {
-                out.push_str(&pad(indent + 2));
-                render(x, indent + 2, out);
-                out.push_str(if k + 1 < a.len() { ",\n" } else { "\n" });
-            }
-            out.push_str(&pad(indent));
-            out.push(']');
-        }
+        Value::Array(a) => render_lines(('[', ']'), a.iter().map(|x| (None, x)), indent, out),
         other => out.push_str(&other.to_string()),
     }
+}
+
+/// An object's entries (key and value) or an array's values, one a line indented by
+/// `indent + 2`, between `open` and `close`.
+fn render_lines<'a>(
+    (open, close): (char, char),
+    items: impl ExactSizeIterator<Item = (Option<&'a String>, &'a Value)>,
+    indent: usize,
+    out: &mut String,
+) {
+    let n = items.len();
+    out.push(open);
+    out.push('\n');
+    for (k, (key, val)) in items.enumerate() {
+        out.push_str(&" ".repeat(indent + 2));
+        if let Some(key) = key {
+            out.push_str(&Value::String(key.clone()).to_string());
+            out.push_str(": ");
+        }
+        render(val, indent + 2, out);
+        out.push_str(if k + 1 < n { ",\n" } else { "\n" });
+    }
+    out.push_str(&" ".repeat(indent));
+    out.push(close);
 }
 
 /// Where [`compare`] is: the largest numeric difference so far and the first mismatch.

@@ -8,23 +8,9 @@ import unittest
 import numpy as np
 
 from seam_client import (
-    Chunk,
-    Hello,
-    InferenceRequest,
-    Method,
-    Reject,
-    RejectReason,
-    RunState,
-    Status,
-    StatusCounters,
-    Telemetry,
-    TimeSyncReply,
-    TimeSyncRequest,
-    decode_body,
+    Chunk, DropReason, Hello, InferenceRequest, Kind, LinkError, Method, Reject, RejectReason,
+    RunState, Status, StatusCounters, Telemetry, TimeSyncReply, TimeSyncRequest, decode_body,
     encode_datagrams,
-    Kind,
-    DropReason,
-    LinkError,
 )
 from seam_client.constants import NO_SESSION, VERSION
 from seam_client.header import Header

@@ -22,21 +22,8 @@ from .errors import DropReason, HelloRefused, LinkError, NoSession
 from .header import Header
 from .mac import hkdf, load_key
 from .messages import (
-    Chunk,
-    Hello,
-    InferenceRequest,
-    Message,
-    Method,
-    Reject,
-    RejectReason,
-    RunState,
-    Status,
-    StatusCounters,
-    Telemetry,
-    TimeSyncReply,
-    TimeSyncRequest,
-    decode_body,
-    encode_body,
+    Chunk, Hello, InferenceRequest, Message, Method, Reject, RejectReason, RunState, Status,
+    StatusCounters, Telemetry, TimeSyncReply, TimeSyncRequest, decode_body, encode_body,
 )
 from .serve import ServeStats, serve
 from .session import Initiator, Role, SessionKeys, fresh_nonce, hello_key, session_key

@@ -38,9 +38,9 @@ from .messages import (
     Hello,
     InferenceRequest,
     Message,
-    Method,
     Reject,
     RejectReason,
+    _RequestFields,
     Status,
     Telemetry,
     TimeSyncReply,
@@ -73,18 +73,9 @@ class RobotShape:
 
 
 @dataclass
-class Request:
+class Request(_RequestFields):
     """An inference request, ready for a policy."""
 
-    request_id: int
-    t_obs_us: int
-    """Observation time, controller clock, µs: copy it into the chunk."""
-    d_est: int
-    s: int
-    h: int
-    method: Method
-    state: np.ndarray
-    """(DoF,) robot positions."""
     plan: np.ndarray
     """(p × DoF) committed plan over the new chunk's first p frames (p may be 0)."""
     weights: np.ndarray

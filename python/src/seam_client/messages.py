@@ -1,6 +1,7 @@
 """The eight link messages and their postcard bodies (docs/protocol.md, section 8).
 
-Field order on the wire is the declaration order of each dataclass. Float lists are held
+Each message's ``LAYOUT`` lists its fields in wire order with their encodings: the one
+table the encoder and the decoder both follow. Float lists are held
 as 1-D ``float32`` numpy arrays exactly as they travel (frame-major for plans and chunks);
 :meth:`InferenceRequest.plan_2d` and :meth:`Chunk.frames_2d` give the (frames × DoF) view.
 Enum member names are the protocol's variant names.
@@ -10,7 +11,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Union
+from typing import Any, Callable, ClassVar, Union
 
 import numpy as np
 
@@ -73,10 +74,57 @@ def _same(a: object, b: object) -> bool:
     return a == b
 
 
+@dataclass(frozen=True)
+class _Wire:
+    """How one field travels: its writer and its reader."""
+
+    write: Callable[[Writer, Any], None]
+    read: Callable[[Reader], Any]
+
+
+_U8 = _Wire(Writer.u8, Reader.u8)
+_U32 = _Wire(lambda w, v: w.uint(v, 32), lambda r: r.uint(32))
+_U64 = _Wire(lambda w, v: w.uint(v, 64), lambda r: r.uint(64))
+_F32 = _Wire(Writer.f32, Reader.f32)
+
+
+def _f32_list(capacity: int) -> _Wire:
+    """A counted list of f32, at most ``capacity`` long."""
+    return _Wire(lambda w, v: w.f32_list(v, capacity), lambda r: r.f32_list(capacity))
+
+
+def _byte_array(length: int) -> _Wire:
+    """A fixed-length ``[u8; length]``."""
+    return _Wire(lambda w, v: w.byte_array(v, length), lambda r: r.byte_array(length))
+
+
+def _u32_array(length: int) -> _Wire:
+    """A fixed-length ``[u32; length]`` (no count)."""
+
+    def write(w: Writer, values: list[int]) -> None:
+        for x in values:
+            w.uint(x, 32)
+
+    return _Wire(write, lambda r: [r.uint(32) for _ in range(length)])
+
+
+def _enum(cls: type[enum.IntEnum]) -> _Wire:
+    """A unit-variant enum: its index as a u32 varint."""
+    return _Wire(lambda w, v: w.uint(int(v), 32), lambda r: cls(r.enum(len(cls))))
+
+
+def _nested(cls: type["_Body"]) -> _Wire:
+    """Another body's fields inline."""
+    return _Wire(lambda w, v: v._write(w), cls._read)
+
+
 class _Body:
-    """Shared equality for message dataclasses (numpy fields compared bitwise)."""
+    """Shared equality for message dataclasses (numpy fields compared bitwise), and the
+    postcard body from :attr:`LAYOUT`."""
 
     KIND: ClassVar[Kind]
+    LAYOUT: ClassVar[tuple[tuple[str, _Wire], ...]]
+    """(field name, encoding) in wire order."""
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -89,12 +137,13 @@ class _Body:
         self._write(w)
         return w.bytes()
 
-    def _write(self, w: Writer) -> None:  # pragma: no cover - every subclass overrides
-        raise NotImplementedError
+    def _write(self, w: Writer) -> None:
+        for name, wire in self.LAYOUT:
+            wire.write(w, getattr(self, name))
 
     @classmethod
-    def _read(cls, r: Reader) -> Any:  # pragma: no cover - every subclass overrides
-        raise NotImplementedError
+    def _read(cls, r: Reader) -> Any:
+        return cls(**{name: wire.read(r) for name, wire in cls.LAYOUT})
 
 
 @dataclass(eq=False)
@@ -106,6 +155,11 @@ class Hello(_Body):
     refused the policy's Hello) and, in ``echo``, the ``Np`` it answers."""
 
     KIND: ClassVar[Kind] = Kind.HELLO
+    LAYOUT = (
+        ("protocol_version", _U8), ("dof", _U8), ("h", _U8), ("s", _U8),
+        ("frame_period_us", _U32), ("servo_period_us", _U32),
+        ("nonce", _byte_array(NONCE_LEN)), ("echo", _byte_array(NONCE_LEN)),
+    )
     protocol_version: int
     dof: int
     h: int
@@ -127,36 +181,34 @@ class Hello(_Body):
         """(version, DoF, H, s, Δ µs, δ µs): what both ends of a session must agree on."""
         return (self.protocol_version, self.dof, self.h, self.s, self.frame_period_us, self.servo_period_us)
 
-    def _write(self, w: Writer) -> None:
-        w.u8(self.protocol_version)
-        w.u8(self.dof)
-        w.u8(self.h)
-        w.u8(self.s)
-        w.uint(self.frame_period_us, 32)
-        w.uint(self.servo_period_us, 32)
-        w.byte_array(self.nonce, NONCE_LEN)
-        w.byte_array(self.echo, NONCE_LEN)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "Hello":
-        return cls(
-            r.u8(), r.u8(), r.u8(), r.u8(), r.uint(32), r.uint(32),
-            r.byte_array(NONCE_LEN), r.byte_array(NONCE_LEN),
-        )
-
 
 @dataclass(eq=False)
-class InferenceRequest(_Body):
-    """Controller → policy: predict a chunk from this observation."""
+class _RequestFields:
+    """What every inference request carries ahead of its committed plan: shared by the
+    wire message :class:`InferenceRequest` and the client's
+    :class:`~seam_client.client.Request`."""
 
-    KIND: ClassVar[Kind] = Kind.INFERENCE_REQUEST
     request_id: int
     t_obs_us: int
+    """Observation time, controller clock, µs: copy it into the chunk."""
     d_est: int
     s: int
     h: int
     method: Method
     state: np.ndarray
+    """(DoF,) robot positions."""
+
+
+@dataclass(eq=False)
+class InferenceRequest(_RequestFields, _Body):
+    """Controller → policy: predict a chunk from this observation."""
+
+    KIND: ClassVar[Kind] = Kind.INFERENCE_REQUEST
+    LAYOUT = (
+        ("request_id", _U32), ("t_obs_us", _U64), ("d_est", _U8), ("s", _U8), ("h", _U8),
+        ("method", _enum(Method)), ("state", _f32_list(MAX_DOF)),
+        ("plan", _f32_list(MAX_PLAN)), ("weights", _f32_list(MAX_H)),
+    )
     plan: np.ndarray = field(default_factory=lambda: np.zeros(0, F32))
     weights: np.ndarray = field(default_factory=lambda: np.zeros(0, F32))
 
@@ -178,26 +230,13 @@ class InferenceRequest(_Body):
             raise ValueError(f"plan of {self.plan.size} values for {dof} DoF")
         return self.plan.reshape(-1, dof)
 
-    def _write(self, w: Writer) -> None:
-        w.uint(self.request_id, 32)
-        w.uint(self.t_obs_us, 64)
-        w.u8(self.d_est)
-        w.u8(self.s)
-        w.u8(self.h)
-        w.uint(int(self.method), 32)
-        w.f32_list(self.state, MAX_DOF)
-        w.f32_list(self.plan, MAX_PLAN)
-        w.f32_list(self.weights, MAX_H)
 
-    @classmethod
-    def _read(cls, r: Reader) -> "InferenceRequest":
-        request_id, t_obs = r.uint(32), r.uint(64)
-        d_est, s, h = r.u8(), r.u8(), r.u8()
-        method = Method(r.enum(len(Method)))
-        state = r.f32_list(MAX_DOF)
-        plan = r.f32_list(MAX_PLAN)
-        weights = r.f32_list(MAX_H)
-        return cls(request_id, t_obs, d_est, s, h, method, state, plan, weights)
+def _read_chunk_flags(r: Reader) -> int:
+    """Chunk flags, refused if they set a reserved bit."""
+    flags = r.u8()
+    if flags & ~Chunk.DIVERGED:
+        raise BodyDecodeError(f"chunk flags {flags:#04x} set a reserved bit")
+    return flags
 
 
 @dataclass(eq=False)
@@ -208,6 +247,10 @@ class Chunk(_Body):
     #: ``flags`` bit 0: sampled without the committed plan, which the policy found
     #: implausible under its observation (docs/protocol.md, Chunk). Bits 1-7 are reserved.
     DIVERGED: ClassVar[int] = 0x01
+    LAYOUT = (
+        ("request_id", _U32), ("t_obs_us", _U64), ("dof", _U8), ("h", _U8),
+        ("flags", _Wire(Writer.u8, _read_chunk_flags)), ("frames", _f32_list(MAX_PLAN)),
+    )
     request_id: int
     t_obs_us: int
     dof: int
@@ -242,35 +285,14 @@ class Chunk(_Body):
             raise ValueError(f"{self.frames.size} positions for {self.h} × {self.dof}")
         return self.frames.reshape(self.h, self.dof)
 
-    def _write(self, w: Writer) -> None:
-        w.uint(self.request_id, 32)
-        w.uint(self.t_obs_us, 64)
-        w.u8(self.dof)
-        w.u8(self.h)
-        w.u8(self.flags)
-        w.f32_list(self.frames, MAX_PLAN)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "Chunk":
-        request_id, t_obs, dof, h, flags = r.uint(32), r.uint(64), r.u8(), r.u8(), r.u8()
-        if flags & ~Chunk.DIVERGED:
-            raise BodyDecodeError(f"chunk flags {flags:#04x} set a reserved bit")
-        return cls(request_id, t_obs, dof, h, r.f32_list(MAX_PLAN), flags)
-
 
 @dataclass(eq=False)
 class TimeSyncRequest(_Body):
     """First half of a clock-sync exchange."""
 
     KIND: ClassVar[Kind] = Kind.TIME_SYNC_REQUEST
+    LAYOUT = (("t1_us", _U64),)
     t1_us: int
-
-    def _write(self, w: Writer) -> None:
-        w.uint(self.t1_us, 64)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "TimeSyncRequest":
-        return cls(r.uint(64))
 
 
 @dataclass(eq=False)
@@ -278,18 +300,10 @@ class TimeSyncReply(_Body):
     """Second half of a clock-sync exchange (t2, t3 in the responder's clock)."""
 
     KIND: ClassVar[Kind] = Kind.TIME_SYNC_REPLY
+    LAYOUT = (("t1_us", _U64), ("t2_us", _U64), ("t3_us", _U64))
     t1_us: int
     t2_us: int
     t3_us: int
-
-    def _write(self, w: Writer) -> None:
-        w.uint(self.t1_us, 64)
-        w.uint(self.t2_us, 64)
-        w.uint(self.t3_us, 64)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "TimeSyncReply":
-        return cls(r.uint(64), r.uint(64), r.uint(64))
 
 
 REJECT_REASONS = 18
@@ -354,17 +368,11 @@ class StatusCounters(_Body):
         """Refusals counted for ``reason``."""
         return self.dropped[int(reason)]
 
-    def _write(self, w: Writer) -> None:
-        for f in fields(self)[:-1]:
-            w.uint(getattr(self, f.name), 32)
-        for x in self.dropped:
-            w.uint(x, 32)
 
-    @classmethod
-    def _read(cls, r: Reader) -> "StatusCounters":
-        values: dict[str, Any] = {f.name: r.uint(32) for f in fields(cls)[:-1]}
-        values["dropped"] = [r.uint(32) for _ in range(REJECT_REASONS)]
-        return cls(**values)
+# Every counter a u32 in declaration order, then `dropped` with no count.
+StatusCounters.LAYOUT = tuple((f.name, _U32) for f in fields(StatusCounters)[:-1]) + (
+    ("dropped", _u32_array(REJECT_REASONS)),
+)
 
 
 @dataclass(eq=False)
@@ -372,6 +380,7 @@ class Status(_Body):
     """State and counters, sent periodically (once a second by the controller)."""
 
     KIND: ClassVar[Kind] = Kind.STATUS
+    LAYOUT = (("state", _enum(RunState)), ("t_us", _U64), ("counters", _nested(StatusCounters)))
     state: RunState
     t_us: int = 0
     """Sender's clock when the Status was made, µs."""
@@ -380,23 +389,16 @@ class Status(_Body):
     def __post_init__(self) -> None:
         self.state = RunState(self.state)
 
-    def _write(self, w: Writer) -> None:
-        w.uint(int(self.state), 32)
-        w.uint(self.t_us, 64)
-        self.counters._write(w)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "Status":
-        state = RunState(r.enum(len(RunState)))
-        t_us = r.uint(64)
-        return cls(state, t_us, StatusCounters._read(r))
-
 
 @dataclass(eq=False)
 class Telemetry(_Body):
     """A few figures from the control loop."""
 
     KIND: ClassVar[Kind] = Kind.TELEMETRY
+    LAYOUT = (
+        ("t_us", _U64), ("d_est", _U8), ("d_median", _F32), ("d_p95", _F32),
+        ("tracking_error_max", _F32), ("servo_overruns", _U32),
+    )
     t_us: int
     d_est: int
     d_median: float
@@ -404,39 +406,19 @@ class Telemetry(_Body):
     tracking_error_max: float
     servo_overruns: int
 
-    def _write(self, w: Writer) -> None:
-        w.uint(self.t_us, 64)
-        w.u8(self.d_est)
-        w.f32(self.d_median)
-        w.f32(self.d_p95)
-        w.f32(self.tracking_error_max)
-        w.uint(self.servo_overruns, 32)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "Telemetry":
-        return cls(r.uint(64), r.u8(), r.f32(), r.f32(), r.f32(), r.uint(32))
-
 
 @dataclass(eq=False)
 class Reject(_Body):
     """Tells the peer a datagram or message was dropped, and why."""
 
     KIND: ClassVar[Kind] = Kind.REJECT
+    LAYOUT = (("reason", _enum(RejectReason)), ("counter", _U64), ("request_id", _U32))
     reason: RejectReason
     counter: int = 0
     request_id: int = 0
 
     def __post_init__(self) -> None:
         self.reason = RejectReason(self.reason)
-
-    def _write(self, w: Writer) -> None:
-        w.uint(int(self.reason), 32)
-        w.uint(self.counter, 64)
-        w.uint(self.request_id, 32)
-
-    @classmethod
-    def _read(cls, r: Reader) -> "Reject":
-        return cls(RejectReason(r.enum(len(RejectReason))), r.uint(64), r.uint(32))
 
 
 Message = Union[
