@@ -20,11 +20,10 @@
 //! `groups` are optional, `a`/`b` may also be flat `h·dof` arrays. See
 //! [`seam_policy::analysis`] for the full description.
 
-use seam_policy::analysis::{
-    analyze_pairs, analyze_reference, reference_pairs, Analysis, ReferenceOptions,
+use seam_policy::analysis::Analysis;
+pub use seam_world::pairs::{
+    analyze_file, pair_to_json, parse_pairs, reference_jsonl, run_reference, ReferenceSpec,
 };
-use seam_policy::{ModelConfig, ReferencePolicy};
-pub use seam_world::pairs::{pair_to_json, parse_pairs};
 use serde_json::{json, Value};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -93,60 +92,6 @@ pub struct Args {
     pub sweep_s: bool,
 }
 
-/// What `seam analyze` draws from the reference model.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ReferenceSpec {
-    /// Pairs per method.
-    pub pairs: usize,
-    /// Seed.
-    pub seed: u64,
-    /// Euler steps.
-    pub steps: usize,
-    /// Execution horizon, frames.
-    pub s: usize,
-    /// Planned delay, frames.
-    pub d_est: usize,
-    /// Factor on every group's kernel amplitude.
-    pub spread_scale: f64,
-    /// Denoise in raw joint units (no action normalisation).
-    pub raw_units: bool,
-}
-
-impl ReferenceSpec {
-    /// `pairs` pairs, seed `seed`, 10 Euler steps, s = 4, d_est = 8, spread scale 1.
-    #[must_use]
-    pub fn new(pairs: usize, seed: u64) -> Self {
-        ReferenceSpec {
-            pairs,
-            seed,
-            steps: 10,
-            s: 4,
-            d_est: 8,
-            spread_scale: 1.0,
-            raw_units: false,
-        }
-    }
-
-    fn policy(&self) -> Result<ReferencePolicy, String> {
-        if self.steps == 0 {
-            return Err("--steps must be at least 1".into());
-        }
-        if !(self.spread_scale.is_finite() && self.spread_scale > 0.0) {
-            return Err("--spread-scale must be positive".into());
-        }
-        let mut config = ModelConfig::default_robot();
-        for g in &mut config.groups {
-            g.amplitude *= self.spread_scale;
-        }
-        config.normalise = !self.raw_units;
-        ReferencePolicy::new(config, self.steps).map_err(|e| e.to_string())
-    }
-
-    fn options(&self) -> ReferenceOptions {
-        ReferenceOptions::new(self.pairs, self.seed, self.s, self.d_est)
-    }
-}
-
 /// Where the analysis came from, for headers.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Source {
@@ -168,19 +113,7 @@ pub fn main(args: Args) -> Result<(), String> {
                 "--write-pairs writes reference pairs; it cannot be used with --input".into(),
             );
         }
-        let pairs = if path.extension().is_some_and(|e| e == "mcap") {
-            let session = seam_world::record::read_file(path)?;
-            seam_world::record::pairs(&session).map_err(|e| format!("{}: {e}", path.display()))?
-        } else {
-            let text =
-                std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-            parse_pairs(&text).map_err(|e| format!("{}: {e}", path.display()))?
-        };
-        let a = analyze_pairs(&pairs).map_err(|(i, e)| match i {
-            Some(i) => format!("{}: pair {}: {e}", path.display(), i + 1),
-            None => format!("{}: no pairs", path.display()),
-        })?;
-        (a, Source::File(path.clone()))
+        (analyze_file(path)?, Source::File(path.clone()))
     } else {
         let robot = seam_world::config_file::load(None).map_err(|e| e.to_string())?;
         let s = args.s.unwrap_or(robot.s);
@@ -242,29 +175,6 @@ pub fn main(args: Args) -> Result<(), String> {
     }
     eprintln!("seam analyze: {:.2} s", started.elapsed().as_secs_f64());
     Ok(())
-}
-
-/// The reference model's analysis.
-///
-/// # Errors
-/// A message for the user (bad `s`/`d_est`, zero steps, bad spread scale).
-pub fn run_reference(spec: &ReferenceSpec) -> Result<Analysis, String> {
-    analyze_reference(&spec.policy()?, &spec.options()).map_err(|e| e.to_string())
-}
-
-/// The reference pairs of [`run_reference`] in the JSON-lines format, one line per pair.
-///
-/// # Errors
-/// As [`run_reference`].
-pub fn reference_jsonl(spec: &ReferenceSpec) -> Result<String, String> {
-    let p = spec.policy()?;
-    let mut out = String::new();
-    reference_pairs(&p, &spec.options(), |pair| {
-        out.push_str(&pair_to_json(&pair));
-        out.push('\n');
-    })
-    .map_err(|e| e.to_string())?;
-    Ok(out)
 }
 
 /// What sets a reference run apart from the default, for headers and titles.

@@ -14,7 +14,6 @@ use crate::eval::{
 };
 use seam_controller::Method;
 use seam_policy::TaskKind;
-use seam_world::config_file;
 use std::path::PathBuf;
 
 /// Arguments of `seam demo`.
@@ -35,9 +34,9 @@ pub struct Args {
     /// Run seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Robot configuration (TOML); the default robot when omitted.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The robot configuration.
+    #[command(flatten)]
+    pub config: seam_daemon::ConfigArg,
     /// Worker threads (default: the machine's parallelism).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -61,7 +60,7 @@ pub fn traced_joint(task: TaskKind) -> (usize, usize) {
 /// A message for the user.
 pub fn main(args: Args) -> Result<(), String> {
     let started = std::time::Instant::now();
-    let config = config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let config = args.config.load()?;
     let body = body_from_config(&config)?;
     let task = TaskKind::from_name(&args.task).ok_or_else(|| {
         format!(

@@ -5,7 +5,6 @@ pub mod plots;
 use indicatif::{ProgressBar, ProgressStyle};
 use seam_controller::config::RobotConfig;
 use seam_policy::{Body, Divergence, LatencyShape};
-use seam_world::config_file;
 pub use seam_world::eval::*;
 use std::path::PathBuf;
 
@@ -30,9 +29,9 @@ pub struct Args {
     /// Denoising (Euler) steps per chunk.
     #[arg(long, default_value_t = 8)]
     pub steps: usize,
-    /// Robot configuration (TOML); the default robot when omitted.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The robot configuration.
+    #[command(flatten)]
+    pub config: seam_daemon::ConfigArg,
     /// Print JSON (summaries and every trial) instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -116,7 +115,7 @@ pub fn run_with_bar(
 /// # Errors
 /// A message for the user.
 pub fn main(args: Args) -> Result<(), String> {
-    let config = config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let config = args.config.load()?;
     let body = body_from_config(&config)?;
     let ts = tasks(&args.task)?;
     let ms = methods(&args.method)?;

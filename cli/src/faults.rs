@@ -9,11 +9,9 @@
 
 use crate::report::emit;
 use seam_controller::Method;
-use seam_world::config_file;
 use seam_world::faults::{catalogue, run_fault, FaultRun};
 use seam_world::source::SourceKind;
 use std::fmt::Write as _;
-use std::path::PathBuf;
 
 /// Arguments of `seam faults`.
 #[derive(Debug, clap::Args)]
@@ -30,9 +28,9 @@ pub struct Args {
     /// Run seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Robot configuration (TOML); the default robot when omitted.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The robot configuration.
+    #[command(flatten)]
+    pub config: seam_daemon::ConfigArg,
     /// Print JSON instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -73,7 +71,7 @@ pub fn table(runs: &[FaultRun]) -> String {
 /// # Errors
 /// A message for a bad argument or configuration.
 pub fn main(a: Args) -> Result<(), String> {
-    let c = config_file::load(a.config.as_deref()).map_err(|e| e.to_string())?;
+    let c = a.config.load()?;
     let method =
         Method::from_name(&a.method).ok_or_else(|| format!("unknown method {:?}", a.method))?;
     if !(a.seconds > 0.0 && a.seconds.is_finite() && a.at >= 0.0 && a.at < a.seconds) {

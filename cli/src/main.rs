@@ -3,8 +3,9 @@
 use clap::{Parser, Subcommand};
 use seam_cli::report::{emit, sim_table};
 use seam_controller::Method;
+use seam_daemon::ConfigArg;
 use seam_world::config_file;
-use seam_world::sim::{run, SimOptions};
+use seam_world::sim::{run_methods, SimOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -38,9 +39,8 @@ enum Command {
         /// Seed for the source and the buses.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Robot configuration (TOML); the default robot when omitted.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        config: ConfigArg,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -98,37 +98,25 @@ enum Command {
 enum ConfigAction {
     /// Print the resolved configuration.
     Show {
-        /// Robot configuration (TOML); the default robot when omitted.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        config: ConfigArg,
         /// JSON output.
         #[arg(long)]
         json: bool,
     },
     /// Print what the master reads and writes in every drive at start-up, in order.
     Commissioning {
-        /// Robot configuration (TOML); the default robot when omitted.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        config: ConfigArg,
     },
     /// Print a DBC database of the configured PDO layouts (for cantools and the like).
     Dbc {
-        /// Robot configuration (TOML); the default robot when omitted.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        config: ConfigArg,
         /// Only this bus's drives (needed where a node id has two layouts on two buses).
         #[arg(long)]
         bus: Option<String>,
     },
-}
-
-fn log_path(base: &std::path::Path, method: Method, many: bool) -> PathBuf {
-    if !many {
-        return base.to_path_buf();
-    }
-    let stem = base.file_stem().and_then(|s| s.to_str()).unwrap_or("seam");
-    let ext = base.extension().and_then(|s| s.to_str()).unwrap_or("log");
-    base.with_file_name(format!("{stem}.{}.{ext}", method.as_str()))
 }
 
 fn main() -> ExitCode {
@@ -136,18 +124,18 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Config {
             action: ConfigAction::Show { config, json },
-        } => config_file::load(config.as_deref())
-            .map_err(|e| e.to_string())
+        } => config
+            .load()
             .and_then(|c| emit(&config_file::show(&c, json)?)),
         Command::Config {
             action: ConfigAction::Commissioning { config },
-        } => config_file::load(config.as_deref())
-            .map_err(|e| e.to_string())
+        } => config
+            .load()
             .and_then(|c| emit(&seam_world::commissioning::text(&c).map_err(|e| e.to_string())?)),
         Command::Config {
             action: ConfigAction::Dbc { config, bus },
-        } => config_file::load(config.as_deref())
-            .map_err(|e| e.to_string())
+        } => config
+            .load()
             .and_then(|c| emit(&seam_world::dbc::text(&c, bus.as_deref())?)),
         Command::Sim {
             method,
@@ -161,7 +149,7 @@ fn main() -> ExitCode {
             fault,
             record,
         } => (|| {
-            let c = config_file::load(config.as_deref()).map_err(|e| e.to_string())?;
+            let c = config.load()?;
             let ms = seam_world::eval::methods(&method)?;
             let kind = seam_world::source::SourceKind::from_name(&source)
                 .ok_or_else(|| format!("unknown source {source:?}: reference or scripted"))?;
@@ -171,25 +159,11 @@ fn main() -> ExitCode {
             if !(0.0..=1.0).contains(&loss) {
                 return Err("--loss must be within [0, 1]".to_string());
             }
-            let faults = seam_world::faults::resolve_all(&fault, &c)?;
-            let mut reports = Vec::new();
-            for m in &ms {
-                let mut opts = SimOptions::new(*m, seconds, seed);
-                opts.can_log = can_log.is_some();
-                opts.record = record.is_some();
-                opts.net.loss = loss;
-                opts.faults.clone_from(&faults);
-                let mut source = kind.build(&c, seed)?;
-                let out = run(&c, &opts, source.as_mut());
-                if let (Some(base), Some(text)) = (&can_log, &out.can_log) {
-                    let p = log_path(base, *m, ms.len() > 1);
-                    std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
-                }
-                if let (Some(base), Some(session)) = (&record, &out.recording) {
-                    seam_world::record::write_file(session, &log_path(base, *m, ms.len() > 1))?;
-                }
-                reports.push(out.report);
-            }
+            // The method is set to each of `ms` in turn.
+            let mut opts = SimOptions::new(Method::Sync, seconds, seed);
+            opts.net.loss = loss;
+            opts.faults = seam_world::faults::resolve_all(&fault, &c)?;
+            let reports = run_methods(&c, &ms, &opts, kind, can_log.as_deref(), record.as_deref())?;
             if json {
                 let v = if reports.len() == 1 {
                     serde_json::to_value(&reports[0])

@@ -4,7 +4,7 @@
 
 use seam_controller::RobotConfig;
 use seam_hal::Instant;
-use seam_link_protocol::serial::{encode_frame, Feed, FrameDecoder, MAX_ENCODED, MAX_FRAME};
+use seam_link_protocol::serial::{encode_frame, FrameDecoder, MAX_ENCODED, MAX_FRAME};
 use seam_link_protocol::session::{hello_key, Initiator, Role};
 use seam_link_protocol::{
     datagrams, Chunk, Hello, Key, LinkConfig, Message, Receiver, Sender, TimeSyncRequest,
@@ -330,20 +330,11 @@ impl PolicyEnd {
                 if frames.is_empty() {
                     let mut buf = [0u8; 4096];
                     let n = master.read(&mut buf).ok()?;
-                    let mut rest = &buf[..n];
-                    loop {
-                        match decoder.feed(rest) {
-                            Feed::Consumed => break,
-                            Feed::Frame {
-                                datagram,
-                                remaining,
-                            } => {
-                                frames.push_back(datagram.to_vec());
-                                rest = remaining;
-                            }
-                            Feed::Error { remaining, .. } => rest = remaining,
+                    decoder.feed_all(&buf[..n], |f| {
+                        if let Ok(datagram) = f {
+                            frames.push_back(datagram.to_vec());
                         }
-                    }
+                    });
                 }
                 frames.pop_front()
             }

@@ -191,11 +191,11 @@ fn sweep_overrides_take_effect() {
         base.requests
     );
     let late = trial(Method::Async, &|s| s.latency.offset_frames = 4);
-    let shift = late.delay_median.unwrap() - base.delay_median.unwrap();
+    let shift = late.counters.delay_median.unwrap() - base.counters.delay_median.unwrap();
     assert!((shift - 4.0).abs() < 0.5, "{shift}");
     let cheap = trial(Method::Infer, &|s| s.latency.infer_cost = 1.0);
     let dear = trial(Method::Infer, &|s| s.latency.infer_cost = 1.5);
-    let grew = dear.delay_median.unwrap() - cheap.delay_median.unwrap();
+    let grew = dear.counters.delay_median.unwrap() - cheap.counters.delay_median.unwrap();
     // 760 ms of inference × 0.5 = 3.8 frames.
     assert!((grew - 3.8).abs() < 0.6, "{grew}");
 }

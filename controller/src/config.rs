@@ -220,7 +220,9 @@ impl JointConfig {
 }
 
 impl JointConfig {
-    const UNUSED: JointConfig = JointConfig {
+    /// A placeholder: no name, node 0, radians at one count per unit, unit limits, CSP on
+    /// a CiA 402 drive.
+    pub const UNUSED: JointConfig = JointConfig {
         name: Name::EMPTY,
         node: 0,
         unit: Unit::Rad,

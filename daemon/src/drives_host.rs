@@ -16,15 +16,14 @@ use seam_hal::{CanBus, Instant};
 use seam_sim_bus::{DriveHost, NmtState, PowerState};
 use seam_world::drives::drives_per_bus;
 use serde::Serialize;
-use std::path::PathBuf;
 use tracing::warn;
 
 /// Arguments of `seam drives`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// Robot configuration (TOML); the default robot when omitted.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The robot configuration.
+    #[command(flatten)]
+    pub config: crate::ConfigArg,
     /// `socketcan:IFACE[,IFACE...]`: one interface per configured bus, in order.
     #[arg(long)]
     pub can: String,
@@ -296,8 +295,7 @@ fn serve(_: &Args, _: &RobotConfig, _: &[String]) -> Result<HostSummary, String>
 /// A message for the user.
 pub fn main(args: Args) -> Result<(), String> {
     init_logging();
-    let config =
-        seam_world::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let config = args.config.load()?;
     if let Some(d) = args.duration {
         if !(d > 0.0 && d.is_finite()) {
             return Err("--duration must be positive".into());

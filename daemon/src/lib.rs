@@ -75,12 +75,30 @@ use summary::{ControllerSummary, LinkSummary, RtSummary, StopSummary, TimingSumm
 use tracing::{debug, error, info, warn};
 use upstream::Upstream;
 
-/// Arguments of `seam run`.
+/// `--config`, for the commands that run or show a robot.
 #[derive(Debug, Clone, clap::Args)]
-pub struct Args {
+pub struct ConfigArg {
     /// Robot configuration (TOML); the default robot when omitted.
     #[arg(long)]
     pub config: Option<PathBuf>,
+}
+
+impl ConfigArg {
+    /// The configuration: the file's, or the default robot.
+    ///
+    /// # Errors
+    /// The file cannot be read or is not a valid configuration.
+    pub fn load(&self) -> Result<RobotConfig, String> {
+        seam_world::config_file::load(self.config.as_deref()).map_err(|e| e.to_string())
+    }
+}
+
+/// Arguments of `seam run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// The robot configuration.
+    #[command(flatten)]
+    pub config: ConfigArg,
     /// sync, async, async-blend, simple, infer or train.
     #[arg(long)]
     pub method: String,
@@ -464,7 +482,6 @@ fn link_summary(up: &Uplink, transport: &Upstream) -> LinkSummary {
 fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary {
     let sc = ctl.scheduler().counters();
     let sv = ctl.supervisor().counters();
-    let d = ctl.scheduler().delay();
     let cc = ctl.can_counters();
     ControllerSummary {
         ticks: cc.ticks,
@@ -475,13 +492,7 @@ fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary
         chunks_stale: sc.stale,
         chunks_rejected: sc.rejected,
         requests_lost: sc.lost_requests,
-        delay_median: d.median(),
-        delay_p95: d.p95(),
-        delay_max: d.max(),
-        underruns: sv.underruns,
-        timeouts: sv.timeouts,
-        faults: sv.faults,
-        estops: sv.estops,
+        counters: seam_world::sim::LoopCounters::of(ctl),
         stops_requested: sv.stops_requested,
         can_rx: cc.rx,
         can_unrouted: cc.unrouted,
@@ -634,8 +645,7 @@ enum StopReason {
 /// # Errors
 /// A message for the user: bad arguments, a device that cannot be opened, a failed sleep.
 pub fn run(args: &Args, stop: &AtomicBool) -> Result<Summary, String> {
-    let config: RobotConfig =
-        seam_world::config_file::load(args.config.as_deref()).map_err(|e| e.to_string())?;
+    let config: RobotConfig = args.config.load()?;
     let method = Method::from_name(&args.method).ok_or_else(|| {
         format!(
             "unknown method {:?}: sync, async, async-blend, simple, infer or train",

@@ -129,20 +129,9 @@ pub struct ControllerSummary {
     pub chunks_rejected: u32,
     /// Requests given up unanswered.
     pub requests_lost: u32,
-    /// Median measured delay, frames.
-    pub delay_median: Option<f32>,
-    /// p95 measured delay, frames.
-    pub delay_p95: Option<f32>,
-    /// Largest measured delay, frames.
-    pub delay_max: f32,
-    /// Underruns.
-    pub underruns: u32,
-    /// Upstream timeouts.
-    pub timeouts: u32,
-    /// Faults latched.
-    pub faults: u32,
-    /// E-stops.
-    pub estops: u32,
+    /// The measured delay and the supervisor's counters.
+    #[serde(flatten)]
+    pub counters: seam_world::sim::LoopCounters,
     /// Stops requested (SIGINT, SIGTERM, end of `--duration`).
     pub stops_requested: u32,
     /// CAN frames routed to a drive.
@@ -287,19 +276,23 @@ impl Summary {
         let _ = writeln!(
             s,
             "delay:         median {} p95 {} max {:.2} frames",
-            c.delay_median.map_or("-".into(), |d| format!("{d:.2}")),
-            c.delay_p95.map_or("-".into(), |d| format!("{d:.2}")),
-            c.delay_max
+            c.counters
+                .delay_median
+                .map_or("-".into(), |d| format!("{d:.2}")),
+            c.counters
+                .delay_p95
+                .map_or("-".into(), |d| format!("{d:.2}")),
+            c.counters.delay_max
         );
         let _ = writeln!(
             s,
             "supervisor:    ticks {} running {} underruns {} timeouts {} faults {} estops {} stops requested {}",
             c.ticks,
             c.running_ticks,
-            c.underruns,
-            c.timeouts,
-            c.faults,
-            c.estops,
+            c.counters.underruns,
+            c.counters.timeouts,
+            c.counters.faults,
+            c.counters.estops,
             c.stops_requested
         );
         let l = &self.limits;

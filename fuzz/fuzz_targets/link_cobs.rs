@@ -16,21 +16,12 @@ fuzz_target!(|data: &[u8]| {
     let mut dec: FrameDecoder<MAX_ENCODED> = FrameDecoder::new();
     let piece = usize::from(data.first().copied().unwrap_or(1)).max(1);
     for chunk in data.chunks(piece) {
-        let mut input = chunk;
-        loop {
-            match dec.feed(input) {
-                Feed::Consumed => break,
-                Feed::Frame {
-                    datagram,
-                    remaining,
-                } => {
-                    assert!(datagram.len() <= MAX_ENCODED);
-                    assert!(r.receive(Instant::ZERO, datagram).is_err());
-                    input = remaining;
-                }
-                Feed::Error { remaining, .. } => input = remaining,
+        dec.feed_all(chunk, |f| {
+            if let Ok(datagram) = f {
+                assert!(datagram.len() <= MAX_ENCODED);
+                assert!(r.receive(Instant::ZERO, datagram).is_err());
             }
-        }
+        });
     }
     if !data.is_empty() && data.len() <= MAX_DATAGRAM {
         let mut buf = [0u8; MAX_FRAME];

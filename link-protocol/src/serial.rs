@@ -130,6 +130,28 @@ impl<const N: usize> FrameDecoder<N> {
         }
         Feed::Consumed
     }
+
+    /// Feeds all of `input`: [`feed`](Self::feed) until [`Feed::Consumed`], calling `each`
+    /// with every decoded datagram (`Ok`) and every dropped frame's reason (`Err`), in order.
+    pub fn feed_all(&mut self, input: &[u8], mut each: impl FnMut(Result<&[u8], FrameError>)) {
+        let mut input = input;
+        loop {
+            match self.feed(input) {
+                Feed::Consumed => return,
+                Feed::Frame {
+                    datagram,
+                    remaining,
+                } => {
+                    each(Ok(datagram));
+                    input = remaining;
+                }
+                Feed::Error { error, remaining } => {
+                    each(Err(error));
+                    input = remaining;
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

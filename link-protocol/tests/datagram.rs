@@ -2,7 +2,7 @@
 //! class with its own error and counter, fragmentation and serial framing.
 
 use seam_hal::{Duration, Instant};
-use seam_link_protocol::serial::{encode_frame, Feed, FrameDecoder, MAX_ENCODED, MAX_FRAME};
+use seam_link_protocol::serial::{encode_frame, FrameDecoder, MAX_ENCODED, MAX_FRAME};
 use seam_link_protocol::*;
 
 const KEY: [u8; 32] = [0x42; 32];
@@ -519,28 +519,17 @@ fn serial_stream_with_garbage_between_frames() {
     let (mut frames, mut errors, mut got) = (0, 0, Vec::new());
     // Feed in 7-byte pieces to cross frame boundaries.
     for piece in stream.chunks(7) {
-        let mut input = piece;
-        loop {
-            match dec.feed(input) {
-                Feed::Consumed => break,
-                Feed::Frame {
-                    datagram,
-                    remaining,
-                } => {
-                    frames += 1;
-                    match r.receive(Instant::ZERO, datagram) {
-                        Ok(Some(rx)) => got.push(rx.message),
-                        Ok(None) => {}
-                        Err(_) => errors += 1,
-                    }
-                    input = remaining;
-                }
-                Feed::Error { remaining, .. } => {
-                    errors += 1;
-                    input = remaining;
+        dec.feed_all(piece, |f| match f {
+            Ok(datagram) => {
+                frames += 1;
+                match r.receive(Instant::ZERO, datagram) {
+                    Ok(Some(rx)) => got.push(rx.message),
+                    Ok(None) => {}
+                    Err(_) => errors += 1,
                 }
             }
-        }
+            Err(_) => errors += 1,
+        });
     }
     assert_eq!(got, msgs.to_vec());
     assert!(frames >= expected);

@@ -489,25 +489,17 @@ mod tests {
     use crate::config_file::RobotFile;
     use seam_can_protocol::{MitCommand, MitModel, MitReply};
     use seam_controller::config::{
-        BusConfig, Component, DriveKind, GroupConfig, JointConfig, MitJoint, Name, Unit,
+        BusConfig, Component, DriveKind, GroupConfig, JointConfig, MitJoint, Name,
     };
-    use seam_limiter::JointLimits;
 
     fn joint(name: &str, n: u8, layout: PdoLayout, drive: DriveKind) -> JointConfig {
         JointConfig {
             name: Name::with_index(name, n).unwrap(),
             node: n,
-            unit: Unit::Rad,
             counts_per_unit: 1000.0,
-            limits: JointLimits {
-                min: -1.0,
-                max: 1.0,
-                vmax: 1.0,
-                amax: 1.0,
-                jmax: 1.0,
-            },
             pdo: layout,
             drive,
+            ..JointConfig::UNUSED
         }
     }
 

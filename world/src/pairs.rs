@@ -9,8 +9,13 @@
 //! read with a correctly rounded parser, so every `f64` [`pair_to_json`] writes reads back
 //! bit for bit. See `seam_policy::analysis` for what is computed from them.
 
-use seam_policy::analysis::{ChunkPair, GroupSpan, PairLayout};
+use seam_policy::analysis::{
+    analyze_pairs, analyze_reference, reference_pairs, Analysis, ChunkPair, GroupSpan, PairLayout,
+    ReferenceOptions,
+};
+use seam_policy::{ModelConfig, ReferencePolicy};
 use serde_json::{json, Value};
+use std::path::Path;
 
 /// One pair as a single JSON line (no trailing newline), frames as nested arrays.
 #[must_use]
@@ -237,6 +242,102 @@ pub fn parse_pairs(text: &str) -> Result<Vec<ChunkPair>, String> {
         return Err("no chunk pairs in the file".into());
     }
     Ok(out)
+}
+
+/// What `seam analyze` draws from the reference model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReferenceSpec {
+    /// Pairs per method.
+    pub pairs: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Euler steps.
+    pub steps: usize,
+    /// Execution horizon, frames.
+    pub s: usize,
+    /// Planned delay, frames.
+    pub d_est: usize,
+    /// Factor on every group's kernel amplitude.
+    pub spread_scale: f64,
+    /// Denoise in raw joint units (no action normalisation).
+    pub raw_units: bool,
+}
+
+impl ReferenceSpec {
+    /// `pairs` pairs, seed `seed`, 10 Euler steps, s = 4, d_est = 8, spread scale 1.
+    #[must_use]
+    pub fn new(pairs: usize, seed: u64) -> Self {
+        ReferenceSpec {
+            pairs,
+            seed,
+            steps: 10,
+            s: 4,
+            d_est: 8,
+            spread_scale: 1.0,
+            raw_units: false,
+        }
+    }
+
+    fn policy(&self) -> Result<ReferencePolicy, String> {
+        if self.steps == 0 {
+            return Err("--steps must be at least 1".into());
+        }
+        if !(self.spread_scale.is_finite() && self.spread_scale > 0.0) {
+            return Err("--spread-scale must be positive".into());
+        }
+        let mut config = ModelConfig::default_robot();
+        for g in &mut config.groups {
+            g.amplitude *= self.spread_scale;
+        }
+        config.normalise = !self.raw_units;
+        ReferencePolicy::new(config, self.steps).map_err(|e| e.to_string())
+    }
+
+    fn options(&self) -> ReferenceOptions {
+        ReferenceOptions::new(self.pairs, self.seed, self.s, self.d_est)
+    }
+}
+
+/// The reference model's analysis.
+///
+/// # Errors
+/// A message for the user (bad `s`/`d_est`, zero steps, bad spread scale).
+pub fn run_reference(spec: &ReferenceSpec) -> Result<Analysis, String> {
+    analyze_reference(&spec.policy()?, &spec.options()).map_err(|e| e.to_string())
+}
+
+/// The reference pairs of [`run_reference`] in the JSON-lines format, one line per pair.
+///
+/// # Errors
+/// As [`run_reference`].
+pub fn reference_jsonl(spec: &ReferenceSpec) -> Result<String, String> {
+    let p = spec.policy()?;
+    let mut out = String::new();
+    reference_pairs(&p, &spec.options(), |pair| {
+        out.push_str(&pair_to_json(&pair));
+        out.push('\n');
+    })
+    .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// The analysis of a file of recorded pairs: JSON lines, or the chunks a session
+/// recording (`.mcap`) received.
+///
+/// # Errors
+/// A message for the user, naming the file (and the pair).
+pub fn analyze_file(path: &Path) -> Result<Analysis, String> {
+    let pairs = if path.extension().is_some_and(|e| e == "mcap") {
+        let session = crate::record::read_file(path)?;
+        crate::record::pairs(&session).map_err(|e| format!("{}: {e}", path.display()))?
+    } else {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        parse_pairs(&text).map_err(|e| format!("{}: {e}", path.display()))?
+    };
+    analyze_pairs(&pairs).map_err(|(i, e)| match i {
+        Some(i) => format!("{}: pair {}: {e}", path.display(), i + 1),
+        None => format!("{}: no pairs", path.display()),
+    })
 }
 
 #[cfg(test)]

@@ -38,6 +38,7 @@ use seam_sim_bus::fault::FaultConfig;
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
 use seam_sim_bus::SimPort;
 use serde::Serialize;
+use std::path::{Path, PathBuf};
 
 use crate::drives::{add_buses, attach_drive, true_state};
 use crate::faults::{Fault, FaultKind};
@@ -222,6 +223,44 @@ pub struct GroupStats {
     pub rms_jerk: f64,
 }
 
+/// The scheduler's measured delay and the supervisor's counters at the end of a run, as
+/// `seam sim` and the daemon report them.
+#[derive(Clone, Copy, Debug, Default, Serialize, PartialEq)]
+pub struct LoopCounters {
+    /// Median measured delay, frames.
+    pub delay_median: Option<f32>,
+    /// p95 measured delay, frames.
+    pub delay_p95: Option<f32>,
+    /// Largest measured delay, frames.
+    pub delay_max: f32,
+    /// Underruns.
+    pub underruns: u32,
+    /// Upstream timeouts.
+    pub timeouts: u32,
+    /// Drive faults latched.
+    pub faults: u32,
+    /// E-stops.
+    pub estops: u32,
+}
+
+impl LoopCounters {
+    /// `ctl`'s.
+    #[must_use]
+    pub fn of(ctl: &Controller) -> Self {
+        let delay = ctl.scheduler().delay();
+        let sv = ctl.supervisor().counters();
+        LoopCounters {
+            delay_median: delay.median(),
+            delay_p95: delay.p95(),
+            delay_max: delay.max(),
+            underruns: sv.underruns,
+            timeouts: sv.timeouts,
+            faults: sv.faults,
+            estops: sv.estops,
+        }
+    }
+}
+
 /// The summary of one run.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct SimReport {
@@ -246,20 +285,9 @@ pub struct SimReport {
     pub chunks_diverged: u32,
     /// Rejected chunks.
     pub chunks_rejected: u32,
-    /// Median measured delay, frames.
-    pub delay_median: Option<f32>,
-    /// p95 measured delay, frames.
-    pub delay_p95: Option<f32>,
-    /// Largest measured delay, frames.
-    pub delay_max: f32,
-    /// Underruns.
-    pub underruns: u32,
-    /// Upstream timeouts.
-    pub timeouts: u32,
-    /// Drive faults latched.
-    pub faults: u32,
-    /// E-stops.
-    pub estops: u32,
+    /// The measured delay and the supervisor's counters.
+    #[serde(flatten)]
+    pub counters: LoopCounters,
     /// Largest |v|/vmax over all DoF at the last tick (0 when the robot ends at rest).
     pub final_speed_ratio: f64,
     /// Limit checks on the commanded positions (strict).
@@ -466,6 +494,53 @@ pub struct TickView<'a> {
 /// Runs one closed loop.
 pub fn run(config: &RobotConfig, opts: &SimOptions, source: &mut dyn ChunkSource) -> SimOutcome {
     run_observed(config, opts, source, &mut |_| {})
+}
+
+/// The file of `method`'s run for a `base` path named once for several methods: the method
+/// name inserted before the extension (`base` itself for a single method).
+#[must_use]
+pub fn method_path(base: &Path, method: Method, many: bool) -> PathBuf {
+    if !many {
+        return base.to_path_buf();
+    }
+    let stem = base.file_stem().and_then(|s| s.to_str()).unwrap_or("seam");
+    let ext = base.extension().and_then(|s| s.to_str()).unwrap_or("log");
+    base.with_file_name(format!("{stem}.{}.{ext}", method.as_str()))
+}
+
+/// `seam sim`: [`run`] for each of `methods` with `opts` (its method replaced) and a fresh
+/// source of `kind` seeded with `opts.seed`; each run's candump log written to `can_log` and
+/// its session to `record` (see [`method_path`]).
+///
+/// # Errors
+/// A source that cannot be built, a file that cannot be written.
+pub fn run_methods(
+    config: &RobotConfig,
+    methods: &[Method],
+    opts: &SimOptions,
+    kind: crate::source::SourceKind,
+    can_log: Option<&Path>,
+    record: Option<&Path>,
+) -> Result<Vec<SimReport>, String> {
+    let many = methods.len() > 1;
+    let mut reports = Vec::new();
+    for m in methods {
+        let mut opts = opts.clone();
+        opts.method = *m;
+        opts.can_log = can_log.is_some();
+        opts.record = record.is_some();
+        let mut source = kind.build(config, opts.seed)?;
+        let out = run(config, &opts, source.as_mut());
+        if let (Some(base), Some(text)) = (can_log, &out.can_log) {
+            let p = method_path(base, *m, many);
+            std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+        }
+        if let (Some(base), Some(session)) = (record, &out.recording) {
+            record::write_file(session, &method_path(base, *m, many))?;
+        }
+        reports.push(out.report);
+    }
+    Ok(reports)
 }
 
 /// The [`NodeIo`] of the virtual-time world: sim-bus's CAN buses and drives, the simulated
@@ -993,7 +1068,6 @@ pub fn run_observed(
     }
     let ctl = node.controller();
     let sc = ctl.scheduler().counters();
-    let delay = ctl.scheduler().delay();
     let uplink = node.uplink();
     let seams = &io.seams;
     let rms = |sq: f64, n: u64| if n == 0 { 0.0 } else { (sq / n as f64).sqrt() };
@@ -1008,13 +1082,7 @@ pub fn run_observed(
         chunks_skipped: sc.skipped,
         chunks_diverged: sc.diverged,
         chunks_rejected: sc.rejected + uplink.counters().chunks_invalid,
-        delay_median: delay.median(),
-        delay_p95: delay.p95(),
-        delay_max: delay.max(),
-        underruns: ctl.supervisor().counters().underruns,
-        timeouts: ctl.supervisor().counters().timeouts,
-        faults: ctl.supervisor().counters().faults,
-        estops: ctl.supervisor().counters().estops,
+        counters: LoopCounters::of(ctl),
         final_speed_ratio: last_speed,
         limits: limits.into(),
         can_violations,
@@ -1099,13 +1167,7 @@ fn empty_report(config: &RobotConfig, opts: &SimOptions) -> SimReport {
         chunks_skipped: 0,
         chunks_diverged: 0,
         chunks_rejected: 0,
-        delay_median: None,
-        delay_p95: None,
-        delay_max: 0.0,
-        underruns: 0,
-        timeouts: 0,
-        faults: 0,
-        estops: 0,
+        counters: LoopCounters::default(),
         final_speed_ratio: 0.0,
         limits: LimitStats::default(),
         can_violations: 0,

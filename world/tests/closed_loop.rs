@@ -164,7 +164,7 @@ fn underrun_stops_and_holds_within_limits() {
         until_us: 4_000_000,
     };
     let r = run(&c, &SimOptions::new(Method::Async, 9.0, 5), &mut src).report;
-    assert_eq!(r.underruns, 1, "{r:#?}");
+    assert_eq!(r.counters.underruns, 1, "{r:#?}");
     ends_at_rest_in(&r, "holding (Underrun)");
 }
 
@@ -177,7 +177,11 @@ fn silent_source_is_an_underrun_not_a_timeout() {
         until_us: 4_000_000,
     };
     let r = run(&c, &SimOptions::new(Method::AsyncBlend, 9.0, 6), &mut src).report;
-    assert_eq!((r.underruns, r.timeouts), (1, 0), "{r:#?}");
+    assert_eq!(
+        (r.counters.underruns, r.counters.timeouts),
+        (1, 0),
+        "{r:#?}"
+    );
     ends_at_rest(&r);
 }
 
@@ -189,7 +193,7 @@ fn upstream_timeout_stops_within_limits() {
     let mut o = SimOptions::new(Method::AsyncBlend, 9.0, 6);
     o.link_down = Some((3.0, 100.0));
     let r = run(&c, &o, &mut src).report;
-    assert_eq!(r.timeouts, 1, "{r:#?}");
+    assert_eq!(r.counters.timeouts, 1, "{r:#?}");
     ends_at_rest_in(&r, "holding (UpstreamTimeout)");
 }
 
@@ -208,7 +212,7 @@ fn a_link_back_after_the_session_timeout_opens_a_new_session_and_runs_again() {
     .report
     .chunks_executed;
     let r = run(&c, &o, &mut ScriptedChunks::new(&c, 6)).report;
-    assert_eq!(r.timeouts, 1, "{r:#?}");
+    assert_eq!(r.counters.timeouts, 1, "{r:#?}");
     assert_eq!(r.link.sessions, 2, "{:#?}", r.link);
     // Chunks ran again after the second session opened (about 5 s of running).
     assert!(
@@ -232,7 +236,7 @@ fn drive_fault_stops_all_groups_and_latches() {
         let mut o = SimOptions::new(Method::Infer, 7.0, 9);
         o.drive_fault = Some((4.0, 3, fault));
         let r = run(&c, &o, &mut src).report;
-        assert_eq!(r.faults, 1, "{fault:?}: {r:#?}");
+        assert_eq!(r.counters.faults, 1, "{fault:?}: {r:#?}");
         ends_at_rest_in(&r, "fault (dof 3");
     }
 }
@@ -244,7 +248,7 @@ fn estop_stops_immediately_within_limits() {
     let mut o = SimOptions::new(Method::Async, 7.0, 11);
     o.estop = Some((4.0, 4.5));
     let r = run(&c, &o, &mut src).report;
-    assert_eq!(r.estops, 1, "{r:#?}");
+    assert_eq!(r.counters.estops, 1, "{r:#?}");
     ends_at_rest_in(&r, "fault (e-stop)");
 }
 

@@ -62,7 +62,7 @@ fn control_path_allocates_nothing() {
         };
         let r = run(&c, &o, &mut src).report;
         assert!(
-            r.chunks_executed > 10 && r.timeouts + r.underruns >= 1,
+            r.chunks_executed > 10 && r.counters.timeouts + r.counters.underruns >= 1,
             "{m}: {r:#?}"
         );
         ticks += r.ticks;
@@ -73,13 +73,13 @@ fn control_path_allocates_nothing() {
         o.drive_fault = Some((5.0, 15, InjectedFault::EncoderLoss));
         o.estop = Some((8.0, 9.0));
         let r = run(&c, &o, &mut ScriptedChunks::new(&c, 22)).report;
-        assert_eq!(r.faults, 1, "{m}: {r:#?}");
+        assert_eq!(r.counters.faults, 1, "{m}: {r:#?}");
         ticks += r.ticks;
         let mut o = SimOptions::new(m, 12.0, 23);
         o.control_scope = Some(scope);
         o.estop = Some((5.0, 9.0));
         let r = run(&c, &o, &mut ScriptedChunks::new(&c, 23)).report;
-        assert_eq!(r.estops, 1, "{m}: {r:#?}");
+        assert_eq!(r.counters.estops, 1, "{m}: {r:#?}");
         ticks += r.ticks;
         // A lossy link (incomplete reassemblies), refused chunks (Rejects), then the link
         // goes down for longer than the policy's session timeout: upstream timeout, and a
@@ -105,7 +105,7 @@ fn control_path_allocates_nothing() {
         let r = run(&c, &o, &mut src).report;
         incomplete += r.link.incomplete;
         rejects += u64::from(r.link.rejects_sent);
-        timeouts += u64::from(r.timeouts);
+        timeouts += u64::from(r.counters.timeouts);
         reopened += u64::from(r.link.sessions >= 2);
         ticks += r.ticks;
         paths += 4;
@@ -146,7 +146,10 @@ fn the_mit_control_path_allocates_nothing() {
         o.drive_fault = Some((4.0, 9, InjectedFault::EncoderLoss));
         o.estop = Some((6.0, 7.0));
         let r = run(&c, &o, &mut ScriptedChunks::new(&c, 31)).report;
-        assert!(r.chunks_executed >= 2 && r.faults == 1, "{m}: {r:#?}");
+        assert!(
+            r.chunks_executed >= 2 && r.counters.faults == 1,
+            "{m}: {r:#?}"
+        );
         ticks += r.ticks;
     }
     assert!(ticks >= 10_000, "only {ticks} ticks");

@@ -13,7 +13,7 @@ use embassy_stm32::usart::{BufferedUartRx, BufferedUartTx};
 use embassy_sync::blocking_mutex::raw::CriticalSectionRawMutex;
 use embassy_sync::channel::Channel;
 use embedded_io_async::{Read, Write};
-use seam_link_protocol::serial::{encode_frame, Feed, FrameDecoder, MAX_ENCODED, MAX_FRAME};
+use seam_link_protocol::serial::{encode_frame, FrameDecoder, MAX_ENCODED, MAX_FRAME};
 use seam_link_protocol::MAX_DATAGRAM;
 
 /// The line's baud rate; the host opens the port at the same (`serial:DEV:921600`).
@@ -71,29 +71,18 @@ pub async fn reader(mut rx: BufferedUartRx<'static>) {
                 continue;
             }
         };
-        let mut input = buf.get(..n).unwrap_or(&[]);
-        loop {
-            match decoder.feed(input) {
-                Feed::Consumed => break,
-                Feed::Frame {
-                    datagram,
-                    remaining,
-                } => {
-                    input = remaining;
-                    let d = Datagram {
-                        t_us: embassy_time::Instant::now().as_micros(),
-                        bytes: heapless::Vec::from_slice(datagram).unwrap_or_default(),
-                    };
-                    if DOWNLINK.try_send(d).is_err() {
-                        bump(&COUNTERS.downlink_full);
-                    }
-                }
-                Feed::Error { remaining, .. } => {
-                    input = remaining;
-                    bump(&COUNTERS.bad_frames);
+        decoder.feed_all(buf.get(..n).unwrap_or(&[]), |f| match f {
+            Ok(datagram) => {
+                let d = Datagram {
+                    t_us: embassy_time::Instant::now().as_micros(),
+                    bytes: heapless::Vec::from_slice(datagram).unwrap_or_default(),
+                };
+                if DOWNLINK.try_send(d).is_err() {
+                    bump(&COUNTERS.downlink_full);
                 }
             }
-        }
+            Err(_) => bump(&COUNTERS.bad_frames),
+        });
     }
 }
 

@@ -156,7 +156,7 @@ pub fn rows(trials: &[Trial], frame_s: f64) -> Vec<Row> {
             let scores: Vec<f64> = ts.iter().map(|t| t.score.score).collect();
             let mut delays: Vec<f64> = ts
                 .iter()
-                .filter_map(|t| t.report.delay_median)
+                .filter_map(|t| t.report.counters.delay_median)
                 .map(|d| f64::from(d) * frame_s)
                 .collect();
             delays.sort_by(f64::total_cmp);

@@ -129,7 +129,7 @@ impl TrialRecord {
             chunks_executed: r.chunks_executed,
             chunks_stale: r.chunks_stale,
             chunks_skipped: r.chunks_skipped,
-            underruns: r.underruns,
+            underruns: r.counters.underruns,
             tracking_rms: r.tracking_rms,
             tracking_max: r.tracking_max,
             follower_max: r.follower_max,

@@ -8,8 +8,8 @@ use seam_controller::{Method, SafetyState};
 use seam_limiter::check::Differences;
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
-    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, Divergence, LatencyShape, TaskKind,
-    TaskOptions, TaskPolicy, TaskScore, TaskWorld,
+    Body, DelayConfig, DelayModel, DenoiseMethod, Divergence, LatencyShape, TaskKind, TaskOptions,
+    TaskPolicy, TaskScore, TaskWorld,
 };
 use std::cell::RefCell;
 use std::rc::Rc;
@@ -345,30 +345,15 @@ impl TaskSource {
 
 impl ChunkSource for TaskSource {
     fn respond(&mut self, req: &Request) -> Option<Response> {
-        let method = DenoiseMethod::of(req.method, seam_policy::DEFAULT_BETA);
-        let policy_side = method != DenoiseMethod::None;
-        let creq = ChunkRequest {
-            request_id: req.id,
-            t_obs_us: req.t_obs_us,
-            state: req.state.clone(),
-            d_est: req.d_est,
-            s: req.s,
-            h: req.h,
-            prefix: match (policy_side, self.prefix) {
-                (false, _) => Vec::new(),
-                (true, PrefixSource::Controller) => req.plan.clone(),
-                (true, PrefixSource::Latest) => {
-                    let dof = req.state.len();
-                    self.latest_prefix(req.t_obs_us, req.h.saturating_sub(req.s), dof)
-                }
-            },
-            weights: if policy_side {
-                req.weights.clone()
-            } else {
-                Vec::new()
-            },
-            method,
-        };
+        let mut creq = crate::source::chunk_request(req);
+        if creq.method == DenoiseMethod::None {
+            // A controller-side method: no plan and no weights for the policy.
+            creq.prefix = Vec::new();
+            creq.weights = Vec::new();
+        } else if matches!(self.prefix, PrefixSource::Latest) {
+            let dof = req.state.len();
+            creq.prefix = self.latest_prefix(req.t_obs_us, req.h.saturating_sub(req.s), dof);
+        }
         let chunk = match self.policy.respond(&self.world.borrow(), &creq) {
             Ok(c) => c,
             Err(_) => {
