@@ -79,6 +79,17 @@ fn plans_into_the_obstacle_are_dropped_and_nothing_else_changes() {
             assert_eq!(t.report.can_violations, 0, "{what}");
         }
     }
+    // The table pairs each trial with handling with the same seed's without.
+    let both: Vec<Trial> = on.iter().chain(&off).cloned().collect();
+    for r in seam_world::eval::obstacle::rows(&both, 0.1) {
+        let paired = r.reaction_change_s;
+        assert_eq!(r.method.ends_with("+div"), paired.is_some(), "{}", r.method);
+        assert!(
+            paired.is_none_or(|e| e.n > 0 && e.n <= r.reacted),
+            "{}",
+            r.method
+        );
+    }
     // The scene does what it is for: some committed plans run into the obstacle, and the
     // chunks sampled without them run.
     assert!(

@@ -9,7 +9,7 @@
 //! first moment the robot left the plan it was on before the change. A trial in which that
 //! never happens has no reaction time (it is counted, not averaged).
 
-use super::stats::{bootstrap_mean, seed_of, Estimate};
+use super::stats::{bootstrap_mean, paired_difference, seed_of, Estimate};
 use super::summary::interval;
 use super::trial::Trial;
 use seam_controller::Method;
@@ -124,6 +124,35 @@ pub struct Row {
     pub delay_s: Option<f64>,
     /// Limit violations on the commands and the CAN targets, summed.
     pub violations: u64,
+    /// With handling on: the mean of its reaction time minus the one with handling off,
+    /// over the seeds both ran and reacted in, s, with its 95 % interval (paired).
+    pub reaction_change_s: Option<Estimate>,
+}
+
+/// The reaction time of every seed `method` reacted in with `handled` as given.
+fn reactions_by_seed(trials: &[Trial], method: Method, handled: bool) -> Vec<(u64, f64)> {
+    trials
+        .iter()
+        .filter(|t| {
+            t.spec.method == method
+                && matches!(t.spec.divergence, seam_policy::Divergence::On { .. }) == handled
+        })
+        .filter_map(|t| Some((t.spec.seed, t.obstacle?.reaction_s?)))
+        .collect()
+}
+
+/// [`Row::reaction_change_s`] of `method` among `trials`.
+fn reaction_change(trials: &[Trial], method: Method) -> Option<Estimate> {
+    let off = reactions_by_seed(trials, method, false);
+    let (on, off): (Vec<f64>, Vec<f64>) = reactions_by_seed(trials, method, true)
+        .into_iter()
+        .filter_map(|(seed, r)| Some((r, off.iter().find(|(s, _)| *s == seed)?.1)))
+        .unzip();
+    paired_difference(
+        &on,
+        &off,
+        seed_of(&format!("{}/reaction change", method.as_str())),
+    )
 }
 
 /// The method label of a trial: the method, `+div` appended when divergence handling is on.
@@ -151,6 +180,9 @@ pub fn rows(trials: &[Trial], frame_s: f64) -> Vec<Row> {
         .into_iter()
         .map(|method| {
             let ts: Vec<&Trial> = trials.iter().filter(|t| label(t) == method).collect();
+            let handled = ts
+                .first()
+                .filter(|t| matches!(t.spec.divergence, seam_policy::Divergence::On { .. }));
             let outcomes: Vec<Outcome> = ts.iter().filter_map(|t| t.obstacle).collect();
             let reactions: Vec<f64> = outcomes.iter().filter_map(|o| o.reaction_s).collect();
             let scores: Vec<f64> = ts.iter().map(|t| t.score.score).collect();
@@ -174,6 +206,7 @@ pub fn rows(trials: &[Trial], frame_s: f64) -> Vec<Row> {
                     .iter()
                     .map(|t| t.report.limits.violations + t.report.can_violations)
                     .sum(),
+                reaction_change_s: handled.and_then(|t| reaction_change(trials, t.spec.method)),
                 method,
             }
         })
@@ -186,9 +219,10 @@ pub fn table(rows: &[Row]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<16} {:>22} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
+        "{:<16} {:>22} {:>24} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
         "method",
         "reaction_s [95% CI]",
+        "vs off, paired [95% CI]",
         "reacted",
         "collided",
         "score [95% CI]",
@@ -200,9 +234,10 @@ pub fn table(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{:<16} {:>22} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
+            "{:<16} {:>22} {:>24} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
             r.method,
             interval(r.reaction_s.as_ref(), 3),
+            interval(r.reaction_change_s.as_ref(), 3),
             format!("{}/{}", r.reacted, r.changed),
             format!("{}/{}", r.collisions, r.trials),
             interval(r.score.as_ref(), 3),
