@@ -165,7 +165,8 @@ pub fn main(args: Args) -> Result<(), String> {
         }
     }
     if args.json {
-        seam_daemon::print_json(&to_json(&analysis, &source))?;
+        let json = serde_json::to_string_pretty(&to_json(&analysis, &source));
+        crate::report::emit(&(json.map_err(|e| e.to_string())? + "\n"))?;
     } else {
         print!("{}", table(&analysis, &source));
         print!("{sweeps}");

@@ -451,8 +451,9 @@ impl Controller {
         }
     }
 
-    /// Offers a chunk that arrived at `now`, checked once (by the link's receiver, or
-    /// [`Scheduler::check`]): [`Scheduler::on_chunk`].
+    /// Offers a chunk that arrived at `now`, checked once (by the link's receiver, or by
+    /// [`crate::schedule::link_config`]'s `check_chunk` for the robot):
+    /// [`Scheduler::on_chunk`].
     pub fn on_chunk(&mut self, now: Instant, chunk: &ValidChunk) -> Result<Accepted, ChunkError> {
         let r = self.scheduler.on_chunk(now, chunk);
         if r.is_ok() {

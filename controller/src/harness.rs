@@ -1,5 +1,6 @@
-//! Driving the controller without a policy server or devices: what the tests, the fuzz
-//! targets and the benches share. The controller itself uses none of it.
+//! Driving the controller without a policy server or devices: what the tests and the fuzz
+//! targets share (feature `harness`, never in a firmware build). The controller itself uses
+//! none of it.
 //!
 //! - [`next_request`] polls a [`Scheduler`] until it hands out a request;
 //! - [`mid_range_frames`] is a chunk inside every limit, for [`Scheduler::check_frames`];

@@ -10,6 +10,7 @@
     )
 )]
 
+#[cfg(any(test, feature = "harness"))]
 extern crate alloc;
 
 pub mod align;
@@ -17,6 +18,7 @@ pub mod config;
 pub mod controller;
 pub mod delay;
 pub mod drives;
+#[cfg(any(test, feature = "harness"))]
 pub mod harness;
 pub mod mit;
 pub mod node;

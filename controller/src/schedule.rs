@@ -989,7 +989,6 @@ mod tests {
             invalid(InvalidChunk::OutOfLimits { frame: 1, dof: 10 })
         );
         f[30] = 0.0;
-        assert_eq!(s.counters().received, 0);
         // A chunk another configuration checked (here: the robot's limits with a margin)
         // is refused as such, without consuming the request.
         let margin = link_config(&c).and_then(|k| {

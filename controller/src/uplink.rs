@@ -285,12 +285,9 @@ impl Uplink {
         config: UplinkConfig,
         entropy: &mut (impl RngCore + CryptoRng),
     ) -> Result<Self, SetupError> {
-        let dof = u8::try_from(robot.dof())
-            .map_err(|_| SetupError::Link(seam_link_protocol::ConfigError::BadShape))?;
-        let h = u8::try_from(robot.h)
-            .map_err(|_| SetupError::Link(seam_link_protocol::ConfigError::BadShape))?;
-        let s = u8::try_from(robot.s).map_err(|_| SetupError::Timing)?;
         let link = link_config(robot).map_err(SetupError::Link)?;
+        let (dof, h) = (link.dof(), link.h());
+        let s = u8::try_from(robot.s).map_err(|_| SetupError::Timing)?;
         let frame_period_us =
             u32::try_from(robot.frame_period_us()).map_err(|_| SetupError::Timing)?;
         let servo_period_us =

@@ -20,8 +20,10 @@ pub struct LinkConfig {
     lower: [f32; MAX_DOF],
     upper: [f32; MAX_DOF],
     margin: f32,
-    /// A fingerprint of `dof`, `h`, the limits and the margin: what a [`ValidChunk`]
-    /// records of the check that made it.
+    /// A fingerprint of `dof`, `h`, the limits and the margin (FNV-1a over their bits, made
+    /// once when the configuration is built): what a [`ValidChunk`] records of the check
+    /// that made it. Not cryptographic: configurations are the integrator's, never the
+    /// peer's, so only an accidental 64-bit collision could pass a chunk checked elsewhere.
     fingerprint: u64,
     /// How long a partly received fragmented message is kept before it is dropped.
     pub reassembly_timeout: Duration,

@@ -68,6 +68,12 @@ impl Divergence {
         }
     }
 
+    /// `true` for [`Divergence::On`].
+    #[must_use]
+    pub const fn is_on(self) -> bool {
+        matches!(self, Divergence::On { .. })
+    }
+
     /// `true` if a plan of clearance `clearance_m` is diverged. `None` (the observation
     /// shows nothing the plan could meet) and NaN are no evidence: follow the plan.
     #[must_use]
@@ -134,7 +140,7 @@ mod tests {
         let short = clearance(line(0.2, 20), &[BALL]).unwrap();
         assert!((short - 0.04).abs() < 1e-9, "{short}");
         assert!(!on.diverged(Some(short)));
-        // 25 frames: reaches 6 cm before the centre, inside the contact radius.
+        // 26 frames: reaches 5 cm before the centre, inside the contact radius.
         let into = clearance(line(0.2, 26), &[BALL]).unwrap();
         assert!(into < 0.0, "{into}");
         assert!(on.diverged(Some(into)));

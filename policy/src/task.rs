@@ -15,7 +15,9 @@
 //! to approach, which sub-task comes first), weighted by how well each fits the observation.
 //! Consecutive chunks can land in different modes; that is what the six methods must
 //! reconcile. [`TaskPolicy`] samples chunks from it with `simple` / `infer` / `train`
-//! guidance exactly as [`ReferencePolicy`](crate::model::ReferencePolicy) does.
+//! guidance exactly as [`ReferencePolicy`](crate::model::ReferencePolicy) does, and can
+//! drop a committed plan that runs into an obstacle the observation shows
+//! ([`crate::divergence`]).
 //!
 //! # Kinematics
 //! Each arm is a kinematic proxy of three of its seven joints: joint 1 turns the arm about
@@ -1580,7 +1582,9 @@ pub struct TaskPolicy {
 impl TaskPolicy {
     /// Answers `req` from `world`'s distribution at `req.t_obs_us`, applying the request's
     /// method like [`ReferencePolicy::respond`](crate::model::ReferencePolicy::respond), and
-    /// clamps every frame into its DoF's range (0.1 % margin).
+    /// clamps every frame into its DoF's range (0.1 % margin). The plan's clearance from
+    /// the obstacles the observation shows is reported; with `divergence` on, a plan below
+    /// the margin is dropped and the chunk sampled plainly, marked diverged.
     ///
     /// # Errors
     /// See [`RespondError`].

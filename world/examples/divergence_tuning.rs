@@ -1,7 +1,8 @@
 //! The divergence check on the tuning seeds (docs/design.md, "Divergence"): every plan that
-//! `simple`, `infer` and `train` checked against an observed obstacle, with handling off,
-//! split by whether the plan was committed before the change (and so is obsolete) or after
-//! it, and the share of each a margin flags.
+//! `simple`, `infer` and `train` checked against an observed obstacle in `obstacle`, with
+//! handling off, split by whether it was committed before the hand reacted (and so is
+//! obsolete) or after, and the share of each a margin flags. The normal tasks show no
+//! obstacle, so they have nothing to check (`TaskWorld::obstacles_seen`).
 //!
 //! `cargo run --release -p seam-world --example divergence_tuning -- [SEED] [TRIALS]`
 
@@ -23,10 +24,7 @@ fn main() -> Result<(), String> {
     let config = RobotConfig::bimanual();
     let body = body_from_config(&config)?;
     let methods = [Method::Simple, Method::Infer, Method::Train];
-    let tasks: Vec<TaskKind> = TaskKind::ALL
-        .into_iter()
-        .chain([TaskKind::Obstacle])
-        .collect();
+    let tasks = [TaskKind::Obstacle];
     let mut all = specs(
         &tasks,
         &methods,

@@ -1,5 +1,6 @@
-//! The chunk-pairs file of `seam analyze --input` and `--write-pairs`: JSON lines, one pair
-//! of consecutive chunks per line.
+//! The analyses behind `seam analyze` (the reference model's pairs, or a file's: JSON lines
+//! or a session recording) and its chunk-pairs file (`--input`, `--write-pairs`): JSON
+//! lines, one pair of consecutive chunks per line.
 //!
 //! `{"method":"train","h":24,"dof":20,"s":4,"d_est":8,"groups":[["arm",0,14],["torso",14,2],
 //! ["head",16,2],["gripper",18,2]],"a":[[..dof..],..h..],"b":[[..],..]}`: `a` is chunk n,

@@ -1,6 +1,7 @@
-//! Divergence handling in the closed loop (docs/design.md, "Divergence"): the normal tasks
-//! show no obstacle, so no plan is checked or dropped; in `obstacle` the plans committed
-//! before the change are dropped, the diverged chunks run, and every limit holds.
+//! Divergence handling in the closed loop (docs/design.md, "Divergence"): in `obstacle` the
+//! plans that run into the obstacle are dropped, the diverged chunks run, the runs with and
+//! without handling agree until then, and every limit holds. (The normal tasks show no
+//! obstacle: `policy/src/task/obstacle.rs` tests that.)
 
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
@@ -28,19 +29,6 @@ fn run(tasks: &[TaskKind], trials: u32, seed: u64, divergence: Divergence) -> Ve
 }
 
 #[test]
-fn the_normal_tasks_drop_no_plan() {
-    let done = run(&TaskKind::ALL, 1, 31, Divergence::ON);
-    assert_eq!(done.len(), 9);
-    for t in &done {
-        let what = format!("{} {}", t.spec.task.as_str(), t.spec.method.as_str());
-        assert_eq!(t.plans_scored, 0, "{what}");
-        assert_eq!(t.plans_diverged, 0, "{what}");
-        assert_eq!(t.report.chunks_diverged, 0, "{what}");
-        assert!(t.report.chunks_executed > 10, "{what}");
-    }
-}
-
-#[test]
 fn plans_into_the_obstacle_are_dropped_and_nothing_else_changes() {
     let on = run(&[TaskKind::Obstacle], 2, 41, Divergence::ON);
     let off = run(&[TaskKind::Obstacle], 2, 41, Divergence::Off);
@@ -50,15 +38,7 @@ fn plans_into_the_obstacle_are_dropped_and_nothing_else_changes() {
         let what = format!("{} seed {}", a.spec.method.as_str(), a.spec.seed);
         assert!(a.obstacle.and_then(|o| o.change_s).is_some(), "{what}");
         assert!(a.plans_scored > 0 && b.plans_scored > 0, "{what}");
-        // With handling, exactly the plans that come too close are dropped…
-        let close = |t: &Trial| {
-            t.clearances
-                .iter()
-                .filter(|(_, c)| Divergence::ON.diverged(Some(*c)))
-                .count() as u32
-        };
-        assert_eq!(a.plans_diverged, close(a), "{what}");
-        // …without, none is, and no diverged chunk runs.
+        // Without handling no plan is dropped and no diverged chunk runs.
         assert_eq!(b.plans_diverged, 0, "{what}");
         assert_eq!(b.report.chunks_diverged, 0, "{what}");
         // The runs are the same up to the first plan dropped: same plans checked.

@@ -9,8 +9,8 @@
 //! point as far off 8 cm past it; once the hand is past it and 10 cm clear, on to `B`. A
 //! chunk committed to the plan from before the change heads straight into it: the hand
 //! touching the obstacle (its centre within [`COLLISION_RADIUS_M`]: the sphere's 5 cm and
-//! the hand's 2 cm) is a terminal failure. Milestones: `at_start` (within 3 cm of `A`), `at_goal` (within 3 cm of `B` for
-//! 0.3 s). Only the hand is checked against the obstacle, not the links of the arm.
+//! the hand's 2 cm) is a terminal failure. Milestones: `at_start` (within 3 cm of `A`),
+//! `at_goal` (within 3 cm of `B` for 0.3 s). Only the hand is checked against the obstacle, not the links of the arm.
 
 use rand::Rng;
 

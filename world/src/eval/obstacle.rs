@@ -74,7 +74,7 @@ pub fn reaction(
     from_s: f64,
     to_s: f64,
 ) -> Option<[Vec<(f64, f64)>; 3]> {
-    let handled = |t: &Trial| matches!(t.spec.divergence, seam_policy::Divergence::On { .. });
+    let handled = |t: &Trial| t.spec.divergence.is_on();
     let off = trials.iter().find(|t| {
         t.spec.method == method && !handled(t) && t.obstacle.is_some_and(|o| o.change_s.is_some())
     })?;
@@ -133,10 +133,7 @@ pub struct Row {
 fn reactions_by_seed(trials: &[Trial], method: Method, handled: bool) -> Vec<(u64, f64)> {
     trials
         .iter()
-        .filter(|t| {
-            t.spec.method == method
-                && matches!(t.spec.divergence, seam_policy::Divergence::On { .. }) == handled
-        })
+        .filter(|t| t.spec.method == method && t.spec.divergence.is_on() == handled)
         .filter_map(|t| Some((t.spec.seed, t.obstacle?.reaction_s?)))
         .collect()
 }
@@ -180,9 +177,7 @@ pub fn rows(trials: &[Trial], frame_s: f64) -> Vec<Row> {
         .into_iter()
         .map(|method| {
             let ts: Vec<&Trial> = trials.iter().filter(|t| label(t) == method).collect();
-            let handled = ts
-                .first()
-                .filter(|t| matches!(t.spec.divergence, seam_policy::Divergence::On { .. }));
+            let handled = ts.first().filter(|t| t.spec.divergence.is_on());
             let outcomes: Vec<Outcome> = ts.iter().filter_map(|t| t.obstacle).collect();
             let reactions: Vec<f64> = outcomes.iter().filter_map(|o| o.reaction_s).collect();
             let scores: Vec<f64> = ts.iter().map(|t| t.score.score).collect();

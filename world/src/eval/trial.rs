@@ -313,7 +313,7 @@ struct TaskSource {
     /// The latest chunk produced: observation time and frames.
     last: Option<(u64, Vec<f64>)>,
     /// The plans checked for divergence: (t_obs µs, clearance m, diverged).
-    scored: Vec<(u64, f64, bool)>,
+    checked: Vec<(u64, f64, bool)>,
 }
 
 impl TaskSource {
@@ -363,7 +363,7 @@ impl ChunkSource for TaskSource {
         };
         self.last = Some((chunk.t_obs_us, chunk.frames.clone()));
         if let Some(c) = chunk.clearance_m {
-            self.scored.push((chunk.t_obs_us, c, chunk.diverged));
+            self.checked.push((chunk.t_obs_us, c, chunk.diverged));
         }
         let delay_us = self.delay.delay_us(req.id);
         self.arrivals_us.push(req.t_obs_us.saturating_add(delay_us));
@@ -437,7 +437,7 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         prefix: spec.prefix,
         frame_us: options.frame_period_us,
         last: None,
-        scored: Vec::new(),
+        checked: Vec::new(),
     };
     let mut hand_trace: Vec<(f64, [f64; 3])> = Vec::new();
     let track_hand = spec.task == TaskKind::Obstacle;
@@ -505,12 +505,12 @@ pub fn run_trial(config: &RobotConfig, body: &Body, spec: &TrialSpec) -> Result<
         ee_rms_jerk: hands.iter().map(HandJerk::rms).fold(0.0, f64::max),
         workspace_exits,
         trace,
-        plans_scored: source.scored.len() as u32,
-        plans_diverged: source.scored.iter().filter(|s| s.2).count() as u32,
+        plans_scored: source.checked.len() as u32,
+        plans_diverged: source.checked.iter().filter(|s| s.2).count() as u32,
         clearances: source
-            .scored
+            .checked
             .iter()
-            .map(|(t, stat, _)| ((*t as f64 - t0 as f64) * 1e-6, *stat))
+            .map(|(t, clearance, _)| ((*t as f64 - t0 as f64) * 1e-6, *clearance))
             .collect(),
         obstacle: None,
         hand: hand_trace,
