@@ -418,7 +418,13 @@ impl Figure {
             return c.clone();
         }
         let i = names.iter().position(|n| n == name).unwrap_or(0);
-        PALETTE[i % PALETTE.len()].to_string()
+        PALETTE
+            .iter()
+            .cycle()
+            .nth(i)
+            .copied()
+            .unwrap_or_default()
+            .to_string()
     }
 
     /// The SVG document.
@@ -959,10 +965,9 @@ fn nice_step(raw: f64) -> f64 {
 }
 
 fn tick_label(v: f64, ticks: &[f64]) -> String {
-    let step = if ticks.len() >= 2 {
-        (ticks[1] - ticks[0]).abs()
-    } else {
-        1.0
+    let step = match ticks {
+        [a, b, ..] => (b - a).abs(),
+        _ => 1.0,
     };
     let big = ticks.iter().fold(0.0f64, |m, t| m.max(t.abs()));
     if big >= 1e5 || (step < 1e-4 && big > 0.0) {

@@ -165,10 +165,9 @@ fn main() -> ExitCode {
             opts.faults = seam_world::faults::resolve_all(&fault, &c)?;
             let reports = run_methods(&c, &ms, &opts, kind, can_log.as_deref(), record.as_deref())?;
             if json {
-                let v = if reports.len() == 1 {
-                    serde_json::to_value(&reports[0])
-                } else {
-                    serde_json::to_value(&reports)
+                let v = match reports.as_slice() {
+                    [one] => serde_json::to_value(one),
+                    all => serde_json::to_value(all),
                 }
                 .map_err(|e| e.to_string())?;
                 emit(&(serde_json::to_string_pretty(&v).map_err(|e| e.to_string())? + "\n"))

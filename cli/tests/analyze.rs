@@ -1,5 +1,11 @@
 //! `seam analyze`: the JSON-lines pair format (round trip, clear errors), the files and the
 //! figure it writes, determinism per seed.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod common;
 use common::check_well_formed;

@@ -1,5 +1,11 @@
 //! Closed-loop task evaluation (`seam eval`): determinism, limits on the CAN output for
 //! every task and method, scores that can fail, and the outputs.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod common;
 use common::check_well_formed;

@@ -6,6 +6,12 @@
 //!
 //! These tests need python3 with cantools (`pip install cantools`) and fail, saying so,
 //! without them: a check that is skipped silently passes for one that ran.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};

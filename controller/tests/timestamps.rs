@@ -2,6 +2,12 @@
 //! more ahead, wrapped, the request's ± anything), arriving at any time, neither panic (the
 //! test profile checks overflow) nor stall it: a genuine answer to the next request is
 //! executed afterwards, whatever came before.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 use proptest::prelude::*;
 use seam_controller::config::RobotConfig;

@@ -127,7 +127,10 @@ impl SimBackend {
             .joints()
             .map(|j| {
                 let bus = usize::from(j.group.bus);
-                (bus, attach_drive(&mut world, buses[bus], j.joint, |_| {}))
+                // A checked RobotConfig's groups name its own buses.
+                #[allow(clippy::indexing_slicing)]
+                let id = buses[bus];
+                (bus, attach_drive(&mut world, id, j.joint, |_| {}))
             })
             .collect();
         SimBackend {

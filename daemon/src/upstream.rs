@@ -128,7 +128,8 @@ impl SerialLink {
                     return Ok(None);
                 }
                 let want = waiting.min(self.staging.len());
-                let n = match self.port.read(&mut self.staging[..want]) {
+                let want = self.staging.get_mut(..want).unwrap_or_default();
+                let n = match self.port.read(want) {
                     Ok(n) => n,
                     Err(e) if e.kind() == std::io::ErrorKind::TimedOut => return Ok(None),
                     Err(_) => return Err(LinkError::Io),
@@ -139,7 +140,7 @@ impl SerialLink {
                 self.pos = 0;
                 self.len = n;
             }
-            let input = &self.staging[self.pos..self.len];
+            let input = self.staging.get(self.pos..self.len).unwrap_or_default();
             match self.decoder.feed(input) {
                 Feed::Consumed => self.pos = self.len,
                 Feed::Frame {
@@ -148,7 +149,9 @@ impl SerialLink {
                 } => {
                     let used = self.len - remaining.len();
                     let n = datagram.len().min(buf.len());
-                    buf[..n].copy_from_slice(&datagram[..n]);
+                    for (to, from) in buf.iter_mut().zip(datagram) {
+                        *to = *from;
+                    }
                     self.pos = used;
                     return Ok(Some(n));
                 }
@@ -173,12 +176,15 @@ impl SerialLink {
         let Ok(n) = encode_frame(datagram, &mut self.frame_buf) else {
             return false;
         };
+        let Some(frame) = self.frame_buf.get(..n) else {
+            return false;
+        };
         if self.tx.len() + n + 1 > SERIAL_TX_QUEUE {
             return false;
         }
         // A leading delimiter flushes line noise at the receiver.
         self.tx.push_back(0);
-        self.tx.extend(&self.frame_buf[..n]);
+        self.tx.extend(frame);
         true
     }
 
@@ -190,7 +196,7 @@ impl SerialLink {
                 return Ok(());
             }
             let (a, _) = self.tx.as_slices();
-            let slice = &a[..a.len().min(SERIAL_WRITE_SLICE)];
+            let slice = a.get(..SERIAL_WRITE_SLICE).unwrap_or(a);
             match self.port.write(slice) {
                 Ok(n) => {
                     self.tx.drain(..n);

@@ -3,6 +3,12 @@
 //! A counting global allocator counts allocations made by the current thread while
 //! counting is switched on (a thread-local flag and count, so other threads of the test
 //! harness do not disturb the count).
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod common;
 

@@ -200,6 +200,9 @@ impl PdoMap {
     }
 
     /// A mapping known to be valid, for the defaults.
+    // Both indices are below their arrays' lengths by the loop's condition, and the defaults
+    // are built in const context, where an out-of-range index would not compile.
+    #[allow(clippy::indexing_slicing)]
     const fn fixed<const N: usize>(list: [u32; N]) -> Self {
         let mut entries = [0; MAX_MAPPED];
         let mut i = 0;

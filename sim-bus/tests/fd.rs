@@ -1,5 +1,11 @@
 //! CAN FD timing on a virtual bus: a 1 kHz MIT loop over six motors fits 1/5 Mbit/s FD and
 //! not 1 Mbit/s classic.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 use seam_can_protocol::{DamiaoCommand, MitCommand, MitRanges};
 use seam_hal::{CanFrame, Duration, Instant};

@@ -11,6 +11,9 @@
 //! the same seed for every method (same scene, same delays), so methods are compared
 //! pairwise on equal terms. Results are a pure function of the seed: trials run in
 //! parallel threads but each is independent, and the output is in a fixed order.
+// The simulated world indexes the per-DoF arrays it sized itself: a panic here ends a
+// simulated run, and never reaches a robot.
+#![allow(clippy::indexing_slicing)]
 
 pub mod obstacle;
 pub mod stats;

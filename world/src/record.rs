@@ -839,8 +839,9 @@ impl RngCore for Played<'_> {
     fn fill_bytes(&mut self, dest: &mut [u8]) {
         let n = dest.len().min(self.bytes.len());
         let (head, rest) = self.bytes.split_at(n);
-        dest[..n].copy_from_slice(head);
-        dest[n..].fill(0);
+        let (taken, left) = dest.split_at_mut(n);
+        taken.copy_from_slice(head);
+        left.fill(0);
         self.bytes = rest;
     }
     fn try_fill_bytes(&mut self, dest: &mut [u8]) -> Result<(), rand::Error> {
@@ -1043,8 +1044,10 @@ fn describe(want: &Io, got: &Io) -> String {
         if w.len() != g.len() {
             return format!("length {} recorded, {} replayed", w.len(), g.len());
         }
-        let i = w.iter().zip(g).position(|(a, b)| a != b).unwrap_or(0);
-        format!("byte {i}: {:#04x} recorded, {:#04x} replayed", w[i], g[i])
+        match w.iter().zip(g).enumerate().find(|(_, (a, b))| a != b) {
+            Some((i, (a, b))) => format!("byte {i}: {a:#04x} recorded, {b:#04x} replayed"),
+            None => String::from("the same bytes"),
+        }
     };
     match (want, got) {
         (Io::TxFrame { bus: wb, frame: wf }, Io::TxFrame { bus: gb, frame: gf }) => {
@@ -1107,7 +1110,9 @@ impl NodeIo for Playback<'_> {
         match self.next().cloned() {
             Some(Io::RxDatagram { t_us, data }) => {
                 let n = data.len().min(buf.len());
-                buf[..n].copy_from_slice(&data[..n]);
+                for (to, from) in buf.iter_mut().zip(&data) {
+                    *to = *from;
+                }
                 Some((Instant::from_micros(t_us), n))
             }
             Some(Io::RxDatagramsEnd) => None,
@@ -1250,10 +1255,7 @@ pub fn replay(session: &Session, key: Option<Key>) -> Result<ReplayReport, Strin
                 format!("the node stopped before the recorded {}", rest.name()),
             ));
         }
-        outputs += step.io[..io.at.min(step.io.len())]
-            .iter()
-            .filter(|x| x.is_output())
-            .count() as u64;
+        outputs += step.io.iter().take(io.at).filter(|x| x.is_output()).count() as u64;
         if let Some((at, what)) = io.differs {
             return Ok(ReplayReport {
                 steps: i + 1,
@@ -1346,7 +1348,9 @@ impl<W: Write + Seek> McapWriter<W> {
         for io in &step.io {
             if let Some((c, t_us, v)) = Channel::decode(io, step.now_us) {
                 let data = serde_json::to_vec(&v).map_err(|e| e.to_string())?;
-                self.message(self.channels[&c], t_us, &data)?;
+                let channel = self.channels.get(&c).copied();
+                let channel = channel.ok_or_else(|| format!("no MCAP channel for {c:?}"))?;
+                self.message(channel, t_us, &data)?;
             }
         }
         Ok(())
@@ -1633,13 +1637,14 @@ pub fn pairs(session: &Session) -> Result<Vec<seam_policy::analysis::ChunkPair>,
     all.sort_by_key(|c| (c.t_obs_us, c.request_id));
     all.dedup_by_key(|c| c.t_obs_us);
     Ok(all
-        .windows(2)
-        .filter(|w| frames_apart(w[0].t_obs_us, w[1].t_obs_us) == Some(config.s as u64))
-        .map(|w| ChunkPair {
+        .iter()
+        .zip(all.iter().skip(1))
+        .filter(|(a, b)| frames_apart(a.t_obs_us, b.t_obs_us) == Some(config.s as u64))
+        .map(|(a, b)| ChunkPair {
             method: d.method.clone(),
             layout: layout.clone(),
-            a: w[0].frames.clone(),
-            b: w[1].frames.clone(),
+            a: a.frames.clone(),
+            b: b.frames.clone(),
         })
         .collect())
 }
@@ -1730,12 +1735,11 @@ fn check_chunk(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<(), S
             .and_then(|b| <[u8; 8]>::try_from(b).ok())
             .map(u64::from_le_bytes)
             .ok_or("a record in a chunk is cut short")?;
-        let end = usize::try_from(len)
+        rest = usize::try_from(len)
             .ok()
             .and_then(|l| l.checked_add(9))
-            .filter(|e| *e <= rest.len())
+            .and_then(|end| rest.get(end..))
             .ok_or("a record in a chunk is longer than the chunk")?;
-        rest = &rest[end..];
     }
     Ok(())
 }

@@ -19,6 +19,9 @@
 //! quantisation only (at most half a count), which is checked. Checking jerk on the counts
 //! themselves would measure quantisation noise (one count at 250 Hz is a jerk step of
 //! 1/(cpu·δ³)), so the CAN-side check allows exactly that quantisation bound.
+// The simulated world indexes the per-DoF arrays it sized itself: a panic here ends a
+// simulated run, and never reaches a robot.
+#![allow(clippy::indexing_slicing)]
 
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha20Rng;

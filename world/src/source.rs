@@ -15,6 +15,9 @@
 //! The delay model: inference time log-normal around a median of d_est − 0.6 frames, a heavy
 //! tail (5 % of chunks take an extra exponential 300 ms), occasional very late chunks (2 %,
 //! +1.5 s, which the controller must discard as stale) and network jitter (0–10 ms).
+// The simulated world indexes the per-DoF arrays it sized itself: a panic here ends a
+// simulated run, and never reaches a robot.
+#![allow(clippy::indexing_slicing)]
 
 use crate::sim::{ChunkSource, Request, Response};
 use rand::{Rng, SeedableRng};

@@ -148,8 +148,9 @@ pub fn trajectory_figure(title: &str, trials: &[&Trial], joint: &str) -> Figure 
                 .map(|(t, x)| (*t, *x))
                 .collect();
         let vel: Vec<(f64, f64)> = pts
-            .windows(2)
-            .map(|w| (w[1].0, (w[1].1 - w[0].1) / (w[1].0 - w[0].0)))
+            .iter()
+            .zip(pts.iter().skip(1))
+            .map(|((t0, x0), (t1, x1))| (*t1, (x1 - x0) / (t1 - t0)))
             .collect();
         let m = t.spec.method.as_str();
         p = p.line(m, &pts);
