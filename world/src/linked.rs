@@ -29,7 +29,7 @@ use seam_policy::server::{EndpointConfig, PolicyEndpoint, PolicyEvent};
 use seam_policy::DelayConfig;
 use serde::Serialize;
 
-use crate::sim::{ChunkSource, Request};
+use crate::sim::ChunkSource;
 
 /// The simulated network and the policy host's clock.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -404,8 +404,8 @@ impl PolicyHost {
         // request (its noise, its delay, "requests 20–29" of the spike) is a function of the
         // run's seed alone.
         let first = *self.first_id.get_or_insert(r.request_id);
-        let mut req = Request::from_wire(r);
-        req.id = r.request_id.wrapping_sub(first).wrapping_add(1);
+        let mut req = seam_policy::server::chunk_request(r, seam_policy::DEFAULT_BETA);
+        req.request_id = r.request_id.wrapping_sub(first).wrapping_add(1);
         let Some(resp) = source.respond(&req) else {
             self.stats.unanswered += 1;
             return;
@@ -426,7 +426,7 @@ impl PolicyHost {
                 // difference).
                 request_id: resp
                     .request_id
-                    .wrapping_sub(req.id)
+                    .wrapping_sub(req.request_id)
                     .wrapping_add(r.request_id),
                 t_obs_us: resp.t_obs_us,
                 dof: self.dof,

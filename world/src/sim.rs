@@ -29,13 +29,14 @@ use rsruckig::prelude::{InputParameter, Ruckig, ThrowErrorHandler, Trajectory};
 use seam_can_protocol::object;
 use seam_controller::config::{JointConfig, RobotConfig, Unit, MAX_DOF};
 use seam_controller::node::{Node, NodeIo};
-use seam_controller::schedule::{Method, RequestView};
+use seam_controller::schedule::Method;
 use seam_controller::uplink::{Dropped, Event, To, Uplink, UplinkConfig};
 use seam_controller::{Controller, SafetyState};
 use seam_hal::embedded_can::Frame as _;
 use seam_hal::{CanFrame, Duration, Instant};
 use seam_limiter::check::{Derivatives, Differences, Tally};
 use seam_limiter::{JointLimits, State};
+use seam_policy::ChunkRequest;
 use seam_sim_bus::drive::{Cia402Drive, DriveConfig, InjectedFault};
 use seam_sim_bus::fault::FaultConfig;
 use seam_sim_bus::world::{BusId, NodeHandle, SimWorld};
@@ -51,64 +52,6 @@ use seam_can_protocol::{DamiaoCommand, DamiaoState, MitCommand};
 use seam_sim_bus::mit::{MitDrive, MitFault};
 
 pub use seam_controller::node::Call;
-
-/// A request as a chunk source sees it (owned copy of the controller's view).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Request {
-    /// Request id.
-    pub id: u32,
-    /// Observation time, µs, controller clock.
-    pub t_obs_us: u64,
-    /// Robot state (actual positions), DoF values.
-    pub state: Vec<f64>,
-    /// The method.
-    pub method: Method,
-    /// d_est in force.
-    pub d_est: usize,
-    /// s.
-    pub s: usize,
-    /// H.
-    pub h: usize,
-    /// Committed plan over the new chunk's overlap, frames × DoF.
-    pub plan: Vec<f64>,
-    /// Weights, H values (empty for controller-side methods).
-    pub weights: Vec<f64>,
-}
-
-impl Request {
-    /// Copies a controller request.
-    #[must_use]
-    pub fn from_view(v: &RequestView<'_>, state: &[f32]) -> Self {
-        Request {
-            id: v.id,
-            t_obs_us: v.t_obs.as_micros(),
-            state: state.iter().map(|x| f64::from(*x)).collect(),
-            method: v.method,
-            d_est: v.d_est,
-            s: v.s,
-            h: v.h,
-            plan: v.plan.iter().map(|x| f64::from(*x)).collect(),
-            weights: v.weights.iter().map(|x| f64::from(*x)).collect(),
-        }
-    }
-
-    /// The request a policy decoded from the wire.
-    #[must_use]
-    pub fn from_wire(r: &seam_link_protocol::InferenceRequest) -> Self {
-        let wide = |v: &[f32]| v.iter().map(|x| f64::from(*x)).collect();
-        Request {
-            id: r.request_id,
-            t_obs_us: r.t_obs_us,
-            state: wide(&r.state),
-            method: r.method,
-            d_est: usize::from(r.d_est),
-            s: usize::from(r.s),
-            h: usize::from(r.h),
-            plan: wide(&r.plan),
-            weights: wide(&r.weights),
-        }
-    }
-}
 
 /// A response: the chunk and when it reaches the controller.
 #[derive(Clone, Debug, PartialEq)]
@@ -128,12 +71,13 @@ pub struct Response {
 
 /// Anything that answers requests with chunks: the scripted source, the reference policy.
 ///
-/// It sits on the policy side of the link: requests reach it decoded from the wire, and its
+/// It sits on the policy side of the link: requests reach it decoded from the wire (as the
+/// policy's [`ChunkRequest`], ids numbered from 1 in the order they come), and its
 /// response is encoded and sent back. `delay_us` is the end-to-end delay it intends (from
 /// `t_obs` to the chunk's arrival); the simulated network scatters the arrival around it.
 pub trait ChunkSource {
     /// Answers `req`, or `None` to drop it (a lost request).
-    fn respond(&mut self, req: &Request) -> Option<Response>;
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response>;
 }
 
 /// What to run.

@@ -19,13 +19,12 @@
 // simulated run, and never reaches a robot.
 #![allow(clippy::indexing_slicing)]
 
-use crate::sim::{ChunkSource, Request, Response};
+use crate::sim::{ChunkSource, Response};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seam_controller::config::RobotConfig;
 use seam_policy::{
-    ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, ModelConfig, ReferencePolicy,
-    RespondError,
+    ChunkRequest, DelayConfig, DelayModel, ModelConfig, ReferencePolicy, RespondError,
 };
 
 #[derive(Clone, Debug)]
@@ -130,7 +129,7 @@ impl ScriptedChunks {
 }
 
 impl ChunkSource for ScriptedChunks {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
         let dof = self.waves.len();
         let t0 = req.t_obs_us as f64 * 1e-6;
         let big = self.rng.gen_bool(self.mode_switch);
@@ -145,17 +144,17 @@ impl ChunkSource for ScriptedChunks {
             let grow = 0.3 + 0.7 * j as f64 / self.h as f64;
             for (d, w) in self.waves.iter().enumerate() {
                 let mut x = w.at(t0 + j as f64 * self.frame_s) + offsets[d] * grow;
-                let plan_frames = req.plan.len() / dof.max(1);
+                let plan_frames = req.prefix.len() / dof.max(1);
                 if j < plan_frames {
                     let wt = req.weights.get(j).copied().unwrap_or(0.0);
-                    x = wt * req.plan[j * dof + d] + (1.0 - wt) * x;
+                    x = wt * req.prefix[j * dof + d] + (1.0 - wt) * x;
                 }
                 frames.push(x.clamp(w.min, w.max) as f32);
             }
         }
         let delay_us = (self.delay_s() * 1e6) as u64;
         Some(Response {
-            request_id: req.id,
+            request_id: req.request_id,
             t_obs_us: req.t_obs_us,
             frames,
             delay_us,
@@ -250,33 +249,17 @@ impl ReferenceChunks {
     }
 }
 
-/// The policy's request for a simulation request.
-#[must_use]
-pub fn chunk_request(req: &Request) -> ChunkRequest {
-    ChunkRequest {
-        request_id: req.id,
-        t_obs_us: req.t_obs_us,
-        state: req.state.clone(),
-        d_est: req.d_est,
-        s: req.s,
-        h: req.h,
-        prefix: req.plan.clone(),
-        weights: req.weights.clone(),
-        method: DenoiseMethod::of(req.method, seam_policy::DEFAULT_BETA),
-    }
-}
-
 impl ChunkSource for ReferenceChunks {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        let Ok(c) = self.chunk(&chunk_request(req)) else {
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
+        let Ok(c) = self.chunk(req) else {
             self.refused += 1;
             return None;
         };
         Some(Response {
-            request_id: req.id,
+            request_id: req.request_id,
             t_obs_us: c.t_obs_us,
             frames: c.frames.iter().map(|x| *x as f32).collect(),
-            delay_us: self.delay.delay_us(req.id),
+            delay_us: self.delay.delay_us(req.request_id),
             diverged: c.diverged,
         })
     }

@@ -12,9 +12,10 @@
 use proptest::prelude::*;
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
+use seam_policy::ChunkRequest;
 use seam_sim_bus::InjectedFault;
 use seam_world::linked::NetConfig;
-use seam_world::sim::{run, ChunkSource, Request, Response, SimOptions, SimReport};
+use seam_world::sim::{run, ChunkSource, Response, SimOptions, SimReport};
 use seam_world::source::{ReferenceChunks, ScriptedChunks, DEFAULT_STEPS};
 
 mod common;
@@ -269,7 +270,7 @@ struct Adversary {
 }
 
 impl ChunkSource for Adversary {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
         let i = self.n;
         self.n += 1;
         let base = &self.frames[i % self.frames.len()];
@@ -277,7 +278,11 @@ impl ChunkSource for Adversary {
             .map(|k| base[k % base.len()])
             .collect();
         Some(Response {
-            request_id: if i % 11 == 10 { req.id + 1000 } else { req.id },
+            request_id: if i % 11 == 10 {
+                req.request_id + 1000
+            } else {
+                req.request_id
+            },
             t_obs_us: req.t_obs_us,
             frames,
             delay_us: self.delays[i % self.delays.len()],
@@ -400,8 +405,8 @@ struct Numbered {
 }
 
 impl ChunkSource for Numbered {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        self.ids.push(req.id);
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
+        self.ids.push(req.request_id);
         self.inner.respond(req)
     }
 }

@@ -1,15 +1,15 @@
 //! One trial: a task world, the reference world action model answering the controller's
 //! requests through a seeded delay, and the closed loop against simulated drives.
 
-use crate::sim::{run_observed, ChunkSource, Request, Response, SimOptions, SimReport, TickView};
+use crate::sim::{run_observed, ChunkSource, Response, SimOptions, SimReport, TickView};
 use seam_controller::config::RobotConfig;
 use seam_controller::config::{Component, DelayMode, GroupConfig};
 use seam_controller::{Method, SafetyState};
 use seam_limiter::check::Differences;
 use seam_policy::task::{ArmLayout, SHOULDER_LEFT, SHOULDER_RIGHT};
 use seam_policy::{
-    Body, DelayConfig, DelayModel, DenoiseMethod, Divergence, LatencyShape, TaskKind, TaskOptions,
-    TaskPolicy, TaskScore, TaskWorld,
+    Body, ChunkRequest, DelayConfig, DelayModel, DenoiseMethod, Divergence, LatencyShape, TaskKind,
+    TaskOptions, TaskPolicy, TaskScore, TaskWorld,
 };
 use std::cell::RefCell;
 use std::rc::Rc;
@@ -344,8 +344,8 @@ impl TaskSource {
 }
 
 impl ChunkSource for TaskSource {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
-        let mut creq = crate::source::chunk_request(req);
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
+        let mut creq = req.clone();
         if creq.method == DenoiseMethod::None {
             // A controller-side method: no plan and no weights for the policy.
             creq.prefix = Vec::new();
@@ -365,10 +365,10 @@ impl ChunkSource for TaskSource {
         if let Some(c) = chunk.clearance_m {
             self.checked.push((chunk.t_obs_us, c, chunk.diverged));
         }
-        let delay_us = self.delay.delay_us(req.id);
+        let delay_us = self.delay.delay_us(req.request_id);
         self.arrivals_us.push(req.t_obs_us.saturating_add(delay_us));
         Some(Response {
-            request_id: req.id,
+            request_id: req.request_id,
             t_obs_us: req.t_obs_us,
             frames: chunk.frames.iter().map(|x| *x as f32).collect(),
             delay_us,

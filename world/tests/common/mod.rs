@@ -5,7 +5,8 @@
 pub mod counting;
 
 use seam_controller::config::RobotConfig;
-use seam_world::sim::{ChunkSource, Request, Response};
+use seam_policy::ChunkRequest;
+use seam_world::sim::{ChunkSource, Response};
 use seam_world::source::ScriptedChunks;
 
 /// The default robot with a 600 ms upstream timeout: a silent link stops it soon.
@@ -24,7 +25,7 @@ pub struct Silent {
 }
 
 impl ChunkSource for Silent {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
         (req.t_obs_us < self.until_us)
             .then(|| self.inner.respond(req))
             .flatten()
@@ -63,7 +64,7 @@ impl Broken {
 }
 
 impl ChunkSource for Broken {
-    fn respond(&mut self, req: &Request) -> Option<Response> {
+    fn respond(&mut self, req: &ChunkRequest) -> Option<Response> {
         let mut r = self.inner.respond(req)?;
         self.n += 1;
         let at = self.n % self.period;
