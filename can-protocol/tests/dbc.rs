@@ -4,12 +4,8 @@
 //! by the encoders, and parses the log back. With `SEAM_DBC_CHECK=1` (CI): also decodes the
 //! log with `python3 tools/dbc_check.py` (cantools) and requires a match, and requires the
 //! checker to refuse a corrupted expectation.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

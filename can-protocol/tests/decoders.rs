@@ -1,10 +1,5 @@
 //! Property tests: every decoder survives arbitrary frames, and parse(emit(x)) == x.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use embedded_can::{ExtendedId, Frame, StandardId};
 use proptest::prelude::*;

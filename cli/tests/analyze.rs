@@ -1,11 +1,6 @@
 //! `seam analyze`: the JSON-lines pair format (round trip, clear errors), the files and the
 //! figure it writes, determinism per seed.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 mod common;
 use common::check_well_formed;

@@ -1,12 +1,8 @@
 //! `seam run` as a process: the real-time loop on the in-process simulated drives, its stop
 //! on `--duration` and on SIGTERM, and a small policy over UDP speaking
 //! `seam-link-protocol` directly.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 use seam_controller::RobotConfig;
 use seam_hal::Instant;

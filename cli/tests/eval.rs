@@ -1,11 +1,6 @@
 //! Closed-loop task evaluation (`seam eval`): determinism, limits on the CAN output for
 //! every task and method, scores that can fail, and the outputs.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 mod common;
 use common::check_well_formed;

@@ -1,12 +1,7 @@
 //! `seam sim --fault` and `seam faults` as a user calls them: a fault given on the command
 //! line reaches the run, a bad one is refused with its reason, and the table has a row per
 //! fault kind with no violation.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 use serde_json::Value;
 use std::process::Command;

@@ -6,12 +6,7 @@
 //!
 //! These tests need python3 with cantools (`pip install cantools`) and fail, saying so,
 //! without them: a check that is skipped silently passes for one that ran.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::panic)]
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};

@@ -1,11 +1,6 @@
 //! The binary's output into a pipe its reader closed (`seam config show | head -1`): the
 //! command ends quietly with success instead of panicking on the broken pipe.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 use std::io::Read as _;
 use std::process::{Command, Stdio};

@@ -1,12 +1,7 @@
 //! The CiA 402 master of one drive under arbitrary frames: it never panics, sends no PDO
 //! before it commissioned the drive, asks only for its plan's transfers, and completes
 //! commissioning in plan order whatever noise from other nodes and functions is mixed in.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 use proptest::prelude::*;
 use seam_can_protocol::{

@@ -2,12 +2,7 @@
 //! disable, clear error), every Damiao error state as a fault, the reply timeout, refused
 //! replies, the zero set only on request; and under arbitrary frames it never panics, never
 //! sets the zero, and sends no MIT command before the motor said it is enabled.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use proptest::prelude::*;
 use seam_can_protocol::{DamiaoCommand, DamiaoState, MitCommand, MitModel, MitReply};

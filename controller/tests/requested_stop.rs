@@ -5,12 +5,8 @@
 //! fault, refuses chunks until resumed, and runs again afterwards.
 //!
 //! `cargo test -p seam-controller --test requested_stop -- --nocapture` prints the stop.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 use rand_chacha::rand_core::SeedableRng;
 use seam_can_protocol::{

@@ -13,12 +13,7 @@
 //! reference at the tick a chunk is switched in. `Exhausted` counts the times the plan ran
 //! out (an underrun in the controller). `cargo test -p seam-controller --test
 //! schedule_pipeline -- --nocapture` prints the comparison.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::indexing_slicing)]
 
 use seam_controller::config::{RobotConfig, Unit, MAX_DOF};
 use seam_controller::schedule::{Method, Pipeline, PlanStatus, Scheduler};

@@ -2,12 +2,7 @@
 //! more ahead, wrapped, the request's ± anything), arriving at any time, neither panic (the
 //! test profile checks overflow) nor stall it: a genuine answer to the next request is
 //! executed afterwards, whatever came before.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::expect_used)]
 
 use proptest::prelude::*;
 use seam_controller::config::RobotConfig;

@@ -1,11 +1,6 @@
 //! Timing of `Limiter::step` for a 7-DoF group at 250 Hz, beside a bare rsruckig `update`
 //! of the same 7 DoF in the same run. Run with `cargo bench -p seam-limiter`.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use rsruckig::prelude::*;
 use seam_limiter::{JointLimits, Limiter, Mode};

@@ -1,12 +1,7 @@
 //! Property test: whatever the reference (random jumps, noise, NaN/Inf, huge values,
 //! values beyond the position limits, stop requests), the commanded positions are finite,
 //! inside `[min, max]`, and keep every finite-difference limit.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::expect_used, clippy::indexing_slicing)]
 
 mod common;
 

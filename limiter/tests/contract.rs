@@ -1,10 +1,6 @@
 //! The limiter's contract (docs/limiter.md) at 250 Hz with limits v 2, a 10, j 100.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 mod common;
 

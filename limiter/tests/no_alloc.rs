@@ -3,12 +3,7 @@
 //! A counting global allocator counts allocations made by the current thread while
 //! counting is switched on (a thread-local flag and count, so other threads of the test
 //! harness do not disturb the count).
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::expect_used, clippy::indexing_slicing)]
 
 mod common;
 

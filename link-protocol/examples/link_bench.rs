@@ -1,12 +1,7 @@
 //! Prints the cost of encoding and receiving messages on this machine.
 //!
 //! `cargo run -p seam-link-protocol --example link_bench --release`
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::indexing_slicing)]
 
 use std::hint::black_box;
 use std::time::Instant as WallClock;

@@ -1,11 +1,6 @@
 //! End-to-end tests of the datagram path: encode → (network) → receive, every refusal
 //! class with its own error and counter, fragmentation and serial framing.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use seam_hal::{Duration, Instant};
 use seam_link_protocol::serial::{encode_frame, FrameDecoder, MAX_ENCODED, MAX_FRAME};

@@ -1,11 +1,6 @@
 //! Property tests: the decoder never panics on arbitrary input, never accepts a mutated
 //! authenticated datagram, and the replay window matches a simple model.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use std::collections::BTreeSet;
 

@@ -3,12 +3,8 @@
 //!
 //! `SEAM_WRITE_VECTORS=1 cargo test -p seam-link-protocol --test vectors` rewrites the
 //! file from the messages below (review the diff: the bytes are the protocol).
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 use seam_hal::Instant;
 use seam_link_protocol::session::{hello_key, session_key};

@@ -2,12 +2,7 @@
 //! for each denoising-time method, and how close each lands to the committed plan.
 //!
 //! Run with `cargo bench -p seam-policy --bench methods`.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::indexing_slicing)]
 
 use std::time::Instant;
 

@@ -1,11 +1,6 @@
 //! Offline inter-chunk error analysis: literal numbers on hand-made pairs, the committed
 //! plan as the policy-side methods see it, and determinism.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 use seam_policy::analysis::{
     analyze_pairs, analyze_reference, reference_layout, reference_pairs, ChunkPair,

@@ -22,12 +22,7 @@
 //! `SEAM_WRITE_GOLDEN=1 cargo test -p seam-policy --test golden_methods` (re)writes
 //! `tests/golden/methods.json`; without it the test recomputes everything and fails unless
 //! every number agrees with the file to 1e-12 (absolute) and every other value exactly.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use std::path::PathBuf;
 

@@ -4,12 +4,7 @@
 //! smooth as plain sampling. RTC guidance with β = 5 and 8 Euler steps used to overshoot the
 //! committed plan at every step in the model's high-variance directions; fed back through the
 //! plan, the chunks ran away (10⁶ rad within 60 chunks).
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use seam_policy::chunk::{ChunkRequest, DenoiseMethod};
 use seam_policy::model::{ModelConfig, ReferencePolicy};

@@ -1,10 +1,6 @@
 //! CiA 402 drives on a virtual bus, driven by a master written with `seam-can-protocol`.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 use seam_can_protocol::nmt::Nmt;
 use seam_can_protocol::{

@@ -1,12 +1,8 @@
 //! The simulated drive against seam's commissioning as the master plans it
 //! (`seam_can_protocol::commission::Plan`): every transfer accepted, then the PDOs follow the
 //! layout the master wrote, read back with the master's own `PdoMapping`.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
+#![allow(clippy::panic, clippy::indexing_slicing)]
 
 use seam_can_protocol::commission::{MapEntry, PdoLayout, PdoMapping, Plan, Settings};
 use seam_can_protocol::{NodeId, SdoResponse, SdoResponseOp};

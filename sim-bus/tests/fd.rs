@@ -1,11 +1,6 @@
 //! CAN FD timing on a virtual bus: a 1 kHz MIT loop over six motors fits 1/5 Mbit/s FD and
 //! not 1 Mbit/s classic.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 use seam_can_protocol::{DamiaoCommand, MitCommand, MitRanges};
 use seam_hal::{CanFrame, Duration, Instant};

@@ -1,10 +1,5 @@
 //! Simulated MIT-mode (Damiao) motors on a virtual bus, driven by a master through a port.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use seam_can_protocol::{DamiaoCommand, DamiaoState, MitCommand, MitRanges, MitReply};
 use seam_hal::{CanFrame, Duration, Instant};

@@ -4,12 +4,7 @@
 //! `vcan1` the kernel refuses an FD frame; an interface created over netlink carries frames
 //! and reports being down. Run by `bash tests/vcan/run.sh` (the tests are ignored on the
 //! host; `tests/vcan/init.sh` creates the interfaces with these MTUs).
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::panic)]
 
 use embedded_can::nb::Can;
 use embedded_can::{ExtendedId, Frame, StandardId};

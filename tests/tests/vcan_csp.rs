@@ -11,12 +11,7 @@
 //! and SYNC → TPDO1 latency are printed. Every frame each side sent is written to
 //! `$SEAM_VCAN_LOG_DIR/sent-vcan_csp-{master,drive}.log`; `tests/vcan/run.sh` checks that
 //! candump saw exactly those. Run by `bash tests/vcan/run.sh` (ignored on the host).
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::panic)]
 
 use embedded_can::nb::Can;
 use embedded_can::Frame;

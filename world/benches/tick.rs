@@ -9,12 +9,7 @@
 //! spline), for every other datagram (fragments, time sync, Hello), for `Uplink::poll`
 //! (request and Status encoding), and a bare rsruckig update of the six groups
 //! (7, 7, 2, 2, 1, 1 DoF) re-targeted every tick.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::indexing_slicing)]
 
 use rsruckig::prelude::*;
 use seam_controller::config::RobotConfig;

@@ -2,12 +2,7 @@
 //! simulated network → controller → CAN → simulated drives): limits hold on the CAN output
 //! for every method, for both sources, for adversarial chunks and over a lossy link; every
 //! stop path ends at rest within limits; runs are deterministic byte for byte.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::expect_used, clippy::indexing_slicing)]
 
 use proptest::prelude::*;
 use seam_controller::config::RobotConfig;

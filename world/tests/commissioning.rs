@@ -1,12 +1,7 @@
 //! Commissioning in the closed loop, the master against sim-bus's drives: drives that ship
 //! other PDO mappings are remapped and run; a drive without CSP, or one that aborts a
 //! mapping write, is named and nothing moves; how long commissioning takes.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use seam_controller::config::RobotConfig;
 use seam_controller::drives::{CommissionFailure, DriveFault, Refusal};

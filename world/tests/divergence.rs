@@ -2,12 +2,7 @@
 //! plans that run into the obstacle are dropped, the diverged chunks run, the runs with and
 //! without handling agree until then, and every limit holds. (The normal tasks show no
 //! obstacle: `policy/src/task/obstacle.rs` tests that.)
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used)]
 
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;

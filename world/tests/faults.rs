@@ -3,12 +3,7 @@
 //! and on the decoded CAN targets, and comes to rest where it stops.
 //!
 //! `cargo test -p seam-world --test faults -- --nocapture` prints what each did.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::panic)]
 
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;

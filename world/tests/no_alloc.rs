@@ -5,12 +5,7 @@
 //! Status encoding) over more than 10^5 ticks covering all six methods, underruns, upstream
 //! timeouts, drive faults, the e-stop, a lossy link and chunks the link refuses.
 //! Construction (which sizes the jerk limiters' buffers) is outside the count.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::indexing_slicing)]
 
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;

@@ -1,12 +1,7 @@
 //! Recording and replay: a recorded session replays identically for every method and with
 //! faults and operator calls in it, a one-bit change is found and named, and the MCAP file
 //! round-trips the tape.
-#![allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+#![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use seam_controller::config::RobotConfig;
 use seam_controller::Method;
