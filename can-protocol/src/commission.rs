@@ -292,6 +292,26 @@ impl PdoLayout {
         }
     };
 
+    /// The layout of three mappings, checked: each as [`PdoMapping::new`] takes it, the
+    /// whole as [`PdoLayout::validate`] does.
+    ///
+    /// # Errors
+    ///
+    /// The first [`LayoutError`] found.
+    pub fn new(
+        rpdo1: &[MapEntry],
+        tpdo1: &[MapEntry],
+        tpdo2: &[MapEntry],
+    ) -> Result<PdoLayout, LayoutError> {
+        let layout = PdoLayout {
+            rpdo1: PdoMapping::new(rpdo1)?,
+            tpdo1: PdoMapping::new(tpdo1)?,
+            tpdo2: PdoMapping::new(tpdo2)?,
+        };
+        layout.validate()?;
+        Ok(layout)
+    }
+
     /// The PDOs with their communication and mapping indices and COB-ID function.
     #[must_use]
     pub fn pdos(&self) -> [(Pdo, &PdoMapping); 3] {

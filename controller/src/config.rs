@@ -283,6 +283,12 @@ impl GroupConfig {
         self.joints.get(..usize::from(self.len)).unwrap_or(&[])
     }
 
+    /// The joints, to change in place.
+    pub fn joints_mut(&mut self) -> &mut [JointConfig] {
+        let len = usize::from(self.len);
+        self.joints.get_mut(..len).unwrap_or_default()
+    }
+
     /// Number of joints.
     #[must_use]
     pub const fn dof(&self) -> usize {
@@ -657,6 +663,12 @@ impl RobotConfig {
         self.groups
             .get(..usize::from(self.group_count))
             .unwrap_or(&[])
+    }
+
+    /// The groups, to change in place.
+    pub fn groups_mut(&mut self) -> &mut [GroupConfig] {
+        let count = usize::from(self.group_count);
+        self.groups.get_mut(..count).unwrap_or_default()
     }
 
     /// Every joint, in DoF order (groups in order, joints in order).

@@ -735,9 +735,7 @@ impl DriveMaster {
 mod tests {
     use super::*;
     use seam_can_protocol::commission::accepting_answer;
-    use seam_can_protocol::{
-        Heartbeat, PdoMapping, SdoData, SdoRequest, SdoRequestOp, SdoResponse,
-    };
+    use seam_can_protocol::{Heartbeat, SdoData, SdoRequest, SdoRequestOp, SdoResponse};
     use seam_hal::embedded_can::Frame as _;
 
     const NODE: u8 = 5;
@@ -975,17 +973,13 @@ mod tests {
     }
 
     fn vendor_layout() -> PdoLayout {
-        PdoLayout {
-            rpdo1: PdoMapping::new(&[
-                MapEntry::CONTROLWORD,
-                MapEntry::TARGET_POSITION,
-                MapEntry::TORQUE_OFFSET,
-            ])
-            .unwrap(),
-            tpdo1: PdoMapping::new(&[MapEntry::STATUSWORD, MapEntry::MODE_DISPLAY]).unwrap(),
-            tpdo2: PdoMapping::new(&[MapEntry::POSITION_ACTUAL, MapEntry::VELOCITY_ACTUAL])
-                .unwrap(),
-        }
+        use MapEntry as E;
+        PdoLayout::new(
+            &[E::CONTROLWORD, E::TARGET_POSITION, E::TORQUE_OFFSET],
+            &[E::STATUSWORD, E::MODE_DISPLAY],
+            &[E::POSITION_ACTUAL, E::VELOCITY_ACTUAL],
+        )
+        .unwrap()
     }
 
     fn frame(id: u16, data: &[u8]) -> CanFrame {

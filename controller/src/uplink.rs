@@ -139,6 +139,7 @@ impl fmt::Display for Dropped {
 
 /// Counters of the uplink, beyond the link's own [`LinkCounters`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct UplinkCounters {
     /// Hellos received and answered with a session offered or confirmed.
     pub hellos: u32,
@@ -174,7 +175,8 @@ pub struct UplinkCounters {
     /// Messages that could not be encoded (counter exhausted, oversized).
     pub send_errors: u32,
     /// Refusals after the link's checks, by [`RejectReason`] wire number: chunks the
-    /// scheduler refused, Hellos that do not match.
+    /// scheduler refused, Hellos that do not match (a host prints them by name).
+    #[cfg_attr(feature = "serde", serde(skip))]
     pub refused: [u32; REJECT_REASONS],
 }
 

@@ -58,21 +58,17 @@ struct Wave {
     range: f64,
 }
 
+/// `a·sin(w·t + p)` of one (amplitude, angular frequency, phase) term.
+fn sine((a, w, p): (f64, f64, f64), t: f64) -> f64 {
+    a * (w * t + p).sin()
+}
+
 impl Wave {
     fn known(&self, t: f64) -> f64 {
-        self.center
-            + self
-                .terms
-                .iter()
-                .map(|(a, w, p)| a * (w * t + p).sin())
-                .sum::<f64>()
-    }
-    fn surprise(&self, t: f64) -> f64 {
-        let (a, w, p) = self.surprise;
-        a * (w * t + p).sin()
+        self.center + self.terms.iter().map(|term| sine(*term, t)).sum::<f64>()
     }
     fn truth(&self, t: f64) -> f64 {
-        self.known(t) + self.surprise(t)
+        self.known(t) + sine(self.surprise, t)
     }
 }
 
@@ -207,7 +203,7 @@ impl Source {
             let grow = 0.3 + 0.7 * j as f64 / self.h as f64;
             let t = t_obs + j as f64 * self.frame_s;
             for (d, w) in self.waves.iter().enumerate() {
-                let mut x = w.known(t) + w.surprise(t_obs) + offsets[d] * grow;
+                let mut x = w.known(t) + sine(w.surprise, t_obs) + offsets[d] * grow;
                 if j < plan_frames {
                     let wt = f64::from(weights.get(j).copied().unwrap_or(0.0));
                     x = wt * f64::from(prior[j * dof + d]) + (1.0 - wt) * x;

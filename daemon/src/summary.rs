@@ -160,34 +160,9 @@ pub struct EStopSummary {
 pub struct LinkSummary {
     /// The reply address at the end.
     pub peer: Option<String>,
-    /// Policy Hellos answered with a session offered or confirmed.
-    pub hellos: u32,
-    /// Hellos not answered: a new offer too soon after the last.
-    pub hellos_suppressed: u32,
-    /// Sessions opened (the policy took an offer up).
-    pub sessions: u32,
-    /// Messages not sent for want of a session (requests, Status, Telemetry).
-    pub no_session: u32,
-    /// Time syncs answered.
-    pub time_syncs: u32,
-    /// Chunk messages delivered by the link.
-    pub chunks: u32,
-    /// Requests sent.
-    pub requests_sent: u32,
-    /// Statuses sent.
-    pub statuses_sent: u32,
-    /// Statuses received.
-    pub statuses_received: u32,
-    /// Rejects sent.
-    pub rejects_sent: u32,
-    /// Rejects suppressed by the rate limit.
-    pub rejects_suppressed: u32,
-    /// Rejects received.
-    pub rejects_received: u32,
-    /// Authenticated messages of no use.
-    pub ignored: u32,
-    /// Messages that could not be encoded.
-    pub send_errors: u32,
+    /// The uplink's counters.
+    #[serde(flatten)]
+    pub uplink: seam_controller::uplink::UplinkCounters,
     /// Datagrams past MAC and replay window.
     pub datagrams_accepted: u64,
     /// Messages delivered.
@@ -311,16 +286,17 @@ impl Summary {
         );
         let _ = writeln!(s, "rtt:           {}", quantiles_text(&self.rtt_us));
         let k = &self.link;
+        let u = &k.uplink;
         let _ = writeln!(
             s,
             "link:          peer {} sessions {} hellos {} time-syncs {} chunks {} requests {} statuses {} accepted {} messages {} incomplete {}",
             k.peer.as_deref().unwrap_or("-"),
-            k.sessions,
-            k.hellos,
-            k.time_syncs,
-            k.chunks,
-            k.requests_sent,
-            k.statuses_sent,
+            u.sessions,
+            u.hellos,
+            u.time_syncs,
+            u.chunks,
+            u.requests_sent,
+            u.statuses_sent,
             k.datagrams_accepted,
             k.messages,
             k.incomplete_dropped
@@ -328,7 +304,7 @@ impl Summary {
         let _ = writeln!(
             s,
             "rejects:       sent {} suppressed {} received {}; send errors {}; ignored {}",
-            k.rejects_sent, k.rejects_suppressed, k.rejects_received, k.send_errors, k.ignored
+            u.rejects_sent, u.rejects_suppressed, u.rejects_received, u.send_errors, u.ignored
         );
         let refused: Vec<String> = k
             .refused

@@ -45,17 +45,15 @@ pub struct ZeroReport {
     pub after: f64,
 }
 
+/// What one exchange gives back: the reply, `None` if none came in time, or what failed.
+pub type Reply = Result<Option<CanFrame>, String>;
+
 /// One request–reply exchange with a motor: sends `frame`, returns the first frame received
 /// on `reply_id` within `timeout` (other frames are skipped), or `None`.
 pub trait Exchange {
     /// # Errors
     /// The bus failed (the message says how).
-    fn exchange(
-        &mut self,
-        frame: &CanFrame,
-        reply_id: u16,
-        timeout: Duration,
-    ) -> Result<Option<CanFrame>, String>;
+    fn exchange(&mut self, frame: &CanFrame, reply_id: u16, timeout: Duration) -> Reply;
 }
 
 /// Sets the zero of `joint`'s motor over `bus` (FD frames if `fd`).
@@ -152,12 +150,7 @@ struct Socket(seam_hal::socketcan::SocketCanBus);
 
 #[cfg(feature = "socketcan")]
 impl Exchange for Socket {
-    fn exchange(
-        &mut self,
-        frame: &CanFrame,
-        reply_id: u16,
-        timeout: Duration,
-    ) -> Result<Option<CanFrame>, String> {
+    fn exchange(&mut self, frame: &CanFrame, reply_id: u16, timeout: Duration) -> Reply {
         let start = std::time::Instant::now();
         let limit = std::time::Duration::from_micros(timeout.as_micros().max(0) as u64);
         while !self.0.try_transmit(frame).map_err(|e| e.to_string())? {
@@ -244,12 +237,7 @@ mod tests {
     }
 
     impl Exchange for Bench {
-        fn exchange(
-            &mut self,
-            frame: &CanFrame,
-            reply_id: u16,
-            timeout: Duration,
-        ) -> Result<Option<CanFrame>, String> {
+        fn exchange(&mut self, frame: &CanFrame, reply_id: u16, timeout: Duration) -> Reply {
             self.port.send(*frame).map_err(|e| format!("{e:?}"))?;
             self.now += timeout;
             self.world.run_until(self.now);

@@ -147,22 +147,14 @@ fn seams_default_layout_replaces_the_shipped_one() {
 
 #[test]
 fn another_layout_the_master_may_configure() {
-    let layout = PdoLayout {
-        rpdo1: PdoMapping::new(&[
-            MapEntry::CONTROLWORD,
-            MapEntry::TARGET_POSITION,
-            MapEntry::TORQUE_OFFSET,
-        ])
-        .unwrap(),
-        tpdo1: PdoMapping::new(&[
-            MapEntry::STATUSWORD,
-            MapEntry::MODE_DISPLAY,
-            MapEntry::POSITION_ACTUAL,
-        ])
-        .unwrap(),
-        tpdo2: PdoMapping::EMPTY,
-    };
-    commission_and_enable(layout);
+    // Every object somewhere other than the default puts it, and a torque offset.
+    use MapEntry as E;
+    let layout = PdoLayout::new(
+        &[E::TARGET_POSITION, E::TORQUE_OFFSET, E::CONTROLWORD],
+        &[E::MODE_DISPLAY, E::POSITION_ACTUAL],
+        &[E::VELOCITY_ACTUAL, E::STATUSWORD],
+    );
+    commission_and_enable(layout.unwrap());
 }
 
 #[test]

@@ -202,40 +202,18 @@ fn a_rebooted_drive_is_commissioned_again_at_the_reset_and_the_robot_runs_on() {
 
 #[test]
 fn joints_with_their_own_pdo_layouts_run_within_limits_on_the_wire() {
-    use seam_can_protocol::{MapEntry, PdoLayout, PdoMapping};
-    use seam_controller::config::GroupConfig;
+    use seam_can_protocol::{MapEntry as E, PdoLayout};
     // The first arm's drives: RPDO1 with a torque offset (8 bytes), TPDO1 with the mode
     // display and the position (7 bytes), TPDO2 off: no velocity actual.
-    let layout = PdoLayout {
-        rpdo1: PdoMapping::new(&[
-            MapEntry::CONTROLWORD,
-            MapEntry::TARGET_POSITION,
-            MapEntry::TORQUE_OFFSET,
-        ])
-        .unwrap(),
-        tpdo1: PdoMapping::new(&[
-            MapEntry::STATUSWORD,
-            MapEntry::MODE_DISPLAY,
-            MapEntry::POSITION_ACTUAL,
-        ])
-        .unwrap(),
-        tpdo2: PdoMapping::EMPTY,
-    };
-    let base = RobotConfig::bimanual();
-    let mut c = RobotConfig::new();
-    for b in base.buses() {
-        c.push_bus(*b).unwrap();
-    }
-    for (i, g) in base.groups().iter().enumerate() {
-        let mut ng = GroupConfig::new(g.name, g.component, g.bus);
-        for j in g.joints() {
-            let mut j = *j;
-            if i == 0 {
-                j.pdo = layout;
-            }
-            ng.push(j).unwrap();
-        }
-        c.push_group(ng).unwrap();
+    let layout = PdoLayout::new(
+        &[E::CONTROLWORD, E::TARGET_POSITION, E::TORQUE_OFFSET],
+        &[E::STATUSWORD, E::MODE_DISPLAY, E::POSITION_ACTUAL],
+        &[],
+    )
+    .unwrap();
+    let mut c = RobotConfig::bimanual();
+    for j in c.groups_mut()[0].joints_mut() {
+        j.pdo = layout;
     }
     c.validate().unwrap();
     let mut src = ScriptedChunks::new(&c, 5);
