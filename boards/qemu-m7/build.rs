@@ -1,11 +1,8 @@
 //! Puts memory.x where cortex-m-rt's link.x finds it.
 
-use std::{env, fs, path::PathBuf};
+#[path = "../common/memory_x.rs"]
+mod memory_x;
 
 fn main() {
-    let out = PathBuf::from(env::var_os("OUT_DIR").expect("cargo sets OUT_DIR"));
-    fs::copy("memory.x", out.join("memory.x")).expect("memory.x is next to build.rs");
-    println!("cargo:rustc-link-search={}", out.display());
-    println!("cargo:rerun-if-changed=memory.x");
-    println!("cargo:rerun-if-changed=build.rs");
+    memory_x::place();
 }

@@ -7,12 +7,11 @@
 
 use std::{env, fs, path::PathBuf};
 
+#[path = "../common/memory_x.rs"]
+mod memory_x;
+
 fn main() {
-    let out = PathBuf::from(env::var_os("OUT_DIR").expect("cargo sets OUT_DIR"));
-    fs::copy("memory.x", out.join("memory.x")).expect("memory.x is next to build.rs");
-    println!("cargo:rustc-link-search={}", out.display());
-    println!("cargo:rerun-if-changed=memory.x");
-    println!("cargo:rerun-if-changed=build.rs");
+    let out = memory_x::place();
     println!("cargo:rerun-if-env-changed=SEAM_LINK_KEY_FILE");
 
     let (key, development) = match env::var_os("SEAM_LINK_KEY_FILE") {

@@ -111,55 +111,21 @@ mod tests {
     }
 
     #[test]
-    fn linear_matches_the_worked_example() {
-        // start = 2, end = 6, H = 10 (s = 4).
-        let w = Weights::new(Schedule::Linear, 10, 4, 2);
-        assert!(close(
-            w.as_slice(),
-            &[1.0, 1.0, 0.8, 0.6, 0.4, 0.2, 0.0, 0.0, 0.0, 0.0]
-        ));
-    }
-
-    #[test]
-    fn ones_and_step() {
-        let w = Weights::new(Schedule::Ones, 10, 4, 2);
-        assert!(close(
-            w.as_slice(),
-            &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
-        ));
-        let w = Weights::new(Schedule::Step, 10, 4, 2);
-        assert!(close(
-            w.as_slice(),
-            &[1., 1., 0., 0., 0., 0., 0., 0., 0., 0.]
-        ));
-    }
-
-    #[test]
-    fn exp_is_rtc_decay_of_linear() {
-        let lin = Weights::new(Schedule::Linear, 24, 4, 8);
-        let exp = Weights::new(Schedule::Exp, 24, 4, 8);
-        for i in 0..24 {
-            let c = f64::from(lin.get(i));
-            let want = c * (c.exp() - 1.0) / (core::f64::consts::E - 1.0);
-            assert!((f64::from(exp.get(i)) - want).abs() < 1e-6, "i = {i}");
+    fn the_table_is_the_schedules_formula_in_f32() {
+        // The formula's values are link-protocol's tests; here, the table holds them.
+        for schedule in Schedule::ALL {
+            for d_est in 0..=24 {
+                let w = Weights::new(schedule, 24, 4, d_est);
+                for i in 0..MAX_H {
+                    let want = if i < 24 {
+                        schedule.weight(i, 24, 4, d_est) as f32
+                    } else {
+                        0.0
+                    };
+                    assert_eq!(w.get(i), want, "{schedule:?} d_est {d_est} frame {i}");
+                }
+            }
         }
-        assert_eq!(exp.get(0), 1.0);
-        assert_eq!(exp.get(20), 0.0);
-    }
-
-    #[test]
-    fn start_is_clamped_to_end() {
-        // d_est beyond the overlap: the ramp degenerates to ones over the overlap.
-        let w = Weights::new(Schedule::Linear, 10, 4, 9);
-        assert!(close(
-            w.as_slice(),
-            &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
-        ));
-        let w = Weights::new(Schedule::Step, 10, 4, 9);
-        assert!(close(
-            w.as_slice(),
-            &[1., 1., 1., 1., 1., 1., 0., 0., 0., 0.]
-        ));
     }
 
     #[test]

@@ -187,31 +187,39 @@ mod tests {
     }
 
     #[test]
-    fn linear_matches_the_worked_example() {
-        // start 2, end 6, H 10.
-        let w = all(Schedule::Linear, 10, 4, 2);
-        assert!(
-            close(&w, &[1.0, 1.0, 0.8, 0.6, 0.4, 0.2, 0.0, 0.0, 0.0, 0.0]),
-            "{w:?}"
-        );
+    fn worked_values() {
+        // (schedule, h, s, d_est, weights): the linear ramp of the worked example (start 2,
+        // end 6), the others, and d_est beyond h − s, where the delay region covers the
+        // overlap.
+        let cases: [(Schedule, usize, usize, usize, &[f64]); 5] = [
+            (
+                Schedule::Linear,
+                10,
+                4,
+                2,
+                &[1.0, 1.0, 0.8, 0.6, 0.4, 0.2, 0.0, 0.0, 0.0, 0.0],
+            ),
+            (Schedule::Ones, 6, 2, 1, &[1.0, 1.0, 1.0, 1.0, 0.0, 0.0]),
+            (Schedule::Step, 6, 2, 2, &[1.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
+            (Schedule::Step, 6, 2, 9, &[1.0, 1.0, 1.0, 1.0, 0.0, 0.0]),
+            (Schedule::Linear, 6, 2, 9, &[1.0, 1.0, 1.0, 1.0, 0.0, 0.0]),
+        ];
+        for (schedule, h, sh, d, want) in cases {
+            let w = all(schedule, h, sh, d);
+            assert!(close(&w, want), "{schedule} h {h} s {sh} d_est {d}: {w:?}");
+        }
     }
 
     #[test]
-    fn ones_step_and_exp() {
-        assert!(close(
-            &all(Schedule::Ones, 6, 2, 1),
-            &[1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
-        ));
-        assert!(close(
-            &all(Schedule::Step, 6, 2, 2),
-            &[1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
-        ));
+    fn exp_is_rtc_decay_of_linear() {
         let lin = all(Schedule::Linear, 24, 4, 8);
         let exp = all(Schedule::Exp, 24, 4, 8);
         for (c, w) in lin.iter().zip(&exp) {
             let want = c * (c.exp() - 1.0) / (core::f64::consts::E - 1.0);
             assert!((w - want).abs() < 1e-12);
         }
+        assert_eq!(exp.first(), Some(&1.0));
+        assert_eq!(exp.get(20), Some(&0.0));
     }
 
     #[test]
@@ -228,19 +236,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn start_is_clamped_to_end() {
-        // d_est beyond h − s: the delay region covers the overlap.
-        assert!(close(
-            &all(Schedule::Step, 6, 2, 9),
-            &[1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
-        ));
-        assert!(close(
-            &all(Schedule::Linear, 6, 2, 9),
-            &[1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
-        ));
     }
 
     #[test]

@@ -25,96 +25,50 @@ struct Motor {
     jmax: f64,
 }
 
+/// Motion limits: vmax (rad/s), amax (rad/s²), jmax (rad/s³), seam's first-deployment figures.
+type Motion = (f64, f64, f64);
+/// J1–J4 (DM-J8009, DM-J4340).
+const SHOULDER: Motion = (2.0, 10.0, 100.0);
+/// J5–J7 and the gripper (DM-J4310).
+const WRIST: Motion = (3.0, 15.0, 150.0);
+
+/// A motor of `model` with gains (kp, kd), range (min, max) in rad and motion limits.
+const fn motor(
+    model: MitModel,
+    (kp, kd): (f32, f32),
+    (min, max): (f64, f64),
+    (vmax, amax, jmax): Motion,
+) -> Motor {
+    Motor {
+        model,
+        kp,
+        kd,
+        min,
+        max,
+        vmax,
+        amax,
+        jmax,
+    }
+}
+
 /// J1..J7 of either arm: J1–J2 DM-J8009, J3–J4 DM-J4340, J5–J7 DM-J4310; the limits of
-/// openarm_description's joint_limits.yaml; seam's first-deployment vmax, amax, jmax. The
-/// figures are the file's, to its six decimals (1.570796, not π/2): the host test compares
-/// them exactly.
+/// openarm_description's joint_limits.yaml. The figures are the file's, to its six decimals
+/// (1.570796, not π/2): the host test compares them exactly.
 #[allow(clippy::approx_constant)]
+#[rustfmt::skip]
 const ARM: [Motor; 7] = [
-    Motor {
-        model: MitModel::Dm8009,
-        kp: 70.0,
-        kd: 2.75,
-        min: -1.396263,
-        max: 3.490659,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    },
-    Motor {
-        model: MitModel::Dm8009,
-        kp: 70.0,
-        kd: 2.5,
-        min: -1.745329,
-        max: 1.745329,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    },
-    Motor {
-        model: MitModel::Dm4340,
-        kp: 70.0,
-        kd: 2.0,
-        min: -1.570796,
-        max: 1.570796,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    },
-    Motor {
-        model: MitModel::Dm4340,
-        kp: 60.0,
-        kd: 2.0,
-        min: 0.0,
-        max: 2.443461,
-        vmax: 2.0,
-        amax: 10.0,
-        jmax: 100.0,
-    },
-    Motor {
-        model: MitModel::Dm4310,
-        kp: 10.0,
-        kd: 0.7,
-        min: -1.570796,
-        max: 1.570796,
-        vmax: 3.0,
-        amax: 15.0,
-        jmax: 150.0,
-    },
-    Motor {
-        model: MitModel::Dm4310,
-        kp: 10.0,
-        kd: 0.6,
-        min: -0.785398,
-        max: 0.785398,
-        vmax: 3.0,
-        amax: 15.0,
-        jmax: 150.0,
-    },
-    Motor {
-        model: MitModel::Dm4310,
-        kp: 10.0,
-        kd: 0.5,
-        min: -1.570796,
-        max: 1.570796,
-        vmax: 3.0,
-        amax: 15.0,
-        jmax: 150.0,
-    },
+    motor(MitModel::Dm8009, (70.0, 2.75), (-1.396263, 3.490659), SHOULDER),
+    motor(MitModel::Dm8009, (70.0, 2.5), (-1.745329, 1.745329), SHOULDER),
+    motor(MitModel::Dm4340, (70.0, 2.0), (-1.570796, 1.570796), SHOULDER),
+    motor(MitModel::Dm4340, (60.0, 2.0), (0.0, 2.443461), SHOULDER),
+    motor(MitModel::Dm4310, (10.0, 0.7), (-1.570796, 1.570796), WRIST),
+    motor(MitModel::Dm4310, (10.0, 0.6), (-0.785398, 0.785398), WRIST),
+    motor(MitModel::Dm4310, (10.0, 0.5), (-1.570796, 1.570796), WRIST),
 ];
 
 /// The gripper: a DM-J4310 from 0 rad (closed, its zero) to −1.0472 rad (open).
 #[allow(clippy::approx_constant)] // −1.0472, the file's figure, not −π/3
-const GRIPPER: Motor = Motor {
-    model: MitModel::Dm4310,
-    kp: 5.0,
-    kd: 0.1,
-    min: -1.0472,
-    max: 0.0,
-    vmax: 3.0,
-    amax: 15.0,
-    jmax: 150.0,
-};
+const GRIPPER: Motor = motor(MitModel::Dm4310, (5.0, 0.1), (-1.0472, 0.0), WRIST);
 
 /// Command id of the gripper; J1..J7 are 0x01..0x07.
 const GRIPPER_ID: u8 = 0x08;

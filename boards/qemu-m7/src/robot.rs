@@ -8,7 +8,7 @@
 //! they get a custom range (p ±128, v ±256). Each motor replies on its command id + 0x10.
 
 use seam_can_protocol::{MitModel, MitRanges};
-use seam_controller::config::{DriveKind, GroupConfig, JointConfig, MitJoint, RobotConfig, Unit};
+use seam_controller::config::{DriveKind, MitJoint, RobotConfig, Unit};
 
 /// Model, kp and kd of the motor of joint `i` (0-based) of group `group`.
 fn motor(group: &str, unit: Unit, i: usize) -> (MitModel, f32, f32) {
@@ -35,38 +35,19 @@ fn motor(group: &str, unit: Unit, i: usize) -> (MitModel, f32, f32) {
 
 /// The default robot with MIT motors everywhere.
 pub fn robot() -> RobotConfig {
-    let base = RobotConfig::bimanual();
-    let mut r = RobotConfig::new();
-    r.servo_hz = base.servo_hz;
-    r.frame_hz = base.frame_hz;
-    r.h = base.h;
-    r.s = base.s;
-    r.d_est = base.d_est;
-    r.delay_mode = base.delay_mode;
-    r.max_bus_load = base.max_bus_load;
-    r.upstream_timeout_ms = base.upstream_timeout_ms;
-    r.max_chunk_age_ms = base.max_chunk_age_ms;
-    r.future_tolerance_ms = base.future_tolerance_ms;
-    r.reply_timeout_ms = base.reply_timeout_ms;
-    for bus in base.buses() {
-        let _ = r.push_bus(*bus);
-    }
-    for g in base.groups() {
-        let mut group = GroupConfig::new(g.name, g.component, g.bus);
-        for (i, j) in g.joints().iter().enumerate() {
-            let (model, kp, kd) = motor(g.name.as_str(), j.unit, i);
-            let _ = group.push(JointConfig {
-                drive: DriveKind::Mit(MitJoint {
-                    model,
-                    reply_id: u16::from(j.node) + 0x10,
-                    kp,
-                    kd,
-                    torque: 0.0,
-                }),
-                ..*j
+    let mut r = RobotConfig::bimanual();
+    for g in r.groups_mut() {
+        let name = g.name;
+        for (i, j) in g.joints_mut().iter_mut().enumerate() {
+            let (model, kp, kd) = motor(name.as_str(), j.unit, i);
+            j.drive = DriveKind::Mit(MitJoint {
+                model,
+                reply_id: u16::from(j.node) + 0x10,
+                kp,
+                kd,
+                torque: 0.0,
             });
         }
-        let _ = r.push_group(group);
     }
     r
 }
