@@ -617,31 +617,28 @@ def check(frames, cfg, db, mapping, min_moving=None, min_travel=0.01, max_gaps=0
                 f"{len(runs[i])} run(s), gaps {gaps[i]}, travel {travel:.4f} {d['unit']} (actual {act:.4f}), "
                 f"m=1 v/a/j {s1.ratio[0]:.3f}/{s1.ratio[1]:.3f}/{s1.ratio[2]:.3f}, "
                 f"beyond quantisation v/a/j {ex[0]:.3f}/{ex[1]:.3f}/{ex[2]:.3f}, violations {viol}")
+        # The same checks for both kinds of actuator, each in its own words.
         if mit:
-            if rpdo_total[i] == 0:
-                failures.append(f"{d['name']}: no MIT command (0x{d['node']:03X}) on {d['bus']}")
-            elif rpdo_enabled[i] == 0:
-                failures.append(f"{d['name']}: no MIT command after an enabled reply")
-            if not op_enabled[i]:
-                failures.append(f"{d['name']}: its motor never replied enabled (0x{d['reply_id']:03X})")
+            said = (f"no MIT command (0x{d['node']:03X}) on {d['bus']}",
+                    "no MIT command after an enabled reply",
+                    f"its motor never replied enabled (0x{d['reply_id']:03X})",
+                    f"{gaps[i]} cycles without a frame to it (allowed {max_gaps})",
+                    f"{viol} limit violations ({pos_bad[i]} position, {vel_bad[i]} velocity field)")
             if wrong_motor[i]:
                 failures.append(f"{d['name']}: {wrong_motor[i]} replies whose MotorId is not the command id's")
-            if gaps[i] + dup[i] > max_gaps:
-                failures.append(f"{d['name']}: {gaps[i]} cycles without a frame to it (allowed {max_gaps})")
-            if viol:
-                failures.append(f"{d['name']}: {viol} limit violations ({pos_bad[i]} position, "
-                                f"{vel_bad[i]} velocity field)")
         else:
-            if rpdo_total[i] == 0:
-                failures.append(f"{d['name']}: no RPDO1 (0x{RPDO1_BASE + d['node']:03X}) on {d['bus']}")
-            elif rpdo_enabled[i] == 0:
-                failures.append(f"{d['name']}: no RPDO1 with controlword enable operation")
-            if not op_enabled[i]:
-                failures.append(f"{d['name']}: its drive never reported operation enabled (TPDO1)")
-            if gaps[i] + dup[i] > max_gaps:
-                failures.append(f"{d['name']}: {gaps[i]} cycles without its RPDO1 and {dup[i]} with two (allowed {max_gaps})")
-            if viol:
-                failures.append(f"{d['name']}: {viol} limit violations ({pos_bad[i]} position)")
+            said = (f"no RPDO1 (0x{RPDO1_BASE + d['node']:03X}) on {d['bus']}",
+                    "no RPDO1 with controlword enable operation",
+                    "its drive never reported operation enabled (TPDO1)",
+                    f"{gaps[i]} cycles without its RPDO1 and {dup[i]} with two (allowed {max_gaps})",
+                    f"{viol} limit violations ({pos_bad[i]} position)")
+        no_command, never_enabled_command, never_enabled, too_many_gaps, violated = said
+        failed = [(rpdo_total[i] == 0, no_command),
+                  (rpdo_total[i] != 0 and rpdo_enabled[i] == 0, never_enabled_command),
+                  (not op_enabled[i], never_enabled),
+                  (gaps[i] + dup[i] > max_gaps, too_many_gaps),
+                  (bool(viol), violated)]
+        failures += [f"{d['name']}: {text}" for bad, text in failed if bad]
     want = n if min_moving is None else min_moving
     if moving < want:
         failures.append(f"only {moving} of {n} DoFs moved by {min_travel:.1%} of their range (need {want})")

@@ -114,6 +114,17 @@ def check_log(lines, ms, iface):
     return fail, figs, per_id, after_last_command
 
 
+def found(ms, lookup, fail, missing):
+    """(name, command id, entry) of each motor of `ms` that `lookup(name, id)` finds; for
+    each it does not, the failure `missing(name, id)`."""
+    for name, c, _ in ms:
+        d = lookup(name, c)
+        if d is None:
+            fail.append(missing(name, c))
+        else:
+            yield name, c, d
+
+
 def check(status, run, drives, policy, limits, cfg, log_lines):
     """Returns (failures, lines of figures)."""
     fail, figs = [], []
@@ -146,11 +157,8 @@ def check(status, run, drives, policy, limits, cfg, log_lines):
     figs += g
     if run is not None:
         reports = {d.get("node"): d for d in run.get("drives", [])}
-        for name, c, _ in ms:
-            d = reports.get(c)
-            if d is None:
-                fail.append(f"seam run reported no motor 0x{c:02X} ({name})")
-                continue
+        for name, c, d in found(ms, lambda name, c: reports.get(c), fail,
+                                lambda name, c: f"seam run reported no motor 0x{c:02X} ({name})"):
             if d.get("joint") != name:
                 fail.append(f"seam run's motor 0x{c:02X} is {d.get('joint')!r}, not {name!r}")
             if d.get("stage") != "enabled":
@@ -201,11 +209,8 @@ def check(status, run, drives, policy, limits, cfg, log_lines):
                     fail.append(f"seam drives sent {b.get('sent')} frames, the bus log holds {replies} replies")
     if limits is not None:
         ld = {d.get("name"): d for d in limits.get("dofs", [])}
-        for name, c, _ in ms:
-            d = ld.get(name)
-            if d is None:
-                fail.append(f"tools/can_limits.py has no figures for {name}")
-                continue
+        for name, c, d in found(ms, lambda name, c: ld.get(name), fail,
+                                lambda name, c: f"tools/can_limits.py has no figures for {name}"):
             if not d.get("op_enabled"):
                 fail.append(f"{name} never replied enabled (tools/can_limits.py)")
             if not d.get("moved"):
