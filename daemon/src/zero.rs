@@ -187,7 +187,13 @@ pub fn main(args: Args) -> Result<(), String> {
     crate::CanSpec::SocketCan(names.clone()).check(&config)?;
     let targets = joints(&config, &args.joint)?;
     let timeout = Duration::from_millis(i64::try_from(args.timeout_ms).unwrap_or(i64::MAX));
-    run(&config, &names, &targets, timeout)
+    #[cfg(feature = "socketcan")]
+    return run(&config, &names, &targets, timeout);
+    #[cfg(not(feature = "socketcan"))]
+    {
+        let _ = (targets, timeout);
+        Err(crate::NO_SOCKETCAN.to_string())
+    }
 }
 
 #[cfg(feature = "socketcan")]
@@ -209,16 +215,6 @@ fn run(
         );
     }
     Ok(())
-}
-
-#[cfg(not(feature = "socketcan"))]
-fn run(
-    _: &RobotConfig,
-    _: &[String],
-    _: &[(usize, &JointConfig)],
-    _: Duration,
-) -> Result<(), String> {
-    Err(crate::NO_SOCKETCAN.to_string())
 }
 
 #[cfg(test)]

@@ -69,32 +69,26 @@ pub struct RobotFile {
 fn default_delay_mode() -> String {
     delay_mode_name(RobotConfig::new().delay_mode).into()
 }
-fn default_load() -> f64 {
-    RobotConfig::new().max_bus_load
+
+/// `fn name() -> T` for each `name: T = field`: `RobotConfig::new()`'s value of `field`.
+macro_rules! defaults_of_robot_config_new {
+    ($($name:ident: $t:ty = $field:ident;)*) => {
+        $(fn $name() -> $t {
+            RobotConfig::new().$field
+        })*
+    };
 }
-fn default_upstream_timeout() -> u32 {
-    RobotConfig::new().upstream_timeout_ms
-}
-fn default_heartbeat_timeout() -> u32 {
-    RobotConfig::new().heartbeat_timeout_ms
-}
-fn default_drive_heartbeat() -> u32 {
-    RobotConfig::new().drive_heartbeat_ms
-}
-fn default_master_node() -> u8 {
-    RobotConfig::new().master_node
-}
-fn default_master_heartbeat() -> u32 {
-    RobotConfig::new().master_heartbeat_ms
-}
-fn default_max_age() -> u32 {
-    RobotConfig::new().max_chunk_age_ms
-}
-fn default_future_tolerance() -> u32 {
-    RobotConfig::new().future_tolerance_ms
-}
-fn default_reply_timeout() -> u32 {
-    RobotConfig::new().reply_timeout_ms
+
+defaults_of_robot_config_new! {
+    default_load: f64 = max_bus_load;
+    default_upstream_timeout: u32 = upstream_timeout_ms;
+    default_heartbeat_timeout: u32 = heartbeat_timeout_ms;
+    default_drive_heartbeat: u32 = drive_heartbeat_ms;
+    default_master_node: u8 = master_node;
+    default_master_heartbeat: u32 = master_heartbeat_ms;
+    default_max_age: u32 = max_chunk_age_ms;
+    default_future_tolerance: u32 = future_tolerance_ms;
+    default_reply_timeout: u32 = reply_timeout_ms;
 }
 
 const fn delay_mode_name(m: DelayMode) -> &'static str {
