@@ -105,15 +105,7 @@ impl Chunk {
         }
         let n = h - 2; // interior unknowns M_1..M_{h-2}
         for d in 0..dof {
-            let y = |i: usize| -> f64 {
-                f64::from(
-                    self.frames
-                        .get(i)
-                        .and_then(|r| r.get(d))
-                        .copied()
-                        .unwrap_or(0.0),
-                )
-            };
+            let y = |i: usize| cell(&self.frames, i, d);
             // Forward sweep over the interior: diagonal 4, off-diagonals 1.
             let mut c = [0.0f64; MAX_H];
             let mut r = [0.0f64; MAX_H];
@@ -165,14 +157,11 @@ impl Chunk {
         };
         let i = (x as usize).min(self.h.saturating_sub(2));
         let t = x - i as f64;
-        let get = |a: &[[f32; MAX_DOF]; MAX_H], i: usize| -> f64 {
-            f64::from(a.get(i).and_then(|r| r.get(d)).copied().unwrap_or(0.0))
-        };
-        let (y0, y1) = (get(&self.frames, i), get(&self.frames, i + 1));
+        let (y0, y1) = (cell(&self.frames, i, d), cell(&self.frames, i + 1, d));
         if self.h == 1 {
             return y0;
         }
-        let (m0, m1) = (get(&self.curv, i), get(&self.curv, i + 1));
+        let (m0, m1) = (cell(&self.curv, i, d), cell(&self.curv, i + 1, d));
         let u = 1.0 - t;
         m0 * u * u * u / 6.0 + m1 * t * t * t / 6.0 + (y0 - m0 / 6.0) * u + (y1 - m1 / 6.0) * t
     }
@@ -188,11 +177,8 @@ impl Chunk {
         }
         let i = (x as usize).min(self.h.saturating_sub(2));
         let t = x - i as f64;
-        let get = |a: &[[f32; MAX_DOF]; MAX_H], i: usize| -> f64 {
-            f64::from(a.get(i).and_then(|r| r.get(d)).copied().unwrap_or(0.0))
-        };
-        let (y0, y1) = (get(&self.frames, i), get(&self.frames, i + 1));
-        let (m0, m1) = (get(&self.curv, i), get(&self.curv, i + 1));
+        let (y0, y1) = (cell(&self.frames, i, d), cell(&self.frames, i + 1, d));
+        let (m0, m1) = (cell(&self.curv, i, d), cell(&self.curv, i + 1, d));
         let u = 1.0 - t;
         let p =
             m0 * u * u * u / 6.0 + m1 * t * t * t / 6.0 + (y0 - m0 / 6.0) * u + (y1 - m1 / 6.0) * t;
@@ -213,15 +199,7 @@ impl Chunk {
         if self.h < 2 || x0.is_nan() || x1.is_nan() || x0 > x1 {
             return (0.0, 0.0, 0.0);
         }
-        let curv = |i: usize| -> f64 {
-            f64::from(
-                self.curv
-                    .get(i)
-                    .and_then(|r| r.get(d))
-                    .copied()
-                    .unwrap_or(0.0),
-            )
-        };
+        let curv = |i: usize| cell(&self.curv, i, d);
         let (mut v, mut a, mut j) = (0.0f64, 0.0f64, 0.0f64);
         let mut peak = |x: f64| {
             let (_, dv, da) = self.sample_derivatives(d, x);
@@ -330,6 +308,11 @@ impl<const SLOTS: usize> ChunkRing<SLOTS> {
     pub fn clear(&mut self) {
         self.active = None;
     }
+}
+
+/// `table[i][d]` widened to f64, or 0 outside the table.
+fn cell(table: &[[f32; MAX_DOF]; MAX_H], i: usize, d: usize) -> f64 {
+    f64::from(table.get(i).and_then(|r| r.get(d)).copied().unwrap_or(0.0))
 }
 
 #[cfg(test)]

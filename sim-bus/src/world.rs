@@ -887,8 +887,7 @@ mod tests {
 
     #[test]
     fn lowest_id_wins_but_never_preempts() {
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("can0", 1_000_000);
+        let (mut w, bus) = one_bus(0, false, FaultConfig::NONE);
         let p = w.port(bus);
         let r = w.port(bus);
         p.send(f(0x300, &[])).unwrap();
@@ -902,19 +901,15 @@ mod tests {
     }
 
     fn faulty_run(seed: u64) -> (String, BusStats) {
-        let mut w = SimWorld::new(seed);
+        let faults = FaultConfig {
+            drop_probability: 0.05,
+            corrupt_probability: 0.05,
+            delay_probability: 0.2,
+            max_extra_delay: Duration::from_micros(300),
+            ..FaultConfig::NONE
+        };
+        let (mut w, bus) = one_bus(seed, false, faults);
         w.enable_log();
-        let bus = w.add_bus("arm", 1_000_000);
-        w.set_faults(
-            bus,
-            FaultConfig {
-                drop_probability: 0.05,
-                corrupt_probability: 0.05,
-                delay_probability: 0.2,
-                max_extra_delay: Duration::from_micros(300),
-                ..FaultConfig::NONE
-            },
-        );
         for n in 1..=4u16 {
             w.attach(bus, Recorder::replying(0x180 + n, 6));
         }
@@ -947,8 +942,8 @@ mod tests {
     }
 
     /// A world of `seed` with one bus `can0` at 1 Mbit/s (`fd_bus`: CAN FD, its data phase
-    /// at 5 Mbit/s) and the faults `faults` on it.
-    fn faulty_bus(seed: u64, fd_bus: bool, faults: FaultConfig) -> (SimWorld, BusId) {
+    /// at 5 Mbit/s) and the faults `faults` on it ([`FaultConfig::NONE`]: a clean bus).
+    fn one_bus(seed: u64, fd_bus: bool, faults: FaultConfig) -> (SimWorld, BusId) {
         let mut w = SimWorld::new(seed);
         let bus = if fd_bus {
             w.add_fd_bus("can0", 1_000_000, 5_000_000)
@@ -961,7 +956,7 @@ mod tests {
 
     #[test]
     fn corruption_is_retransmitted_then_given_up() {
-        let (mut w, bus) = faulty_bus(
+        let (mut w, bus) = one_bus(
             3,
             false,
             FaultConfig {
@@ -983,7 +978,7 @@ mod tests {
     /// Sends `sent` through a bus that delivers every frame with one bit flipped, and
     /// returns what arrived and how many data bits differ.
     fn through_a_flipping_bus(fd_bus: bool, sent: CanFrame) -> (CanFrame, u32) {
-        let (mut w, bus) = faulty_bus(
+        let (mut w, bus) = one_bus(
             3,
             fd_bus,
             FaultConfig {
@@ -1016,8 +1011,7 @@ mod tests {
 
     #[test]
     fn bus_off_port_neither_sends_nor_receives() {
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("can0", 1_000_000);
+        let (mut w, bus) = one_bus(0, false, FaultConfig::NONE);
         let p = w.port(bus);
         let other = w.port(bus);
         w.bus_off_port(&p, us(1_000), us(2_000));
@@ -1035,8 +1029,7 @@ mod tests {
 
     #[test]
     fn bus_off_node_frames_are_discarded() {
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("can0", 1_000_000);
+        let (mut w, bus) = one_bus(0, false, FaultConfig::NONE);
         let n = w.attach(bus, Recorder::replying(0x181, 2));
         w.bus_off_node(n, us(0), us(1_000));
         let m = w.port(bus);
@@ -1050,8 +1043,7 @@ mod tests {
 
     #[test]
     fn babbler_starves_higher_ids() {
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("can0", 1_000_000);
+        let (mut w, bus) = one_bus(0, false, FaultConfig::NONE);
         w.add_babbler(bus, f(0x001, &[0xFF; 8]), us(1_000), us(11_000));
         let p = w.port(bus);
         let r = w.port(bus);
@@ -1070,7 +1062,7 @@ mod tests {
 
     #[test]
     fn corrupted_babbler_stops_with_its_window() {
-        let (mut w, bus) = faulty_bus(
+        let (mut w, bus) = one_bus(
             5,
             false,
             FaultConfig {
@@ -1093,8 +1085,7 @@ mod tests {
     fn port_as_embedded_can_bus() {
         use embedded_can::nb::Can;
         fn assert_bus<B: seam_hal::CanBus>(_: &B) {}
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("can0", 1_000_000);
+        let (mut w, bus) = one_bus(0, false, FaultConfig::NONE);
         let mut a = w.port(bus).into_can();
         let mut b = w.port(bus).into_can();
         assert_bus(&a);
@@ -1119,8 +1110,7 @@ mod tests {
 
     #[test]
     fn exact_timing_is_shorter() {
-        let mut w = SimWorld::new(0);
-        let bus = w.add_bus("can0", 1_000_000);
+        let (mut w, bus) = one_bus(0, false, FaultConfig::NONE);
         w.set_bit_timing(bus, BitTiming::Exact);
         let p = w.port(bus);
         let r = w.port(bus);
@@ -1187,7 +1177,7 @@ mod tests {
 
     #[test]
     fn fd_error_frames_are_nominal() {
-        let (mut w, bus) = faulty_bus(
+        let (mut w, bus) = one_bus(
             3,
             true,
             FaultConfig {
