@@ -21,9 +21,21 @@ fn cfg() -> RobotConfig {
 }
 
 fn scripted(method: Method, seconds: f64, seed: u64) -> SimReport {
-    let c = cfg();
-    let mut src = ScriptedChunks::new(&c, seed);
-    run(&c, &SimOptions::new(method, seconds, seed), &mut src).report
+    scripted_with(&cfg(), method, seconds, seed, |_| {})
+}
+
+/// A run of `method` on `c` for `seconds` with the scripted source, both of `seed`, and
+/// the options `edit` sets.
+fn scripted_with(
+    c: &RobotConfig,
+    method: Method,
+    seconds: f64,
+    seed: u64,
+    edit: impl FnOnce(&mut SimOptions),
+) -> SimReport {
+    let mut o = SimOptions::new(method, seconds, seed);
+    edit(&mut o);
+    run(c, &o, &mut ScriptedChunks::new(c, seed)).report
 }
 
 fn assert_within_limits(r: &SimReport) {
@@ -159,42 +171,31 @@ fn ends_at_rest_in(r: &SimReport, state: &str) {
 }
 
 #[test]
-fn underrun_stops_and_holds_within_limits() {
-    let c = cfg();
-    let mut src = Silent {
-        inner: ScriptedChunks::new(&c, 5),
-        until_us: 4_000_000,
-    };
-    let r = run(&c, &SimOptions::new(Method::Async, 9.0, 5), &mut src).report;
-    assert_eq!(r.counters.underruns, 1, "{r:#?}");
-    ends_at_rest_in(&r, "holding (Underrun)");
-}
-
-#[test]
-fn silent_source_is_an_underrun_not_a_timeout() {
-    // The policy host keeps syncing its clock, so the link stays alive: the plan runs out.
-    let c = quick_timeout_robot();
-    let mut src = Silent {
-        inner: ScriptedChunks::new(&c, 6),
-        until_us: 4_000_000,
-    };
-    let r = run(&c, &SimOptions::new(Method::AsyncBlend, 9.0, 6), &mut src).report;
-    assert_eq!(
-        (r.counters.underruns, r.counters.timeouts),
-        (1, 0),
-        "{r:#?}"
-    );
-    ends_at_rest(&r);
+fn a_silent_source_is_an_underrun_not_a_timeout() {
+    // The source answers nothing from 4 s on. The policy host keeps syncing its clock, so
+    // the link stays alive, even under a short upstream timeout: the plan runs out.
+    for (c, method, seed) in [
+        (cfg(), Method::Async, 5),
+        (quick_timeout_robot(), Method::AsyncBlend, 6),
+    ] {
+        let mut src = Silent {
+            inner: ScriptedChunks::new(&c, seed),
+            until_us: 4_000_000,
+        };
+        let r = run(&c, &SimOptions::new(method, 9.0, seed), &mut src).report;
+        let counts = (r.counters.underruns, r.counters.timeouts);
+        assert_eq!(counts, (1, 0), "{method}: {r:#?}");
+        ends_at_rest_in(&r, "holding (Underrun)");
+    }
 }
 
 #[test]
 fn upstream_timeout_stops_within_limits() {
     // The link goes down at 3 s (the policy host falls silent) and stays down.
     let c = quick_timeout_robot();
-    let mut src = ScriptedChunks::new(&c, 6);
-    let mut o = SimOptions::new(Method::AsyncBlend, 9.0, 6);
-    o.link_down = Some((3.0, 100.0));
-    let r = run(&c, &o, &mut src).report;
+    let r = scripted_with(&c, Method::AsyncBlend, 9.0, 6, |o| {
+        o.link_down = Some((3.0, 100.0))
+    });
     assert_eq!(r.counters.timeouts, 1, "{r:#?}");
     ends_at_rest_in(&r, "holding (UpstreamTimeout)");
 }
@@ -206,13 +207,7 @@ fn a_link_back_after_the_session_timeout_opens_a_new_session_and_runs_again() {
     let c = quick_timeout_robot();
     let mut o = SimOptions::new(Method::AsyncBlend, 14.0, 6);
     o.link_down = Some((3.0, 7.0));
-    let before = run(
-        &c,
-        &SimOptions::new(Method::AsyncBlend, 3.0, 6),
-        &mut ScriptedChunks::new(&c, 6),
-    )
-    .report
-    .chunks_executed;
+    let before = scripted_with(&c, Method::AsyncBlend, 3.0, 6, |_| {}).chunks_executed;
     let r = run(&c, &o, &mut ScriptedChunks::new(&c, 6)).report;
     assert_eq!(r.counters.timeouts, 1, "{r:#?}");
     assert_eq!(r.link.sessions, 2, "{:#?}", r.link);
@@ -233,11 +228,9 @@ fn drive_fault_stops_all_groups_and_latches() {
         InjectedFault::EncoderLoss,
         InjectedFault::Silent,
     ] {
-        let c = cfg();
-        let mut src = ScriptedChunks::new(&c, 9);
-        let mut o = SimOptions::new(Method::Infer, 7.0, 9);
-        o.drive_fault = Some((4.0, 3, fault));
-        let r = run(&c, &o, &mut src).report;
+        let r = scripted_with(&cfg(), Method::Infer, 7.0, 9, |o| {
+            o.drive_fault = Some((4.0, 3, fault));
+        });
         assert_eq!(r.counters.faults, 1, "{fault:?}: {r:#?}");
         ends_at_rest_in(&r, "fault (dof 3");
     }
@@ -245,11 +238,9 @@ fn drive_fault_stops_all_groups_and_latches() {
 
 #[test]
 fn estop_stops_immediately_within_limits() {
-    let c = cfg();
-    let mut src = ScriptedChunks::new(&c, 11);
-    let mut o = SimOptions::new(Method::Async, 7.0, 11);
-    o.estop = Some((4.0, 4.5));
-    let r = run(&c, &o, &mut src).report;
+    let r = scripted_with(&cfg(), Method::Async, 7.0, 11, |o| {
+        o.estop = Some((4.0, 4.5))
+    });
     assert_eq!(r.counters.estops, 1, "{r:#?}");
     ends_at_rest_in(&r, "fault (e-stop)");
 }
@@ -336,15 +327,13 @@ fn reference_policy_runs_within_limits_over_the_link() {
 
 #[test]
 fn lossy_link_loses_chunks_not_limits() {
-    let c = cfg();
-    let mut src = ScriptedChunks::new(&c, 13);
-    let mut o = SimOptions::new(Method::AsyncBlend, 12.0, 13);
-    o.net = NetConfig {
-        loss: 0.08,
-        jitter_mean_us: 15_000,
-        ..NetConfig::default()
-    };
-    let r = run(&c, &o, &mut src).report;
+    let r = scripted_with(&cfg(), Method::AsyncBlend, 12.0, 13, |o| {
+        o.net = NetConfig {
+            loss: 0.08,
+            jitter_mean_us: 15_000,
+            ..NetConfig::default()
+        };
+    });
     assert_within_limits(&r);
     let l = &r.link;
     assert!(l.network.lost > 10, "{l:#?}");
