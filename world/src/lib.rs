@@ -19,3 +19,4 @@ pub mod pairs;
 pub mod record;
 pub mod sim;
 pub mod source;
+pub mod table;

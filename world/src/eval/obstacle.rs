@@ -12,10 +12,10 @@
 use super::stats::{bootstrap_mean, paired_difference, seed_of, Estimate};
 use super::summary::interval;
 use super::trial::Trial;
+use crate::table::{Col, Table};
 use seam_controller::Method;
 use seam_policy::TaskWorld;
 use serde::Serialize;
-use std::fmt::Write;
 
 /// Distance from the counterfactual hand position that counts as a reaction, m.
 pub const REACTION_TOL_M: f64 = 0.01;
@@ -211,36 +211,32 @@ pub fn rows(trials: &[Trial], frame_s: f64) -> Vec<Row> {
 /// The table of [`rows`].
 #[must_use]
 pub fn table(rows: &[Row]) -> String {
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        "{:<16} {:>22} {:>24} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
-        "method",
-        "reaction_s [95% CI]",
-        "vs off, paired [95% CI]",
-        "reacted",
-        "collided",
-        "score [95% CI]",
-        "done",
-        "diverged",
-        "delay_s",
-        "viol"
-    );
+    const COLUMNS: &[Col] = &[
+        Col::Left("method", 16),
+        Col::Right("reaction_s [95% CI]", 22),
+        Col::Right("vs off, paired [95% CI]", 24),
+        Col::Right("reacted", 7),
+        Col::Right("collided", 9),
+        Col::Right("score [95% CI]", 19),
+        Col::Right("done", 5),
+        Col::Right("diverged", 8),
+        Col::Right("delay_s", 7),
+        Col::Right("viol", 4),
+    ];
+    let mut t = Table::new(COLUMNS);
     for r in rows {
-        let _ = writeln!(
-            s,
-            "{:<16} {:>22} {:>24} {:>7} {:>9} {:>19} {:>5} {:>8} {:>7} {:>4}",
-            r.method,
-            interval(r.reaction_s.as_ref(), 3),
-            interval(r.reaction_change_s.as_ref(), 3),
-            format!("{}/{}", r.reacted, r.changed),
-            format!("{}/{}", r.collisions, r.trials),
-            interval(r.score.as_ref(), 3),
-            format!("{}/{}", r.completed, r.trials),
-            r.chunks_diverged,
-            r.delay_s.map_or("-".into(), |d| format!("{d:.2}")),
-            r.violations,
-        );
+        t.row(&[
+            &r.method,
+            &interval(r.reaction_s.as_ref(), 3),
+            &interval(r.reaction_change_s.as_ref(), 3),
+            &format!("{}/{}", r.reacted, r.changed),
+            &format!("{}/{}", r.collisions, r.trials),
+            &interval(r.score.as_ref(), 3),
+            &format!("{}/{}", r.completed, r.trials),
+            &r.chunks_diverged,
+            &r.delay_s.map_or("-".into(), |d| format!("{d:.2}")),
+            &r.violations,
+        ]);
     }
-    s
+    t.finish()
 }

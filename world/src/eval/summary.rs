@@ -2,6 +2,7 @@
 
 use super::stats::{bootstrap_mean, paired_difference, seed_of, Estimate};
 use super::trial::Trial;
+use crate::table::{Col, Table};
 use serde::Serialize;
 use std::fmt::Write;
 
@@ -299,50 +300,45 @@ pub(crate) fn interval(e: Option<&Estimate>, d: usize) -> String {
 /// the commands / decoded CAN targets.
 #[must_use]
 pub fn table(summaries: &[Summary]) -> String {
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        "{:<10} {:<12} {:>19} {:>5} {:>19} {:>4} {:>19} {:>19} {:>4} {:>9}",
-        "task",
-        "method",
-        "score [95% CI]",
-        "done",
-        "time_s [95% CI]",
-        "fail",
-        "jerk_arm [95% CI]",
-        "ee_jerk [95% CI]",
-        "out",
-        "viol c/can"
-    );
-    by_task(&mut s, summaries, |s, r| {
-        let _ = writeln!(
-            s,
-            "{:<10} {:<12} {:>19} {:>5} {:>19} {:>4} {:>19} {:>19} {:>4} {:>9}",
-            r.task,
-            r.method,
-            interval(Some(&r.score), 3),
-            format!("{}/{}", r.completed, r.trials),
-            interval(r.completion_s.as_ref(), 2),
-            r.failures,
-            interval(Some(&r.jerk_arm), 1),
-            interval(Some(&r.ee_jerk), 2),
-            r.workspace_exit_trials,
-            format!("{}/{}", r.violations_command, r.violations_can),
-        );
-    });
-    s
+    const COLUMNS: &[Col] = &[
+        Col::Left("task", 10),
+        Col::Left("method", 12),
+        Col::Right("score [95% CI]", 19),
+        Col::Right("done", 5),
+        Col::Right("time_s [95% CI]", 19),
+        Col::Right("fail", 4),
+        Col::Right("jerk_arm [95% CI]", 19),
+        Col::Right("ee_jerk [95% CI]", 19),
+        Col::Right("out", 4),
+        Col::Right("viol c/can", 9),
+    ];
+    by_task(Table::new(COLUMNS), summaries, |t, r| {
+        t.row(&[
+            &r.task,
+            &r.method,
+            &interval(Some(&r.score), 3),
+            &format!("{}/{}", r.completed, r.trials),
+            &interval(r.completion_s.as_ref(), 2),
+            &r.failures,
+            &interval(Some(&r.jerk_arm), 1),
+            &interval(Some(&r.ee_jerk), 2),
+            &r.workspace_exit_trials,
+            &format!("{}/{}", r.violations_command, r.violations_can),
+        ]);
+    })
 }
 
 /// Writes one row per summary with `row`, a blank line between tasks.
-fn by_task(s: &mut String, summaries: &[Summary], row: impl Fn(&mut String, &Summary)) {
+fn by_task(mut t: Table, summaries: &[Summary], row: impl Fn(&mut Table, &Summary)) -> String {
     let mut last = "";
     for r in summaries {
         if !last.is_empty() && last != r.task {
-            s.push('\n');
+            t.gap();
         }
         last = &r.task;
-        row(s, r);
+        row(&mut t, r);
     }
+    t.finish()
 }
 
 /// The tracking table: one row per (task, method): mean and largest seam jump, the largest
@@ -351,38 +347,33 @@ fn by_task(s: &mut String, summaries: &[Summary], row: impl Fn(&mut String, &Sum
 /// reference's own peak |v|/vmax and |a|/amax.
 #[must_use]
 pub fn tracking_table(summaries: &[Summary]) -> String {
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        "{:<10} {:<12} {:>9} {:>8} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6}",
-        "task",
-        "method",
-        "seam_mean",
-        "seam_max",
-        "rejoin",
-        "trk_max",
-        "trk_ovr",
-        "fol_max",
-        "ref_v",
-        "ref_a"
-    );
-    by_task(&mut s, summaries, |s, r| {
-        let _ = writeln!(
-            s,
-            "{:<10} {:<12} {:>9.4} {:>8.4} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>6.2} {:>6.2}",
-            r.task,
-            r.method,
-            r.seam_jump_mean,
-            r.seam_jump_max,
-            r.rejoin_peak_max,
-            r.tracking_max,
-            r.tracking_excess,
-            r.follower_max,
-            r.reference_v_ratio,
-            r.reference_a_ratio,
-        );
-    });
-    s
+    const COLUMNS: &[Col] = &[
+        Col::Left("task", 10),
+        Col::Left("method", 12),
+        Col::Right("seam_mean", 9),
+        Col::Right("seam_max", 8),
+        Col::Right("rejoin", 7),
+        Col::Right("trk_max", 7),
+        Col::Right("trk_ovr", 7),
+        Col::Right("fol_max", 7),
+        Col::Right("ref_v", 6),
+        Col::Right("ref_a", 6),
+    ];
+    let fixed = |x: f64, d: usize| format!("{x:.d$}");
+    by_task(Table::new(COLUMNS), summaries, |t, r| {
+        t.row(&[
+            &r.task,
+            &r.method,
+            &fixed(r.seam_jump_mean, 4),
+            &fixed(r.seam_jump_max, 4),
+            &fixed(r.rejoin_peak_max, 3),
+            &fixed(r.tracking_max, 3),
+            &fixed(r.tracking_excess, 3),
+            &fixed(r.follower_max, 3),
+            &fixed(r.reference_v_ratio, 2),
+            &fixed(r.reference_a_ratio, 2),
+        ]);
+    })
 }
 
 /// One method's score against a reference method on the same trial seeds.
