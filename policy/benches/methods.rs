@@ -51,12 +51,7 @@ fn main() {
         "{:<8} {:>10} {:>10} {:>10}   {:>12} {:>12}",
         "method", "median µs", "mean µs", "max µs", "MAE delay", "MAE rest"
     );
-    for method in [
-        DenoiseMethod::None,
-        DenoiseMethod::Simple,
-        DenoiseMethod::INFER,
-        DenoiseMethod::Train,
-    ] {
+    for method in DenoiseMethod::ALL {
         let req = ChunkRequest {
             request_id: 1,
             t_obs_us: (s as u64) * 100_000,

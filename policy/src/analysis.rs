@@ -578,12 +578,11 @@ pub fn reference_layout(config: &ModelConfig, s: usize, d_est: usize) -> PairLay
 /// `simple`, `infer` (β = 5) and `train`.
 #[must_use]
 pub fn default_methods() -> Vec<(String, DenoiseMethod)> {
-    vec![
-        ("async".to_owned(), DenoiseMethod::None),
-        ("simple".to_owned(), DenoiseMethod::Simple),
-        ("infer".to_owned(), DenoiseMethod::INFER),
-        ("train".to_owned(), DenoiseMethod::Train),
-    ]
+    ["async", "simple", "infer", "train"]
+        .into_iter()
+        .map(str::to_owned)
+        .zip(DenoiseMethod::ALL)
+        .collect()
 }
 
 /// How [`reference_pairs`] draws pairs.

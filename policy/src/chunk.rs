@@ -75,6 +75,14 @@ impl DenoiseMethod {
     /// `Infer` with the default β.
     pub const INFER: DenoiseMethod = DenoiseMethod::Infer { beta: DEFAULT_BETA };
 
+    /// Plain sampling, then the three guided methods (`Infer` with the default β).
+    pub const ALL: [DenoiseMethod; 4] = [
+        DenoiseMethod::None,
+        DenoiseMethod::Simple,
+        DenoiseMethod::INFER,
+        DenoiseMethod::Train,
+    ];
+
     /// What the policy does for a request of `method`: plain sampling for the
     /// controller-side methods, `beta` the guidance cap of `infer`.
     #[must_use]

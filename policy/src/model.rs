@@ -793,12 +793,7 @@ mod tests {
     #[test]
     fn deterministic_per_seed() {
         let p = policy();
-        for method in [
-            DenoiseMethod::None,
-            DenoiseMethod::Simple,
-            DenoiseMethod::INFER,
-            DenoiseMethod::Train,
-        ] {
+        for method in DenoiseMethod::ALL {
             let req = request(&p, method);
             let a = p.respond(&req, 42).unwrap();
             let b = p.respond(&req, 42).unwrap();

@@ -78,11 +78,7 @@ fn chunks_stay_in_range_and_smooth_in_a_closed_loop() {
         .map(|seed| run(DenoiseMethod::None, 8, seed, 60))
         .collect();
     let plain_step = plain.iter().map(|r| r.max_step).fold(0.0, f64::max);
-    for method in [
-        DenoiseMethod::Simple,
-        DenoiseMethod::Infer { beta: 5.0 },
-        DenoiseMethod::Train,
-    ] {
+    for method in DenoiseMethod::ALL.into_iter().skip(1) {
         for seed in 1..=5 {
             let r = run(method, 8, seed, 60);
             println!(

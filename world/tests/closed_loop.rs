@@ -308,17 +308,14 @@ proptest! {
 #[test]
 fn reference_policy_runs_within_limits_over_the_link() {
     let c = cfg();
-    for m in [
-        Method::Async,
-        Method::AsyncBlend,
-        Method::Infer,
-        Method::Train,
-    ] {
+    for m in Method::ALL {
         let mut src = ReferenceChunks::new(&c, 12, DEFAULT_STEPS).expect("model");
         let r = run(&c, &SimOptions::new(m, 8.0, 12), &mut src).report;
         assert_within_limits(&r);
         assert_link_carried_everything(&r);
-        assert!(r.chunks_executed >= 5, "{m}: {r:#?}");
+        // Sync waits out every chunk's delay after its s frames; the others run on.
+        let want = if m == Method::Sync { 3 } else { 5 };
+        assert!(r.chunks_executed >= want, "{m}: {r:#?}");
         // Only chunks in flight at the end's requested stop are refused.
         assert!(r.chunks_rejected <= 2, "{m}: {r:#?}");
         assert_eq!(src.refused, 0, "{m}");
