@@ -972,6 +972,25 @@ mod tests {
         m
     }
 
+    /// A drive of the default layout, enabled: its TPDO1 said operation enabled (0x37).
+    fn operating() -> DriveMaster {
+        let n = u16::from(NODE);
+        enabled(PdoLayout::CSP, |_| {
+            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
+        })
+    }
+
+    /// An [`operating`] drive whose heartbeat at `t` says `state`: the fault latched, and
+    /// reset 100 ms later, back to boot (commissioned again).
+    fn left_operational(state: NmtState, t: Instant) -> DriveMaster {
+        let mut m = operating();
+        heartbeat(&mut m, t, state);
+        assert_eq!(m.fault(), Some(DriveFault::NmtState), "{state:?}");
+        m.reset(t + Duration::from_millis(100));
+        assert_eq!(m.stage(), Stage::Boot, "{state:?}");
+        m
+    }
+
     fn vendor_layout() -> PdoLayout {
         use MapEntry as E;
         PdoLayout::new(
@@ -1036,20 +1055,12 @@ mod tests {
 
         // A drive that rebooted while enabled (boot-up, then its own defaults): latched,
         // and the reset commissions it again.
-        let n = u16::from(NODE);
-        let mut m = enabled(PdoLayout::CSP, |_| {
-            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
-        });
-        heartbeat(&mut m, ms(6_000), NmtState::BootUp);
-        assert_eq!(m.fault(), Some(DriveFault::NmtState));
-        m.reset(ms(6_100));
-        assert_eq!(m.stage(), Stage::Boot);
+        let mut m = left_operational(NmtState::BootUp, ms(6_000));
         assert_eq!(m.take_nmt(ms(6_100)), Some(NmtCommand::EnterPreOperational));
+        let n = u16::from(NODE);
 
         // A drive that faulted while enabled: walked again, fault-reset edge first.
-        let mut m = enabled(PdoLayout::CSP, |_| {
-            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
-        });
+        let mut m = operating();
         m.on_frame(ms(7_000), &frame(0x180 + n, &[0x08, 0, 0, 0, 0, 0]));
         assert_eq!(m.fault(), Some(DriveFault::PowerFault));
         m.reset(ms(7_010));
@@ -1098,20 +1109,12 @@ mod tests {
     #[test]
     fn a_reset_walks_from_a_fresh_statusword_only() {
         let n = u16::from(NODE);
-        let mut m = enabled(PdoLayout::CSP, |_| {
-            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
-        });
         // Leaves operational (pre-operational heartbeat): latched, commissioned again.
-        heartbeat(&mut m, ms(8_000), NmtState::PreOperational);
-        assert_eq!(m.fault(), Some(DriveFault::NmtState));
-        m.reset(ms(8_010));
-        assert_eq!(m.stage(), Stage::Boot);
+        let m = left_operational(NmtState::PreOperational, ms(8_000));
         assert!(!m.is_enabled());
         // A drive faulted in operation: after the reset the old "operation enabled" does
         // not count; only a statusword received since does.
-        let mut m = enabled(PdoLayout::CSP, |_| {
-            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
-        });
+        let mut m = operating();
         heartbeat(&mut m, ms(9_000), NmtState::Operational);
         m.on_emcy_for_test(ms(9_000), 0x2310);
         assert_eq!(m.fault(), Some(DriveFault::Emcy(0x2310)));
@@ -1129,10 +1132,7 @@ mod tests {
 
     #[test]
     fn a_silent_drive_reset_is_commissioned_again_once_it_answers() {
-        let n = u16::from(NODE);
-        let mut m = enabled(PdoLayout::CSP, |_| {
-            vec![frame(0x180 + n, &[0x37, 0, 0, 0, 0, 0])]
-        });
+        let mut m = operating();
         let t = ms(20_000);
         m.check(t);
         assert_eq!(m.fault(), Some(DriveFault::HeartbeatLost));
