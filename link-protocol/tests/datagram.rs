@@ -27,21 +27,26 @@ fn sender(first: u64) -> Sender {
     Sender::new(Key::new(KEY), 1, first)
 }
 
-fn chunk(value: impl Fn(usize, usize) -> f32) -> Message {
+/// A chunk of `value(frame, dof)`.
+fn chunk_of(value: impl Fn(usize, usize) -> f32) -> Chunk {
     let mut frames = heapless::Vec::new();
     for j in 0..usize::from(H) {
         for i in 0..usize::from(DOF) {
             frames.push(value(j, i)).unwrap();
         }
     }
-    Message::Chunk(Chunk {
+    Chunk {
         request_id: 9,
         t_obs_us: 1_000_000,
         dof: DOF,
         h: H,
         flags: 0,
         frames,
-    })
+    }
+}
+
+fn chunk(value: impl Fn(usize, usize) -> f32) -> Message {
+    Message::Chunk(chunk_of(value))
 }
 
 fn request() -> Message {
@@ -143,8 +148,7 @@ fn deliver(r: &mut Receiver, now: Instant, dgs: &[Vec<u8>]) -> Option<Message> {
 
 #[test]
 fn every_message_round_trips() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     for msg in all_messages() {
         let dgs = encode(&mut s, &msg);
         assert!(dgs.iter().all(|d| d.len() <= MAX_DATAGRAM));
@@ -187,8 +191,7 @@ fn default_chunk_needs_two_fragments_max_chunk_three() {
 
 #[test]
 fn lost_fragment_drops_message_after_timeout() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     let dgs = encode(&mut s, &chunk(|_, _| 0.0));
     assert_eq!(r.receive(Instant::from_millis(0), &dgs[0]), Ok(None));
     r.poll(Instant::from_millis(100));
@@ -219,8 +222,7 @@ fn sync_req() -> Message {
 
 #[test]
 fn truncated_and_oversized() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     let d = one(&mut s, &sync_req());
     expect(&mut r, &d[..31], DecodeError::Truncated);
     expect(&mut r, &d[..d.len() - 1], DecodeError::Truncated);
@@ -234,8 +236,7 @@ fn truncated_and_oversized() {
 
 #[test]
 fn header_refusals() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     let d = one(&mut s, &sync_req());
     let mut bad = d.clone();
     bad[0] = 0x00;
@@ -276,8 +277,7 @@ fn bad_mac_does_not_poison_replay_window() {
 
 #[test]
 fn duplicate_replay_and_reordering() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     let dgs: Vec<Vec<u8>> = (0..70).map(|_| one(&mut s, &sync_req())).collect();
     // Reordering within the window is accepted.
     assert!(r.receive(Instant::ZERO, &dgs[10]).unwrap().is_some());
@@ -410,21 +410,16 @@ fn malformed_body() {
 
 #[test]
 fn shape_non_finite_and_limits() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     // Wrong shape: a chunk for 19 DoF.
-    let Message::Chunk(mut c) = chunk(|_, _| 0.0) else {
-        unreachable!()
-    };
+    let mut c = chunk_of(|_, _| 0.0);
     c.dof = 19;
     c.frames.truncate(19 * 24);
     let dgs = encode(&mut s, &Message::Chunk(c));
     assert_eq!(r.receive(Instant::ZERO, &dgs[0]), Ok(None));
     expect(&mut r, &dgs[1], DecodeError::WrongShape);
     // Counts inconsistent: dof and h right, one frame short.
-    let Message::Chunk(mut c) = chunk(|_, _| 0.0) else {
-        unreachable!()
-    };
+    let mut c = chunk_of(|_, _| 0.0);
     c.frames.truncate(20 * 23);
     let dgs = encode(&mut s, &Message::Chunk(c));
     assert_eq!(r.receive(Instant::ZERO, &dgs[0]), Ok(None));
@@ -485,8 +480,7 @@ fn shape_non_finite_and_limits() {
 
 #[test]
 fn counters_are_per_reason() {
-    let mut s = sender(1);
-    let mut r = receiver();
+    let (mut s, mut r) = (sender(1), receiver());
     let d = one(&mut s, &sync_req());
     expect(&mut r, &d[..10], DecodeError::Truncated);
     expect(&mut r, &d[..10], DecodeError::Truncated);
@@ -543,11 +537,8 @@ fn serial_stream_with_garbage_between_frames() {
 /// same chunk with only the divergence bit arrives with it.
 #[test]
 fn a_reserved_chunk_flag_is_malformed_and_counted() {
-    let mut s = sender(1);
-    let mut r = receiver();
-    let Message::Chunk(mut c) = chunk(|_, _| 0.25) else {
-        unreachable!()
-    };
+    let (mut s, mut r) = (sender(1), receiver());
+    let mut c = chunk_of(|_, _| 0.25);
     c.flags = Chunk::DIVERGED;
     let marked = Message::Chunk(c.clone());
     assert_eq!(
