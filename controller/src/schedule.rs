@@ -832,6 +832,13 @@ mod tests {
         (0..h * dof).map(|i| (i / dof) as f32 * 0.01).collect()
     }
 
+    /// A scheduler of `method` and its first request, at time 0.
+    fn requested(c: &RobotConfig, method: Method) -> (Scheduler, (u32, Instant)) {
+        let mut s = Scheduler::new(c, method);
+        let first = request(&mut s, Instant::from_millis(0));
+        (s, first)
+    }
+
     fn request(s: &mut Scheduler, now: Instant) -> (u32, Instant) {
         s.poll(now, true);
         let r = s.take_request().expect("request due");
@@ -927,8 +934,7 @@ mod tests {
     #[test]
     fn sync_asks_again_when_its_answer_is_lost() {
         let c = cfg();
-        let mut s = Scheduler::new(&c, Method::Sync);
-        let (first, _) = request(&mut s, Instant::from_millis(0));
+        let (mut s, (first, _)) = requested(&c, Method::Sync);
         // Waiting for the answer: no new request while it can still arrive in time.
         let stale_after = 100 * (c.h - c.s) as u64;
         let mut t = Instant::from_millis(4);
@@ -966,8 +972,7 @@ mod tests {
     #[test]
     fn bad_chunks_are_refused_and_counted() {
         let c = cfg();
-        let mut s = Scheduler::new(&c, Method::Async);
-        let (id, t_obs) = request(&mut s, Instant::from_millis(0));
+        let (mut s, (id, t_obs)) = requested(&c, Method::Async);
         let arr = Instant::from_millis(800);
         let mut f = frames(0.0, c.dof(), c.h);
         // The check refuses shape and values; nothing was offered, nothing counted.
@@ -1027,8 +1032,7 @@ mod tests {
     #[test]
     fn stale_and_superseded_chunks_are_not_executed() {
         let c = cfg();
-        let mut s = Scheduler::new(&c, Method::Async);
-        let (id0, t0) = request(&mut s, Instant::from_millis(0));
+        let (mut s, (id0, t0)) = requested(&c, Method::Async);
         let (id1, t1) = request(&mut s, Instant::from_millis(400));
         let f = frames(0.0, c.dof(), c.h);
         assert!(offer(&mut s, 1_200, id1, t1, &f).is_ok());
@@ -1068,8 +1072,7 @@ mod tests {
     fn sync_holds_after_s_frames_and_starts_new_chunks_at_frame_zero() {
         let c = cfg();
         let dof = c.dof();
-        let mut s = Scheduler::new(&c, Method::Sync);
-        let (id, t_obs) = request(&mut s, Instant::from_millis(0));
+        let (mut s, (id, t_obs)) = requested(&c, Method::Sync);
         s.poll(Instant::from_millis(10), true);
         assert!(s.take_request().is_none(), "one request at a time");
         let ramp = ramp(dof, c.h);
@@ -1098,8 +1101,7 @@ mod tests {
     fn conditioned_skips_chunks_made_for_a_replaced_plan() {
         let c = cfg();
         let f = frames(0.1, c.dof(), c.h);
-        let mut s = Scheduler::new(&c, Method::Train);
-        let r1 = request(&mut s, Instant::from_millis(0));
+        let (mut s, r1) = requested(&c, Method::Train);
         let r2 = request(&mut s, Instant::from_millis(400)); // no plan yet: base 0
         assert!(offer(&mut s, 740, r1.0, r1.1, &f).is_ok());
         let r3 = request(&mut s, Instant::from_millis(800)); // base: chunk 1
@@ -1151,8 +1153,7 @@ mod tests {
     fn policy_side_methods_send_the_committed_plan() {
         let c = cfg();
         let dof = c.dof();
-        let mut s = Scheduler::new(&c, Method::Train);
-        let (id, t_obs) = request(&mut s, Instant::from_millis(0));
+        let (mut s, (id, t_obs)) = requested(&c, Method::Train);
         let ramp = ramp(dof, c.h);
         offer(&mut s, 800, id, t_obs, &ramp).unwrap();
         s.poll(Instant::from_millis(1_200), true);
