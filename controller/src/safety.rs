@@ -328,6 +328,13 @@ mod tests {
         s
     }
 
+    /// A running supervisor asked to stop.
+    fn stop_requested_while_running() -> Supervisor {
+        let mut s = running();
+        assert!(s.request_stop());
+        s
+    }
+
     /// A running supervisor that timed out: stopping for it.
     fn timed_out() -> Supervisor {
         let mut s = running();
@@ -382,8 +389,7 @@ mod tests {
             "no chunk runs while the stop stands"
         );
         // A moving robot stops for the request itself.
-        let mut s = running();
-        assert!(s.request_stop());
+        let s = stop_requested_while_running();
         assert_eq!(s.state(), SafetyState::Stopping(StopReason::Requested));
     }
 
@@ -491,8 +497,7 @@ mod tests {
             SafetyState::Holding(StopReason::Requested),
             "the request outlives the fault"
         );
-        let mut s = running();
-        assert!(s.request_stop());
+        let mut s = stop_requested_while_running();
         let e = Observations {
             estop: true,
             at_rest: false,
