@@ -105,7 +105,15 @@ impl Chunk {
         }
         let n = h - 2; // interior unknowns M_1..M_{h-2}
         for d in 0..dof {
-            let y = |i: usize| cell(&self.frames, i, d);
+            let y = |i: usize| -> f64 {
+                f64::from(
+                    self.frames
+                        .get(i)
+                        .and_then(|r| r.get(d))
+                        .copied()
+                        .unwrap_or(0.0),
+                )
+            };
             // Forward sweep over the interior: diagonal 4, off-diagonals 1.
             let mut c = [0.0f64; MAX_H];
             let mut r = [0.0f64; MAX_H];
@@ -157,11 +165,14 @@ impl Chunk {
         };
         let i = (x as usize).min(self.h.saturating_sub(2));
         let t = x - i as f64;
-        let (y0, y1) = (cell(&self.frames, i, d), cell(&self.frames, i + 1, d));
+        let get = |a: &[[f32; MAX_DOF]; MAX_H], i: usize| -> f64 {
+            f64::from(a.get(i).and_then(|r| r.get(d)).copied().unwrap_or(0.0))
+        };
+        let (y0, y1) = (get(&self.frames, i), get(&self.frames, i + 1));
         if self.h == 1 {
             return y0;
         }
-        let (m0, m1) = (cell(&self.curv, i, d), cell(&self.curv, i + 1, d));
+        let (m0, m1) = (get(&self.curv, i), get(&self.curv, i + 1));
         let u = 1.0 - t;
         m0 * u * u * u / 6.0 + m1 * t * t * t / 6.0 + (y0 - m0 / 6.0) * u + (y1 - m1 / 6.0) * t
     }
@@ -177,8 +188,11 @@ impl Chunk {
         }
         let i = (x as usize).min(self.h.saturating_sub(2));
         let t = x - i as f64;
-        let (y0, y1) = (cell(&self.frames, i, d), cell(&self.frames, i + 1, d));
-        let (m0, m1) = (cell(&self.curv, i, d), cell(&self.curv, i + 1, d));
+        let get = |a: &[[f32; MAX_DOF]; MAX_H], i: usize| -> f64 {
+            f64::from(a.get(i).and_then(|r| r.get(d)).copied().unwrap_or(0.0))
+        };
+        let (y0, y1) = (get(&self.frames, i), get(&self.frames, i + 1));
+        let (m0, m1) = (get(&self.curv, i), get(&self.curv, i + 1));
         let u = 1.0 - t;
         let p =
             m0 * u * u * u / 6.0 + m1 * t * t * t / 6.0 + (y0 - m0 / 6.0) * u + (y1 - m1 / 6.0) * t;
