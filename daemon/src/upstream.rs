@@ -149,8 +149,8 @@ impl SerialLink {
                 } => {
                     let used = self.len - remaining.len();
                     let n = datagram.len().min(buf.len());
-                    for (to, from) in buf.iter_mut().zip(datagram) {
-                        *to = *from;
+                    if let (Some(to), Some(from)) = (buf.get_mut(..n), datagram.get(..n)) {
+                        to.copy_from_slice(from);
                     }
                     self.pos = used;
                     return Ok(Some(n));

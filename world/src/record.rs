@@ -1110,8 +1110,8 @@ impl NodeIo for Playback<'_> {
         match self.next().cloned() {
             Some(Io::RxDatagram { t_us, data }) => {
                 let n = data.len().min(buf.len());
-                for (to, from) in buf.iter_mut().zip(&data) {
-                    *to = *from;
+                if let (Some(to), Some(from)) = (buf.get_mut(..n), data.get(..n)) {
+                    to.copy_from_slice(from);
                 }
                 Some((Instant::from_micros(t_us), n))
             }
