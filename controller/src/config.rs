@@ -187,6 +187,54 @@ pub struct MitJoint {
     pub torque: f32,
 }
 
+/// A fixed-capacity list of `Copy` items that a `const fn` can fill: the joints of a group,
+/// the buses and the groups of a robot. (`heapless::Vec::push` is not `const`, and the
+/// default robot is built in one.)
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Slots<T, const N: usize> {
+    len: u8,
+    items: [T; N],
+}
+
+impl<T: Copy, const N: usize> Slots<T, N> {
+    /// No items; `fill` stands in the unused slots.
+    const fn new(fill: T) -> Self {
+        Slots {
+            len: 0,
+            items: [fill; N],
+        }
+    }
+
+    /// Appends `item` and returns its index; gives it back if the list is full.
+    const fn push(&mut self, item: T) -> Result<u8, T> {
+        let index = self.len;
+        if index as usize >= N || index == u8::MAX {
+            return Err(item);
+        }
+        #[allow(clippy::indexing_slicing)] // index < N, checked above
+        {
+            self.items[index as usize] = item;
+        }
+        self.len += 1;
+        Ok(index)
+    }
+
+    const fn len(&self) -> usize {
+        self.len as usize
+    }
+
+    #[inline]
+    fn as_slice(&self) -> &[T] {
+        self.items.get(..self.len()).unwrap_or(&[])
+    }
+
+    #[inline]
+    fn as_mut_slice(&mut self) -> &mut [T] {
+        let len = self.len();
+        self.items.get_mut(..len).unwrap_or_default()
+    }
+}
+
 /// One joint: one drive, a CiA 402 drive or an MIT-mode motor.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct JointConfig {
@@ -248,8 +296,7 @@ pub struct GroupConfig {
     pub component: Component,
     /// Index of the group's bus in [`RobotConfig::buses`].
     pub bus: u8,
-    len: u8,
-    joints: [JointConfig; MAX_GROUP_DOF],
+    joints: Slots<JointConfig, MAX_GROUP_DOF>,
 }
 
 impl GroupConfig {
@@ -260,39 +307,31 @@ impl GroupConfig {
             name,
             component,
             bus,
-            len: 0,
-            joints: [JointConfig::UNUSED; MAX_GROUP_DOF],
+            joints: Slots::new(JointConfig::UNUSED),
         }
     }
 
-    /// Adds a joint; gives it back if the group is full.
-    #[allow(clippy::indexing_slicing)] // const fn; the index is checked against the capacity first
+    /// Adds a joint and returns its index in the group; gives it back if the group is full.
     #[allow(clippy::result_large_err)] // gives the joint back, as heapless::Vec::push does
-    pub const fn push(&mut self, joint: JointConfig) -> Result<(), JointConfig> {
-        if self.len as usize >= MAX_GROUP_DOF {
-            return Err(joint);
-        }
-        self.joints[self.len as usize] = joint;
-        self.len += 1;
-        Ok(())
+    pub const fn push(&mut self, joint: JointConfig) -> Result<u8, JointConfig> {
+        self.joints.push(joint)
     }
 
     /// The joints.
     #[must_use]
     pub fn joints(&self) -> &[JointConfig] {
-        self.joints.get(..usize::from(self.len)).unwrap_or(&[])
+        self.joints.as_slice()
     }
 
     /// The joints, to change in place.
     pub fn joints_mut(&mut self) -> &mut [JointConfig] {
-        let len = usize::from(self.len);
-        self.joints.get_mut(..len).unwrap_or_default()
+        self.joints.as_mut_slice()
     }
 
     /// Number of joints.
     #[must_use]
     pub const fn dof(&self) -> usize {
-        self.len as usize
+        self.joints.len()
     }
 }
 
@@ -340,10 +379,8 @@ pub enum DelayMode {
 /// The whole robot.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RobotConfig {
-    buses: [BusConfig; MAX_BUSES],
-    bus_count: u8,
-    groups: [GroupConfig; MAX_GROUPS],
-    group_count: u8,
+    buses: Slots<BusConfig, MAX_BUSES>,
+    groups: Slots<GroupConfig, MAX_GROUPS>,
     /// Servo (CAN command) rate in Hz.
     pub servo_hz: u32,
     /// Frame (action) rate in Hz; `servo_hz` must be a multiple of it.
@@ -607,10 +644,8 @@ impl RobotConfig {
     #[must_use]
     pub const fn new() -> RobotConfig {
         RobotConfig {
-            buses: [BusConfig::UNUSED; MAX_BUSES],
-            bus_count: 0,
-            groups: [GroupConfig::new(Name::EMPTY, Component::Arm, 0); MAX_GROUPS],
-            group_count: 0,
+            buses: Slots::new(BusConfig::UNUSED),
+            groups: Slots::new(GroupConfig::new(Name::EMPTY, Component::Arm, 0)),
             servo_hz: 250,
             frame_hz: 10,
             h: 24,
@@ -630,45 +665,32 @@ impl RobotConfig {
     }
 
     /// Adds a bus and returns its index; gives it back if the table is full.
-    #[allow(clippy::indexing_slicing)] // const fn; the index is checked against the capacity first
     pub const fn push_bus(&mut self, bus: BusConfig) -> Result<u8, BusConfig> {
-        if self.bus_count as usize >= MAX_BUSES {
-            return Err(bus);
-        }
-        self.buses[self.bus_count as usize] = bus;
-        self.bus_count += 1;
-        Ok(self.bus_count - 1)
+        self.buses.push(bus)
     }
 
-    /// Adds a group; gives it back if the table is full (heapless-style, so it is large).
-    #[allow(clippy::indexing_slicing, clippy::result_large_err)]
-    pub const fn push_group(&mut self, group: GroupConfig) -> Result<(), GroupConfig> {
-        if self.group_count as usize >= MAX_GROUPS {
-            return Err(group);
-        }
-        self.groups[self.group_count as usize] = group;
-        self.group_count += 1;
-        Ok(())
+    /// Adds a group and returns its index; gives it back if the table is full
+    /// (heapless-style, so it is large).
+    #[allow(clippy::result_large_err)]
+    pub const fn push_group(&mut self, group: GroupConfig) -> Result<u8, GroupConfig> {
+        self.groups.push(group)
     }
 
     /// The buses.
     #[must_use]
     pub fn buses(&self) -> &[BusConfig] {
-        self.buses.get(..usize::from(self.bus_count)).unwrap_or(&[])
+        self.buses.as_slice()
     }
 
     /// The groups.
     #[must_use]
     pub fn groups(&self) -> &[GroupConfig] {
-        self.groups
-            .get(..usize::from(self.group_count))
-            .unwrap_or(&[])
+        self.groups.as_slice()
     }
 
     /// The groups, to change in place.
     pub fn groups_mut(&mut self) -> &mut [GroupConfig] {
-        let count = usize::from(self.group_count);
-        self.groups.get_mut(..count).unwrap_or_default()
+        self.groups.as_mut_slice()
     }
 
     /// Every joint, in DoF order (groups in order, joints in order).
@@ -774,7 +796,7 @@ impl RobotConfig {
 
     /// Checks everything the controller relies on; the first problem found is returned.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.bus_count == 0 || self.group_count == 0 {
+        if self.buses.len() == 0 || self.groups.len() == 0 {
             return Err(ConfigError::Empty);
         }
         if self.servo_hz == 0
@@ -953,19 +975,10 @@ impl RobotConfig {
                 jmax,
             }
         }
-        const fn joint(
-            group: &str,
-            i: u8,
-            node: u8,
-            unit: Unit,
-            cpu: f64,
-            l: JointLimits,
-        ) -> JointConfig {
+        /// A CiA 402 drive in CSP.
+        const fn joint(name: Name, node: u8, unit: Unit, cpu: f64, l: JointLimits) -> JointConfig {
             JointConfig {
-                name: match Name::with_index(group, i) {
-                    Some(n) => n,
-                    None => Name::EMPTY,
-                },
+                name,
                 node,
                 unit,
                 counts_per_unit: cpu,
@@ -995,29 +1008,20 @@ impl RobotConfig {
             let mut g = GroupConfig::new(name(side), Component::Arm, bus);
             let mut i = 0;
             while i < 7 {
-                let _ = g.push(joint(
-                    side,
-                    i as u8 + 1,
-                    i as u8 + 1,
-                    Unit::Rad,
-                    RAD_COUNTS,
-                    ARM[i],
-                ));
+                let n = i as u8 + 1;
+                let name = match Name::with_index(side, n) {
+                    Some(name) => name,
+                    None => Name::EMPTY,
+                };
+                let _ = g.push(joint(name, n, Unit::Rad, RAD_COUNTS, ARM[i]));
                 i += 1;
             }
             g
         }
         const fn gripper(n: &str, node: u8) -> GroupConfig {
             let mut g = GroupConfig::new(name(n), Component::Gripper, 2);
-            let _ = g.push(JointConfig {
-                name: name(n),
-                node,
-                unit: Unit::Percent,
-                counts_per_unit: 100.0,
-                limits: lim(0.0, 100.0, 200.0, 2_000.0, 20_000.0),
-                pdo: PdoLayout::CSP,
-                drive: DriveKind::Cia402,
-            });
+            let limits = lim(0.0, 100.0, 200.0, 2_000.0, 20_000.0);
+            let _ = g.push(joint(name(n), node, Unit::Percent, 100.0, limits));
             g
         }
         let mut r = RobotConfig::new();
@@ -1027,44 +1031,16 @@ impl RobotConfig {
         let _ = r.push_group(arm("arm_left", 0));
         let _ = r.push_group(arm("arm_right", 1));
         let mut torso = GroupConfig::new(name("torso"), Component::Torso, 2);
-        let _ = torso.push(JointConfig {
-            name: name("torso_lift"),
-            node: 1,
-            unit: Unit::M,
-            counts_per_unit: 1.0e6,
-            limits: lim(0.0, 0.5, 0.2, 1.0, 10.0),
-            pdo: PdoLayout::CSP,
-            drive: DriveKind::Cia402,
-        });
-        let _ = torso.push(JointConfig {
-            name: name("torso_pitch"),
-            node: 2,
-            unit: Unit::Rad,
-            counts_per_unit: RAD_COUNTS,
-            limits: lim(-0.5, 0.5, 0.5, 2.0, 20.0),
-            pdo: PdoLayout::CSP,
-            drive: DriveKind::Cia402,
-        });
+        let lift = lim(0.0, 0.5, 0.2, 1.0, 10.0);
+        let _ = torso.push(joint(name("torso_lift"), 1, Unit::M, 1.0e6, lift));
+        let pitch = lim(-0.5, 0.5, 0.5, 2.0, 20.0);
+        let _ = torso.push(joint(name("torso_pitch"), 2, Unit::Rad, RAD_COUNTS, pitch));
         let _ = r.push_group(torso);
         let mut head = GroupConfig::new(name("head"), Component::Head, 2);
-        let _ = head.push(JointConfig {
-            name: name("head_pan"),
-            node: 3,
-            unit: Unit::Rad,
-            counts_per_unit: RAD_COUNTS,
-            limits: lim(-1.5, 1.5, 2.0, 10.0, 100.0),
-            pdo: PdoLayout::CSP,
-            drive: DriveKind::Cia402,
-        });
-        let _ = head.push(JointConfig {
-            name: name("head_tilt"),
-            node: 4,
-            unit: Unit::Rad,
-            counts_per_unit: RAD_COUNTS,
-            limits: lim(-1.0, 1.0, 2.0, 10.0, 100.0),
-            pdo: PdoLayout::CSP,
-            drive: DriveKind::Cia402,
-        });
+        let pan = lim(-1.5, 1.5, 2.0, 10.0, 100.0);
+        let _ = head.push(joint(name("head_pan"), 3, Unit::Rad, RAD_COUNTS, pan));
+        let tilt = lim(-1.0, 1.0, 2.0, 10.0, 100.0);
+        let _ = head.push(joint(name("head_tilt"), 4, Unit::Rad, RAD_COUNTS, tilt));
         let _ = r.push_group(head);
         let _ = r.push_group(gripper("gripper_left", 5));
         let _ = r.push_group(gripper("gripper_right", 6));
@@ -1075,5 +1051,51 @@ impl RobotConfig {
 impl Default for RobotConfig {
     fn default() -> Self {
         RobotConfig::bimanual()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn full_tables_give_the_item_back_and_keep_what_they_hold() {
+        let mut g = GroupConfig::new(Name::EMPTY, Component::Arm, 0);
+        for i in 0..MAX_GROUP_DOF {
+            let joint = JointConfig {
+                node: i as u8 + 1,
+                ..JointConfig::UNUSED
+            };
+            assert_eq!(g.push(joint), Ok(i as u8));
+        }
+        let extra = JointConfig {
+            node: 99,
+            ..JointConfig::UNUSED
+        };
+        assert_eq!(g.push(extra), Err(extra));
+        assert_eq!(g.dof(), MAX_GROUP_DOF);
+        let nodes: Vec<u8> = g.joints().iter().map(|j| j.node).collect();
+        assert_eq!(nodes, (1..=MAX_GROUP_DOF as u8).collect::<Vec<_>>());
+        g.joints_mut()[0].node = 42;
+        assert_eq!(g.joints()[0].node, 42);
+
+        let mut r = RobotConfig::new();
+        assert!(r.buses().is_empty() && r.groups().is_empty());
+        for i in 0..MAX_BUSES {
+            assert_eq!(
+                r.push_bus(BusConfig::classic(Name::EMPTY, 1_000_000)),
+                Ok(i as u8)
+            );
+        }
+        assert!(r.push_bus(BusConfig::UNUSED).is_err());
+        assert_eq!(r.buses().len(), MAX_BUSES);
+        for i in 0..MAX_GROUPS {
+            assert_eq!(r.push_group(g), Ok(i as u8));
+        }
+        assert!(r.push_group(g).is_err());
+        assert_eq!(r.groups().len(), MAX_GROUPS);
+        assert_eq!(r.dof(), MAX_GROUPS * MAX_GROUP_DOF);
+        r.groups_mut()[1].bus = 3;
+        assert_eq!(r.groups()[1].bus, 3);
     }
 }
