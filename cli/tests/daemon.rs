@@ -495,6 +495,20 @@ fn check_policy_run(s: &Value, run: &PolicyRun) {
         .sum();
     assert_eq!(total, late, "{refused}");
     assert_eq!(u(s, "/limits/violations"), 0);
+    // The limiters' counters: each of the 6 groups is stepped in every running tick (not
+    // before the drives are enabled), seams are met by offsets, the last-resort clamp is
+    // unused.
+    let limiter = &s["controller"]["limiter"];
+    let modes: u64 = ["pass_through", "rejoin", "stopping", "holding"]
+        .iter()
+        .map(|m| limiter[format!("{m}_ticks")].as_u64().unwrap())
+        .sum();
+    assert_eq!(modes % 6, 0, "{limiter}");
+    assert!(modes >= 6 * u(s, "/controller/running_ticks"), "{limiter}");
+    assert!(modes <= 6 * u(s, "/controller/ticks"), "{limiter}");
+    assert!(u(s, "/controller/limiter/offsets_planned") > 0);
+    assert_eq!(u(s, "/controller/limiter/position_clamps"), 0);
+    assert_eq!(u(s, "/controller/limiter/ruckig_errors"), 0);
     // The joints really moved (the sway), within their limits.
     assert!(f(s, "/limits/max_v_ratio") > 0.01, "{}", s["limits"]);
     // Every chunk's round trip was measured.

@@ -29,7 +29,7 @@ use core::fmt;
 use heapless::Vec;
 use seam_can_protocol::{Heartbeat, JointScale, Nmt, NmtState, NodeId, SyncFrame};
 use seam_hal::{CanFrame, Duration, Instant};
-use seam_limiter::{LimiterError, Lookahead, Mode, SizedLimiter, State, Usage};
+use seam_limiter::{LimiterError, LimiterStats, Lookahead, Mode, SizedLimiter, State, Usage};
 
 /// Why a controller could not be made.
 #[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
@@ -429,6 +429,11 @@ impl Controller {
     /// Limiter mode of each group.
     pub fn limiter_modes(&self) -> impl Iterator<Item = Mode> + '_ {
         self.groups.iter().map(|g| g.limiter.mode())
+    }
+
+    /// The counters of each group's jerk limiter, in group order.
+    pub fn limiter_stats(&self) -> impl Iterator<Item = LimiterStats> + '_ {
+        self.groups.iter().map(|g| g.limiter.stats())
     }
 
     /// Numbers the requests from `id` on ([`Scheduler::set_next_request_id`]).

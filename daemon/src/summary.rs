@@ -140,6 +140,9 @@ pub struct ControllerSummary {
     pub can_unrouted: u32,
     /// CAN frames emitted.
     pub can_tx: u32,
+    /// The jerk limiters' counters, summed over the groups (ticks are group-ticks, the
+    /// follower's counters DoF-ticks).
+    pub limiter: seam_limiter::LimiterStats,
 }
 
 /// The e-stop input and what it saw.

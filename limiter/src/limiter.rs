@@ -50,6 +50,7 @@ pub enum Mode {
 
 /// Counters of a [`Limiter`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct LimiterStats {
     /// Ticks that ended in pass-through.
     pub pass_through_ticks: u64,
@@ -82,6 +83,44 @@ pub struct LimiterStats {
     pub fallbacks: u64,
     /// Samples changed by the last-resort position clamp (expected to stay zero).
     pub position_clamps: u64,
+}
+
+impl core::ops::AddAssign for LimiterStats {
+    /// Adds another limiter's counters (the counters of several groups, summed).
+    fn add_assign(&mut self, o: LimiterStats) {
+        let LimiterStats {
+            pass_through_ticks,
+            rejoin_ticks,
+            stopping_ticks,
+            holding_ticks,
+            offsets_planned,
+            jumps,
+            linear_ticks,
+            min_time_ticks,
+            clamped,
+            replans,
+            stops_started,
+            invalid_references,
+            ruckig_errors,
+            fallbacks,
+            position_clamps,
+        } = o;
+        self.pass_through_ticks = self.pass_through_ticks.saturating_add(pass_through_ticks);
+        self.rejoin_ticks = self.rejoin_ticks.saturating_add(rejoin_ticks);
+        self.stopping_ticks = self.stopping_ticks.saturating_add(stopping_ticks);
+        self.holding_ticks = self.holding_ticks.saturating_add(holding_ticks);
+        self.offsets_planned = self.offsets_planned.saturating_add(offsets_planned);
+        self.jumps = self.jumps.saturating_add(jumps);
+        self.linear_ticks = self.linear_ticks.saturating_add(linear_ticks);
+        self.min_time_ticks = self.min_time_ticks.saturating_add(min_time_ticks);
+        self.clamped = self.clamped.saturating_add(clamped);
+        self.replans = self.replans.saturating_add(replans);
+        self.stops_started = self.stops_started.saturating_add(stops_started);
+        self.invalid_references = self.invalid_references.saturating_add(invalid_references);
+        self.ruckig_errors = self.ruckig_errors.saturating_add(ruckig_errors);
+        self.fallbacks = self.fallbacks.saturating_add(fallbacks);
+        self.position_clamps = self.position_clamps.saturating_add(position_clamps);
+    }
 }
 
 /// Why [`Limiter::new`] refused its arguments.
@@ -723,7 +762,7 @@ impl<const N: usize> Limiter<N> {
             }
             Mode::PassThrough | Mode::Rejoin => self.plan_stop(true),
         }
-        self.plan_tick += 1;
+        self.plan_tick = self.plan_tick.saturating_add(1);
         let t = self.plan_tick as f64 * dt;
         let in_plan = self.plan_valid && t < self.planner.traj.get_duration();
         if in_plan {
@@ -787,6 +826,28 @@ mod tests {
 
     const DT: f64 = 0.004;
     const J: JointLimits = crate::limits::TEST_JOINT;
+
+    #[test]
+    fn stats_add_field_by_field_and_saturate() {
+        let mut sum = LimiterStats {
+            pass_through_ticks: 3,
+            min_time_ticks: u64::MAX - 1,
+            ..LimiterStats::default()
+        };
+        sum += LimiterStats {
+            pass_through_ticks: 4,
+            position_clamps: 1,
+            min_time_ticks: 5,
+            ..LimiterStats::default()
+        };
+        let want = LimiterStats {
+            pass_through_ticks: 7,
+            position_clamps: 1,
+            min_time_ticks: u64::MAX,
+            ..LimiterStats::default()
+        };
+        assert_eq!(sum, want);
+    }
 
     #[test]
     fn new_refuses_bad_arguments() {

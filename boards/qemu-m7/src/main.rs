@@ -36,7 +36,7 @@ use seam_controller::safety::{FaultReason, StopReason};
 use seam_controller::uplink::UplinkConfig;
 use seam_controller::{Method, Node, SafetyState};
 use seam_hal::{Duration, Instant};
-use seam_limiter::{JointLimits, Limiter, SizedLimiter};
+use seam_limiter::{JointLimits, Limiter, LimiterStats, SizedLimiter};
 use seam_link_protocol::Key;
 
 use io::{BoardIo, CALLS};
@@ -334,6 +334,27 @@ fn report_method(method: Method, node: &Node, policy: &Policy, io: &BoardIo, run
         }
     }
     hprintln!("{:<12} calls:{}", "", line);
+    let mut l = LimiterStats::default();
+    for g in node.controller().limiter_stats() {
+        l += g;
+    }
+    hprintln!(
+        "{:<12} limiters (group-ticks, DoF-ticks): pass-through {} rejoin {} stopping {} holding {} | offsets planned {} seams {} linear {} min-time {} clamped {} replans {} fallbacks {} position clamps {} ruckig errors {}",
+        "",
+        l.pass_through_ticks,
+        l.rejoin_ticks,
+        l.stopping_ticks,
+        l.holding_ticks,
+        l.offsets_planned,
+        l.jumps,
+        l.linear_ticks,
+        l.min_time_ticks,
+        l.clamped,
+        l.replans,
+        l.fallbacks,
+        l.position_clamps,
+        l.ruckig_errors,
+    );
 }
 
 /// What the node's jerk limiters hold on the heap: the controller sizes each group's limiter
