@@ -113,8 +113,9 @@ pub struct Args {
     /// The link key: 64 hex digits on one line.
     #[arg(long)]
     pub key: PathBuf,
-    /// Send to this address instead of the source of the latest authenticated datagram
-    /// (UDP only).
+    /// Send requests, Status and Telemetry to this address instead of the source of the
+    /// datagram that opened the session (UDP only; answers still go to their datagram's
+    /// source).
     #[arg(long)]
     pub peer: Option<SocketAddr>,
     /// Stop after this many seconds (then as on SIGTERM).
@@ -479,6 +480,8 @@ fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary
         chunks_executed: sc.executed,
         chunks_stale: sc.stale,
         chunks_rejected: sc.rejected,
+        chunks_skipped: sc.skipped,
+        chunks_diverged: sc.diverged,
         requests_lost: sc.lost_requests,
         counters: seam_world::sim::LoopCounters::of(ctl),
         stops_requested: sv.stops_requested,

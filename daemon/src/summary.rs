@@ -127,6 +127,10 @@ pub struct ControllerSummary {
     pub chunks_stale: u32,
     /// Rejected chunks.
     pub chunks_rejected: u32,
+    /// Chunks skipped: committed to a plan no longer in force (policy-side methods).
+    pub chunks_skipped: u32,
+    /// Chunks executed that the policy marked diverged.
+    pub chunks_diverged: u32,
     /// Requests given up unanswered.
     pub requests_lost: u32,
     /// The measured delay and the supervisor's counters.
@@ -243,13 +247,27 @@ impl Summary {
         let c = &self.controller;
         let _ = writeln!(
             s,
-            "chunks:        requests {} received {} executed {} stale {} rejected {} lost {}",
+            "chunks:        requests {} received {} executed {} (diverged {}) stale {} skipped {} rejected {} lost {}",
             c.requests,
             c.chunks_received,
             c.chunks_executed,
+            c.chunks_diverged,
             c.chunks_stale,
+            c.chunks_skipped,
             c.chunks_rejected,
             c.requests_lost
+        );
+        let l = &c.limiter;
+        let _ = writeln!(
+            s,
+            "limiters:      offsets planned {} follower linear {} min-time {} clamped {} fallbacks {} position clamps {} ruckig errors {}",
+            l.offsets_planned,
+            l.linear_ticks,
+            l.min_time_ticks,
+            l.clamped,
+            l.fallbacks,
+            l.position_clamps,
+            l.ruckig_errors
         );
         let _ = writeln!(
             s,

@@ -1,9 +1,10 @@
 //! The daemon's upstream transport: a UDP socket, or a serial port carrying COBS frames.
 //!
-//! Both are polled without blocking once per period. UDP follows the shared convention:
-//! the daemon binds `ADDR:PORT` and replies to the source of the latest authenticated
-//! datagram, unless `--peer` pins the address. On serial there is one peer, the other end
-//! of the line.
+//! Both are polled without blocking once per period. UDP follows the link's session rule
+//! (`docs/protocol.md` section 13): the daemon binds `ADDR:PORT`, sends requests, Status and
+//! Telemetry to the source of the datagram that opened the session (unless `--peer` pins the
+//! address), and answers a datagram (TimeSyncReply, Reject) at its own source. On serial
+//! there is one peer, the other end of the line.
 
 use seam_hal::link::LinkError;
 use seam_hal::udp::UdpLink;
