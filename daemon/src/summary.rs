@@ -257,17 +257,19 @@ impl Summary {
             c.chunks_rejected,
             c.requests_lost
         );
-        let l = &c.limiter;
+        let seam_limiter::LimiterStats {
+            offsets_planned: offsets,
+            linear_ticks: linear,
+            min_time_ticks: min_time,
+            clamped,
+            fallbacks,
+            position_clamps,
+            ruckig_errors,
+            ..
+        } = c.limiter;
         let _ = writeln!(
             s,
-            "limiters:      offsets planned {} follower linear {} min-time {} clamped {} fallbacks {} position clamps {} ruckig errors {}",
-            l.offsets_planned,
-            l.linear_ticks,
-            l.min_time_ticks,
-            l.clamped,
-            l.fallbacks,
-            l.position_clamps,
-            l.ruckig_errors
+            "limiters:      offsets planned {offsets} follower linear {linear} min-time {min_time} clamped {clamped} fallbacks {fallbacks} position clamps {position_clamps} ruckig errors {ruckig_errors}"
         );
         let _ = writeln!(
             s,
