@@ -14,7 +14,7 @@ use super::summary::interval;
 use super::trial::Trial;
 use crate::table::{Col, Table};
 use seam_controller::Method;
-use seam_policy::TaskWorld;
+use seam_policy::{Divergence, TaskWorld};
 use serde::Serialize;
 
 /// Distance from the counterfactual hand position that counts as a reaction, m.
@@ -152,13 +152,19 @@ fn reaction_change(trials: &[Trial], method: Method) -> Option<Estimate> {
     )
 }
 
-/// The method label of a trial: the method, `+div` appended when divergence handling is on.
+/// The method label of a trial: the method, `+div` appended when divergence handling is on
+/// (`+div:M` with a margin of `M` m other than the default).
 #[must_use]
 pub fn label(t: &Trial) -> String {
-    let m = t.spec.method.as_str();
-    match t.spec.divergence {
-        seam_policy::Divergence::Off => m.to_string(),
-        seam_policy::Divergence::On { .. } => format!("{m}+div"),
+    method_label(t.spec.method, t.spec.divergence)
+}
+
+fn method_label(method: Method, divergence: Divergence) -> String {
+    let m = method.as_str();
+    match divergence {
+        Divergence::Off => m.to_string(),
+        Divergence::ON => format!("{m}+div"),
+        Divergence::On { margin_m } => format!("{m}+div:{margin_m}"),
     }
 }
 
@@ -239,4 +245,17 @@ pub fn table(rows: &[Row]) -> String {
         ]);
     }
     t.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_label_names_the_handling_and_a_margin_other_than_the_default() {
+        let label = |d: &str| method_label(Method::Simple, Divergence::from_name(d).unwrap());
+        assert_eq!(label("off"), "simple");
+        assert_eq!(label("on"), "simple+div");
+        assert_eq!(label("on:0.05"), "simple+div:0.05");
+    }
 }
