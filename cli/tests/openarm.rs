@@ -389,3 +389,64 @@ fn a_servo_rate_the_buses_cannot_carry_is_refused() {
     seam_ok(&["config", "show", "--config", fast.to_str().unwrap()]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A fault reset walks only the motor that faulted: the motors that stayed enabled get no
+/// clear-error or enable frame and hold their commands through the reset, bit for bit (a
+/// re-sync to their reported positions would step each by the holding error).
+#[test]
+fn a_reset_leaves_the_healthy_motors_holding() {
+    let dir = unique_dir("reset");
+    let log = dir.join("reset.log");
+    let cfg = config();
+    seam_ok(&[
+        "sim",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--method",
+        "async",
+        "--seed",
+        "2",
+        "--seconds",
+        "6",
+        "--fault",
+        "heartbeat-stop@2.5:arm_left_1",
+        "--fault",
+        "reset@3.5",
+        "--can-log",
+        log.to_str().unwrap(),
+    ]);
+    let text = std::fs::read_to_string(&log).unwrap();
+    // (time, bus, id, data) of every frame.
+    let frames: Vec<(f64, &str, &str, &str)> = text
+        .lines()
+        .filter_map(|l| {
+            let mut w = l.split_whitespace();
+            let t = w.next()?.trim_matches(['(', ')']).parse().ok()?;
+            let bus = w.next()?;
+            let (id, data) = w.next()?.split_once("##")?;
+            Some((t, bus, id, data.get(1..)?))
+        })
+        .collect();
+    let clear: Vec<_> = frames
+        .iter()
+        .filter(|f| f.3 == "FFFFFFFFFFFFFFFB")
+        .collect();
+    // arm_left_1 is motor 0x001 on can1.
+    assert!(!clear.is_empty(), "no clear-error frame");
+    assert!(
+        clear.iter().all(|f| f.1 == "can1" && f.2 == "001"),
+        "{clear:?}"
+    );
+    let reset = clear[0].0;
+    // Every command to the right arm (can0) in the 0.4 s around the reset is the one it held.
+    for id in ["001", "002", "003", "004", "005", "006", "007", "008"] {
+        let near: Vec<&str> = frames
+            .iter()
+            .filter(|f| f.1 == "can0" && f.2 == id && (f.0 - reset).abs() < 0.2)
+            .map(|f| f.3)
+            .collect();
+        assert!(near.len() > 50, "{id}: {} frames", near.len());
+        assert!(near.iter().all(|d| *d == near[0]), "{id}: {near:?}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -242,6 +242,9 @@ pub struct Controller {
     ref_state: [State; MAX_DOF],
     ref_source: Option<(u32, PlanStatus)>,
     command: [f64; MAX_DOF],
+    /// Per DoF: the drive stayed enabled through the last fault reset and holds its target
+    /// while the others are walked to enabled (cleared when they all are).
+    kept: [bool; MAX_DOF],
     /// The commanded velocity of the last tick (the limiter's), for MIT motors.
     command_v: [f64; MAX_DOF],
     state_buf: [f32; MAX_DOF],
@@ -343,6 +346,7 @@ impl Controller {
             ref_state: [State::default(); MAX_DOF],
             ref_source: None,
             command: [0.0; MAX_DOF],
+            kept: [false; MAX_DOF],
             command_v: [0.0; MAX_DOF],
             state_buf: [0.0; MAX_DOF],
             canopen_bus,
@@ -534,13 +538,22 @@ impl Controller {
     }
 
     /// Clears latched faults (refused while the e-stop is asserted); the drives are walked
-    /// to operation enabled again.
+    /// to operation enabled again. A drive that stayed enabled under position control (a
+    /// fault of another drive) is left as it is and holds its target through the reset;
+    /// after an e-stop (every drive quick-stopped or damped) every drive is walked again.
     pub fn reset_faults(&mut self, now: Instant, estop: bool) -> bool {
+        let damped = matches!(
+            self.supervisor.state(),
+            SafetyState::Fault(FaultReason::EStop)
+        );
         if !self.supervisor.reset(estop) {
             return false;
         }
-        for d in self.drives.iter_mut() {
-            d.actuator.reset(now);
+        for (d, kept) in self.drives.iter_mut().zip(self.kept.iter_mut()) {
+            *kept = !damped && d.actuator.is_enabled();
+            if !*kept {
+                d.actuator.reset(now);
+            }
         }
         self.scheduler.reset(now);
         self.last_upstream = now;
@@ -614,12 +627,11 @@ impl Controller {
         }
     }
 
+    /// The limiters start holding: each walked drive's position, the target of each drive
+    /// kept through a reset.
     fn start_holding(&mut self) {
-        for (i, d) in self.drives.iter().enumerate() {
-            if let (Some(c), Some(p)) = (self.command.get_mut(i), d.actuator.position()) {
-                *c = p;
-            }
-        }
+        self.follow_walked_drives();
+        self.kept = [false; MAX_DOF];
         for g in self.groups.iter_mut() {
             if let Some(p) = self.command.get(g.first..g.first + g.dof) {
                 g.limiter.reset(p);
@@ -627,15 +639,20 @@ impl Controller {
         }
     }
 
+    /// The targets of the drives being walked to enabled follow their positions.
+    fn follow_walked_drives(&mut self) {
+        for ((c, d), kept) in self.command.iter_mut().zip(&self.drives).zip(&self.kept) {
+            if let (false, Some(p)) = (kept, d.actuator.position()) {
+                *c = p;
+            }
+        }
+    }
+
     fn compute_targets(&mut self, now: Instant, state: SafetyState) {
         match state {
             SafetyState::Enabling => {
-                // Targets follow the drives so nothing moves when they enable.
-                for (i, d) in self.drives.iter().enumerate() {
-                    if let (Some(c), Some(p)) = (self.command.get_mut(i), d.actuator.position()) {
-                        *c = p;
-                    }
-                }
+                // Targets follow the drives being walked, so nothing moves when they enable.
+                self.follow_walked_drives();
                 self.command_v = [0.0; MAX_DOF];
                 self.reference = self.command;
                 self.ref_source = None;
