@@ -450,3 +450,31 @@ fn a_reset_leaves_the_healthy_motors_holding() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The run's own limit check counts what the drives follow: a motor still in error after a
+/// reset gets no command, and its re-synced target is no motion.
+#[test]
+fn a_reset_into_a_lasting_motor_error_counts_no_violation() {
+    let cfg = config();
+    let out = seam_ok(&[
+        "sim",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--method",
+        "async-blend",
+        "--seed",
+        "11",
+        "--seconds",
+        "10",
+        "--fault",
+        "drive-fault@6.3:arm_left_6:over-temperature",
+        "--fault",
+        "reset@7.8",
+        "--json",
+    ]);
+    let r: Value = serde_json::from_str(&out).unwrap();
+    // The over-temperature outlasts the reset: the motor faults again.
+    assert!(r["faults"].as_u64().unwrap() >= 2, "{r}");
+    assert_eq!(r["limits"]["violations"], 0, "{}", r["limits"]);
+    assert_eq!(r["can_violations"], 0);
+}

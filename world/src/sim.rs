@@ -939,11 +939,25 @@ pub fn run_observed(
                 d.restart();
             }
         }
+        let mut follows = [false; MAX_DOF];
+        for (f, a) in follows.iter_mut().zip(ctl.drives()) {
+            *f = a.is_enabled();
+        }
+        if state != SafetyState::Enabling {
+            // The largest speed ratio commanded this tick to a drive that follows.
+            last_speed = 0.0;
+        }
         for d in 0..dof {
             let j = &joints[d].1;
             let lim = &j.limits;
             seams.out_state[d] = State::rest(cmd[d]);
             if state == SafetyState::Enabling {
+                continue;
+            }
+            if !follows[d] {
+                // A drive in fault (or quick-stopped) does not follow its targets: they are
+                // no motion, and its series starts again when it follows.
+                diffs[d].restart();
                 continue;
             }
             if let Some(dd) = diffs[d].push(cmd[d], dt) {
@@ -953,9 +967,6 @@ pub fn run_observed(
                     a: dd.a,
                 };
                 let rv = limits.record(lim, cmd[d], dd).v;
-                if d == 0 {
-                    last_speed = 0.0;
-                }
                 last_speed = last_speed.max(rv);
                 let jerk = dd.j;
                 jerk_sq[group_of[d]] += jerk * jerk;
