@@ -52,6 +52,16 @@ fn seam_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// stdout of `seam sim --config configs/openarm.toml ARGS PATHS`, which must succeed: `args`
+/// split at white space, then `paths` as they are.
+fn sim(args: &str, paths: &[&Path]) -> String {
+    let cfg = config();
+    let mut all = vec!["sim", "--config", cfg.to_str().unwrap()];
+    all.extend(args.split_whitespace());
+    all.extend(paths.iter().map(|p| p.to_str().unwrap()));
+    seam_ok(&all)
+}
+
 /// Fails the test, with what to install, unless python3 runs and imports cantools.
 fn require_cantools() {
     let out = Command::new("python3")
@@ -121,20 +131,8 @@ fn every_method_s_bus_log_passes_can_limits() {
     require_cantools();
     let dir = unique_dir("sim");
     let (json, dbc) = config_files(&dir);
-    let cfg = config();
     let base = dir.join("log");
-    let out = seam_ok(&[
-        "sim",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--method",
-        "all",
-        "--seconds",
-        "8",
-        "--json",
-        "--can-log",
-        base.to_str().unwrap(),
-    ]);
+    let out = sim("--method all --seconds 8 --json --can-log", &[&base]);
     let runs: Vec<Value> = serde_json::from_str(&out).unwrap();
     let methods: Vec<&str> = runs.iter().map(|r| r["method"].as_str().unwrap()).collect();
     assert_eq!(
@@ -397,24 +395,11 @@ fn a_servo_rate_the_buses_cannot_carry_is_refused() {
 fn a_reset_leaves_the_healthy_motors_holding() {
     let dir = unique_dir("reset");
     let log = dir.join("reset.log");
-    let cfg = config();
-    seam_ok(&[
-        "sim",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--method",
-        "async",
-        "--seed",
-        "2",
-        "--seconds",
-        "6",
-        "--fault",
-        "heartbeat-stop@2.5:arm_left_1",
-        "--fault",
-        "reset@3.5",
-        "--can-log",
-        log.to_str().unwrap(),
-    ]);
+    sim(
+        "--method async --seed 2 --seconds 6 \
+         --fault heartbeat-stop@2.5:arm_left_1 --fault reset@3.5 --can-log",
+        &[&log],
+    );
     let text = std::fs::read_to_string(&log).unwrap();
     // (time, bus, id, data) of every frame.
     let frames: Vec<(f64, &str, &str, &str)> = text
@@ -455,23 +440,11 @@ fn a_reset_leaves_the_healthy_motors_holding() {
 /// reset gets no command, and its re-synced target is no motion.
 #[test]
 fn a_reset_into_a_lasting_motor_error_counts_no_violation() {
-    let cfg = config();
-    let out = seam_ok(&[
-        "sim",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--method",
-        "async-blend",
-        "--seed",
-        "11",
-        "--seconds",
-        "10",
-        "--fault",
-        "drive-fault@6.3:arm_left_6:over-temperature",
-        "--fault",
-        "reset@7.8",
-        "--json",
-    ]);
+    let out = sim(
+        "--method async-blend --seed 11 --seconds 10 --json \
+         --fault drive-fault@6.3:arm_left_6:over-temperature --fault reset@7.8",
+        &[],
+    );
     let r: Value = serde_json::from_str(&out).unwrap();
     // The over-temperature outlasts the reset: the motor faults again.
     assert!(r["faults"].as_u64().unwrap() >= 2, "{r}");
