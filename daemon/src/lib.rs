@@ -63,7 +63,6 @@ use seam_controller::{Controller, Method, SafetyState};
 use seam_hal::embedded_can::Frame as _;
 use seam_hal::estop::{ActiveLevel, FileEStop};
 use seam_hal::{CanEStop, CanFrame, Clock, Duration, EStop, Instant};
-use seam_limiter::LimiterStats;
 use seam_link_protocol::{Key, RejectReason, REJECT_REASONS};
 use seam_world::record::{tick_note, Description, Recorder, Recording, StepKind, Taped};
 use std::collections::VecDeque;
@@ -488,12 +487,7 @@ fn controller_summary(ctl: &Controller, running_ticks: u64) -> ControllerSummary
         can_rx: cc.rx,
         can_unrouted: cc.unrouted,
         can_tx: cc.tx,
-        limiter: ctl
-            .limiter_stats()
-            .fold(LimiterStats::default(), |mut sum, g| {
-                sum += g;
-                sum
-            }),
+        limiter: ctl.limiter_stats().sum(),
     }
 }
 

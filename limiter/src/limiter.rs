@@ -123,6 +123,16 @@ impl core::ops::AddAssign for LimiterStats {
     }
 }
 
+impl core::iter::Sum for LimiterStats {
+    /// The counters of several limiters (a robot's groups), added up.
+    fn sum<I: Iterator<Item = LimiterStats>>(iter: I) -> LimiterStats {
+        iter.fold(LimiterStats::default(), |mut sum, s| {
+            sum += s;
+            sum
+        })
+    }
+}
+
 /// Why [`Limiter::new`] refused its arguments.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum LimiterError {
@@ -847,6 +857,17 @@ mod tests {
             ..LimiterStats::default()
         };
         assert_eq!(sum, want);
+        let one = LimiterStats {
+            rejoin_ticks: 2,
+            ..LimiterStats::default()
+        };
+        assert_eq!(
+            [one, one, one]
+                .into_iter()
+                .sum::<LimiterStats>()
+                .rejoin_ticks,
+            6
+        );
     }
 
     #[test]
